@@ -1,0 +1,126 @@
+"""Alternating-attention aggregator of VGGT / StreamVGGT.
+
+Shape symbols: ``B`` streams, ``S`` frames in this call, ``P = 1 + R + h*w`` tokens per frame (camera, ``R``
+registers, patches), ``C`` width. Each of the ``L`` iterations runs one *frame* block (attention inside each
+frame, ``[B*S, P, C]``) and one *global* block (attention across frames, ``[B, S*P, C]``) and records
+``cat(frame_out, global_out)`` -> ``[B, S, P, 2C]``.
+
+Global attention has three modes: bidirectional (offline VGGT), frame-causal batch (StreamVGGT ``forward``), and
+streaming, where a `StreamVGGTCache` supplies the stored keys/values of earlier frames. Streaming equals the
+frame-causal batch mode because a frame's tokens only ever attend to themselves and to earlier frames.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .backbone_dinov2 import DinoV2Backbone
+from .blocks import Block, frame_causal_mask
+from .configuration_streamvggt import AggregatorSettings
+from .outputs import StreamVGGTAggregatorOutput
+from .rope import RotaryPositionEmbedding2D, patch_positions
+
+# ImageNet statistics: the model takes images in [0, 1] and normalises them itself, like the reference.
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class Aggregator(nn.Module):
+    """DINOv2 patch embedding + camera/register tokens + ``L`` x (frame block, global block)."""
+
+    def __init__(self, settings: AggregatorSettings):
+        super().__init__()
+        dim = settings.block.dim
+        self.depth = settings.depth
+        self.patch_size = settings.backbone.patch_size
+        self.patch_start_idx = settings.patch_start_idx
+        self.head_dim = settings.block.head_dim
+        self.patch_embed = DinoV2Backbone(settings.backbone)
+        self.rope = RotaryPositionEmbedding2D(settings.rope_freq)
+        self.frame_blocks = nn.ModuleList([Block(settings.block, layer_scale_init=0.01) for _ in range(self.depth)])
+        self.global_blocks = nn.ModuleList([Block(settings.block, layer_scale_init=0.01) for _ in range(self.depth)])
+        # Row 0 is used for the first frame of a stream, row 1 for every later frame.
+        self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, dim))
+        self.register_token = nn.Parameter(torch.zeros(1, 2, settings.num_register_tokens, dim))
+        self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 1, 3, 1, 1), persistent=False)
+
+    def special_tokens(self, frame_indices: torch.LongTensor, batch_size: int) -> torch.Tensor:
+        """Camera + register tokens for frames with stream indices ``frame_indices [S]``: ``[B*S, 1+R, C]``."""
+        row = (frame_indices > 0).long()  # 0 for the stream's first frame, 1 afterwards
+        tokens = torch.cat([self.camera_token, self.register_token], dim=2)[0, row]  # [S, 1+R, C]
+        return tokens.unsqueeze(0).expand(batch_size, -1, -1, -1).flatten(0, 1)
+
+    def forward(
+        self,
+        pixel_values: torch.Tensor,
+        causal: bool = False,
+        cache=None,
+        keep_layers: set[int] | None = None,
+        return_ffn_scores: bool = False,
+    ) -> StreamVGGTAggregatorOutput:
+        """Aggregate ``pixel_values [B, S, 3, H, W]`` (in [0, 1]).
+
+        Args:
+            causal: frame-causal global attention (ignored with a cache, which is always causal).
+            cache: a `StreamVGGTCache` holding the earlier frames of the ``B`` streams (streaming mode).
+            keep_layers: aggregated layers to return (`None` = all); the others are returned as `None`, so a
+                forward never holds more ``[B, S, P, 2C]`` tensors than the heads read.
+            return_ffn_scores: also return the global blocks' FFN-residual token scores ``[L, B, S, P]``.
+        """
+        batch, frames, _, height, width = pixel_values.shape
+        grid_h, grid_w = height // self.patch_size, width // self.patch_size
+        images = (pixel_values - self.image_mean) / self.image_std
+        patch_tokens = self.patch_embed(images.flatten(0, 1))  # [B*S, h*w, C]
+
+        first_frame_index = cache.frames_seen if cache is not None else 0
+        frame_indices = torch.arange(first_frame_index, first_frame_index + frames, device=pixel_values.device)
+        tokens = torch.cat([self.special_tokens(frame_indices, batch).to(patch_tokens.dtype), patch_tokens], dim=1)
+        tokens_per_frame = tokens.shape[1]
+
+        positions = patch_positions(grid_h, grid_w, self.patch_start_idx, device=pixel_values.device)
+        cos, sin = self.rope.cos_sin(positions, self.head_dim, tokens.dtype)  # [P, head_dim], shared by all blocks
+        global_rope = (cos.repeat(frames, 1), sin.repeat(frames, 1))
+        use_mask = cache is not None or causal
+        batch_mask = frame_causal_mask(frames, tokens_per_frame, device=tokens.device) if use_mask else None
+        if cache is not None:
+            cache.begin_step(frame_indices, grid_h, grid_w, self.patch_start_idx)
+
+        aggregated: list[torch.Tensor | None] = []
+        ffn_scores = []
+        for layer in range(self.depth):
+            # Frame attention: [B*S, P, C]
+            tokens, _ = self.frame_blocks[layer](tokens, rope=(cos, sin))
+            frame_out = tokens.view(batch, frames, tokens_per_frame, -1)
+            # Global attention: [B, S*P, C]
+            global_tokens = tokens.view(batch, frames * tokens_per_frame, -1)
+            mask = batch_mask
+            if cache is not None and mask is not None:
+                mask = frame_causal_mask(frames, tokens_per_frame, cache.stored_length(layer), tokens.device)
+            global_tokens, score = self.global_blocks[layer](
+                global_tokens,
+                rope=global_rope,
+                attention_mask=mask,
+                cache=cache,
+                cache_layer_idx=layer,
+                return_ffn_score=return_ffn_scores or cache is not None,
+            )
+            if cache is not None:
+                # Attend, then compress: the layer's own FFN score ranks old + new tokens (cache.md §3).
+                cache.compress(layer, score)
+            if return_ffn_scores:
+                ffn_scores.append(score.view(batch, frames, tokens_per_frame))
+            tokens = global_tokens.view(batch * frames, tokens_per_frame, -1)
+            global_out = global_tokens.view(batch, frames, tokens_per_frame, -1)
+            keep = keep_layers is None or layer in keep_layers
+            aggregated.append(torch.cat([frame_out, global_out], dim=-1) if keep else None)
+
+        return StreamVGGTAggregatorOutput(
+            aggregated_tokens=tuple(aggregated),
+            patch_start_idx=self.patch_start_idx,
+            ffn_scores=torch.stack(ffn_scores) if return_ffn_scores else None,
+        )
+
+
+__all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD"]

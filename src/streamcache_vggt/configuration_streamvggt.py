@@ -1,0 +1,432 @@
+"""Configuration classes of StreamVGGT / StreamCacheVGGT.
+
+`StreamVGGTConfig` describes the network (defaults = the official VGGT-1B / StreamVGGT checkpoints) and holds a
+`StreamCacheConfig` sub-config describing how the streaming KV cache is bounded (defaults = the paper's).
+The public field names are flat and named as VGGT users know them; modules receive only the small settings
+objects they need (see the ``*_settings`` properties), never the whole config.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from huggingface_hub.dataclasses import strict
+from transformers.configuration_utils import PreTrainedConfig
+
+# Names the cache config accepts. The strategy classes register under exactly these names
+# (`compress_*.py`, `score_*.py`); a test pins that the two stay in sync.
+KNOWN_COMPRESSORS = ("none", "evict", "merge", "hybrid")
+KNOWN_SCORERS = ("ffn", "clces")
+KNOWN_BUDGET_ALLOCATIONS = ("uniform", "dynamic")
+KNOWN_CAMERA_CACHE_MODES = ("exact", "reference")
+
+
+def _require(condition: bool, field: str, message: str) -> None:
+    """Raise a `ValueError` that names the offending field (configs never use `assert`)."""
+    if not condition:
+        raise ValueError(f"Invalid value for `{field}`: {message}")
+
+
+@strict
+class StreamCacheConfig(PreTrainedConfig):
+    r"""
+    How the streaming KV cache of the global blocks and the camera head is bounded (see `docs/cache.md`).
+
+    compressor (`str`, defaults to `"hybrid"`): `"none"` (unbounded), `"evict"`, `"merge"` or `"hybrid"` (HCC).
+    scorer (`str`, defaults to `"clces"`): token scorer, `"ffn"` (FFN-residual magnitude) or `"clces"`.
+    budget (`int`, defaults to 200000): total stored tokens summed over the global layers.
+    budget_allocation (`str`, defaults to `"dynamic"`): `"uniform"` or `"dynamic"` per-layer split.
+    budget_temperature (`float`, defaults to 0.5): softmax temperature of the dynamic allocation.
+    clces_window (`int`, defaults to 5): number of previous global layers in the rank-consistency window.
+    clces_lambda (`float`, defaults to 0.5): strength of the consistency boost (0 reproduces `"ffn"`).
+    spatial_alpha (`float`, defaults to 0.5): weight of the 3x3 binomial smoothing of patch scores.
+    hybrid_beta (`float`, defaults to 0.5): weight of new-token scores against old-token key diversity.
+    merge_ratio (`float`, defaults to 0.15): fraction of the tokens leaving the cache that are merged (hybrid).
+    merge_into_protected (`bool`, defaults to `False`): whether protected tokens may be merge targets.
+    anchor_tau (`float`, defaults to 0.2): coverage below which a frame becomes a history anchor.
+    anchor_eta (`float`, defaults to 0.05): fraction of an anchor's tokens protected (by depth confidence).
+    anchor_max (`int`, defaults to 3): maximum number of history anchors (0 disables dynamic anchors).
+    anchor_min_interval (`int`, defaults to 100): minimum number of frames between two anchors.
+    camera_budget (`int`, defaults to 384): tokens over all camera-head caches.
+    camera_cache_mode (`str`, defaults to `"exact"`): `"exact"` (one camera cache per refinement iteration,
+        streaming equals the batch causal forward) or `"reference"` (upstream StreamVGGT behaviour: one cache per
+        trunk block shared by all iterations, to reproduce published numbers).
+    """
+
+    model_type = "streamvggt_cache"
+    base_config_key = "cache_config"
+
+    compressor: str = "hybrid"
+    scorer: str = "clces"
+    budget: int = 200_000
+    budget_allocation: str = "dynamic"
+    budget_temperature: float = 0.5
+    clces_window: int = 5
+    clces_lambda: float = 0.5
+    spatial_alpha: float = 0.5
+    hybrid_beta: float = 0.5
+    merge_ratio: float = 0.15
+    merge_into_protected: bool = False
+    anchor_tau: float = 0.2
+    anchor_eta: float = 0.05
+    anchor_max: int = 3
+    anchor_min_interval: int = 100
+    camera_budget: int = 384
+    camera_cache_mode: str = "exact"
+
+    def __post_init__(self, **kwargs):
+        _require(self.compressor in KNOWN_COMPRESSORS, "compressor", f"{self.compressor!r}; known: {KNOWN_COMPRESSORS}")
+        _require(self.scorer in KNOWN_SCORERS, "scorer", f"{self.scorer!r}; known: {KNOWN_SCORERS}")
+        _require(
+            self.budget_allocation in KNOWN_BUDGET_ALLOCATIONS,
+            "budget_allocation",
+            f"{self.budget_allocation!r}; known: {KNOWN_BUDGET_ALLOCATIONS}",
+        )
+        _require(
+            self.camera_cache_mode in KNOWN_CAMERA_CACHE_MODES,
+            "camera_cache_mode",
+            f"{self.camera_cache_mode!r}; known: {KNOWN_CAMERA_CACHE_MODES}",
+        )
+        _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
+        _require(self.camera_budget > 0, "camera_budget", f"{self.camera_budget}; expected a positive number")
+        _require(self.budget_temperature > 0, "budget_temperature", f"{self.budget_temperature}; expected > 0")
+        _require(self.clces_window >= 1, "clces_window", f"{self.clces_window}; expected >= 1")
+        _require(self.clces_lambda >= 0, "clces_lambda", f"{self.clces_lambda}; expected >= 0")
+        for name in ("spatial_alpha", "hybrid_beta", "merge_ratio", "anchor_tau", "anchor_eta"):
+            value = getattr(self, name)
+            _require(0.0 <= value <= 1.0, name, f"{value}; expected a value in [0, 1]")
+        _require(self.anchor_max >= 0, "anchor_max", f"{self.anchor_max}; expected >= 0 (0 disables anchors)")
+        _require(self.anchor_min_interval >= 1, "anchor_min_interval", f"{self.anchor_min_interval}; expected >= 1")
+        super().__post_init__(**kwargs)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Small frozen settings handed to the modules (each module gets only what it needs).
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TransformerBlockSettings:
+    """Settings of one pre-norm transformer block (DINOv2, aggregator or camera trunk)."""
+
+    dim: int
+    num_heads: int
+    mlp_ratio: float
+    qkv_bias: bool
+    proj_bias: bool
+    ffn_bias: bool
+    qk_norm: bool
+    layer_norm_eps: float
+    qk_norm_eps: float = 1e-5
+
+    @property
+    def head_dim(self) -> int:
+        return self.dim // self.num_heads
+
+    @property
+    def mlp_hidden_dim(self) -> int:
+        return int(self.dim * self.mlp_ratio)
+
+
+@dataclass(frozen=True)
+class BackboneSettings:
+    """DINOv2-with-registers patch embedding."""
+
+    img_size: int
+    patch_size: int
+    num_register_tokens: int
+    depth: int
+    block: TransformerBlockSettings
+
+    @property
+    def pos_embed_grid(self) -> int:
+        return self.img_size // self.patch_size
+
+
+@dataclass(frozen=True)
+class AggregatorSettings:
+    """Alternating frame / global attention aggregator."""
+
+    depth: int
+    num_register_tokens: int
+    rope_freq: float
+    block: TransformerBlockSettings
+    backbone: BackboneSettings
+
+    @property
+    def patch_start_idx(self) -> int:
+        # One camera token, then the aggregator's own register tokens, then the patches.
+        return 1 + self.num_register_tokens
+
+
+@dataclass(frozen=True)
+class CameraHeadSettings:
+    """Camera head (iterative pose refinement with an adaLN-modulated trunk)."""
+
+    dim_in: int
+    trunk_depth: int
+    iterations: int
+    block: TransformerBlockSettings
+    pose_encoding_dim: int = 9
+    adaln_eps: float = 1e-6
+
+
+@dataclass(frozen=True)
+class DPTHeadSettings:
+    """DPT head (depth, points, or the track head's feature extractor)."""
+
+    dim_in: int
+    patch_size: int
+    features: int
+    out_channels: tuple[int, ...]
+    intermediate_layer_idx: tuple[int, ...]
+    output_dim: int = 4
+    activation: str = "inv_log"
+    conf_activation: str = "expp1"
+    pos_embed: bool = True
+    feature_only: bool = False
+    down_ratio: int = 1
+    norm_eps: float = 1e-5
+    frames_chunk_size: int = 8
+
+
+@strict
+class StreamVGGTConfig(PreTrainedConfig):
+    r"""
+    Configuration of [`StreamVGGTModel`]. Defaults reproduce VGGT-1B (and StreamVGGT, which has the same layout).
+
+    img_size (`int`, defaults to 518): reference image size (the DINOv2 pos-embed grid is ``img_size // patch_size``).
+    patch_size (`int`, defaults to 14): ViT patch size.
+    embed_dim (`int`, defaults to 1024): aggregator width C (heads read ``2 * C``-wide aggregated tokens).
+    depth (`int`, defaults to 24): number of frame blocks (and of global blocks).
+    num_heads (`int`, defaults to 16): attention heads of the aggregator (head dim must be divisible by 4 for 2D RoPE).
+    mlp_ratio (`float`, defaults to 4.0): MLP expansion of the aggregator blocks.
+    num_register_tokens (`int`, defaults to 4): the aggregator's own register tokens (besides DINOv2's).
+    qkv_bias / proj_bias / ffn_bias (`bool`, defaults to `True`): linear biases of the aggregator blocks.
+    qk_norm (`bool`, defaults to `True`): per-head LayerNorm on queries and keys (before RoPE).
+    qk_norm_eps (`float`, defaults to 1e-5): epsilon of the qk-norm.
+    rope_freq (`float`, defaults to 100.0): 2D RoPE frequency base.
+    layer_norm_eps (`float`, defaults to 1e-5): epsilon of the aggregator and camera-trunk LayerNorms.
+    patch_embed_depth / patch_embed_num_heads / patch_embed_mlp_ratio / patch_embed_num_register_tokens /
+    patch_embed_img_size / patch_embed_layer_norm_eps: the DINOv2-with-registers backbone (ViT-L/14 by default;
+        its width is `embed_dim`).
+    camera_trunk_depth (`int`, defaults to 4), camera_num_heads (`int`, defaults to 16),
+    camera_iterations (`int`, defaults to 4), camera_mlp_ratio (`float`, defaults to 4.0): the camera head.
+    dpt_features (`int`, defaults to 256), dpt_out_channels (`list[int]`, defaults to [256, 512, 1024, 1024]),
+    dpt_intermediate_layer_idx (`list[int]`, defaults to [4, 11, 17, 23]): the DPT depth / point heads (and the
+        track head's feature extractor).
+    track_features (`int`, defaults to 128), track_hidden_size (`int`, defaults to 384),
+    track_corr_levels (`int`, defaults to 7), track_corr_radius (`int`, defaults to 4),
+    track_iters (`int`, defaults to 4): the track head.
+    enable_camera / enable_depth / enable_point / enable_track (`bool`): which heads exist.
+    causal (`bool`, defaults to `False`): default attention mode of `forward` — `False` is offline VGGT
+        (bidirectional global attention), `True` the StreamVGGT frame-causal batch forward.
+    cache_config (`StreamCacheConfig`): how the streaming cache is bounded.
+    """
+
+    model_type = "streamvggt"
+    sub_configs_defaults = {"cache_config": StreamCacheConfig}
+
+    img_size: int = 518
+    patch_size: int = 14
+    embed_dim: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_register_tokens: int = 4
+    qkv_bias: bool = True
+    proj_bias: bool = True
+    ffn_bias: bool = True
+    qk_norm: bool = True
+    qk_norm_eps: float = 1e-5
+    rope_freq: float = 100.0
+    layer_norm_eps: float = 1e-5
+    patch_embed_depth: int = 24
+    patch_embed_num_heads: int = 16
+    patch_embed_mlp_ratio: float = 4.0
+    patch_embed_num_register_tokens: int = 4
+    patch_embed_img_size: int = 518
+    patch_embed_layer_norm_eps: float = 1e-6
+    camera_trunk_depth: int = 4
+    camera_num_heads: int = 16
+    camera_iterations: int = 4
+    camera_mlp_ratio: float = 4.0
+    dpt_features: int = 256
+    dpt_out_channels: list[int] | None = None
+    dpt_intermediate_layer_idx: list[int] | None = None
+    track_features: int = 128
+    track_hidden_size: int = 384
+    track_corr_levels: int = 7
+    track_corr_radius: int = 4
+    track_iters: int = 4
+    enable_camera: bool = True
+    enable_depth: bool = True
+    enable_point: bool = True
+    enable_track: bool = False
+    causal: bool = False
+    initializer_range: float = 0.02
+    cache_config: dict | StreamCacheConfig | None = None
+
+    def __post_init__(self, **kwargs):
+        if self.dpt_out_channels is None:
+            self.dpt_out_channels = [256, 512, 1024, 1024]
+        if self.dpt_intermediate_layer_idx is None:
+            self.dpt_intermediate_layer_idx = [4, 11, 17, 23]
+        self.dpt_out_channels = list(self.dpt_out_channels)
+        self.dpt_intermediate_layer_idx = list(self.dpt_intermediate_layer_idx)
+        self._validate_network()
+        super().__post_init__(**kwargs)
+
+    def _validate_network(self) -> None:
+        for name in ("img_size", "patch_size", "embed_dim", "depth", "num_heads", "patch_embed_depth",
+                     "patch_embed_num_heads", "patch_embed_img_size", "camera_trunk_depth", "camera_num_heads",
+                     "camera_iterations", "dpt_features", "track_features", "track_hidden_size", "track_iters",
+                     "track_corr_levels"):
+            _require(getattr(self, name) > 0, name, f"{getattr(self, name)}; expected a positive integer")
+        _require(self.num_register_tokens >= 0, "num_register_tokens", f"{self.num_register_tokens}; expected >= 0")
+        _require(self.track_corr_radius >= 0, "track_corr_radius", f"{self.track_corr_radius}; expected >= 0")
+        _require(
+            self.embed_dim % self.num_heads == 0,
+            "num_heads",
+            f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}",
+        )
+        head_dim = self.embed_dim // self.num_heads
+        _require(
+            head_dim % 4 == 0,
+            "num_heads",
+            f"head_dim = embed_dim / num_heads = {head_dim} must be divisible by 4 for the 2D RoPE "
+            "(two halves, each rotated in pairs)",
+        )
+        _require(
+            self.embed_dim % self.patch_embed_num_heads == 0,
+            "patch_embed_num_heads",
+            f"embed_dim {self.embed_dim} is not divisible by patch_embed_num_heads {self.patch_embed_num_heads}",
+        )
+        _require(
+            (2 * self.embed_dim) % self.camera_num_heads == 0,
+            "camera_num_heads",
+            f"camera head width 2*embed_dim = {2 * self.embed_dim} is not divisible by {self.camera_num_heads}",
+        )
+        _require(
+            self.patch_embed_img_size % self.patch_size == 0,
+            "patch_embed_img_size",
+            f"{self.patch_embed_img_size} is not a multiple of patch_size {self.patch_size}",
+        )
+        _require(
+            len(self.dpt_out_channels) == 4 and all(c > 0 for c in self.dpt_out_channels),
+            "dpt_out_channels",
+            f"{self.dpt_out_channels}; expected 4 positive channel counts (one per DPT stage)",
+        )
+        _require(
+            len(self.dpt_intermediate_layer_idx) == 4,
+            "dpt_intermediate_layer_idx",
+            f"{self.dpt_intermediate_layer_idx}; expected 4 aggregator layer indices",
+        )
+        for index in self.dpt_intermediate_layer_idx:
+            _require(
+                0 <= index < self.depth,
+                "dpt_intermediate_layer_idx",
+                f"index {index} is outside the aggregator's {self.depth} layers (valid: 0..{self.depth - 1})",
+            )
+        _require(self.dpt_features % 2 == 0, "dpt_features", f"{self.dpt_features}; expected an even number")
+
+    # ------------------------------------------------------------------------------------------------------------
+    # Derived numbers, named (never literals in the modules).
+    # ------------------------------------------------------------------------------------------------------------
+
+    @property
+    def head_dim(self) -> int:
+        return self.embed_dim // self.num_heads
+
+    @property
+    def aggregated_dim(self) -> int:
+        """Width of the aggregated tokens read by the heads: frame half + global half."""
+        return 2 * self.embed_dim
+
+    @property
+    def patch_start_idx(self) -> int:
+        return 1 + self.num_register_tokens
+
+    @property
+    def aggregator_settings(self) -> AggregatorSettings:
+        block = TransformerBlockSettings(
+            dim=self.embed_dim,
+            num_heads=self.num_heads,
+            mlp_ratio=self.mlp_ratio,
+            qkv_bias=self.qkv_bias,
+            proj_bias=self.proj_bias,
+            ffn_bias=self.ffn_bias,
+            qk_norm=self.qk_norm,
+            layer_norm_eps=self.layer_norm_eps,
+            qk_norm_eps=self.qk_norm_eps,
+        )
+        backbone = BackboneSettings(
+            img_size=self.patch_embed_img_size,
+            patch_size=self.patch_size,
+            num_register_tokens=self.patch_embed_num_register_tokens,
+            depth=self.patch_embed_depth,
+            block=TransformerBlockSettings(
+                dim=self.embed_dim,
+                num_heads=self.patch_embed_num_heads,
+                mlp_ratio=self.patch_embed_mlp_ratio,
+                qkv_bias=True,
+                proj_bias=True,
+                ffn_bias=True,
+                qk_norm=False,
+                layer_norm_eps=self.patch_embed_layer_norm_eps,
+            ),
+        )
+        return AggregatorSettings(
+            depth=self.depth,
+            num_register_tokens=self.num_register_tokens,
+            rope_freq=self.rope_freq,
+            block=block,
+            backbone=backbone,
+        )
+
+    @property
+    def camera_head_settings(self) -> CameraHeadSettings:
+        return CameraHeadSettings(
+            dim_in=self.aggregated_dim,
+            trunk_depth=self.camera_trunk_depth,
+            iterations=self.camera_iterations,
+            block=TransformerBlockSettings(
+                dim=self.aggregated_dim,
+                num_heads=self.camera_num_heads,
+                mlp_ratio=self.camera_mlp_ratio,
+                qkv_bias=True,
+                proj_bias=True,
+                ffn_bias=True,
+                qk_norm=False,
+                layer_norm_eps=self.layer_norm_eps,
+            ),
+        )
+
+    def dpt_head_settings(self, kind: str) -> DPTHeadSettings:
+        """Settings of the ``"depth"`` head, the ``"point"`` head or the ``"track"`` feature extractor."""
+        common = dict(
+            dim_in=self.aggregated_dim,
+            patch_size=self.patch_size,
+            out_channels=tuple(self.dpt_out_channels),
+            intermediate_layer_idx=tuple(self.dpt_intermediate_layer_idx),
+        )
+        if kind == "depth":
+            return DPTHeadSettings(features=self.dpt_features, output_dim=2, activation="exp", **common)
+        if kind == "point":
+            return DPTHeadSettings(features=self.dpt_features, output_dim=4, activation="inv_log", **common)
+        if kind == "track":
+            return DPTHeadSettings(
+                features=self.track_features, feature_only=True, down_ratio=2, pos_embed=False, **common
+            )
+        raise ValueError(f"Unknown DPT head kind {kind!r}; expected 'depth', 'point' or 'track'")
+
+
+__all__ = [
+    "AggregatorSettings",
+    "BackboneSettings",
+    "CameraHeadSettings",
+    "DPTHeadSettings",
+    "StreamCacheConfig",
+    "StreamVGGTConfig",
+    "TransformerBlockSettings",
+]

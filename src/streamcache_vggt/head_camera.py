@@ -1,0 +1,73 @@
+"""Camera head: iterative refinement of the ``absT_quaR_FoV`` pose encoding.
+
+Input is LayerNorm(camera token of the last aggregated layer) ``[B, S, 2C]``. Each refinement iteration embeds the
+running pre-activation pose (or a learned empty pose at iteration 0), modulates the same normalised camera tokens
+with adaLN (shift, scale, gate), runs a transformer trunk across frames (one token per frame) and adds a predicted
+delta to the running sum. The trunk is bidirectional in VGGT and frame-causal in StreamVGGT; in streaming it reads
+a per-(iteration, block) KV cache so that streaming equals the batch causal forward (see `docs/streaming.md`).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .blocks import Block, Mlp, frame_causal_mask
+from .configuration_streamvggt import CameraHeadSettings
+from .head_activations import activate_pose
+
+
+class CameraHead(nn.Module):
+    def __init__(self, settings: CameraHeadSettings):
+        super().__init__()
+        dim = settings.dim_in
+        self.iterations = settings.iterations
+        self.trunk_depth = settings.trunk_depth
+        self.token_norm = nn.LayerNorm(dim, eps=settings.block.layer_norm_eps)
+        self.trunk = nn.ModuleList([Block(settings.block, layer_scale_init=0.01) for _ in range(settings.trunk_depth)])
+        self.trunk_norm = nn.LayerNorm(dim, eps=settings.block.layer_norm_eps)
+        self.empty_pose_tokens = nn.Parameter(torch.zeros(1, 1, settings.pose_encoding_dim))
+        self.embed_pose = nn.Linear(settings.pose_encoding_dim, dim)
+        self.poseLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 3 * dim))
+        self.adaln_norm = nn.LayerNorm(dim, elementwise_affine=False, eps=settings.adaln_eps)
+        self.pose_branch = Mlp(dim, dim // 2, out_features=settings.pose_encoding_dim)
+
+    def forward(
+        self, camera_tokens: torch.Tensor, causal: bool = False, camera_cache=None
+    ) -> tuple[torch.Tensor, ...]:
+        """``camera_tokens [B, S, 2C]`` -> the activated encodings of every iteration, each ``[B, S, 9]``.
+
+        Args:
+            causal: frame-causal trunk attention (batch StreamVGGT).
+            camera_cache: streaming caches with ``layer_index(iteration, block)``, ``stored_length(index)`` and
+                ``update(keys, values, index)`` (see `StreamVGGTCache.camera`); implies causal attention.
+        """
+        batch, frames, _ = camera_tokens.shape
+        pose_tokens = self.token_norm(camera_tokens)
+        normalised_tokens = self.adaln_norm(pose_tokens)  # the same for every iteration
+        mask = frame_causal_mask(frames, 1, device=camera_tokens.device) if causal else None
+        pred = None
+        outputs = []
+        for iteration in range(self.iterations):
+            if pred is None:
+                pose_input = self.embed_pose(self.empty_pose_tokens.expand(batch, frames, -1))
+            else:
+                pose_input = self.embed_pose(pred.detach())
+            shift, scale, gate = self.poseLN_modulation(pose_input).chunk(3, dim=-1)
+            hidden_states = gate * (normalised_tokens * (1 + scale) + shift) + pose_tokens
+            for block_idx, block in enumerate(self.trunk):
+                layer_idx = None
+                if camera_cache is not None:
+                    layer_idx = camera_cache.layer_index(iteration, block_idx)
+                    mask = frame_causal_mask(frames, 1, camera_cache.stored_length(layer_idx), camera_tokens.device)
+                hidden_states, _ = block(
+                    hidden_states, attention_mask=mask, cache=camera_cache, cache_layer_idx=layer_idx
+                )
+            delta = self.pose_branch(self.trunk_norm(hidden_states))
+            # The running sum is kept before activation; only the per-iteration output is activated.
+            pred = delta if pred is None else pred + delta
+            outputs.append(activate_pose(pred))
+        return tuple(outputs)
+
+
+__all__ = ["CameraHead"]

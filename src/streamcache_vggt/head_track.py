@@ -1,0 +1,85 @@
+"""Track head: DPT feature extractor (feature-only, down-ratio 2) + correlation-pyramid tracker.
+
+Shape symbols: ``B`` batch, ``S`` frames, ``N`` query points, ``H, W`` input image, ``P`` tokens per frame,
+``C2`` aggregated token width, ``C`` track feature channels.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from .track_predictor import TrackerOutput, TrackerSettings, TrackPredictor, check_query_points
+
+
+class TrackHead(nn.Module):
+    """Point tracking head of VGGT (official ``TrackHead``); keys ``feature_extractor.*`` and ``tracker.*``.
+
+    Args:
+        tracker_settings: `TrackerSettings` of the tracker (``latent_dim`` = the extractor's ``features``).
+        feature_extractor: a constructed feature extractor mapping ``(aggregated_tokens, images, patch_start_idx)``
+            to ``[B, S, C, H / stride, W / stride]`` maps. If omitted, a `DPTHead` is built from
+            ``feature_extractor_settings`` (the config's ``dpt_head_settings("track")``).
+        feature_extractor_settings: settings for the default `DPTHead`; required when ``feature_extractor`` is
+            not given.
+    """
+
+    def __init__(
+        self,
+        tracker_settings: TrackerSettings | None = None,
+        feature_extractor: nn.Module | None = None,
+        feature_extractor_settings: Any | None = None,
+    ) -> None:
+        super().__init__()
+        if feature_extractor is None:
+            if feature_extractor_settings is None:
+                raise ValueError("TrackHead needs either a feature_extractor module or feature_extractor_settings")
+            # Imported here so that the tracker stays usable (and testable) on its own.
+            from .head_dpt import DPTHead
+
+            feature_extractor = DPTHead(feature_extractor_settings)
+        self.feature_extractor = feature_extractor
+        self.tracker = TrackPredictor(tracker_settings)
+
+    @property
+    def iters(self) -> int:
+        """Default number of refinement iterations."""
+        return self.tracker.settings.iters
+
+    def extract_feature_maps(
+        self, aggregated_tokens: list[torch.Tensor] | tuple[torch.Tensor, ...], images: torch.Tensor, patch_start_idx: int
+    ) -> torch.Tensor:
+        """``[B, S, C, H / stride, W / stride]`` track feature maps (per frame; the streaming path caches them)."""
+        return self.feature_extractor(aggregated_tokens, images, patch_start_idx)
+
+    def forward(
+        self,
+        aggregated_tokens: list[torch.Tensor] | tuple[torch.Tensor, ...],
+        images: torch.Tensor,
+        patch_start_idx: int,
+        query_points: torch.Tensor,
+        iters: int | None = None,
+    ) -> TrackerOutput:
+        """Track ``query_points`` given on frame 0.
+
+        Args:
+            aggregated_tokens: aggregator layers, each ``[B, S, P, C2]``.
+            images: ``[B, S, 3, H, W]`` input images in [0, 1].
+            patch_start_idx: index of the first patch token.
+            query_points: ``[B, N, 2]`` pixels ``(x, y)`` of frame 0, inside the image.
+            iters: refinement iterations (default: the settings' ``iters``).
+
+        Returns:
+            `TrackerOutput`: ``coords_list`` (per iteration, ``[B, S, N, 2]`` pixels), ``vis``, ``conf`` ``[B, S, N]``.
+        """
+        if images.ndim != 5:
+            raise ValueError(f"images must have shape [B, S, 3, H, W], got {list(images.shape)}")
+        # Validate before the (expensive) feature extractor runs.
+        check_query_points(query_points, images.shape[0], tuple(images.shape[-2:]))
+        feature_maps = self.extract_feature_maps(aggregated_tokens, images, patch_start_idx)
+        return self.tracker(query_points, feature_maps, iters=iters, image_size=tuple(images.shape[-2:]))
+
+
+__all__ = ["TrackHead"]

@@ -1,0 +1,187 @@
+"""StreamVGGT / VGGT as a transformers `PreTrainedModel`.
+
+``StreamVGGTModel`` wires the aggregator and the heads like VGGT's top model: one call per head, heads behind the
+``enable_*`` flags. ``forward`` runs offline VGGT (bidirectional), the StreamVGGT frame-causal batch forward, or a
+streaming step with a `StreamVGGTCache`; ``stream`` is the generate-like frame loop.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+from torch import nn
+from transformers import PreTrainedModel
+from transformers import initialization as init
+
+from .aggregator import IMAGENET_MEAN, IMAGENET_STD, Aggregator
+from .blocks import LayerScale
+from .configuration_streamvggt import StreamVGGTConfig
+from .geometry import pose_encoding_to_extrinsics_intrinsics
+from .head_camera import CameraHead
+from .head_dpt import DPTHead
+from .input_checks import check_pixel_values
+from .outputs import StreamVGGTOutput
+
+logger = logging.getLogger(__name__)
+
+
+class StreamVGGTPreTrainedModel(PreTrainedModel):
+    config_class = StreamVGGTConfig
+    config: StreamVGGTConfig
+    base_model_prefix = "streamvggt"
+    main_input_name = "pixel_values"
+    input_modalities = ("video",)
+    supports_gradient_checkpointing = False
+    _supports_sdpa = True
+    # Residual blocks and multi-layer-reading heads must stay whole on one device (accelerate device_map).
+    _no_split_modules = ["Block", "CameraHead", "DPTHead", "TrackHead"]
+    # The reference runs these heads in fp32 under bf16/fp16 autocast; keep their weights fp32 when loading in
+    # half precision too (`_strict` also covers bf16, hf_conventions.md trap #14).
+    _keep_in_fp32_modules_strict = ["camera_head", "depth_head", "point_head"]
+    _skip_keys_device_placement = ["cache", "session"]
+
+    @torch.no_grad()
+    def _init_weights(self, module: nn.Module) -> None:
+        std = self.config.initializer_range
+        if isinstance(module, Aggregator):
+            init.normal_(module.camera_token, std=1e-6)
+            init.normal_(module.register_token, std=1e-6)
+            init.copy_(module.image_mean, torch.tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1))
+            init.copy_(module.image_std, torch.tensor(IMAGENET_STD).view(1, 1, 3, 1, 1))
+        elif module.__class__.__name__ == "DinoV2Backbone":
+            init.trunc_normal_(module.pos_embed, std=std)
+            init.normal_(module.cls_token, std=1e-6)
+            init.normal_(module.register_tokens, std=1e-6)
+            init.zeros_(module.mask_token)
+        elif isinstance(module, CameraHead):
+            init.zeros_(module.empty_pose_tokens)
+        elif isinstance(module, LayerScale):
+            # DINOv2 blocks start at 1.0, aggregator and camera-trunk blocks at 0.01 (the values of the reference).
+            init.constant_(module.gamma, getattr(module, "init_value", 1.0))
+        else:
+            super()._init_weights(module)
+
+
+class StreamVGGTModel(StreamVGGTPreTrainedModel):
+    """VGGT / StreamVGGT: images ``[B, S, 3, H, W]`` in [0, 1] -> cameras, depth and world points per frame."""
+
+    def __init__(self, config: StreamVGGTConfig):
+        super().__init__(config)
+        self.aggregator = Aggregator(config.aggregator_settings)
+        self.camera_head = CameraHead(config.camera_head_settings) if config.enable_camera else None
+        self.point_head = DPTHead(config.dpt_head_settings("point")) if config.enable_point else None
+        self.depth_head = DPTHead(config.dpt_head_settings("depth")) if config.enable_depth else None
+        self.track_head = None
+        if config.enable_track:
+            from .head_track import TrackHead
+
+            self.track_head = TrackHead.from_config(config)
+        self.post_init()
+
+    # ------------------------------------------------------------------------------------------------------------
+
+    def _layers_read_by_heads(self) -> set[int]:
+        layers = {self.config.depth - 1}  # the camera head reads the last layer
+        for head in (self.depth_head, self.point_head, self.track_head):
+            if head is not None:
+                layers.update(head.layers_read)
+        return layers
+
+    def forward(
+        self,
+        pixel_values: torch.Tensor,
+        query_points: torch.Tensor | None = None,
+        cache=None,
+        use_cache: bool = False,
+        causal: bool | None = None,
+        return_dict: bool = True,
+        output_aggregated_tokens: bool = False,
+        output_ffn_scores: bool = False,
+        **kwargs,
+    ) -> StreamVGGTOutput | tuple:
+        """Run the network on ``pixel_values`` ``[B, S, 3, H, W]`` (or ``[S, 3, H, W]`` for B = 1) in [0, 1].
+
+        Args:
+            query_points: ``[B, N, 2]`` (or ``[N, 2]``) pixel (x, y) of points to track (needs the track head).
+            cache: a `StreamVGGTCache`: the S frames are the next frames of its B streams (streaming step). A given
+                cache is always used and updated.
+            use_cache: create a new cache when none is given and return it (the first step of a stream).
+            causal: `False` = offline VGGT, `True` = StreamVGGT frame-causal batch forward; default
+                ``config.causal``. Streaming (with a cache) is always frame-causal.
+            output_aggregated_tokens: also return every aggregator layer (memory heavy).
+            output_ffn_scores: also return the global blocks' FFN-residual token scores ``[L, B, S, P]``.
+        """
+        if kwargs:
+            raise TypeError(f"StreamVGGTModel.forward() got unexpected arguments: {sorted(kwargs)}")
+        pixel_values = check_pixel_values(pixel_values, self.config.patch_size)
+        causal = self.config.causal if causal is None else causal
+        if cache is None and use_cache:
+            from .cache_streamvggt import StreamVGGTCache
+
+            cache = StreamVGGTCache(self.config)
+        if query_points is not None and self.track_head is None:
+            raise ValueError("query_points were given but the model has no track head (config.enable_track=False)")
+        if cache is not None:
+            # Validate against the stream before any state changes, so a rejected frame leaves the cache intact.
+            cache.check_step(pixel_values)
+
+        batch, frames, _, height, width = pixel_values.shape
+        frame_offset = cache.frames_seen if cache is not None else 0
+        keep_layers = None if output_aggregated_tokens else self._layers_read_by_heads()
+        aggregated = self.aggregator(
+            pixel_values, causal=causal, cache=cache, keep_layers=keep_layers, return_ffn_scores=output_ffn_scores
+        )
+        tokens = aggregated.aggregated_tokens
+        patch_start_idx = aggregated.patch_start_idx
+        output = StreamVGGTOutput(
+            aggregated_tokens=tokens if output_aggregated_tokens else None,
+            ffn_scores=aggregated.ffn_scores,
+            frame_indices=torch.arange(frame_offset, frame_offset + frames, device=pixel_values.device),
+        )
+
+        # The heads run in fp32 with autocast disabled, whatever the caller's autocast (as the reference).
+        with torch.autocast(device_type=_autocast_device_type(pixel_values.device), enabled=False):
+            if self.camera_head is not None:
+                head_dtype = self.camera_head.embed_pose.weight.dtype
+                pose_enc_list = self.camera_head(
+                    tokens[-1][:, :, 0].to(head_dtype),
+                    causal=causal or cache is not None,
+                    camera_cache=cache.camera if cache is not None else None,
+                )
+                output.pose_enc_list = pose_enc_list
+                output.pose_enc = pose_enc_list[-1]
+                output.extrinsics, output.intrinsics = pose_encoding_to_extrinsics_intrinsics(
+                    output.pose_enc, (height, width)
+                )
+            if self.depth_head is not None:
+                head_tokens = _cast_tokens(tokens, self.depth_head.norm.weight.dtype)
+                output.depth, output.depth_conf = self.depth_head(head_tokens, (height, width), patch_start_idx)
+            if self.point_head is not None:
+                head_tokens = _cast_tokens(tokens, self.point_head.norm.weight.dtype)
+                output.world_points, output.world_points_conf = self.point_head(
+                    head_tokens, (height, width), patch_start_idx
+                )
+        if self.track_head is not None and query_points is not None:
+            track_list, output.vis, output.track_conf = self.track_head(
+                tokens, pixel_values, patch_start_idx, query_points
+            )
+            output.track_list = tuple(track_list)
+            output.track = track_list[-1]
+
+        if cache is not None:
+            cache.end_step(frames)
+            output.cache = cache
+        return output if return_dict else output.to_tuple()
+
+
+def _cast_tokens(tokens: tuple[torch.Tensor | None, ...], dtype: torch.dtype) -> tuple[torch.Tensor | None, ...]:
+    return tuple(t.to(dtype) if t is not None else None for t in tokens)
+
+
+def _autocast_device_type(device: torch.device) -> str:
+    # torch.autocast knows "cuda", "cpu", "xpu", "hpu", "mps", "npu" (with torch_npu) ...; fall back to cpu.
+    return device.type if device.type in ("cuda", "cpu", "xpu", "hpu", "mps", "npu", "mtia") else "cpu"
+
+
+__all__ = ["StreamVGGTModel", "StreamVGGTPreTrainedModel"]
