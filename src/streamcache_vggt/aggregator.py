@@ -71,7 +71,8 @@ class Aggregator(nn.Module):
         """
         batch, frames, _, height, width = pixel_values.shape
         grid_h, grid_w = height // self.patch_size, width // self.patch_size
-        images = (pixel_values - self.image_mean) / self.image_std
+        # Normalise in the input precision, then run the backbone in its own dtype (e.g. bf16 weights).
+        images = ((pixel_values - self.image_mean) / self.image_std).to(self.camera_token.dtype)
         patch_tokens = self.patch_embed(images.flatten(0, 1))  # [B*S, h*w, C]
 
         first_frame_index = cache.frames_seen if cache is not None else 0

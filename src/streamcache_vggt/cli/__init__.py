@@ -1,0 +1,1 @@
+"""Command-line interface (`streamcache-vggt`); not part of the Hub code."""

@@ -1,0 +1,181 @@
+"""Loading the official VGGT-1B / StreamVGGT checkpoints.
+
+The port's parameter names equal the official ones (Appendix A of the architecture spec), so conversion is a
+strict, checked load: no renaming table is needed and a converted model re-saves under the official names. All
+official checkpoints (VGGT-1B ``model.pt`` / ``model.safetensors``, VGGT-1B-Commercial, StreamVGGT
+``checkpoints.pth``) share one layout; they differ only in whether the network was trained frame-causal.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Mapping
+
+import torch
+
+from .configuration_streamvggt import StreamVGGTConfig
+from .modeling_streamvggt import StreamVGGTModel
+
+logger = logging.getLogger(__name__)
+
+# Default file of each official Hub repository.
+OFFICIAL_CHECKPOINT_FILES = {
+    "facebook/VGGT-1B": "model.pt",
+    "facebook/VGGT-1B-Commercial": "model.pt",
+    "lch01/StreamVGGT": "checkpoints.pth",
+}
+TRACK_HEAD_PREFIX = "track_head."
+_MAX_LISTED_KEYS = 20
+
+
+def load_state_dict_file(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    """Read a ``.safetensors`` file or a ``.pt``/``.pth`` pickle (with ``weights_only=True``) into a state dict."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"Checkpoint file not found: {path}")
+    if path.endswith(".safetensors"):
+        from safetensors.torch import load_file
+
+        return load_file(path)
+    state_dict = torch.load(path, map_location="cpu", weights_only=True)
+    return _unwrap_state_dict(state_dict, path)
+
+
+def _unwrap_state_dict(state_dict, source: str) -> dict[str, torch.Tensor]:
+    # Training checkpoints sometimes nest the weights; DDP adds a "module." prefix.
+    if isinstance(state_dict, Mapping):
+        for key in ("model", "state_dict", "model_state_dict"):
+            if key in state_dict and isinstance(state_dict[key], Mapping):
+                state_dict = state_dict[key]
+                break
+    if not isinstance(state_dict, Mapping) or not all(isinstance(v, torch.Tensor) for v in state_dict.values()):
+        raise ValueError(f"{source} does not contain a state dict of tensors")
+    if state_dict and all(k.startswith("module.") for k in state_dict):
+        state_dict = {k[len("module.") :]: v for k, v in state_dict.items()}
+    return dict(state_dict)
+
+
+def _resolve_checkpoint(
+    checkpoint, filename: str | None, revision: str | None
+) -> tuple[dict[str, torch.Tensor], str]:
+    if isinstance(checkpoint, Mapping):
+        return _unwrap_state_dict(checkpoint, "the given state dict"), "state dict"
+    checkpoint = os.fspath(checkpoint)
+    if os.path.isdir(checkpoint):
+        for candidate in ("model.safetensors", "model.pt", "checkpoints.pth"):
+            if os.path.isfile(os.path.join(checkpoint, filename or candidate)):
+                path = os.path.join(checkpoint, filename or candidate)
+                return load_state_dict_file(path), path
+        raise FileNotFoundError(f"No official checkpoint file (model.safetensors, model.pt, checkpoints.pth) in {checkpoint}")
+    if os.path.exists(checkpoint) or checkpoint.endswith((".pt", ".pth", ".safetensors", ".bin")):
+        return load_state_dict_file(checkpoint), checkpoint
+    # Otherwise a Hub repository id.
+    from huggingface_hub import hf_hub_download
+
+    filename = filename or OFFICIAL_CHECKPOINT_FILES.get(checkpoint, "model.safetensors")
+    path = hf_hub_download(repo_id=checkpoint, filename=filename, revision=revision)
+    return load_state_dict_file(path), f"{checkpoint}/{filename}"
+
+
+def _looks_causal(source: str) -> bool:
+    """StreamVGGT checkpoints were trained frame-causal; VGGT-1B is bidirectional."""
+    lowered = source.lower()
+    return "streamvggt" in lowered or os.path.basename(lowered) == "checkpoints.pth"
+
+
+def _format_keys(keys: list[str]) -> str:
+    shown = ", ".join(keys[:_MAX_LISTED_KEYS])
+    more = f", ... ({len(keys) - _MAX_LISTED_KEYS} more)" if len(keys) > _MAX_LISTED_KEYS else ""
+    return f"[{shown}{more}]"
+
+
+def convert_official_checkpoint(
+    checkpoint,
+    config: StreamVGGTConfig | dict | None = None,
+    *,
+    filename: str | None = None,
+    revision: str | None = None,
+    causal: bool | None = None,
+    dtype: torch.dtype | None = None,
+) -> StreamVGGTModel:
+    """Build a `StreamVGGTModel` from an official VGGT / StreamVGGT checkpoint.
+
+    Args:
+        checkpoint: a path to an official ``.pt`` / ``.pth`` / ``.safetensors`` state dict (or a folder holding
+            one), a state dict, or a Hub repo id (``facebook/VGGT-1B``, ``lch01/StreamVGGT``, ...) whose ``filename``
+            (default: the repo's official file) is downloaded with `huggingface_hub`.
+        config: the architecture (default: VGGT-1B). A tiny or custom model needs its own config.
+        causal: the model's default attention mode; default: `True` for StreamVGGT checkpoints (recognised by
+            name), `False` otherwise.
+        dtype: cast the weights (e.g. ``torch.bfloat16``); the heads stay fp32.
+
+    Raises:
+        ValueError: if keys are missing or unexpected, or shapes differ — listing them. The usual cause is a
+            config that does not match the checkpoint.
+    """
+    state_dict, source = _resolve_checkpoint(checkpoint, filename, revision)
+    if config is None:
+        config = StreamVGGTConfig()
+    elif isinstance(config, dict):
+        config = StreamVGGTConfig(**config)
+    else:
+        config = StreamVGGTConfig(**config.to_dict())
+    config.causal = _looks_causal(source) if causal is None else causal
+
+    has_track_keys = any(k.startswith(TRACK_HEAD_PREFIX) for k in state_dict)
+    if has_track_keys and not config.enable_track:
+        track_keys = [k for k in state_dict if k.startswith(TRACK_HEAD_PREFIX)]
+        logger.info("Ignoring %d track_head.* keys of %s (config.enable_track=False)", len(track_keys), source)
+        state_dict = {k: v for k, v in state_dict.items() if not k.startswith(TRACK_HEAD_PREFIX)}
+
+    # Build without allocating: parameters are created on the meta device and replaced by the checkpoint's.
+    with torch.device("meta"):
+        model = StreamVGGTModel(config)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(expected))
+    mismatched = sorted(
+        f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(expected[k].shape)}"
+        for k in set(expected) & set(state_dict)
+        if state_dict[k].shape != expected[k].shape
+    )
+    if missing or unexpected or mismatched:
+        problems = []
+        if missing:
+            problems.append(f"{len(missing)} missing keys {_format_keys(missing)}")
+        if unexpected:
+            problems.append(f"{len(unexpected)} unexpected keys {_format_keys(unexpected)}")
+        if mismatched:
+            problems.append(f"{len(mismatched)} shape mismatches {_format_keys(mismatched)}")
+        raise ValueError(
+            f"Checkpoint {source} does not match the model: " + "; ".join(problems) + ". The usual cause is a config "
+            "that does not describe this checkpoint (depth, widths, heads, enable_* flags)."
+        )
+    if dtype is not None:
+        keep_fp32 = tuple(f"{name}." for name in model._keep_in_fp32_modules_strict)
+        state_dict = {
+            k: v if k.startswith(keep_fp32) or not v.is_floating_point() else v.to(dtype)
+            for k, v in state_dict.items()
+        }
+    model.load_state_dict(state_dict, strict=True, assign=True)
+    _materialize_buffers(model)
+    # `assign=True` keeps the checkpoint tensors' requires_grad=False; restore trainable parameters.
+    for name, parameter in model.named_parameters():
+        parameter.requires_grad_(not name.endswith("mask_token"))
+    return model.eval()
+
+
+def _materialize_buffers(model: StreamVGGTModel) -> None:
+    """Non-persistent buffers are not in checkpoints: recreate them after a meta-device build."""
+    from .aggregator import IMAGENET_MEAN, IMAGENET_STD
+
+    aggregator = model.aggregator
+    aggregator.image_mean = torch.tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1)
+    aggregator.image_std = torch.tensor(IMAGENET_STD).view(1, 1, 3, 1, 1)
+    for name, buffer in model.named_buffers():
+        if buffer.is_meta:
+            raise RuntimeError(f"buffer {name} was not materialised after loading")
+
+
+__all__ = ["OFFICIAL_CHECKPOINT_FILES", "convert_official_checkpoint", "load_state_dict_file"]

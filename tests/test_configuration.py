@@ -1,0 +1,125 @@
+"""StreamVGGTConfig / StreamCacheConfig: defaults, validation, round trips, parameter count and key layout."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+import torch
+
+from streamcache_vggt import StreamCacheConfig, StreamVGGTConfig, StreamVGGTModel
+from conftest import FIXTURES_DIR, require_fixture
+
+SPEC_ARCHITECTURE = FIXTURES_DIR.parent / "spec" / "architecture.md"
+
+REQUIRED_FIELDS = (
+    "img_size patch_size embed_dim depth num_heads mlp_ratio num_register_tokens qkv_bias proj_bias ffn_bias qk_norm "
+    "rope_freq layer_norm_eps patch_embed_depth patch_embed_num_heads patch_embed_mlp_ratio "
+    "patch_embed_num_register_tokens patch_embed_img_size patch_embed_layer_norm_eps camera_trunk_depth "
+    "camera_num_heads camera_iterations dpt_features dpt_out_channels dpt_intermediate_layer_idx track_features "
+    "track_hidden_size track_corr_levels track_corr_radius track_iters enable_camera enable_depth enable_point "
+    "enable_track causal cache_config"
+).split()
+
+CACHE_DEFAULTS = dict(
+    compressor="hybrid", scorer="clces", budget=200000, budget_allocation="dynamic", budget_temperature=0.5,
+    clces_window=5, clces_lambda=0.5, spatial_alpha=0.5, hybrid_beta=0.5, merge_ratio=0.15,
+    merge_into_protected=False, anchor_tau=0.2, anchor_eta=0.05, anchor_max=3, anchor_min_interval=100,
+    camera_budget=384,
+)
+
+
+def test_required_fields_exist_with_vggt_1b_defaults():
+    config = StreamVGGTConfig()
+    for field in REQUIRED_FIELDS:
+        assert hasattr(config, field), field
+    assert (config.embed_dim, config.depth, config.num_heads, config.img_size) == (1024, 24, 16, 518)
+    assert config.dpt_intermediate_layer_idx == [4, 11, 17, 23]
+    assert config.dpt_out_channels == [256, 512, 1024, 1024]
+    assert config.model_type == "streamvggt"
+    assert isinstance(config.cache_config, StreamCacheConfig)
+
+
+def test_cache_config_defaults_are_the_papers():
+    cache_config = StreamCacheConfig()
+    for name, value in CACHE_DEFAULTS.items():
+        assert getattr(cache_config, name) == value, name
+
+
+def test_round_trip_through_save_pretrained(tmp_path):
+    config = StreamVGGTConfig(embed_dim=64, num_heads=2, cache_config={"compressor": "evict", "budget": 1234})
+    config.save_pretrained(tmp_path)
+    loaded = StreamVGGTConfig.from_pretrained(tmp_path)
+    assert loaded.to_dict() == config.to_dict()
+    assert isinstance(loaded.cache_config, StreamCacheConfig)
+    assert (loaded.cache_config.compressor, loaded.cache_config.budget) == ("evict", 1234)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(embed_dim=64, num_heads=32), "num_heads"),  # head_dim 2 is not divisible by 4 (2D RoPE)
+        (dict(embed_dim=64, num_heads=2, patch_embed_num_heads=5), "patch_embed_num_heads"),
+        (dict(depth=4), "dpt_intermediate_layer_idx"),  # default indices 4..23 are outside 4 layers
+        (dict(dpt_out_channels=[1, 2, 3]), "dpt_out_channels"),
+        (dict(patch_embed_img_size=100), "patch_embed_img_size"),
+        (dict(depth=0), "depth"),
+    ],
+)
+def test_invalid_network_values_name_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=f"`{field}`"):
+        StreamVGGTConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(compressor="lru"), "compressor"),
+        (dict(scorer="attention"), "scorer"),
+        (dict(budget_allocation="greedy"), "budget_allocation"),
+        (dict(budget=0), "budget"),
+        (dict(merge_ratio=1.5), "merge_ratio"),
+        (dict(anchor_max=-1), "anchor_max"),
+        (dict(camera_cache_mode="shared"), "camera_cache_mode"),
+    ],
+)
+def test_invalid_cache_values_name_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=f"`{field}`"):
+        StreamCacheConfig(**kwargs)
+    with pytest.raises(ValueError, match=f"`{field}`"):
+        StreamVGGTConfig(cache_config=kwargs)
+
+
+def _official_keys(include_track: bool) -> dict[str, tuple[int, ...]]:
+    """Expand Appendix A of the architecture spec into {key: shape}."""
+    text = require_fixture(SPEC_ARCHITECTURE).read_text()
+    block = text.split("## Appendix A")[1].split("```")[1]
+    keys = {}
+    for line in block.strip().splitlines():
+        parts = line.split("\t")
+        pattern, shape = parts[0], tuple(int(x) for x in re.findall(r"\d+", parts[1]))
+        if len(parts) == 2:
+            keys[pattern] = shape
+            continue
+        index_set = parts[2].split("(")[0].strip().removeprefix("{i} in ").strip()
+        if ".." in index_set:
+            low, high = index_set.split("..")
+            indices = range(int(low), int(high) + 1)
+        else:
+            indices = [int(i) for i in index_set.split(",")]
+        for index in indices:
+            keys[pattern.replace("{i}", str(index))] = shape
+    if not include_track:
+        keys = {k: v for k, v in keys.items() if not k.startswith("track_head.")}
+    return keys
+
+
+def test_default_model_matches_official_layout_on_meta_device():
+    with torch.device("meta"):
+        model = StreamVGGTModel(StreamVGGTConfig())
+    assert sum(p.numel() for p in model.parameters()) == 1_190_596_120
+    official = _official_keys(include_track=False)
+    state = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    assert len(_official_keys(include_track=True)) == 1797
+    assert set(state) == set(official)
+    assert state == official
