@@ -321,7 +321,8 @@ class VideoFrameSource(FrameSource):
                     if self.max_frames is not None and yielded >= self.max_frames:
                         return
         except av.error.FFmpegError as error:
-            raise ValueError(f"Error while decoding video {str(self.path)!r} after {decoded} frames: {error}") from error
+            message = f"Error while decoding video {str(self.path)!r} after {decoded} frames: {error}"
+            raise ValueError(message) from error
         if yielded == 0:
             raise ValueError(
                 f"No frame selected from video {str(self.path)!r}: decoded {decoded} frames, start={self.start}, "

@@ -105,7 +105,9 @@ class StreamVGGTImageProcessor(PilBackend):
         self._check_geometry(self.mode, self.target_size, self.patch_size)
 
     @classmethod
-    def from_model_config(cls, config: Any, **kwargs: Unpack[StreamVGGTImageProcessorKwargs]) -> StreamVGGTImageProcessor:
+    def from_model_config(
+        cls, config: Any, **kwargs: Unpack[StreamVGGTImageProcessorKwargs]
+    ) -> StreamVGGTImageProcessor:
         """Build a processor matching a model config (reads its `img_size` and `patch_size`).
 
         Parameters

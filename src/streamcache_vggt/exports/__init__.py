@@ -1,0 +1,148 @@
+"""Exporters of a `Reconstruction` to files: PLY, GLB, COLMAP, depth maps and poses (not part of the hub code).
+
+>>> recon = Reconstruction.from_outputs(frame_outputs, pixel_values)
+>>> export_reconstruction(recon, "out", formats="ply,glb,colmap,depth,poses", conf_threshold="50%")
+
+Conventions, units and file layouts are described in ``docs/exports.md``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .colmap import write_colmap
+from .depth import write_depth
+from .glb import write_glb
+from .ply import voxel_downsample, write_ply, write_ply_points
+from .poses import write_poses, write_tum_trajectory
+from .reconstruction import (
+    Reconstruction,
+    confidence_mask,
+    images_to_uint8,
+    invert_extrinsics,
+    quaternion_to_rotation_matrix,
+    rotation_matrix_to_quaternion,
+)
+
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Exporter:
+    """One export format.
+
+    Attributes
+    ----------
+    name : str
+        Format name, as given to `export_reconstruction` / ``--export``.
+    write : callable
+        ``write(recon, out_dir, **options) -> list[Path]``.
+    description : str
+        One line for help texts.
+    uses_conf_threshold : bool
+        Whether `write` takes ``conf_threshold`` (point-based formats, and the depth PNG mask).
+    """
+
+    name: str
+    write: Callable[..., list[Path]]
+    description: str
+    uses_conf_threshold: bool
+
+
+EXPORTERS: dict[str, Exporter] = {
+    exporter.name: exporter
+    for exporter in (
+        Exporter("ply", write_ply, "coloured binary PLY point cloud (points.ply)", True),
+        Exporter("glb", write_glb, "GLB scene with points and camera frustums (scene.glb)", True),
+        Exporter("colmap", write_colmap, "COLMAP text model with frames (colmap/sparse/0, colmap/images)", True),
+        Exporter("depth", write_depth, "per-frame float depth (.npy/.npz) and 16-bit PNG (depth/)", True),
+        Exporter("poses", write_poses, "camera poses JSON and TUM trajectory (poses.json, trajectory_tum.txt)", False),
+    )
+}
+
+
+def parse_formats(formats: str | Iterable[str]) -> list[str]:
+    """``"ply,glb"`` or ``["ply", "glb"]`` -> validated, de-duplicated format names (``"all"`` = every format)."""
+    names = formats.split(",") if isinstance(formats, str) else list(formats)
+    names = [name.strip().lower() for name in names if name.strip()]
+    if "all" in names:
+        return list(EXPORTERS)
+    unknown = [name for name in names if name not in EXPORTERS]
+    if unknown:
+        raise ValueError(f"Unknown export format(s) {unknown}; known formats: {', '.join(EXPORTERS)} (or 'all').")
+    if not names:
+        raise ValueError(f"No export format given; choose among {', '.join(EXPORTERS)}.")
+    return list(dict.fromkeys(names))
+
+
+def export_reconstruction(
+    recon: Reconstruction,
+    out_dir: str | os.PathLike[str],
+    formats: str | Iterable[str] = "all",
+    conf_threshold: float | str | None = None,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+) -> list[Path]:
+    """Write a reconstruction in several formats.
+
+    Parameters
+    ----------
+    recon : Reconstruction
+        The reconstruction.
+    out_dir : str or Path
+        Output folder (created); every format writes its own files or subfolder there.
+    formats : str or iterable of str, default "all"
+        Names from `EXPORTERS`, as a list or a comma-separated string.
+    conf_threshold : float, str or None
+        Shared confidence threshold (absolute value or ``"P%"`` percentile, see `confidence_mask`), passed to
+        every format that uses one.
+    options : mapping, optional
+        Per-format keyword arguments, e.g. ``{"ply": {"voxel_size": 0.01}, "depth": {"float_format": "npz"}}``.
+
+    Returns
+    -------
+    list of Path
+        Every file written, in format order.
+    """
+    names = parse_formats(formats)
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(names))
+    if unknown:
+        raise ValueError(f"Options given for format(s) {unknown} that are not exported (exporting {names}).")
+    written: list[Path] = []
+    for name in names:
+        exporter = EXPORTERS[name]
+        kwargs = dict(options.get(name, {}))
+        if exporter.uses_conf_threshold:
+            kwargs.setdefault("conf_threshold", conf_threshold)
+        files = exporter.write(recon, out_dir, **kwargs)
+        logger.info(f"Exported {name}: {len(files)} file(s) under {out_dir}.")
+        written.extend(files)
+    return written
+
+
+__all__ = [
+    "EXPORTERS",
+    "Exporter",
+    "Reconstruction",
+    "confidence_mask",
+    "export_reconstruction",
+    "images_to_uint8",
+    "invert_extrinsics",
+    "parse_formats",
+    "quaternion_to_rotation_matrix",
+    "rotation_matrix_to_quaternion",
+    "voxel_downsample",
+    "write_colmap",
+    "write_depth",
+    "write_glb",
+    "write_ply",
+    "write_ply_points",
+    "write_poses",
+    "write_tum_trajectory",
+]
