@@ -1,0 +1,142 @@
+"""Storage of one streaming cache layer: preallocated keys/values plus per-token metadata.
+
+A layer holds the compressor strategy it was configured with (policies are not layer subclasses). ``update``
+writes the new tokens into the tail of the buffers and returns the filled prefix for this step's attention;
+``compress`` then shrinks the stored set back to the layer's budget in place ("attend, then compress",
+`docs/cache.md`). Buffers grow geometrically only while the cache is unbounded, so no frame ever copies the
+whole cache.
+"""
+
+from __future__ import annotations
+
+import torch
+from transformers.cache_utils import DynamicLayer
+
+from .token_meta import TokenMeta
+
+
+class StreamCacheLayer(DynamicLayer):
+    """Keys ``[B, H, T, D]`` (after k-norm and RoPE), values, and `TokenMeta` for one attention layer."""
+
+    is_croppable = False  # eviction and merging cannot be undone
+    is_compileable = False
+
+    def __init__(self, reserve_tokens: int = 0):
+        super().__init__()
+        self.reserve_tokens = reserve_tokens  # capacity to preallocate on first use (budget + one frame)
+        self.length = 0
+        self.cumulative_length = 0
+        self.meta: TokenMeta | None = None
+
+    # -- storage --------------------------------------------------------------------------------------------------
+
+    def lazy_initialization(self, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
+        batch, heads, new_tokens, head_dim = key_states.shape
+        capacity = max(self.reserve_tokens, 2 * new_tokens)
+        self.device, self.dtype = key_states.device, key_states.dtype
+        self.keys = key_states.new_empty(batch, heads, capacity, head_dim)
+        self.values = value_states.new_empty(batch, heads, capacity, value_states.shape[-1])
+        self.meta = TokenMeta.empty(batch, capacity, key_states.device)
+        self.is_initialized = True
+
+    @property
+    def capacity(self) -> int:
+        return self.keys.shape[2] if self.is_initialized else 0
+
+    def _ensure_capacity(self, needed: int) -> None:
+        if needed <= self.capacity:
+            return
+        capacity = max(needed, 2 * self.capacity)
+        for name in ("keys", "values"):
+            old = getattr(self, name)
+            new = old.new_empty(old.shape[0], old.shape[1], capacity, old.shape[3])
+            new[:, :, : self.length] = old[:, :, : self.length]
+            setattr(self, name, new)
+        self.meta = self.meta.grown(capacity, self.length)
+
+    def update(
+        self, key_states: torch.Tensor, value_states: torch.Tensor, token_meta: TokenMeta | None = None, **kwargs
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Append ``[B, H, n, D]`` new keys/values and return all stored + new ones for this step's attention."""
+        if not self.is_initialized:
+            self.lazy_initialization(key_states, value_states)
+        new_tokens = key_states.shape[2]
+        self._ensure_capacity(self.length + new_tokens)
+        end = self.length + new_tokens
+        self.keys[:, :, self.length : end] = key_states
+        self.values[:, :, self.length : end] = value_states
+        if token_meta is None:
+            raise ValueError("StreamCacheLayer.update needs the new tokens' metadata (use StreamVGGTCache.update)")
+        self.meta.write(self.length, token_meta)
+        self.length = end
+        self.cumulative_length += new_tokens
+        return self.keys[:, :, :end], self.values[:, :, :end]
+
+    def keep_slots(self, keep: torch.Tensor) -> None:
+        """Keep the slots where ``keep [B, length]`` is True (same count per stream), compacting in place.
+
+        Survivors beyond the new length move into the freed slots before it, so a step moves at most as many
+        tokens as it dropped (about one frame), never the whole cache.
+        """
+        kept = int(keep[0].sum())
+        holes = (~keep[:, :kept]).nonzero()[:, 1].view(keep.shape[0], -1)
+        movers = keep[:, kept:].nonzero()[:, 1].view(keep.shape[0], -1) + kept
+        if holes.numel():
+            batch_index = torch.arange(keep.shape[0], device=keep.device).unsqueeze(1)
+            self.keys[batch_index, :, holes] = self.keys[batch_index, :, movers]
+            self.values[batch_index, :, holes] = self.values[batch_index, :, movers]
+            self.meta.move(batch_index, holes, movers)
+        self.length = kept
+
+    # -- introspection ----------------------------------------------------------------------------------------------
+
+    def get_seq_length(self) -> int:
+        """Tokens ever seen by this layer (not the stored count; see `stored_tokens`)."""
+        return self.cumulative_length
+
+    def get_mask_sizes(self, query_length: int) -> tuple[int, int]:
+        return self.length + query_length, 0
+
+    def get_max_length(self) -> int:
+        return -1
+
+    @property
+    def stored_tokens(self) -> int:
+        return self.length
+
+    def stored_keys(self) -> torch.Tensor | None:
+        return self.keys[:, :, : self.length] if self.is_initialized else None
+
+    def stored_values(self) -> torch.Tensor | None:
+        return self.values[:, :, : self.length] if self.is_initialized else None
+
+    def memory_bytes(self) -> int:
+        """Bytes held by this layer's buffers (allocated capacity, not only the filled part)."""
+        if not self.is_initialized:
+            return 0
+        return (
+            self.keys.numel() * self.keys.element_size()
+            + self.values.numel() * self.values.element_size()
+            + self.meta.nbytes()
+        )
+
+    def reset(self) -> None:
+        self.keys = self.values = None
+        self.meta = None
+        self.is_initialized = False
+        self.length = 0
+        self.cumulative_length = 0
+
+    def batch_select_indices(self, indices: torch.Tensor) -> None:
+        if self.is_initialized:
+            self.keys, self.values = self.keys[indices], self.values[indices]
+            for name, tensor in self.meta.items():
+                setattr(self.meta, name, tensor[indices])
+
+    reorder_cache = batch_select_indices
+
+    def crop(self, max_length: int) -> None:
+        raise NotImplementedError("StreamCacheLayer cannot be cropped: compressed tokens cannot be restored")
+
+
+__all__ = ["StreamCacheLayer"]
