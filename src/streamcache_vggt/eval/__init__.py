@@ -1,0 +1,13 @@
+"""Evaluation harness for StreamVGGT-style streaming reconstruction.
+
+Not part of the hub core: nothing under ``streamcache_vggt/*.py`` imports this subpackage. It holds
+
+* :mod:`.synthetic` -- deterministic posed RGB-D sequences rendered by vectorised ray casting,
+* :mod:`.metrics` -- the benchmarks' metrics (3D reconstruction, video depth, camera pose),
+* :mod:`.datasets` -- loaders for 7-Scenes, NRGBD, ETH3D, Bonn, KITTI (depth) and TUM RGB-D,
+* :mod:`.registry` -- name -> loader / metric look-ups used by the runner.
+
+The protocol they implement is ``shared/spec/evaluation.md``; see ``docs/evaluation.md``.
+"""
+
+__all__: list[str] = []

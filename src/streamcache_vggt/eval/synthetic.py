@@ -1,0 +1,411 @@
+"""Deterministic synthetic posed RGB-D sequences: textured indoor rooms rendered by vectorised ray casting.
+
+The project's own test data (no real RGB-D data can be fetched in CI, spec §7). A scene is a closed room box with
+axis-aligned boxes on the floor, a tilted rectangular panel and a sphere; surfaces carry procedural textures
+(checkerboard, stripes, smooth value noise) and deliberately **low-texture** surfaces (flat colour with shading
+only), so feature-poor regions are represented. A camera moves smoothly (Lissajous translation, steady pan, gentle
+pitch) inside the room. Depth is the exact analytic z-depth; everything is a pure function of ``seed``.
+
+Conventions match the evaluation code: OpenCV cameras (x right, y down, z forward), camera-to-world 4x4 poses,
+pixel ``(u, v)`` rays through integer pixel positions, ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]``. The world
+frame has y pointing down (floor at ``+y``), so an upright camera has identity-like rotations.
+
+Writers produce a 7-Scenes-like layout (:func:`write_7scenes_layout`) and a TUM-RGB-D-like layout
+(:func:`write_tum_layout`) that the loaders in :mod:`streamcache_vggt.eval.datasets` read back.
+
+Shape symbols: ``N`` frames, ``H, W`` image size, ``R`` rays.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+
+__all__ = [
+    "SyntheticSequence",
+    "make_sequence",
+    "write_7scenes_layout",
+    "write_tum_layout",
+]
+
+logger = logging.getLogger(__name__)
+
+_TEXTURES = ("checker", "stripes", "noise", "flat")
+_NOISE_GRID = 32
+_EPS = 1e-9
+
+
+@dataclass
+class SyntheticSequence:
+    """A rendered posed RGB-D sequence (all arrays in memory).
+
+    Attributes
+    ----------
+    images : np.ndarray
+        ``[N, H, W, 3]`` uint8 RGB.
+    depths : np.ndarray
+        ``[N, H, W]`` float32 metric z-depth; 0 marks invalid pixels (simulated sensor holes).
+    intrinsics : np.ndarray
+        ``[N, 3, 3]`` float64 pinhole matrices (identical per frame).
+    cam2world : np.ndarray
+        ``[N, 4, 4]`` float64 camera-to-world poses (OpenCV axes).
+    timestamps : np.ndarray
+        ``[N]`` float64 seconds.
+    seed : int
+        Seed that produced the sequence.
+    """
+
+    images: np.ndarray
+    depths: np.ndarray
+    intrinsics: np.ndarray
+    cam2world: np.ndarray
+    timestamps: np.ndarray
+    seed: int
+    scene: dict = field(default_factory=dict, repr=False)
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def images_float(self) -> np.ndarray:
+        """``[N, H, W, 3]`` float32 RGB in [0, 1]."""
+        return self.images.astype(np.float32) / 255.0
+
+    @property
+    def valid_mask(self) -> np.ndarray:
+        """``[N, H, W]`` bool, ``depth > 0``."""
+        return self.depths > 0
+
+
+def _look_rotation(forward: np.ndarray) -> np.ndarray:
+    """``[N, 3, 3]`` camera-to-world rotations whose z axis is ``forward`` and y axis points down-ish."""
+    forward = forward / np.linalg.norm(forward, axis=-1, keepdims=True)
+    down = np.broadcast_to(np.array([0.0, 1.0, 0.0]), forward.shape)
+    right = np.cross(down, forward)
+    right /= np.linalg.norm(right, axis=-1, keepdims=True)
+    camera_down = np.cross(forward, right)
+    return np.stack([right, camera_down, forward], axis=-1)
+
+
+def _random_scene(rng: np.random.Generator) -> dict:
+    half = np.array([rng.uniform(2.0, 3.0), rng.uniform(1.2, 1.5), rng.uniform(2.0, 3.0)])
+    yaw0, yaw_sweep = rng.uniform(0, 2 * np.pi), rng.uniform(0.6, 1.2) * rng.choice([-1.0, 1.0])
+
+    def angle_in_view() -> float:
+        # Place objects where the panning camera looks (yaw measured from +z towards +x).
+        return np.pi / 2 - (yaw0 + yaw_sweep * rng.uniform(-0.2, 1.2))
+
+    boxes_lo, boxes_hi = [], []
+    for _ in range(4):
+        size = rng.uniform([0.4, 0.3, 0.4], [0.9, 1.0, 0.9])
+        # Keep boxes out of the camera's region (|x|, |z| < ~1.2) so the camera never starts inside one.
+        angle = angle_in_view()
+        radius = rng.uniform(1.45, 1.0 + min(half[0], half[2]) - 0.55)
+        center_xz = radius * np.array([np.cos(angle), np.sin(angle)])
+        low = np.array([center_xz[0] - size[0] / 2, half[1] - size[1], center_xz[1] - size[2] / 2])
+        boxes_lo.append(low)
+        boxes_hi.append(low + size)
+    panel_angle = angle_in_view()
+    panel_center = np.array([1.6 * np.cos(panel_angle), rng.uniform(-0.5, 0.3), 1.6 * np.sin(panel_angle)])
+    tilt = Rotation.from_euler("yx", [rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 0.8)]).as_matrix()
+    sphere_angle = angle_in_view()
+    sphere_radius = rng.uniform(0.25, 0.4)
+    sphere_center = np.array([1.7 * np.cos(sphere_angle), rng.uniform(-0.6, 0.2), 1.7 * np.sin(sphere_angle)])
+    num_surfaces = 6 + 4 + 2
+    # The ceiling (face 3: y = -half) and one wall are always flat: low-texture regions are in every scene.
+    textures = rng.integers(0, 3, size=num_surfaces)
+    textures[3] = textures[rng.choice([0, 1, 4, 5])] = _TEXTURES.index("flat")
+    return {
+        "half": half,
+        "boxes_lo": np.stack(boxes_lo),
+        "boxes_hi": np.stack(boxes_hi),
+        "panel_center": panel_center,
+        "panel_axes": tilt[:, :2].T,  # [2, 3] in-plane unit axes
+        "panel_half": rng.uniform([0.35, 0.25], [0.6, 0.45]),
+        "sphere_center": sphere_center,
+        "sphere_radius": sphere_radius,
+        "textures": textures,
+        "colors_a": rng.uniform(0.25, 0.95, size=(num_surfaces, 3)),
+        "colors_b": rng.uniform(0.05, 0.6, size=(num_surfaces, 3)),
+        "frequencies": rng.uniform(1.5, 4.0, size=num_surfaces),
+        "noise": rng.uniform(0, 1, size=(num_surfaces, _NOISE_GRID, _NOISE_GRID)),
+        "light": np.array([0.3, -1.0, 0.5]) / np.linalg.norm([0.3, -1.0, 0.5]),
+        "path_phase": rng.uniform(0, 2 * np.pi, size=3),
+        "yaw0": yaw0,
+        "yaw_sweep": yaw_sweep,
+    }
+
+
+def _intersect(scene: dict, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Nearest hit of every ray: ``(t [R], surface id [R], normal [R, 3], texture uv [R, 2])``."""
+    num_rays = directions.shape[0]
+    safe = np.where(np.abs(directions) < _EPS, _EPS, directions)
+    inverse = 1.0 / safe
+
+    # Room: the rays start inside, so the hit is the exit of the box [-half, half].
+    half = scene["half"]
+    t_axes = np.maximum((-half - origins) * inverse, (half - origins) * inverse)  # [R, 3]
+    axis = np.argmin(t_axes, axis=1)
+    best_t = t_axes[np.arange(num_rays), axis]
+    sign = np.sign(safe[np.arange(num_rays), axis])
+    best_id = axis * 2 + (sign < 0)  # faces 0..5
+    best_normal = np.zeros((num_rays, 3))
+    best_normal[np.arange(num_rays), axis] = -sign
+
+    # Boxes: slab test, vectorised over rays x boxes.
+    t1 = (scene["boxes_lo"][None] - origins[:, None]) * inverse[:, None]  # [R, B, 3]
+    t2 = (scene["boxes_hi"][None] - origins[:, None]) * inverse[:, None]
+    t_near_axes = np.minimum(t1, t2)
+    t_near = t_near_axes.max(axis=2)
+    t_far = np.maximum(t1, t2).min(axis=2)
+    hit = (t_near <= t_far) & (t_near > 1e-6)
+    t_box = np.where(hit, t_near, np.inf)
+    box = np.argmin(t_box, axis=1)
+    t_box_best = t_box[np.arange(num_rays), box]
+    closer = t_box_best < best_t
+    box_axis = np.argmax(t_near_axes[np.arange(num_rays), box], axis=1)
+    box_normal = np.zeros((num_rays, 3))
+    box_normal[np.arange(num_rays), box_axis] = -np.sign(safe[np.arange(num_rays), box_axis])
+    best_t = np.where(closer, t_box_best, best_t)
+    best_id = np.where(closer, 6 + box, best_id)
+    best_normal = np.where(closer[:, None], box_normal, best_normal)
+
+    # Tilted panel: plane hit inside a rectangle.
+    axes = scene["panel_axes"]
+    panel_normal = np.cross(axes[0], axes[1])
+    denominator = directions @ panel_normal
+    t_panel = ((scene["panel_center"] - origins) @ panel_normal) / np.where(
+        np.abs(denominator) < _EPS, _EPS, denominator
+    )
+    local = (origins + t_panel[:, None] * directions - scene["panel_center"]) @ axes.T  # [R, 2]
+    panel_hit = (t_panel > 1e-6) & (np.abs(local) <= scene["panel_half"]).all(axis=1) & (t_panel < best_t)
+    best_t = np.where(panel_hit, t_panel, best_t)
+    best_id = np.where(panel_hit, 10, best_id)
+    best_normal = np.where(panel_hit[:, None], panel_normal * -np.sign(denominator)[:, None], best_normal)
+
+    # Sphere.
+    offset = origins - scene["sphere_center"]
+    a = np.sum(directions**2, axis=1)
+    b = 2 * np.sum(offset * directions, axis=1)
+    c = np.sum(offset**2, axis=1) - scene["sphere_radius"] ** 2
+    discriminant = b**2 - 4 * a * c
+    t_sphere = (-b - np.sqrt(np.maximum(discriminant, 0))) / (2 * a)
+    sphere_hit = (discriminant > 0) & (t_sphere > 1e-6) & (t_sphere < best_t)
+    best_t = np.where(sphere_hit, t_sphere, best_t)
+    best_id = np.where(sphere_hit, 11, best_id)
+    points = origins + best_t[:, None] * directions
+    sphere_normal = (points - scene["sphere_center"]) / scene["sphere_radius"]
+    best_normal = np.where(sphere_hit[:, None], sphere_normal, best_normal)
+
+    # Texture coordinates: the two world axes spanning axis-aligned faces, panel-local or spherical otherwise.
+    dominant = np.argmax(np.abs(best_normal), axis=1)
+    uv_axes = np.array([[1, 2], [0, 2], [0, 1]])[dominant]
+    uv = np.take_along_axis(points, uv_axes, axis=1)
+    uv = np.where(panel_hit[:, None], local, uv)
+    spherical = np.stack(
+        [np.arctan2(sphere_normal[:, 2], sphere_normal[:, 0]), np.arcsin(np.clip(sphere_normal[:, 1], -1, 1))], axis=1
+    )
+    uv = np.where(sphere_hit[:, None], spherical * scene["sphere_radius"] * 2, uv)
+    return best_t, best_id, best_normal, uv
+
+
+def _shade(scene: dict, surface: np.ndarray, normal: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """``[R, 3]`` float RGB in [0, 1] from procedural textures and Lambert shading."""
+    frequency = scene["frequencies"][surface][:, None]
+    scaled = uv * frequency
+    checker = (np.floor(scaled[:, 0]) + np.floor(scaled[:, 1])) % 2
+    stripes = 0.5 + 0.5 * np.sin(2 * np.pi * (scaled[:, 0] + 0.5 * scaled[:, 1]))
+    # Smooth value noise: bilinear interpolation in a per-surface random lattice (wrapping).
+    grid = scaled * 2.0
+    base = np.floor(grid).astype(np.int64)
+    fraction = grid - base
+    fraction = fraction * fraction * (3 - 2 * fraction)
+    i0, j0 = base[:, 0] % _NOISE_GRID, base[:, 1] % _NOISE_GRID
+    i1, j1 = (i0 + 1) % _NOISE_GRID, (j0 + 1) % _NOISE_GRID
+    lattice = scene["noise"]
+    noise = (
+        lattice[surface, i0, j0] * (1 - fraction[:, 0]) * (1 - fraction[:, 1])
+        + lattice[surface, i1, j0] * fraction[:, 0] * (1 - fraction[:, 1])
+        + lattice[surface, i0, j1] * (1 - fraction[:, 0]) * fraction[:, 1]
+        + lattice[surface, i1, j1] * fraction[:, 0] * fraction[:, 1]
+    )
+    kind = scene["textures"][surface]
+    mix = np.select([kind == 0, kind == 1, kind == 2], [checker, stripes, noise], default=0.0)
+    albedo = scene["colors_a"][surface] * (1 - mix[:, None]) + scene["colors_b"][surface] * mix[:, None]
+    lambert = np.abs(normal @ scene["light"])  # two-sided: every visible face gets some light
+    return np.clip(albedo * (0.35 + 0.65 * lambert[:, None]), 0.0, 1.0)
+
+
+def make_sequence(
+    num_frames: int = 20,
+    height: int = 48,
+    width: int = 64,
+    seed: int = 0,
+    fov_deg: float = 65.0,
+    fps: float = 30.0,
+    motion_scale: float = 1.0,
+    hole_fraction: float = 0.0,
+) -> SyntheticSequence:
+    """Render a deterministic posed RGB-D sequence of a random textured room.
+
+    Parameters
+    ----------
+    num_frames : int
+        Number of frames ``N``.
+    height, width : int
+        Image size ``H, W``.
+    seed : int
+        Seed of the scene layout, textures, camera path and holes; equal seeds give identical arrays.
+    fov_deg : float
+        Horizontal field of view; ``f = (W / 2) / tan(fov / 2)`` for both axes.
+    fps : float
+        Frame rate used for the timestamps.
+    motion_scale : float
+        Multiplies the camera's translation amplitude and pan (0 gives a static camera).
+    hole_fraction : float
+        Share of pixels (random, per frame) whose depth is set to 0 (invalid), like sensor drop-outs.
+
+    Returns
+    -------
+    SyntheticSequence
+        Images, depths, intrinsics, camera-to-world poses and timestamps.
+    """
+    if num_frames < 1:
+        raise ValueError(f"`num_frames` must be >= 1, got {num_frames}.")
+    if height < 2 or width < 2:
+        raise ValueError(f"Image size must be at least 2x2, got {height}x{width}.")
+    if not 1.0 <= fov_deg <= 150.0:
+        raise ValueError(f"`fov_deg` must be in [1, 150], got {fov_deg}.")
+    if not 0.0 <= hole_fraction < 1.0:
+        raise ValueError(f"`hole_fraction` must be in [0, 1), got {hole_fraction}.")
+    if fps <= 0:
+        raise ValueError(f"`fps` must be positive, got {fps}.")
+    rng = np.random.default_rng(seed)
+    scene = _random_scene(rng)
+
+    focal = (width / 2) / np.tan(np.radians(fov_deg) / 2)
+    intrinsics = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
+
+    # Smooth camera path: Lissajous translation around the room centre, steady pan, gentle pitch.
+    phase = np.linspace(0.0, 1.0, num_frames) if num_frames > 1 else np.zeros(1)
+    offsets = scene["path_phase"]
+    positions = motion_scale * np.stack(
+        [
+            0.45 * np.sin(2 * np.pi * 0.5 * phase + offsets[0]),
+            0.15 * np.sin(2 * np.pi * 0.7 * phase + offsets[1]),
+            0.45 * np.sin(2 * np.pi * 0.35 * phase + offsets[2]),
+        ],
+        axis=1,
+    ) + np.array([0.0, -0.1, 0.0])
+    yaw = scene["yaw0"] + motion_scale * scene["yaw_sweep"] * phase
+    pitch = 0.1 * np.sin(2 * np.pi * 0.6 * phase + offsets[1]) + 0.3
+    forward = np.stack([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)], axis=1)
+    cam2world = np.tile(np.eye(4), (num_frames, 1, 1))
+    cam2world[:, :3, :3] = _look_rotation(forward)
+    cam2world[:, :3, 3] = positions
+
+    # Rays through integer pixel positions; unnormalised (z = 1) so the hit parameter is the z-depth.
+    v, u = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
+    rays_camera = np.stack([(u - intrinsics[0, 2]) / focal, (v - intrinsics[1, 2]) / focal, np.ones_like(u)], -1)
+    rays_world = np.einsum("nij,hwj->nhwi", cam2world[:, :3, :3], rays_camera).reshape(-1, 3)
+    origins = np.repeat(positions, height * width, axis=0)
+    depth, surface, normal, uv = _intersect(scene, origins, rays_world)
+    colors = _shade(scene, surface, normal, uv)
+
+    images = np.round(colors * 255).astype(np.uint8).reshape(num_frames, height, width, 3)
+    depths = depth.astype(np.float32).reshape(num_frames, height, width)
+    if hole_fraction > 0:
+        depths[rng.random(depths.shape) < hole_fraction] = 0.0
+    return SyntheticSequence(
+        images=images,
+        depths=depths,
+        intrinsics=np.tile(intrinsics, (num_frames, 1, 1)),
+        cam2world=cam2world,
+        timestamps=np.arange(num_frames, dtype=np.float64) / fps,
+        seed=seed,
+        scene=scene,
+    )
+
+
+def _save_depth_png(path: Path, depth: np.ndarray, scale: float, invalid_value: int) -> None:
+    # uint16 PNG with `depth * scale`; invalid (0) pixels get the dataset's sentinel.
+    encoded = np.clip(np.round(depth * scale), 0, 65534).astype(np.uint16)
+    encoded[depth <= 0] = invalid_value
+    Image.fromarray(encoded).save(path)
+
+
+def write_7scenes_layout(
+    sequence: SyntheticSequence, root: str | Path, scene: str = "synthetic", sequence_name: str = "seq-01"
+) -> Path:
+    """Write ``root/<scene>/<sequence_name>/frame-%06d.{color.png,depth.png,depth.proj.png,pose.txt}``.
+
+    Depth is uint16 millimetres: ``depth.png`` marks invalid pixels with 65535 (raw Kinect convention),
+    ``depth.proj.png`` with 0. Poses are 4x4 camera-to-world text matrices. A ``TestSplit.txt`` listing the
+    sequence (``sequence<k>``) is written next to it.
+
+    Returns
+    -------
+    Path
+        The sequence folder.
+    """
+    folder = Path(root) / scene / sequence_name
+    folder.mkdir(parents=True, exist_ok=True)
+    for index in range(len(sequence)):
+        stem = folder / f"frame-{index:06d}"
+        Image.fromarray(sequence.images[index]).save(f"{stem}.color.png")
+        _save_depth_png(Path(f"{stem}.depth.png"), sequence.depths[index], 1000.0, 65535)
+        _save_depth_png(Path(f"{stem}.depth.proj.png"), sequence.depths[index], 1000.0, 0)
+        np.savetxt(f"{stem}.pose.txt", sequence.cam2world[index], fmt="%.10f")
+    number = int("".join(ch for ch in sequence_name if ch.isdigit()) or 1)
+    (folder.parent / "TestSplit.txt").write_text(f"sequence{number}\n")
+    logger.debug("Wrote %d frames in the 7-Scenes layout to %s", len(sequence), folder)
+    return folder
+
+
+def write_tum_layout(
+    sequence: SyntheticSequence,
+    root: str | Path,
+    name: str = "rgbd_dataset_synthetic",
+    depth_time_offset: float = 0.004,
+) -> Path:
+    """Write a TUM RGB-D folder: ``rgb/``, ``depth/`` (uint16, metres * 5000), ``rgb.txt``, ``depth.txt``,
+    ``groundtruth.txt`` (``timestamp tx ty tz qx qy qz qw``, camera-to-world).
+
+    Depth frames are stamped ``depth_time_offset`` seconds after their colour frame, as real TUM/Bonn streams
+    are not synchronised, so loaders must associate by time. Timestamps start at 1000 s.
+
+    Returns
+    -------
+    Path
+        The sequence folder.
+    """
+    folder = Path(root) / name
+    (folder / "rgb").mkdir(parents=True, exist_ok=True)
+    (folder / "depth").mkdir(parents=True, exist_ok=True)
+    rgb_times = 1000.0 + sequence.timestamps
+    depth_times = rgb_times + depth_time_offset
+    rgb_lines, depth_lines = ["# color images", "# file: synthetic", "# timestamp filename"], ["# depth maps"] * 3
+    for index in range(len(sequence)):
+        rgb_name, depth_name = f"rgb/{rgb_times[index]:.6f}.png", f"depth/{depth_times[index]:.6f}.png"
+        Image.fromarray(sequence.images[index]).save(folder / rgb_name)
+        _save_depth_png(folder / depth_name, sequence.depths[index], 5000.0, 0)
+        rgb_lines.append(f"{rgb_times[index]:.6f} {rgb_name}")
+        depth_lines.append(f"{depth_times[index]:.6f} {depth_name}")
+    quaternions = Rotation.from_matrix(sequence.cam2world[:, :3, :3]).as_quat()  # x, y, z, w
+    translations = sequence.cam2world[:, :3, 3]
+    gt_lines = ["# ground truth trajectory", "# file: synthetic", "# timestamp tx ty tz qx qy qz qw"]
+    gt_lines += [
+        " ".join(f"{value:.9f}" for value in (time, *position, *quaternion))
+        for time, position, quaternion in zip(rgb_times, translations, quaternions)
+    ]
+    (folder / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+    (folder / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+    (folder / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
+    logger.debug("Wrote %d frames in the TUM layout to %s", len(sequence), folder)
+    return folder
