@@ -140,3 +140,38 @@ class StreamCacheLayer(DynamicLayer):
 
 
 __all__ = ["StreamCacheLayer"]
+
+
+def export_layer(layer: StreamCacheLayer, prefix: str) -> tuple[dict[str, torch.Tensor], dict]:
+    """Tensors (filled part only) and metadata of a layer, for saving a session."""
+    meta = {"length": layer.length, "cumulative_length": layer.cumulative_length, "capacity": layer.capacity}
+    if not layer.is_initialized:
+        return {}, meta
+    tensors = {
+        f"{prefix}.keys": layer.keys[:, :, : layer.length].contiguous().cpu(),
+        f"{prefix}.values": layer.values[:, :, : layer.length].contiguous().cpu(),
+    }
+    for name, tensor in layer.meta.items():
+        tensors[f"{prefix}.meta.{name}"] = tensor[:, : layer.length].contiguous().cpu()
+    return tensors, meta
+
+
+def import_layer(layer: StreamCacheLayer, prefix: str, tensors: dict, meta: dict, device: torch.device) -> None:
+    """Restore a layer saved by `export_layer` with the same capacity (so resumed attention is bit-identical)."""
+    layer.length, layer.cumulative_length = meta["length"], meta["cumulative_length"]
+    if f"{prefix}.keys" not in tensors:
+        return
+    keys, values = tensors[f"{prefix}.keys"].to(device), tensors[f"{prefix}.values"].to(device)
+    capacity = meta["capacity"]
+    layer.lazy_initialization(keys[:, :, :0], values[:, :, :0])
+    batch, heads, _, head_dim = keys.shape
+    layer.keys = keys.new_empty(batch, heads, capacity, head_dim)
+    layer.values = values.new_empty(batch, heads, capacity, values.shape[-1])
+    layer.keys[:, :, : layer.length] = keys
+    layer.values[:, :, : layer.length] = values
+    layer.meta = TokenMeta.empty(batch, capacity, device)
+    for name, tensor in layer.meta.items():
+        tensor[:, : layer.length] = tensors[f"{prefix}.meta.{name}"].to(device)
+
+
+__all__ += ["export_layer", "import_layer"]

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 from transformers.cache_utils import Cache
 
-from .cache_layers import StreamCacheLayer
+from .cache_layers import StreamCacheLayer, export_layer, import_layer
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 from .token_meta import TokenMeta
 
@@ -89,13 +89,13 @@ class StreamVGGTCache(Cache):
         batch, frames, _, height, width = pixel_values.shape
         if self.num_streams is not None and batch != self.num_streams:
             raise ValueError(
-                f"this cache holds {self.num_streams} stream(s) but the frames have batch size {batch}; "
-                "the number of streams cannot change mid-stream (start a new cache)"
+                f"this cache holds {self.num_streams} stream(s) but the frames have batch size {batch}; expected "
+                f"batch size {self.num_streams}: the number of streams cannot change mid-stream (start a new cache)"
             )
         if self.frame_size is not None and (height, width) != self.frame_size:
             raise ValueError(
-                f"frame size {height}x{width} differs from the stream's first frame "
-                f"{self.frame_size[0]}x{self.frame_size[1]} (H x W); every frame of a stream must have the same size"
+                f"frame size {height}x{width} differs from the stream's first frame; expected "
+                f"{self.frame_size[0]}x{self.frame_size[1]} (H x W): every frame of a stream must have the same size"
             )
         if self.cache_config.camera_cache_mode == "reference" and frames != 1:
             raise ValueError(
@@ -159,6 +159,39 @@ class StreamVGGTCache(Cache):
         self.frame_size = None
         self.tokens_per_frame = None
         self._step_meta = None
+
+    # -- persistence (used by StreamVGGTSession) ----------------------------------------------------------------
+
+    _SCALARS = ("frames_seen", "num_streams", "frame_size", "tokens_per_frame")
+
+    def export_state(self) -> tuple[dict[str, torch.Tensor], dict]:
+        tensors, metadata = {}, {name: getattr(self, name) for name in self._SCALARS}
+        metadata["layers"], metadata["camera_layers"] = [], []
+        for index, layer in enumerate(self.layers):
+            layer_tensors, layer_meta = export_layer(layer, f"global.{index}")
+            tensors.update(layer_tensors)
+            metadata["layers"].append(layer_meta)
+        for index, layer in enumerate(self.camera.layers):
+            layer_tensors, layer_meta = export_layer(layer, f"camera.{index}")
+            tensors.update(layer_tensors)
+            metadata["camera_layers"].append(layer_meta)
+        return tensors, metadata
+
+    @classmethod
+    def from_state(
+        cls, config: StreamVGGTConfig, cache_config: StreamCacheConfig, tensors: dict, metadata: dict, device
+    ) -> "StreamVGGTCache":
+        cache = cls(config, cache_config)
+        if len(metadata["layers"]) != len(cache.layers) or len(metadata["camera_layers"]) != len(cache.camera.layers):
+            raise ValueError("the saved session does not match this model (different number of cache layers)")
+        for name in cls._SCALARS:
+            value = metadata[name]
+            setattr(cache, name, tuple(value) if isinstance(value, list) else value)
+        for index, (layer, layer_meta) in enumerate(zip(cache.layers, metadata["layers"])):
+            import_layer(layer, f"global.{index}", tensors, layer_meta, device)
+        for index, (layer, layer_meta) in enumerate(zip(cache.camera.layers, metadata["camera_layers"])):
+            import_layer(layer, f"camera.{index}", tensors, layer_meta, device)
+        return cache
 
     def __repr__(self) -> str:
         return (

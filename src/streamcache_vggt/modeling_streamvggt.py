@@ -16,12 +16,14 @@ from transformers import initialization as init
 
 from .aggregator import IMAGENET_MEAN, IMAGENET_STD, Aggregator
 from .blocks import LayerScale
+from .cache_streamvggt import StreamVGGTCache
 from .configuration_streamvggt import StreamVGGTConfig
 from .geometry import pose_encoding_to_extrinsics_intrinsics
 from .head_camera import CameraHead
 from .head_dpt import DPTHead
 from .input_checks import check_pixel_values
 from .outputs import StreamVGGTOutput
+from .streaming import StreamVGGTStreamingMixin
 
 logger = logging.getLogger(__name__)
 
@@ -63,7 +65,7 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
             super()._init_weights(module)
 
 
-class StreamVGGTModel(StreamVGGTPreTrainedModel):
+class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
     """VGGT / StreamVGGT: images ``[B, S, 3, H, W]`` in [0, 1] -> cameras, depth and world points per frame."""
 
     def __init__(self, config: StreamVGGTConfig):
@@ -117,8 +119,6 @@ class StreamVGGTModel(StreamVGGTPreTrainedModel):
         pixel_values = check_pixel_values(pixel_values, self.config.patch_size)
         causal = self.config.causal if causal is None else causal
         if cache is None and use_cache:
-            from .cache_streamvggt import StreamVGGTCache
-
             cache = StreamVGGTCache(self.config)
         if query_points is not None and self.track_head is None:
             raise ValueError("query_points were given but the model has no track head (config.enable_track=False)")

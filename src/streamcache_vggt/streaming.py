@@ -1,0 +1,145 @@
+"""The generate-like streaming loop: ``model.stream(frames)`` yields one `StreamVGGTOutput` per frame.
+
+The loop follows `GenerationMixin`'s skeleton: prepare (options -> cache config, session), initialise the cache,
+run one forward per step, hand every output to an optional streamer (``put`` / ``end``, like transformers'
+`BaseStreamer`) and stop at ``max_frames``. It runs under `torch.inference_mode()`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Iterator
+from typing import Any
+
+import numpy as np
+import torch
+
+from .configuration_streamvggt import StreamCacheConfig
+from .outputs import StreamVGGTOutput
+from .session import StreamVGGTSession
+
+logger = logging.getLogger(__name__)
+
+
+def resolve_cache_config(base: StreamCacheConfig, cache_config=None, **overrides) -> StreamCacheConfig:
+    """A per-stream cache config: ``base`` updated by a `StreamCacheConfig`/dict and by field overrides."""
+    values = base.to_dict()
+    if cache_config is not None:
+        values.update(cache_config.to_dict() if isinstance(cache_config, StreamCacheConfig) else dict(cache_config))
+    unknown = sorted(set(overrides) - set(StreamCacheConfig.__dataclass_fields__))
+    if unknown:
+        raise TypeError(f"unknown streaming options {unknown}; cache options are the fields of StreamCacheConfig")
+    values.update(overrides)
+    values = {k: v for k, v in values.items() if k in StreamCacheConfig.__dataclass_fields__ and k != "model_type"}
+    return StreamCacheConfig(**values)
+
+
+class FrameConverter:
+    """Turns one user frame into ``[B, 3, H, W]`` float pixels in [0, 1].
+
+    Tensors (``[3, H, W]`` or ``[B, 3, H, W]``, already preprocessed) pass through; PIL images and numpy arrays go
+    through the model's `StreamVGGTImageProcessor` (official VGGT preprocessing).
+    """
+
+    def __init__(self, config, processor=None):
+        self.config = config
+        self.processor = processor
+
+    def _processor(self):
+        if self.processor is None:
+            from .image_processing_streamvggt import StreamVGGTImageProcessor
+
+            self.processor = StreamVGGTImageProcessor.from_model_config(self.config)
+        return self.processor
+
+    def __call__(self, frame: Any) -> torch.Tensor:
+        if isinstance(frame, torch.Tensor):
+            pixels = frame
+        elif isinstance(frame, np.ndarray) or hasattr(frame, "convert"):  # numpy array or PIL image
+            pixels = self._processor()(images=[frame], return_tensors="pt")["pixel_values"]
+        else:
+            raise ValueError(
+                f"unsupported frame type {type(frame).__name__}; expected a torch.Tensor [3,H,W] / [B,3,H,W], "
+                "a PIL image or a numpy array"
+            )
+        if pixels.dim() == 3:
+            pixels = pixels.unsqueeze(0)
+        if pixels.dim() != 4:
+            raise ValueError(f"a streamed frame must be [3, H, W] or [B, 3, H, W], got shape {tuple(pixels.shape)}")
+        return pixels
+
+
+class StreamVGGTStreamingMixin:
+    """Adds ``stream`` to `StreamVGGTModel`."""
+
+    def new_session(self, cache_config=None, **options) -> StreamVGGTSession:
+        """A fresh `StreamVGGTSession` with the model's cache config updated by ``cache_config`` / ``options``."""
+        resolved = resolve_cache_config(self.config.cache_config, cache_config, **options)
+        return StreamVGGTSession(self.config, cache_config=resolved, device=self.device, dtype=self.dtype)
+
+    @torch.inference_mode()
+    def stream(
+        self,
+        frames: Iterable[Any],
+        cache=None,
+        query_points: torch.Tensor | None = None,
+        *,
+        session: StreamVGGTSession | None = None,
+        cache_config: StreamCacheConfig | dict | None = None,
+        streamer=None,
+        max_frames: int | None = None,
+        progress: bool = False,
+        processor=None,
+        **options,
+    ) -> Iterator[StreamVGGTOutput]:
+        """Stream ``frames`` one at a time; yields a `StreamVGGTOutput` (S = 1) per frame.
+
+        Args:
+            frames: an iterable of frames: ``[B, 3, H, W]`` / ``[3, H, W]`` tensors in [0, 1], PIL images or numpy
+                arrays (those are preprocessed with the model's image processor).
+            cache: a `StreamVGGTCache` to continue (otherwise a new one is made).
+            query_points: ``[B, N, 2]`` pixel (x, y) in the first streamed frame, to track (needs the track head).
+            session: a `StreamVGGTSession` to continue (holds the cache and per-stream state).
+            cache_config / **options: per-stream cache settings, e.g. ``compressor="evict", budget=20000``.
+            streamer: an object with ``put(output)`` and ``end()``.
+            max_frames: stop after this many frames.
+            progress: show a tqdm progress bar (frames, FPS, cache size).
+            processor: the image processor for PIL/numpy frames (default: built from the config).
+        """
+        # 1. prepare: resolve the per-stream cache config and the session holding the cache
+        if session is None:
+            if cache is not None:
+                if cache_config is not None or options:
+                    raise ValueError("pass cache options when creating the cache, not with an existing cache")
+                session = StreamVGGTSession(self.config, cache=cache, device=self.device, dtype=self.dtype)
+            else:
+                session = self.new_session(cache_config, **options)
+        elif cache is not None or cache_config is not None or options:
+            raise ValueError("pass either a session or a cache / cache options, not both")
+        convert = FrameConverter(self.config, processor)
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=max_frames, unit="frame", desc="streaming")
+        # 2. the per-frame loop
+        try:
+            for step, frame in enumerate(frames):
+                if max_frames is not None and step >= max_frames:
+                    break
+                pixels = convert(frame).to(device=self.device, dtype=self.dtype)
+                output = self(pixels.unsqueeze(1), query_points=query_points, cache=session.cache)
+                session.after_step(output)
+                if streamer is not None:
+                    streamer.put(output)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(cache_mb=f"{session.cache.memory_bytes() / 2**20:.1f}")
+                yield output
+        finally:
+            if bar is not None:
+                bar.close()
+        if streamer is not None:
+            streamer.end()
+
+__all__ = ["FrameConverter", "StreamVGGTStreamingMixin", "resolve_cache_config"]
