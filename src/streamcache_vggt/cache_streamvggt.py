@@ -14,9 +14,53 @@ from __future__ import annotations
 import torch
 from transformers.cache_utils import Cache
 
+from dataclasses import dataclass
+
+from .cache_budget import BudgetAllocator
 from .cache_layers import StreamCacheLayer, export_layer, import_layer
+from .compress_base import COMPRESSORS, PROTECTED, RETAINED, Compressor
+from .compress_evict import EvictCompressor
+from .compress_hybrid import HybridCompressor
+from .compress_merge import MergeCompressor
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
+from .score_base import MIN_MASS, SCORERS, ScoringContext, hybrid_ranking, key_diversity, smooth_patch_scores
+from .score_clces import CLCESScorer
+from .score_ffn_norm import FFNNormScorer
 from .token_meta import TokenMeta
+
+
+@dataclass
+class LayerStats:
+    """What compression did to one global layer in the last step (counts summed over the streams)."""
+
+    layer: int
+    retained: int
+    merged: int
+    evicted: int
+    stored: int
+    budget: int | None
+    mean_score: float
+    bytes: int
+
+
+def build_compressor(cache_config: StreamCacheConfig) -> Compressor:
+    """The compressor strategy named by ``cache_config.compressor``, with its parameters."""
+    name = cache_config.compressor
+    if name == "merge":
+        return MergeCompressor(merge_into_protected=cache_config.merge_into_protected)
+    if name == "hybrid":
+        return HybridCompressor(
+            merge_ratio=cache_config.merge_ratio,
+            merge=MergeCompressor(merge_into_protected=cache_config.merge_into_protected),
+            evict=EvictCompressor(),
+        )
+    return COMPRESSORS.build(name)
+
+
+def build_scorer(cache_config: StreamCacheConfig):
+    if cache_config.scorer == "clces":
+        return CLCESScorer(window=cache_config.clces_window, strength=cache_config.clces_lambda)
+    return SCORERS.build(cache_config.scorer)
 
 
 class StreamCameraCache:
@@ -42,6 +86,22 @@ class StreamCameraCache:
 
     def begin_step(self, batch: int, frame_indices: torch.Tensor, device: torch.device) -> None:
         self._step_meta = TokenMeta.for_new_tokens(batch, frame_indices, 1, device)
+
+    @property
+    def entries_per_frame(self) -> int:
+        """Tokens a frame adds to one camera cache (every iteration appends to a shared cache)."""
+        return 1 if self.mode == "exact" else self.iterations
+
+    def compress(self, budget: int, compressor: Compressor) -> None:
+        """Evict by key diversity down to ``budget`` tokens per cache (frame 0 and anchors protected)."""
+        for layer in self.layers:
+            if layer.length <= budget:
+                continue
+            stored = layer.length
+            protected = layer.meta.protected[:, :stored]
+            diversity = key_diversity(layer.keys[:, :, :stored], ~protected)
+            ranking = torch.where(protected, torch.full_like(diversity, float("inf")), diversity)
+            compressor.compress(layer, ranking, budget)
 
     def stored_tokens(self) -> list[int]:
         return [layer.length for layer in self.layers]
@@ -76,11 +136,22 @@ class StreamVGGTCache(Cache):
         self.camera = StreamCameraCache(
             config.camera_trunk_depth, config.camera_iterations, self.cache_config.camera_cache_mode
         )
+        self.compressor = build_compressor(self.cache_config)
+        self.scorer = build_scorer(self.cache_config)
+        self.budgets = BudgetAllocator(self.cache_config, config.depth)
+        self._camera_compressor = EvictCompressor()
         self.frames_seen = 0
         self.num_streams: int | None = None
         self.frame_size: tuple[int, int] | None = None
         self.tokens_per_frame: int | None = None
         self._step_meta: TokenMeta | None = None
+        self._scoring_context: ScoringContext | None = None
+        #: Per-layer `LayerStats` of the last step.
+        self.last_stats: list[LayerStats] = []
+        #: Set to a global layer index to record that layer's triage map of the current frame's patches.
+        self.triage_layer: int | None = None
+        #: ``[B, S, h, w]`` int8 labels (0 retained, 1 merged, 2 evicted, 3 protected) of the last step.
+        self.last_triage_map: torch.Tensor | None = None
 
     # -- the step protocol used by the model ----------------------------------------------------------------------
 
@@ -101,10 +172,36 @@ class StreamVGGTCache(Cache):
             raise ValueError(
                 f'camera_cache_mode="reference" streams one frame per call (as upstream StreamVGGT), got {frames}'
             )
+        if self.frames_seen == 0 and self.compressor.bounded:
+            patch = self.config.patch_size
+            grid = (height // patch, width // patch)
+            tokens_per_frame = self.config.patch_start_idx + grid[0] * grid[1]
+            self.budgets.configure(tokens_per_frame, grid)  # raises a configuration error with the numbers
+            self._check_camera_budget(grid)
         self._pending_batch, self._pending_image_size = batch, (height, width)
+
+    @property
+    def camera_layer_budget(self) -> int:
+        return self.cache_config.camera_budget // len(self.camera.layers)
+
+    def _check_camera_budget(self, grid: tuple[int, int]) -> None:
+        entries = self.camera.entries_per_frame
+        needed = entries * (1 + self.cache_config.anchor_max + 1)  # frame 0 + anchors + one new frame
+        if self.camera_layer_budget < needed:
+            raise ValueError(
+                f"camera_budget {self.cache_config.camera_budget} over {len(self.camera.layers)} camera caches gives "
+                f"{self.camera_layer_budget} tokens per cache; at least {needed} are needed (frame 0 + "
+                f"{self.cache_config.anchor_max} anchors + one frame, {entries} token(s) each), i.e. camera_budget >= "
+                f"{needed * len(self.camera.layers)}"
+            )
 
     def begin_step(self, frame_indices: torch.Tensor, grid_height: int, grid_width: int, patch_start_idx: int) -> None:
         """Called by the aggregator once per forward, before the first global block."""
+        if self.compressor.bounded:
+            self.budgets.reallocate()
+        self._scoring_context = ScoringContext(layer_idx=0, tokens_per_frame=patch_start_idx + grid_height * grid_width)
+        self.last_stats = []
+        self.last_triage_map = None
         self.grid_size = (grid_height, grid_width)
         self.patch_start_idx = patch_start_idx
         tokens_per_frame = patch_start_idx + grid_height * grid_width
@@ -121,17 +218,84 @@ class StreamVGGTCache(Cache):
     def stored_length(self, layer_idx: int) -> int:
         return self.layers[layer_idx].length
 
-    def compress(self, layer_idx: int, scores: torch.Tensor | None) -> None:
+    def compress(self, layer_idx: int, raw_scores: torch.Tensor) -> None:
         """Bring layer ``layer_idx`` back within its budget after its block finished (attend, then compress).
 
-        With compressor ``"none"`` the cache grows without bound.
+        ``raw_scores [B, S*P]`` are the FFN-residual norms of this step's tokens. With compressor ``"none"`` the
+        cache grows without bound (the scores still become the tokens' masses).
         """
-        if self.cache_config.compressor == "none":
-            return
-        raise NotImplementedError(f"compressor {self.cache_config.compressor!r} is not available in this build")
+        config = self.cache_config
+        layer = self.layers[layer_idx]
+        batch, num_new = raw_scores.shape
+        tokens_per_frame = self.tokens_per_frame
+        context = self._scoring_context
+        context.layer_idx = layer_idx
+        raw = raw_scores.float().view(batch, num_new // tokens_per_frame, tokens_per_frame)
+        enhanced = self.scorer.enhance(raw, context)
+        smoothed = smooth_patch_scores(enhanced, self.grid_size, self.patch_start_idx, config.spatial_alpha)
+        smoothed = smoothed.reshape(batch, num_new)
+        stored = layer.length
+        first_new = stored - num_new
+        layer.meta.mass[:, first_new:stored] = smoothed.clamp_min(MIN_MASS)
+
+        budget = self.budgets.layer_budget(layer_idx) if self.compressor.bounded else None
+        result = None
+        mean_score = float("nan")
+        if budget is not None and stored > budget:
+            protected = layer.meta.protected[:, :stored]
+            is_new = torch.arange(stored, device=protected.device) >= first_new
+            is_new = is_new.unsqueeze(0).expand(batch, -1)
+            diversity = key_diversity(layer.keys[:, :, :stored], ~is_new & ~protected)
+            new_scores = torch.zeros(batch, stored, dtype=smoothed.dtype, device=smoothed.device)
+            new_scores[:, first_new:] = smoothed
+            ranking = hybrid_ranking(new_scores, diversity, is_new, protected, config.hybrid_beta)
+            candidate_scores = ranking[~protected]
+            mean_score = float(candidate_scores.mean()) if candidate_scores.numel() else 0.0
+            self.budgets.observe(layer_idx, mean_score)
+            result = self.compressor.compress(layer, ranking, budget)
+        self._record(layer_idx, layer, result, budget, mean_score, first_new, stored)
+
+    def _record(self, layer_idx, layer, result, budget, mean_score, first_new, stored) -> None:
+        if result is None:
+            labels = torch.where(layer.meta.protected[:, first_new:stored], PROTECTED, RETAINED).to(torch.int8)
+            counts = (int((labels == RETAINED).sum()), 0, 0)
+        else:
+            labels = result.labels[:, first_new:stored]
+            counts = (int(result.retained.sum()), int(result.merged.sum()), int(result.evicted.sum()))
+        self.last_stats.append(
+            LayerStats(layer_idx, *counts, stored=layer.length, budget=budget, mean_score=mean_score,
+                       bytes=layer.memory_bytes())
+        )
+        if self.triage_layer == layer_idx:
+            batch = labels.shape[0]
+            patches = labels.view(batch, -1, self.tokens_per_frame)[..., self.patch_start_idx :]
+            self.last_triage_map = patches.reshape(batch, -1, *self.grid_size)
+
+    # -- protection (dynamic anchors, decided by the streaming loop) ----------------------------------------------
+
+    def protect(self, frames: torch.Tensor, token_mask: torch.Tensor) -> None:
+        """Protect, in every layer, the stored tokens of frame ``frames[b]`` whose token index is set in
+        ``token_mask [B, P]`` (``frames[b] = -1``: nothing for that stream); camera caches protect the frame's entries.
+        """
+        for layer in self.layers:
+            _set_protection(layer, frames, token_mask, True)
+        camera_mask = torch.ones(token_mask.shape[0], 1, dtype=torch.bool, device=token_mask.device)
+        for layer in self.camera.layers:
+            _set_protection(layer, frames, camera_mask, True)
+
+    def release(self, frames: torch.Tensor) -> None:
+        """Make the tokens of frame ``frames[b]`` ordinary candidates again (frame 0 stays protected)."""
+        full = torch.ones(frames.shape[0], self.tokens_per_frame, dtype=torch.bool, device=frames.device)
+        for layer in self.layers:
+            _set_protection(layer, frames, full, False)
+        for layer in self.camera.layers:
+            _set_protection(layer, frames, full[:, :1], False)
 
     def end_step(self, frames: int) -> None:
         """Called by the model after a successful forward: the stream advances by ``frames`` frames."""
+        if self.compressor.bounded:
+            self.camera.compress(self.camera_layer_budget, self._camera_compressor)
+        self._scoring_context = None
         self.frames_seen += frames
         self.num_streams, self.frame_size = self._pending_batch, self._pending_image_size
         self._step_meta = None
@@ -154,11 +318,14 @@ class StreamVGGTCache(Cache):
         for layer in self.layers:
             layer.reset()
         self.camera.reset()
+        self.budgets.reset()
         self.frames_seen = 0
         self.num_streams = None
         self.frame_size = None
         self.tokens_per_frame = None
         self._step_meta = None
+        self.last_stats = []
+        self.last_triage_map = None
 
     # -- persistence (used by StreamVGGTSession) ----------------------------------------------------------------
 
@@ -166,6 +333,7 @@ class StreamVGGTCache(Cache):
 
     def export_state(self) -> tuple[dict[str, torch.Tensor], dict]:
         tensors, metadata = {}, {name: getattr(self, name) for name in self._SCALARS}
+        metadata["budgets"] = self.budgets.state()
         metadata["layers"], metadata["camera_layers"] = [], []
         for index, layer in enumerate(self.layers):
             layer_tensors, layer_meta = export_layer(layer, f"global.{index}")
@@ -187,6 +355,7 @@ class StreamVGGTCache(Cache):
         for name in cls._SCALARS:
             value = metadata[name]
             setattr(cache, name, tuple(value) if isinstance(value, list) else value)
+        cache.budgets.load_state(metadata["budgets"])
         for index, (layer, layer_meta) in enumerate(zip(cache.layers, metadata["layers"])):
             import_layer(layer, f"global.{index}", tensors, layer_meta, device)
         for index, (layer, layer_meta) in enumerate(zip(cache.camera.layers, metadata["camera_layers"])):
@@ -200,4 +369,17 @@ class StreamVGGTCache(Cache):
         )
 
 
-__all__ = ["StreamCameraCache", "StreamVGGTCache"]
+def _set_protection(layer: StreamCacheLayer, frames: torch.Tensor, token_mask: torch.Tensor, value: bool) -> None:
+    if not layer.is_initialized or layer.length == 0:
+        return
+    stored = layer.length
+    meta = layer.meta
+    frames = frames.to(meta.frame.device)
+    token_mask = token_mask.to(meta.frame.device)
+    in_frame = meta.frame[:, :stored] == frames.unsqueeze(1)
+    selected = in_frame & token_mask.gather(1, meta.token[:, :stored].clamp_max(token_mask.shape[1] - 1))
+    selected &= meta.frame[:, :stored] != 0  # frame 0 is protected forever
+    meta.protected[:, :stored] = torch.where(selected, value, meta.protected[:, :stored])
+
+
+__all__ = ["LayerStats", "StreamCameraCache", "StreamVGGTCache", "build_compressor", "build_scorer"]

@@ -1,0 +1,161 @@
+"""Compressor interface: triage of one cache layer back to its budget.
+
+Given a ranking ``r [B, T]`` (higher = keep, protected tokens at ``+inf``) and a budget ``B_l``, the top ``B_l``
+tokens are *retained* and the others are *out*; a policy decides which of the out tokens are merged into retained
+ones and which are evicted. Policies are small classes registered by name (``none``, ``evict``, ``merge``,
+``hybrid``); a new policy is one new class.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .registry import Registry
+
+COMPRESSORS = Registry("compressor")
+
+# Triage labels (also used by the triage maps): retained, merged, evicted, protected.
+RETAINED, MERGED, EVICTED, PROTECTED = 0, 1, 2, 3
+
+
+@dataclass
+class TriageResult:
+    """What happened to the ``T`` tokens of one layer in one step.
+
+    Attributes:
+        labels: ``[B, T]`` int8 labels (``RETAINED``, ``MERGED``, ``EVICTED``, ``PROTECTED``) in the slot order
+            before compaction.
+        retained / merged / evicted: counts per stream ``[B]`` (retained excludes protected tokens).
+    """
+
+    labels: torch.Tensor
+
+    @property
+    def retained(self) -> torch.Tensor:
+        return (self.labels == RETAINED).sum(-1)
+
+    @property
+    def merged(self) -> torch.Tensor:
+        return (self.labels == MERGED).sum(-1)
+
+    @property
+    def evicted(self) -> torch.Tensor:
+        return (self.labels == EVICTED).sum(-1)
+
+
+def rank_slots(ranking: torch.Tensor) -> torch.Tensor:
+    """Position of every slot in the descending order of ``ranking`` (0 = best), ``[B, T]``; ties keep slot order."""
+    order = ranking.argsort(dim=-1, descending=True, stable=True)
+    ranks = torch.empty_like(order)
+    ranks.scatter_(-1, order, torch.arange(order.shape[-1], device=order.device).expand_as(order))
+    return ranks
+
+
+class Compressor:
+    """Base policy. Subclasses implement `merge_count` (how many out tokens are merged, the rest are evicted).
+
+    ``compress(layer, ranking, budget)`` runs the triage on a `StreamCacheLayer` in place and returns a
+    `TriageResult`. Nothing happens when the layer holds at most ``budget`` tokens.
+    """
+
+    #: Whether the policy bounds the cache at all (``none`` does not).
+    bounded: bool = True
+    merge_into_protected: bool = False
+
+    def merge_count(self, num_out: int) -> int:
+        raise NotImplementedError
+
+    def compress(self, layer, ranking: torch.Tensor, budget: int) -> TriageResult | None:
+        stored = layer.length
+        protected = layer.meta.protected[:, :stored]
+        if not self.bounded or stored <= budget:
+            return None
+        ranks = rank_slots(ranking)
+        keep = ranks < budget
+        num_out = stored - budget
+        num_merged = self.merge_count(num_out)
+        merged = ~keep & (ranks < budget + num_merged)
+        if num_merged:
+            targets = keep & (self.merge_into_protected | ~protected)
+            merge_into_targets(layer, merged, targets)
+        labels = torch.full_like(ranks, EVICTED, dtype=torch.int8)
+        labels[keep] = RETAINED
+        labels[merged] = MERGED
+        labels[protected] = PROTECTED
+        layer.keep_slots(keep)
+        return TriageResult(labels=labels)
+
+
+def merge_into_targets(layer, sources: torch.Tensor, targets: torch.Tensor) -> None:
+    """Fuse every source token into its most similar target, mass-weighted, in one scatter-add per layer.
+
+    Similarity is the head-averaged cosine of keys. For a target ``j`` with sources ``S_j``:
+    ``k_j <- (m_j k_j + sum_i m_i k_i) / (m_j + sum_i m_i)`` (the same for ``v_j``), ``m_j <- m_j + sum_i m_i`` and
+    the merged counts add up; this equals the paper's sequential fusion with mass accumulation.
+
+    Args:
+        layer: the `StreamCacheLayer` (its first ``length`` slots).
+        sources: ``[B, T]`` bool, the same number per stream.
+        targets: ``[B, T]`` bool, candidate targets (at least one per stream).
+    """
+    batch, stored = sources.shape
+    if not bool(targets.any(-1).all()):
+        return  # nothing to merge into (all retained tokens are protected): the sources are evicted
+    keys, values, meta = layer.keys[:, :, :stored], layer.values[:, :, :stored], layer.meta
+    batch_index = torch.arange(batch, device=sources.device).unsqueeze(1)
+    source_slots = sources.nonzero()[:, 1].view(batch, -1)  # [B, m]
+
+    normalised = torch.nn.functional.normalize(keys.float(), dim=-1)  # [B, H, T, D]
+    source_keys = normalised[batch_index, :, source_slots]  # [B, m, H, D]
+    similarity = torch.einsum("bmhd,bhtd->bmt", source_keys, normalised) / keys.shape[1]
+    similarity = similarity.masked_fill(~targets.unsqueeze(1), float("-inf"))
+    target_slots = similarity.argmax(dim=-1)  # [B, m]
+
+    # Accumulate per distinct (stream, target) pair: flat index b * T + j.
+    flat_target = (batch_index * stored + target_slots).flatten()
+    unique_targets, inverse = torch.unique(flat_target, return_inverse=True)
+    target_b, target_j = unique_targets // stored, unique_targets % stored
+    source_mass = meta.mass[batch_index, source_slots].flatten()  # [B*m]
+    weighted_keys = (keys[batch_index, :, source_slots].float() * source_mass.view(batch, -1, 1, 1)).flatten(0, 1)
+    weighted_values = (values[batch_index, :, source_slots].float() * source_mass.view(batch, -1, 1, 1)).flatten(0, 1)
+    count = unique_targets.numel()
+    sum_keys = weighted_keys.new_zeros(count, *weighted_keys.shape[1:]).index_add_(0, inverse, weighted_keys)
+    sum_values = weighted_values.new_zeros(count, *weighted_values.shape[1:]).index_add_(0, inverse, weighted_values)
+    sum_mass = source_mass.new_zeros(count).index_add_(0, inverse, source_mass)
+    sum_merged = meta.merged.new_zeros(count).index_add_(0, inverse, meta.merged[batch_index, source_slots].flatten())
+
+    target_mass = meta.mass[target_b, target_j]
+    total_mass = (target_mass + sum_mass).view(-1, 1, 1)
+    fused_keys = (keys[target_b, :, target_j].float() * target_mass.view(-1, 1, 1) + sum_keys) / total_mass
+    fused_values = (values[target_b, :, target_j].float() * target_mass.view(-1, 1, 1) + sum_values) / total_mass
+    layer.keys[target_b, :, target_j] = fused_keys.to(layer.keys.dtype)
+    layer.values[target_b, :, target_j] = fused_values.to(layer.values.dtype)
+    meta.mass[target_b, target_j] = target_mass + sum_mass
+    meta.merged[target_b, target_j] += sum_merged
+
+
+@COMPRESSORS.register("none")
+@dataclass
+class NoCompressor(Compressor):
+    """No budget: the cache keeps every token (upstream StreamVGGT; memory grows linearly)."""
+
+    bounded = False
+
+    def merge_count(self, num_out: int) -> int:
+        return 0
+
+
+__all__ = [
+    "COMPRESSORS",
+    "Compressor",
+    "EVICTED",
+    "MERGED",
+    "NoCompressor",
+    "PROTECTED",
+    "RETAINED",
+    "TriageResult",
+    "merge_into_targets",
+    "rank_slots",
+]

@@ -1,0 +1,19 @@
+"""Compressor ``"evict"`` (OVGGT-style): tokens that leave the cache are deleted."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .compress_base import COMPRESSORS, Compressor
+
+
+@COMPRESSORS.register("evict")
+@dataclass
+class EvictCompressor(Compressor):
+    """Keep the top ``B_l`` tokens by ranking score; evict the rest."""
+
+    def merge_count(self, num_out: int) -> int:
+        return 0
+
+
+__all__ = ["EvictCompressor"]
