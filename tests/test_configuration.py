@@ -114,11 +114,12 @@ def _official_keys(include_track: bool) -> dict[str, tuple[int, ...]]:
     return keys
 
 
-def test_default_model_matches_official_layout_on_meta_device():
+@pytest.mark.parametrize("enable_track, num_parameters", [(False, 1_190_596_120), (True, 1_256_537_516)])
+def test_default_model_matches_official_layout_on_meta_device(enable_track, num_parameters):
     with torch.device("meta"):
-        model = StreamVGGTModel(StreamVGGTConfig())
-    assert sum(p.numel() for p in model.parameters()) == 1_190_596_120
-    official = _official_keys(include_track=False)
+        model = StreamVGGTModel(StreamVGGTConfig(enable_track=enable_track))
+    assert sum(p.numel() for p in model.parameters()) == num_parameters
+    official = _official_keys(include_track=enable_track)
     state = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     assert len(_official_keys(include_track=True)) == 1797
     assert set(state) == set(official)

@@ -51,8 +51,7 @@ def test_save_and_reload_bit_identical(tiny_model, images, reference_depth, tmp_
 def test_saved_keys_are_the_official_names(tiny_model, fixture_weights, tmp_path):
     tiny_model.save_pretrained(tmp_path)
     saved = load_file(tmp_path / "model.safetensors")
-    official = {k for k in fixture_weights if not k.startswith("track_head.")}
-    assert set(saved) == official
+    assert set(saved) == set(fixture_weights)
 
 
 def test_fresh_process_loads_and_reproduces(tiny_model, images, reference_depth, tmp_path):

@@ -182,3 +182,27 @@ def test_stream_rejects_unsupported_frames(tiny_model):
         next(tiny_model.stream(["not a frame"], compressor="none"))
     with pytest.raises(TypeError, match="unknown streaming options"):
         next(tiny_model.stream([], compresor="none"))
+
+
+def test_streaming_tracks_equal_the_batch_track_head_on_the_prefix(tiny_model, images, fixture_inputs):
+    """With a window covering the sequence, the streamed track at frame t equals the batch causal track head run
+    on frames 0..t, read at frame t."""
+    queries = fixture_inputs["query_points"]
+    outputs = list(tiny_model.stream([images[:, i] for i in range(3)], query_points=queries, compressor="none",
+                                     track_window=4))
+    with torch.no_grad():
+        for t, output in enumerate(outputs):
+            batch = tiny_model(images[:, : t + 1], query_points=queries, causal=True)
+            torch.testing.assert_close(output.track[:, 0], batch.track[:, t], rtol=0, atol=1e-3)
+            torch.testing.assert_close(output.vis[:, 0], batch.vis[:, t], rtol=0, atol=1e-4)
+    torch.testing.assert_close(outputs[0].track[:, 0], queries)  # the query frame returns the queries
+
+
+def test_streaming_track_memory_is_bounded(tiny_model, images, fixture_inputs):
+    frames = [images[:, i % 3].roll(i, -1) for i in range(8)]
+    sizes = []
+    for output in tiny_model.stream(frames, query_points=fixture_inputs["query_points"], compressor="none",
+                                    track_window=3):
+        sizes.append(output.cache.tracker.cached_bytes)
+        assert output.track.shape == (1, 1, 3, 2) and torch.isfinite(output.track).all()
+    assert len(set(sizes)) == 1

@@ -146,6 +146,8 @@ class StreamVGGTCache(Cache):
         self.tokens_per_frame: int | None = None
         self._step_meta: TokenMeta | None = None
         self._scoring_context: ScoringContext | None = None
+        #: Streaming point tracker (`track_streaming.StreamingTracker`) once queries were given.
+        self.tracker = None
         #: Per-layer `LayerStats` of the last step.
         self.last_stats: list[LayerStats] = []
         #: Set to a global layer index to record that layer's triage map of the current frame's patches.
@@ -318,6 +320,7 @@ class StreamVGGTCache(Cache):
         for layer in self.layers:
             layer.reset()
         self.camera.reset()
+        self.tracker = None
         self.budgets.reset()
         self.frames_seen = 0
         self.num_streams = None

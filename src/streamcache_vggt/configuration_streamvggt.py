@@ -48,6 +48,8 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_max (`int`, defaults to 3): maximum number of history anchors (0 disables dynamic anchors).
     anchor_min_interval (`int`, defaults to 100): minimum number of frames between two anchors.
     camera_budget (`int`, defaults to 384): tokens over all camera-head caches.
+    track_window (`int`, defaults to 16): frames the streaming tracker sees per step (query frame included); the
+        window bounds tracking memory.
     camera_cache_mode (`str`, defaults to `"exact"`): `"exact"` (one camera cache per refinement iteration,
         streaming equals the batch causal forward) or `"reference"` (upstream StreamVGGT behaviour: one cache per
         trunk block shared by all iterations, to reproduce published numbers).
@@ -72,6 +74,7 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_max: int = 3
     anchor_min_interval: int = 100
     camera_budget: int = 384
+    track_window: int = 16
     camera_cache_mode: str = "exact"
 
     def __post_init__(self, **kwargs):
@@ -89,6 +92,7 @@ class StreamCacheConfig(PreTrainedConfig):
         )
         _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
         _require(self.camera_budget > 0, "camera_budget", f"{self.camera_budget}; expected a positive number")
+        _require(self.track_window >= 2, "track_window", f"{self.track_window}; expected >= 2 (query frame + one)")
         _require(self.budget_temperature > 0, "budget_temperature", f"{self.budget_temperature}; expected > 0")
         _require(self.clces_window >= 1, "clces_window", f"{self.clces_window}; expected >= 1")
         _require(self.clces_lambda >= 0, "clces_lambda", f"{self.clces_lambda}; expected >= 0")
@@ -262,7 +266,7 @@ class StreamVGGTConfig(PreTrainedConfig):
     enable_camera: bool = True
     enable_depth: bool = True
     enable_point: bool = True
-    enable_track: bool = False
+    enable_track: bool = True
     causal: bool = False
     initializer_range: float = 0.02
     cache_config: dict | StreamCacheConfig | None = None

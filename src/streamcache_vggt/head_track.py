@@ -19,7 +19,7 @@ class TrackHead(nn.Module):
 
     Args:
         tracker_settings: `TrackerSettings` of the tracker (``latent_dim`` = the extractor's ``features``).
-        feature_extractor: a constructed feature extractor mapping ``(aggregated_tokens, images, patch_start_idx)``
+        feature_extractor: a constructed feature extractor mapping ``(aggregated_tokens, (H, W), patch_start_idx)``
             to ``[B, S, C, H / stride, W / stride]`` maps. If omitted, a `DPTHead` is built from
             ``feature_extractor_settings`` (the config's ``dpt_head_settings("track")``).
         feature_extractor_settings: settings for the default `DPTHead`; required when ``feature_extractor`` is
@@ -43,16 +43,34 @@ class TrackHead(nn.Module):
         self.feature_extractor = feature_extractor
         self.tracker = TrackPredictor(tracker_settings)
 
+    @classmethod
+    def from_config(cls, config: Any) -> TrackHead:
+        """Build from a `StreamVGGTConfig` (``track_*`` fields and ``dpt_head_settings("track")``)."""
+        extractor_settings = config.dpt_head_settings("track")
+        return cls(
+            TrackerSettings.from_config(config, stride=extractor_settings.down_ratio),
+            feature_extractor_settings=extractor_settings,
+        )
+
     @property
     def iters(self) -> int:
         """Default number of refinement iterations."""
         return self.tracker.settings.iters
 
+    @property
+    def layers_read(self) -> tuple[int, ...]:
+        """Aggregator layers the feature extractor reads (empty if it does not say)."""
+        return tuple(getattr(self.feature_extractor, "layers_read", ()))
+
     def extract_feature_maps(
-        self, aggregated_tokens: list[torch.Tensor] | tuple[torch.Tensor, ...], images: torch.Tensor, patch_start_idx: int
+        self,
+        aggregated_tokens: list[torch.Tensor] | tuple[torch.Tensor, ...],
+        image_size: tuple[int, int],
+        patch_start_idx: int,
     ) -> torch.Tensor:
-        """``[B, S, C, H / stride, W / stride]`` track feature maps (per frame; the streaming path caches them)."""
-        return self.feature_extractor(aggregated_tokens, images, patch_start_idx)
+        """``[B, S, C, H / stride, W / stride]`` track feature maps, computed per frame (so the streaming path can
+        call it on one frame at a time and feed `StreamingTracker`)."""
+        return self.feature_extractor(aggregated_tokens, image_size, patch_start_idx)
 
     def forward(
         self,
@@ -78,7 +96,7 @@ class TrackHead(nn.Module):
             raise ValueError(f"images must have shape [B, S, 3, H, W], got {list(images.shape)}")
         # Validate before the (expensive) feature extractor runs.
         check_query_points(query_points, images.shape[0], tuple(images.shape[-2:]))
-        feature_maps = self.extract_feature_maps(aggregated_tokens, images, patch_start_idx)
+        feature_maps = self.extract_feature_maps(aggregated_tokens, tuple(images.shape[-2:]), patch_start_idx)
         return self.tracker(query_points, feature_maps, iters=iters, image_size=tuple(images.shape[-2:]))
 
 

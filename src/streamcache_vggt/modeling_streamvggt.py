@@ -162,7 +162,9 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
                 output.world_points, output.world_points_conf = self.point_head(
                     head_tokens, (height, width), patch_start_idx
                 )
-        if self.track_head is not None and query_points is not None:
+        if self.track_head is not None and cache is not None and (query_points is not None or cache.tracker):
+            self._track_streaming(output, tokens, (height, width), patch_start_idx, query_points, cache)
+        elif self.track_head is not None and query_points is not None:
             track_list, output.vis, output.track_conf = self.track_head(
                 tokens, pixel_values, patch_start_idx, query_points
             )
@@ -173,6 +175,31 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
             cache.end_step(frames)
             output.cache = cache
         return output if return_dict else output.to_tuple()
+
+
+    def _track_streaming(self, output, tokens, image_size, patch_start_idx, query_points, cache) -> None:
+        """Streaming tracks: the query frame plus a bounded window of recent frames (`track_streaming.py`).
+
+        Queries given with a step start new tracks on that step's first frame; later steps continue them.
+        """
+        from .track_streaming import StreamingTracker
+
+        feature_maps = self.track_head.extract_feature_maps(tokens, image_size, patch_start_idx)  # [B, S, C, h, w]
+        results = []
+        for position in range(feature_maps.shape[1]):
+            if position == 0 and query_points is not None:
+                cache.tracker = StreamingTracker(self.track_head.tracker, window_size=cache.cache_config.track_window)
+                results.append(cache.tracker.set_queries(feature_maps[:, 0], query_points, image_size))
+            else:
+                results.append(cache.tracker.step(feature_maps[:, position]))
+        iterations = len(results[0].coords_list)
+        output.track_list = tuple(
+            torch.stack([r.coords_list[i] for r in results], dim=1) for i in range(iterations)
+        )
+        output.track = output.track_list[-1]
+        output.vis = torch.stack([r.vis for r in results], dim=1)
+        if results[0].conf is not None:
+            output.track_conf = torch.stack([r.conf for r in results], dim=1)
 
 
 def _cast_tokens(tokens: tuple[torch.Tensor | None, ...], dtype: torch.dtype) -> tuple[torch.Tensor | None, ...]:

@@ -13,6 +13,7 @@ from typing import Any
 
 import torch
 
+from .anchors import AnchorPolicy, AnchorState
 from .cache_streamvggt import StreamVGGTCache
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 
@@ -41,8 +42,10 @@ class StreamVGGTSession:
         self.cache = cache if cache is not None else StreamVGGTCache(config, cache_config)
         self.device = torch.device(device) if device is not None else None
         self.dtype = dtype
-        # Per-stream state kept by the streaming loop beside the cache (anchors, tracks); plain tensors or JSON.
+        # Per-stream state kept by the streaming loop beside the cache (tracks); plain tensors or JSON.
         self.stream_state: dict[str, Any] = {}
+        self.anchor_policy = AnchorPolicy.from_cache_config(self.cache.cache_config)
+        self.anchor_state: AnchorState | None = None
 
     @property
     def cache_config(self) -> StreamCacheConfig:
@@ -53,12 +56,24 @@ class StreamVGGTSession:
         return self.cache.frames_seen
 
     def after_step(self, output) -> None:
-        """Bookkeeping after each streamed frame, once the heads have predicted it."""
+        """Bookkeeping after each streamed frame, once the heads have predicted it: dynamic anchors.
+
+        Anchors only matter when the cache is bounded and the model predicts depth and cameras.
+        """
+        if not self.cache.compressor.bounded or output.depth is None or output.extrinsics is None:
+            return
+        self.anchor_state = self.anchor_policy.after_frame(self.cache, self.anchor_state, output)
+
+    @property
+    def anchors(self) -> torch.Tensor | None:
+        """``[B, K_max]`` frame indices of the current history anchors (``-1`` = empty)."""
+        return None if self.anchor_state is None else self.anchor_state.anchors
 
     def reset(self) -> None:
         """Forget everything: the next frame starts new streams."""
         self.cache.reset()
         self.stream_state.clear()
+        self.anchor_state = None
 
     # -- persistence ------------------------------------------------------------------------------------------------
 
@@ -67,6 +82,8 @@ class StreamVGGTSession:
         from safetensors.torch import save_file
 
         tensors, cache_meta = self.cache.export_state()
+        if self.anchor_state is not None:
+            tensors.update({k: v.contiguous().cpu() for k, v in self.anchor_state.to_dict().items()})
         state_meta = {}
         for key, value in self.stream_state.items():
             if isinstance(value, torch.Tensor):
@@ -101,6 +118,7 @@ class StreamVGGTSession:
         cache = StreamVGGTCache.from_state(model.config, cache_config, tensors, metadata["cache"], device)
         session = cls(model.config, cache=cache, device=device)
         session.stream_state.update(metadata["stream_state"])
+        session.anchor_state = AnchorState.from_dict({k: v.to(device) for k, v in tensors.items() if k.startswith("anchors.")})
         for key, tensor in tensors.items():
             if key.startswith("stream_state."):
                 session.stream_state[key[len("stream_state.") :]] = tensor.to(device)

@@ -128,7 +128,9 @@ class StreamVGGTStreamingMixin:
                 if max_frames is not None and step >= max_frames:
                     break
                 pixels = convert(frame).to(device=self.device, dtype=self.dtype)
-                output = self(pixels.unsqueeze(1), query_points=query_points, cache=session.cache)
+                # Queries start tracks on the first streamed frame; later frames continue them.
+                queries = query_points if step == 0 else None
+                output = self(pixels.unsqueeze(1), query_points=queries, cache=session.cache)
                 session.after_step(output)
                 if streamer is not None:
                     streamer.put(output)

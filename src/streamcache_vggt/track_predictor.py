@@ -141,13 +141,13 @@ class TrackerSettings:
     @classmethod
     def from_config(cls, config: Any, **overrides: Any) -> TrackerSettings:
         """Read the ``track_*`` fields of a `StreamVGGTConfig` (other fields keep the VGGT values)."""
-        values = dict(
-            latent_dim=config.track_features,
-            hidden_size=config.track_hidden_size,
-            corr_levels=config.track_corr_levels,
-            corr_radius=config.track_corr_radius,
-            iters=config.track_iters,
-        )
+        values = {
+            "latent_dim": config.track_features,
+            "hidden_size": config.track_hidden_size,
+            "corr_levels": config.track_corr_levels,
+            "corr_radius": config.track_corr_radius,
+            "iters": config.track_iters,
+        }
         values.update(overrides)
         return cls(**values)
 
@@ -172,19 +172,18 @@ class TrackerOutput(NamedTuple):
 
 
 def check_query_points(query_points: Any, batch_size: int, image_size: tuple[int, int]) -> None:
-    """Raise `ValueError` unless ``query_points`` is a finite ``[B, N, 2]`` tensor inside the image.
+    """Raise `ValueError` unless ``query_points`` is a finite ``[B, N, 2]`` tensor inside the image (`TypeError`
+    if it is not a tensor).
 
     Inside means ``0 <= x <= W - 1`` and ``0 <= y <= H - 1`` (pixel-centre coordinates of the input image, the
     range the align-corners sampling interpolates rather than extrapolates).
     """
     if not isinstance(query_points, torch.Tensor):
-        raise ValueError(f"query_points must be a torch.Tensor of shape [B, N, 2], got {type(query_points).__name__}")
+        raise TypeError(f"query_points must be a torch.Tensor of shape [B, N, 2], got {type(query_points).__name__}")
     if query_points.ndim != 3 or query_points.shape[-1] != 2:
         raise ValueError(f"query_points must have shape [B, N, 2] (pixel x, y), got {list(query_points.shape)}")
     if query_points.shape[0] != batch_size:
-        raise ValueError(
-            f"query_points has batch size {query_points.shape[0]} but the feature maps have {batch_size}"
-        )
+        raise ValueError(f"query_points has batch size {query_points.shape[0]} but the feature maps have {batch_size}")
     if query_points.shape[1] == 0:
         raise ValueError("query_points must hold at least one point (N >= 1)")
     if not query_points.is_floating_point():
@@ -319,10 +318,8 @@ class TrackPredictor(nn.Module):
 
             flows = (coords - coords[:, :1]).transpose(1, 2)  # [B, N, S, 2], motion relative to the query frame
             scaled_flows = flows / settings.max_scale
-            flow_features = torch.cat(
-                [flow_embedding_2d(flows, settings.flow_embed_dim, settings.flow_freq_scale), scaled_flows, scaled_flows],
-                dim=-1,
-            )
+            flow_embedding = flow_embedding_2d(flows, settings.flow_embed_dim, settings.flow_freq_scale)
+            flow_features = torch.cat([flow_embedding, scaled_flows, scaled_flows], dim=-1)
             track_features_bnsc = track_features.transpose(1, 2)  # [B, N, S, C]
 
             transformer_input = torch.cat([flow_features, correlation_features, track_features_bnsc], dim=-1)
