@@ -32,18 +32,21 @@ class StreamCacheLayer(DynamicLayer):
 
     def lazy_initialization(self, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
         batch, heads, new_tokens, head_dim = key_states.shape
-        capacity = max(self.reserve_tokens, 2 * new_tokens)
-        self.device, self.dtype = key_states.device, key_states.dtype
-        self.keys = key_states.new_empty(batch, heads, capacity, head_dim)
-        self.values = value_states.new_empty(batch, heads, capacity, value_states.shape[-1])
-        self.meta = TokenMeta.empty(batch, capacity, key_states.device)
+        self.allocate(batch, heads, head_dim, max(self.reserve_tokens, 2 * new_tokens), key_states)
+
+    def allocate(self, batch: int, heads: int, head_dim: int, capacity: int, like: torch.Tensor) -> None:
+        """Allocate empty buffers with the device and dtype of ``like``."""
+        self.device, self.dtype = like.device, like.dtype
+        self.keys = like.new_empty(batch, heads, capacity, head_dim)
+        self.values = like.new_empty(batch, heads, capacity, head_dim)
+        self.meta = TokenMeta.empty(batch, capacity, like.device)
         self.is_initialized = True
 
     @property
     def capacity(self) -> int:
         return self.keys.shape[2] if self.is_initialized else 0
 
-    def _ensure_capacity(self, needed: int) -> None:
+    def ensure_capacity(self, needed: int) -> None:
         if needed <= self.capacity:
             return
         capacity = max(needed, 2 * self.capacity)
@@ -61,7 +64,7 @@ class StreamCacheLayer(DynamicLayer):
         if not self.is_initialized:
             self.lazy_initialization(key_states, value_states)
         new_tokens = key_states.shape[2]
-        self._ensure_capacity(self.length + new_tokens)
+        self.ensure_capacity(self.length + new_tokens)
         end = self.length + new_tokens
         self.keys[:, :, self.length : end] = key_states
         self.values[:, :, self.length : end] = value_states
@@ -79,13 +82,15 @@ class StreamCacheLayer(DynamicLayer):
         tokens as it dropped (about one frame), never the whole cache.
         """
         kept = int(keep[0].sum())
-        holes = (~keep[:, :kept]).nonzero()[:, 1].view(keep.shape[0], -1)
-        movers = keep[:, kept:].nonzero()[:, 1].view(keep.shape[0], -1) + kept
+        # Per stream, the holes before `kept` and the survivors after it are equally many, so the i-th hole and
+        # the i-th mover of the flattened (stream-major) lists belong to the same stream.
+        holes = (~keep[:, :kept]).nonzero()
+        movers = keep[:, kept:].nonzero()
         if holes.numel():
-            batch_index = torch.arange(keep.shape[0], device=keep.device).unsqueeze(1)
-            self.keys[batch_index, :, holes] = self.keys[batch_index, :, movers]
-            self.values[batch_index, :, holes] = self.values[batch_index, :, movers]
-            self.meta.move(batch_index, holes, movers)
+            streams, destination, source = holes[:, 0], holes[:, 1], movers[:, 1] + kept
+            self.keys[streams, :, destination] = self.keys[streams, :, source]
+            self.values[streams, :, destination] = self.values[streams, :, source]
+            self.meta.move(streams, destination, source)
         self.length = kept
 
     # -- introspection ----------------------------------------------------------------------------------------------

@@ -64,54 +64,82 @@ def build_scorer(cache_config: StreamCacheConfig):
 
 
 class StreamCameraCache:
-    """KV caches of the camera-head trunk (one token per frame per cache)."""
+    """KV caches of the camera-head trunk (one token per frame and iteration).
+
+    ``"exact"`` mode keeps ``iterations x trunk_depth`` caches, ``"reference"`` mode ``trunk_depth`` caches shared by
+    the iterations. All caches always hold the same number of tokens, so they live in one `StreamCacheLayer` whose
+    batch dim is ``num_caches x B`` (cache ``c`` of stream ``b`` is row ``c * B + b``): a step compresses every
+    camera cache with one call instead of one per cache. During a step each cache appends its new entries after the
+    committed length; `end_step` commits them.
+    """
 
     def __init__(self, trunk_depth: int, iterations: int, mode: str):
         self.mode = mode
         self.trunk_depth = trunk_depth
         self.iterations = iterations
-        num_layers = trunk_depth * iterations if mode == "exact" else trunk_depth
-        self.layers = [StreamCacheLayer() for _ in range(num_layers)]
+        self.num_caches = trunk_depth * iterations if mode == "exact" else trunk_depth
+        self.storage = StreamCacheLayer()
+        self._pending = [0] * self.num_caches
         self._step_meta: TokenMeta | None = None
 
     def layer_index(self, iteration: int, block: int) -> int:
         return iteration * self.trunk_depth + block if self.mode == "exact" else block
-
-    def stored_length(self, layer_idx: int) -> int:
-        return self.layers[layer_idx].length
-
-    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int):
-        meta = self._step_meta.to(key_states.device)
-        return self.layers[layer_idx].update(key_states, value_states, token_meta=meta)
-
-    def begin_step(self, batch: int, frame_indices: torch.Tensor, device: torch.device) -> None:
-        self._step_meta = TokenMeta.for_new_tokens(batch, frame_indices, 1, device)
 
     @property
     def entries_per_frame(self) -> int:
         """Tokens a frame adds to one camera cache (every iteration appends to a shared cache)."""
         return 1 if self.mode == "exact" else self.iterations
 
+    def stored_length(self, layer_idx: int) -> int:
+        return self.storage.length + self._pending[layer_idx]
+
+    def begin_step(self, batch: int, frame_indices: torch.Tensor, device: torch.device) -> None:
+        self._step_meta = TokenMeta.for_new_tokens(batch, frame_indices, 1, device)
+        self._pending = [0] * self.num_caches
+
+    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int):
+        """Append to cache ``layer_idx``; returns its committed + pending entries for this attention call."""
+        storage = self.storage
+        batch, heads, new_tokens, head_dim = key_states.shape
+        if not storage.is_initialized:
+            storage.allocate(self.num_caches * batch, heads, head_dim, 4 * new_tokens, key_states)
+        start = storage.length + self._pending[layer_idx]
+        storage.ensure_capacity(start + new_tokens)
+        rows = slice(layer_idx * batch, (layer_idx + 1) * batch)
+        storage.keys[rows, :, start : start + new_tokens] = key_states
+        storage.values[rows, :, start : start + new_tokens] = value_states
+        storage.meta.write(start, self._step_meta.to(key_states.device), rows=rows)
+        self._pending[layer_idx] += new_tokens
+        return storage.keys[rows, :, : start + new_tokens], storage.values[rows, :, : start + new_tokens]
+
+    def commit(self) -> None:
+        if len(set(self._pending)) > 1:
+            raise RuntimeError(f"camera caches received unequal numbers of entries this step: {self._pending}")
+        self.storage.length += self._pending[0]
+        self.storage.cumulative_length += self._pending[0]
+        self._pending = [0] * self.num_caches
+        self._step_meta = None
+
     def compress(self, budget: int, compressor: Compressor) -> None:
         """Evict by key diversity down to ``budget`` tokens per cache (frame 0 and anchors protected)."""
-        for layer in self.layers:
-            if layer.length <= budget:
-                continue
-            stored = layer.length
-            protected = layer.meta.protected[:, :stored]
-            diversity = key_diversity(layer.keys[:, :, :stored], ~protected)
-            ranking = torch.where(protected, torch.full_like(diversity, float("inf")), diversity)
-            compressor.compress(layer, ranking, budget)
+        storage = self.storage
+        if storage.length <= budget:
+            return
+        stored = storage.length
+        protected = storage.meta.protected[:, :stored]
+        diversity = key_diversity(storage.keys[:, :, :stored], ~protected)
+        ranking = torch.where(protected, torch.full_like(diversity, float("inf")), diversity)
+        compressor.compress(storage, ranking, budget)
 
     def stored_tokens(self) -> list[int]:
-        return [layer.length for layer in self.layers]
+        return [self.storage.length] * self.num_caches
 
     def memory_bytes(self) -> int:
-        return sum(layer.memory_bytes() for layer in self.layers)
+        return self.storage.memory_bytes()
 
     def reset(self) -> None:
-        for layer in self.layers:
-            layer.reset()
+        self.storage.reset()
+        self._pending = [0] * self.num_caches
         self._step_meta = None
 
 
@@ -184,17 +212,17 @@ class StreamVGGTCache(Cache):
 
     @property
     def camera_layer_budget(self) -> int:
-        return self.cache_config.camera_budget // len(self.camera.layers)
+        return self.cache_config.camera_budget // self.camera.num_caches
 
     def _check_camera_budget(self, grid: tuple[int, int]) -> None:
         entries = self.camera.entries_per_frame
         needed = entries * (1 + self.cache_config.anchor_max + 1)  # frame 0 + anchors + one new frame
         if self.camera_layer_budget < needed:
             raise ValueError(
-                f"camera_budget {self.cache_config.camera_budget} over {len(self.camera.layers)} camera caches gives "
+                f"camera_budget {self.cache_config.camera_budget} over {self.camera.num_caches} camera caches gives "
                 f"{self.camera_layer_budget} tokens per cache; at least {needed} are needed (frame 0 + "
                 f"{self.cache_config.anchor_max} anchors + one frame, {entries} token(s) each), i.e. camera_budget >= "
-                f"{needed * len(self.camera.layers)}"
+                f"{needed * self.camera.num_caches}"
             )
 
     def begin_step(self, frame_indices: torch.Tensor, grid_height: int, grid_width: int, patch_start_idx: int) -> None:
@@ -281,27 +309,27 @@ class StreamVGGTCache(Cache):
         """
         for layer in self.layers:
             _set_protection(layer, frames, token_mask, True)
-        camera_mask = torch.ones(token_mask.shape[0], 1, dtype=torch.bool, device=token_mask.device)
-        for layer in self.camera.layers:
-            _set_protection(layer, frames, camera_mask, True)
+        repeats = self.camera.num_caches
+        camera_mask = torch.ones(token_mask.shape[0] * repeats, 1, dtype=torch.bool, device=token_mask.device)
+        _set_protection(self.camera.storage, frames.repeat(repeats), camera_mask, True)
 
     def release(self, frames: torch.Tensor) -> None:
         """Make the tokens of frame ``frames[b]`` ordinary candidates again (frame 0 stays protected)."""
         full = torch.ones(frames.shape[0], self.tokens_per_frame, dtype=torch.bool, device=frames.device)
         for layer in self.layers:
             _set_protection(layer, frames, full, False)
-        for layer in self.camera.layers:
-            _set_protection(layer, frames, full[:, :1], False)
+        repeats = self.camera.num_caches
+        _set_protection(self.camera.storage, frames.repeat(repeats), full[:, :1].repeat(repeats, 1), False)
 
     def end_step(self, frames: int) -> None:
         """Called by the model after a successful forward: the stream advances by ``frames`` frames."""
+        self.camera.commit()
         if self.compressor.bounded:
             self.camera.compress(self.camera_layer_budget, self._camera_compressor)
         self._scoring_context = None
         self.frames_seen += frames
         self.num_streams, self.frame_size = self._pending_batch, self._pending_image_size
         self._step_meta = None
-        self.camera._step_meta = None
 
     # -- introspection --------------------------------------------------------------------------------------------
 
@@ -337,15 +365,13 @@ class StreamVGGTCache(Cache):
     def export_state(self) -> tuple[dict[str, torch.Tensor], dict]:
         tensors, metadata = {}, {name: getattr(self, name) for name in self._SCALARS}
         metadata["budgets"] = self.budgets.state()
-        metadata["layers"], metadata["camera_layers"] = [], []
+        metadata["layers"] = []
         for index, layer in enumerate(self.layers):
             layer_tensors, layer_meta = export_layer(layer, f"global.{index}")
             tensors.update(layer_tensors)
             metadata["layers"].append(layer_meta)
-        for index, layer in enumerate(self.camera.layers):
-            layer_tensors, layer_meta = export_layer(layer, f"camera.{index}")
-            tensors.update(layer_tensors)
-            metadata["camera_layers"].append(layer_meta)
+        camera_tensors, metadata["camera"] = export_layer(self.camera.storage, "camera")
+        tensors.update(camera_tensors)
         return tensors, metadata
 
     @classmethod
@@ -353,7 +379,7 @@ class StreamVGGTCache(Cache):
         cls, config: StreamVGGTConfig, cache_config: StreamCacheConfig, tensors: dict, metadata: dict, device
     ) -> "StreamVGGTCache":
         cache = cls(config, cache_config)
-        if len(metadata["layers"]) != len(cache.layers) or len(metadata["camera_layers"]) != len(cache.camera.layers):
+        if len(metadata["layers"]) != len(cache.layers):
             raise ValueError("the saved session does not match this model (different number of cache layers)")
         for name in cls._SCALARS:
             value = metadata[name]
@@ -361,8 +387,7 @@ class StreamVGGTCache(Cache):
         cache.budgets.load_state(metadata["budgets"])
         for index, (layer, layer_meta) in enumerate(zip(cache.layers, metadata["layers"])):
             import_layer(layer, f"global.{index}", tensors, layer_meta, device)
-        for index, (layer, layer_meta) in enumerate(zip(cache.camera.layers, metadata["camera_layers"])):
-            import_layer(layer, f"camera.{index}", tensors, layer_meta, device)
+        import_layer(cache.camera.storage, "camera", tensors, metadata["camera"], device)
         return cache
 
     def __repr__(self) -> str:

@@ -68,11 +68,11 @@ class TokenMeta:
     def capacity(self) -> int:
         return self.frame.shape[1]
 
-    def write(self, start: int, new: "TokenMeta") -> None:
-        """Copy ``new`` into slots ``start : start + T_new`` in place."""
+    def write(self, start: int, new: "TokenMeta", rows: slice = slice(None)) -> None:
+        """Copy ``new`` into slots ``start : start + T_new`` (of batch ``rows``) in place."""
         for name, tensor in self.items():
             source = getattr(new, name)
-            tensor[:, start : start + source.shape[1]] = source
+            tensor[rows, start : start + source.shape[1]] = source
 
     def grown(self, capacity: int, length: int) -> "TokenMeta":
         """A copy with a larger capacity holding the first ``length`` slots (amortised growth, never per frame)."""
