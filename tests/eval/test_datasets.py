@@ -227,7 +227,7 @@ def test_resolution_option_crop_resizes(tmp_path: Path) -> None:
 
 
 def test_registry(tmp_path: Path) -> None:
-    assert set(DATASETS) == {"7scenes", "nrgbd", "eth3d", "bonn", "kitti", "tum"}
+    assert set(DATASETS) == {"7scenes", "nrgbd", "eth3d", "bonn", "kitti", "tum", "synthetic"}
     assert get_dataset_class("7Scenes") is SevenScenesDataset
     with pytest.raises(ValueError, match="known: 7scenes, bonn"):
         get_dataset_class("scannet")

@@ -17,6 +17,7 @@ from .datasets import (
     SevenScenesDataset,
     TUMRGBDDataset,
 )
+from .datasets.synthetic import SyntheticDataset
 from .metrics import (
     absolute_trajectory_error,
     evaluate_reconstruction,
@@ -38,6 +39,7 @@ DATASETS: dict[str, type[BaseSequenceDataset]] = {
     "bonn": BonnDataset,
     "kitti": KITTIDepthDataset,
     "tum": TUMRGBDDataset,
+    "synthetic": SyntheticDataset,  # generated in memory: runner tests and smoke benchmarks without downloads
 }
 
 #: Metric name -> function.
