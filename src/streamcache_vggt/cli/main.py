@@ -10,6 +10,8 @@ import sys
 # subcommand -> module in this package exposing ``add_arguments(parser)`` and ``run(args) -> int``.
 SUBCOMMANDS = {
     "convert": "convert",
+    "reconstruct": "reconstruct",
+    "eval": "evaluate",
 }
 
 

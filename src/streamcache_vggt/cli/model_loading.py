@@ -1,0 +1,332 @@
+"""Building a `StreamVGGTModel` from whatever a user names: a converted folder, a Hub repo or an official checkpoint.
+
+Shared by the command-line tools (``reconstruct``, ``evaluate``). Resolution order for ``spec``:
+
+1. an existing folder with a ``config.json`` of model type ``streamvggt``: ``StreamVGGTModel.from_pretrained``;
+2. an existing folder without one, or a ``.pt`` / ``.pth`` / ``.safetensors`` / ``.bin`` file: an official
+   checkpoint, converted with `convert_official_checkpoint`;
+3. a Hub repo id of an official checkpoint (``facebook/VGGT-1B``, ``facebook/VGGT-1B-Commercial``,
+   ``lch01/StreamVGGT``): downloaded and converted;
+4. any other Hub repo id: loaded with ``from_pretrained`` when its ``config.json`` is a ``streamvggt`` config, else
+   treated as an official checkpoint (file ``model.safetensors`` unless ``filename`` says otherwise).
+
+Converted official checkpoints are saved once under ``<cache root>/converted/<hash>`` and reused: the cache root is
+``$STREAMCACHE_VGGT_CACHE`` when set, else ``~/.cache/streamcache_vggt``. The hash covers the source (path, size and
+modification time of a local file; repo id, file and revision on the Hub), the config and the attention mode.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+logger = logging.getLogger(__name__)
+
+CACHE_ENV_VAR = "STREAMCACHE_VGGT_CACHE"
+CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors", ".bin")
+# The files `convert_official_checkpoint` looks for in a folder.
+OFFICIAL_FOLDER_FILES = ("model.safetensors", "model.pt", "checkpoints.pth")
+# Bump when the converted layout changes, so stale conversions are not reused.
+CONVERSION_FORMAT_VERSION = 1
+DTYPES = {
+    "float32": torch.float32,
+    "fp32": torch.float32,
+    "bfloat16": torch.bfloat16,
+    "bf16": torch.bfloat16,
+    "float16": torch.float16,
+    "fp16": torch.float16,
+}
+
+
+class ModelNotFoundError(FileNotFoundError):
+    """The model spec names nothing that exists locally and could not be fetched from the Hub."""
+
+
+@dataclass(frozen=True)
+class ModelSource:
+    """What a model spec resolved to.
+
+    Attributes
+    ----------
+    kind : {"pretrained", "official"}
+        A ``save_pretrained`` folder / Hub repo in this package's format, or an official checkpoint to convert.
+    location : str
+        The local path or the Hub repo id.
+    is_local : bool
+        Whether ``location`` is a local path.
+    """
+
+    kind: str
+    location: str
+    is_local: bool
+
+
+def cache_root() -> Path:
+    """Root of this package's on-disk cache (``$STREAMCACHE_VGGT_CACHE`` or ``~/.cache/streamcache_vggt``)."""
+    override = os.environ.get(CACHE_ENV_VAR)
+    return Path(override).expanduser() if override else Path.home() / ".cache" / "streamcache_vggt"
+
+
+def resolve_device(device: str | torch.device | None = None) -> torch.device:
+    """``None`` / ``"auto"``: the current accelerator (CUDA, NPU, XPU, MPS, ...) when there is one, else the CPU."""
+    if device is None or (isinstance(device, str) and device.strip().lower() == "auto"):
+        accelerator = torch.accelerator.current_accelerator() if torch.accelerator.is_available() else None
+        return torch.device(accelerator.type) if accelerator is not None else torch.device("cpu")
+    try:
+        return torch.device(device)
+    except (RuntimeError, TypeError) as error:
+        raise ValueError(
+            f"Invalid device {device!r}; expected 'auto', 'cpu', 'cuda', 'cuda:1', 'npu:0', 'mps', ..."
+        ) from error
+
+
+def parse_dtype(dtype: str | torch.dtype | None) -> torch.dtype:
+    """``"float32"`` / ``"bfloat16"`` / ``"float16"`` (or ``fp32`` / ``bf16`` / ``fp16``, or a torch dtype)."""
+    if dtype is None:
+        return torch.float32
+    if isinstance(dtype, torch.dtype):
+        if dtype not in DTYPES.values():
+            raise ValueError(f"Unsupported dtype {dtype}; expected one of float32, bfloat16, float16.")
+        return dtype
+    key = str(dtype).strip().lower().removeprefix("torch.")
+    if key not in DTYPES:
+        raise ValueError(f"Unsupported dtype {dtype!r}; expected one of {', '.join(DTYPES)}.")
+    return DTYPES[key]
+
+
+def autocast_context(device: torch.device, dtype: torch.dtype) -> contextlib.AbstractContextManager:
+    """Mixed precision for the aggregator: autocast to ``dtype`` on ``device`` (nothing for float32).
+
+    The model's heads disable autocast themselves and run in fp32, as in the reference implementation.
+    """
+    if dtype == torch.float32:
+        return contextlib.nullcontext()
+    # torch.autocast knows cuda, cpu, xpu, hpu, mps, npu (with torch_npu), ...; others fall back to the CPU rule.
+    device_type = device.type if device.type in ("cuda", "cpu", "xpu", "hpu", "mps", "npu", "mtia") else "cpu"
+    return torch.autocast(device_type=device_type, dtype=dtype)
+
+
+def _looks_like_path(spec: str) -> bool:
+    # Hub repo ids are "name" or "owner/name"; anything else that does not exist locally is a mistyped path.
+    return spec.startswith((".", "/", "~")) or "\\" in spec or spec.count("/") > 1 or spec.endswith(CHECKPOINT_SUFFIXES)
+
+
+def _read_model_type(config_file: Path) -> str | None:
+    try:
+        return json.loads(config_file.read_text()).get("model_type")
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"Cannot read {config_file}: {error}") from error
+
+
+def resolve_model_source(spec: str | os.PathLike[str], revision: str | None = None) -> ModelSource:
+    """Decide how to load ``spec`` (see the module docstring); touches the Hub only for unknown repo ids."""
+    from ..conversion import OFFICIAL_CHECKPOINT_FILES
+
+    text = os.fspath(spec)
+    path = Path(text).expanduser()
+    if path.is_dir():
+        config_file = path / "config.json"
+        model_type = _read_model_type(config_file) if config_file.is_file() else None
+        if model_type == "streamvggt":
+            return ModelSource("pretrained", str(path), True)
+        # A snapshot of an official repo may hold a config.json of its own (PyTorchModelHubMixin), without model_type.
+        if any((path / name).is_file() for name in OFFICIAL_FOLDER_FILES):
+            return ModelSource("official", str(path), True)
+        raise ValueError(
+            f"{path} is neither a converted StreamVGGT folder (config.json with model_type='streamvggt'; found "
+            f"{model_type!r}) nor a folder with an official checkpoint ({', '.join(OFFICIAL_FOLDER_FILES)})."
+        )
+    if path.is_file():
+        if path.suffix.lower() not in CHECKPOINT_SUFFIXES:
+            suffixes = "/".join(CHECKPOINT_SUFFIXES)
+            raise ValueError(f"{path} is not a checkpoint; expected a folder or a {suffixes} file.")
+        return ModelSource("official", str(path), True)
+    if text in OFFICIAL_CHECKPOINT_FILES:
+        return ModelSource("official", text, False)
+    if _looks_like_path(text):
+        raise ModelNotFoundError(f"Model {text!r} not found: no such file or folder (and it is not a Hub repo id).")
+    config_file = _hub_download(text, "config.json", revision, required=False)
+    if config_file is not None and _read_model_type(Path(config_file)) == "streamvggt":
+        return ModelSource("pretrained", text, False)
+    return ModelSource("official", text, False)
+
+
+def _hub_download(repo_id: str, filename: str, revision: str | None, required: bool = True) -> str | None:
+    """``hf_hub_download`` with user-facing errors (offline, unknown repo, missing file).
+
+    With ``required=False`` a file that the Hub says does not exist gives ``None`` instead of an error.
+    """
+    from huggingface_hub import constants, hf_hub_download
+    from huggingface_hub.errors import LocalEntryNotFoundError, RemoteEntryNotFoundError
+
+    try:
+        return hf_hub_download(repo_id=repo_id, filename=filename, revision=revision)
+    except RemoteEntryNotFoundError:
+        if not required:
+            return None
+        raise ModelNotFoundError(f"Hub repo {repo_id!r} has no file {filename!r}.") from None
+    except LocalEntryNotFoundError:
+        # Raised when the file is not in the local Hugging Face cache and the Hub cannot be reached (or is disabled).
+        offline = " (offline mode is on: HF_HUB_OFFLINE=1)" if constants.is_offline_mode() else ""
+        raise ModelNotFoundError(
+            f"Model {repo_id!r} is not a local file or folder, and {filename!r} is neither in the Hugging Face cache "
+            f"nor downloadable{offline}. Pass a local converted folder or checkpoint file, or go online once to "
+            "download it."
+        ) from None
+    except (OSError, ValueError) as error:  # unknown repo, bad revision, invalid repo id, network errors
+        raise ModelNotFoundError(
+            f"Model {repo_id!r} is not a local file or folder and could not be fetched from the Hugging Face Hub: "
+            f"{type(error).__name__}: {error}"
+        ) from None
+
+
+def _source_fingerprint(source: ModelSource, filename: str | None, revision: str | None) -> dict[str, Any]:
+    if source.is_local:
+        path = Path(source.location).resolve()
+        files = sorted(path.iterdir()) if path.is_dir() else [path]
+        return {
+            "path": str(path),
+            "files": [[file.name, file.stat().st_size, file.stat().st_mtime_ns] for file in files if file.is_file()],
+            "filename": filename,
+        }
+    return {"repo_id": source.location, "filename": filename, "revision": revision}
+
+
+def converted_cache_dir(
+    source: ModelSource,
+    config: dict | None = None,
+    causal: bool | None = None,
+    filename: str | None = None,
+    revision: str | None = None,
+) -> Path:
+    """Where the conversion of ``source`` with these options is cached."""
+    key = {
+        "format": CONVERSION_FORMAT_VERSION,
+        "source": _source_fingerprint(source, filename, revision),
+        "config": config,
+        "causal": causal,
+    }
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:24]
+    return cache_root() / "converted" / digest
+
+
+def _convert_and_cache(
+    source: ModelSource, config: dict | None, causal: bool | None, filename: str | None, revision: str | None
+) -> Path:
+    from ..conversion import OFFICIAL_CHECKPOINT_FILES, convert_official_checkpoint
+
+    target = converted_cache_dir(source, config, causal, filename, revision)
+    if (target / "config.json").is_file():
+        logger.info(f"Using the cached conversion of {source.location} at {target}")
+        return target
+    checkpoint: Any = source.location
+    if not source.is_local:
+        # Download here (not inside the converter) so that an offline or unknown repo gives a clear error.
+        hub_file = filename or OFFICIAL_CHECKPOINT_FILES.get(source.location, "model.safetensors")
+        checkpoint = _hub_download(source.location, hub_file, revision)
+    logger.info(f"Converting the official checkpoint {source.location} (once; cached at {target})")
+    model = convert_official_checkpoint(
+        checkpoint, config=config, filename=filename if source.is_local else None, causal=causal
+    )
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # Write next to the target and rename, so an interrupted conversion never leaves a half-written cache entry.
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}-", dir=target.parent))
+    try:
+        model.save_pretrained(staging)
+        (staging / "conversion.json").write_text(
+            json.dumps({"source": source.location, "filename": filename, "revision": revision}, indent=2)
+        )
+        try:
+            os.replace(staging, target)
+        except OSError:
+            if not (target / "config.json").is_file():  # another process won the race: keep its copy
+                raise
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+    return target
+
+
+def load_model(
+    spec: str | os.PathLike[str],
+    device: str | torch.device | None = None,
+    dtype: str | torch.dtype | None = None,
+    *,
+    config: dict | None = None,
+    causal: bool | None = None,
+    filename: str | None = None,
+    revision: str | None = None,
+):
+    """Load a `StreamVGGTModel` for inference from a converted folder, a Hub repo or an official checkpoint.
+
+    Parameters
+    ----------
+    spec : str or Path
+        See the module docstring.
+    device : str, torch.device or None
+        Where to put the model; ``None`` / ``"auto"`` picks the current accelerator or the CPU (`resolve_device`).
+    dtype : str, torch.dtype or None
+        Storage dtype of the weights (default float32); the camera / depth / point heads always stay float32. For
+        mixed precision with fp32 weights, load in float32 and run under `autocast_context` instead.
+    config : dict, optional
+        Architecture of an official checkpoint that is not VGGT-1B-sized (e.g. a tiny test model).
+    causal : bool, optional
+        Default attention mode of a converted official checkpoint (default: StreamVGGT -> causal, VGGT -> not).
+    filename, revision : str, optional
+        File inside a Hub repo and Hub revision.
+
+    Returns
+    -------
+    StreamVGGTModel
+        In eval mode, on ``device``.
+
+    Raises
+    ------
+    ModelNotFoundError
+        (a ``FileNotFoundError``) when the model is neither local nor reachable on the Hub, e.g. offline.
+    ValueError
+        When the files exist but do not describe a StreamVGGT model (with the reason).
+    """
+    from ..modeling_streamvggt import StreamVGGTModel
+
+    target_device = resolve_device(device)
+    weights_dtype = parse_dtype(dtype)
+    source = resolve_model_source(spec, revision)
+    if config is not None:
+        # A saved config.json carries bookkeeping keys that are not constructor arguments.
+        config = {k: v for k, v in config.items() if k not in ("model_type", "transformers_version")}
+    if source.kind == "official":
+        location, revision = str(_convert_and_cache(source, config, causal, filename, revision)), None
+    else:
+        if config is not None:
+            raise ValueError(f"`config` applies to official checkpoints only; {source.location} has its own config.")
+        location = source.location
+    try:
+        model = StreamVGGTModel.from_pretrained(location, revision=revision, dtype=weights_dtype)
+    except OSError as error:
+        raise ModelNotFoundError(f"Cannot load model {os.fspath(spec)!r} from {location}: {error}") from None
+    return model.to(target_device).eval()
+
+
+__all__ = [
+    "CACHE_ENV_VAR",
+    "ModelNotFoundError",
+    "ModelSource",
+    "autocast_context",
+    "cache_root",
+    "converted_cache_dir",
+    "load_model",
+    "parse_dtype",
+    "resolve_device",
+    "resolve_model_source",
+]

@@ -1,0 +1,327 @@
+"""`StreamingReconstructionPipeline`: the ``"streaming-3d-reconstruction"`` pipeline (frames in, 3D out, per frame).
+
+The pipeline is thin (sanitize -> preprocess -> session loop -> postprocess): frames are preprocessed with the
+model's `StreamVGGTImageProcessor`, the session loop is the model's own ``model.stream`` generator fed one frame per
+pipeline step (so the pipeline streams exactly like ``model.stream``), and every frame is postprocessed into a dict.
+
+>>> from transformers import pipeline
+>>> pipe = pipeline("streaming-3d-reconstruction", model="path/to/converted-model")
+>>> for result in pipe("scene.mp4", compressor="evict", budget=5000):
+...     result["frame_index"], result["depth"].shape, result["extrinsics"].shape
+
+Inputs and return type of ``pipe(inputs, ...)``:
+
+- a video file, an image folder or a glob pattern (`str` / `os.PathLike`): opened lazily with
+  `open_frame_source` (``stride``, ``start``, ``max_frames``, ``on_error``); returns a lazy iterator of dicts;
+- a generator or any other iterable of frames (PIL images, NumPy arrays, ``[3, H, W]`` tensors in [0, 1], or
+  `Frame` objects from `frame_sources`): returns a lazy iterator, one dict per frame, computed on demand;
+- a `list` / `tuple` of frames or a ``[S, 3, H, W]`` tensor: returns a list of dicts (eager, transformers' rule for
+  lists);
+- a single frame (PIL image, ``[H, W, C]`` array, ``[3, H, W]`` tensor): returns one dict.
+
+Each call starts a new stream (a new `StreamVGGTSession`, kept as ``pipe.session`` for introspection) unless a
+``session=`` is given to continue. Shape symbols: ``H, W`` the preprocessed frame size.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import types
+from collections import deque
+from collections.abc import Iterable, Iterator
+from typing import Any
+
+import numpy as np
+import torch
+from transformers import Pipeline
+
+from .configuration_streamvggt import StreamCacheConfig
+from .frame_sources import Frame, FrameSource, open_frame_source
+from .image_processing_streamvggt import StreamVGGTImageProcessor
+from .session import StreamVGGTSession
+
+logger = logging.getLogger(__name__)
+
+STREAMING_RECONSTRUCTION_TASK = "streaming-3d-reconstruction"
+
+# Options of `open_frame_source`, used only when the input is a path.
+SOURCE_OPTIONS = ("stride", "start", "max_frames", "on_error")
+RETURN_TENSORS = ("np", "pt")
+# Per-frame prediction fields, with the index that drops the batch and frame dimensions (B = S = 1).
+PREDICTION_FIELDS = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics", "pose_enc")
+
+
+class _FrameFeed:
+    """The iterator ``model.stream`` reads: the pipeline pushes one frame into it before asking for one output."""
+
+    def __init__(self) -> None:
+        self._pending: deque[torch.Tensor] = deque()
+
+    def push(self, pixel_values: torch.Tensor) -> None:
+        self._pending.append(pixel_values)
+
+    def clear(self) -> None:
+        self._pending.clear()
+
+    def __iter__(self) -> "_FrameFeed":
+        return self
+
+    def __next__(self) -> torch.Tensor:
+        if not self._pending:
+            raise StopIteration
+        return self._pending.popleft()
+
+
+class _StreamDriver:
+    """One stream of one pipeline call: a session and the ``model.stream`` generator that advances it.
+
+    Keeping a single generator for the whole call (instead of one model call per frame) means the pipeline runs the
+    very loop ``model.stream`` runs, including whatever per-stream bookkeeping it does between frames.
+    """
+
+    def __init__(self, model, session: StreamVGGTSession, query_points: torch.Tensor | None = None) -> None:
+        self.model = model
+        self.session = session
+        self.query_points = query_points
+        self._feed = _FrameFeed()
+        self._outputs: Iterator | None = None
+
+    def step(self, pixel_values: torch.Tensor):
+        if self._outputs is None:
+            self._outputs = self.model.stream(self._feed, session=self.session, query_points=self.query_points)
+        self._feed.push(pixel_values)
+        try:
+            return next(self._outputs)
+        except BaseException:
+            # A rejected frame ends the generator, but the session is left intact (the model validates frames before
+            # touching the cache): drop the generator and start a new one on the same session for the next frame.
+            self._feed.clear()
+            self._outputs = None
+            raise
+
+
+class StreamingReconstructionPipeline(Pipeline):
+    """Streaming 3D reconstruction with a (Stream)VGGT model and a bounded KV cache.
+
+    Parameters
+    ----------
+    model : StreamVGGTModel
+        The model (``AutoModel`` for a ``streamvggt`` config).
+    image_processor : StreamVGGTImageProcessor, optional
+        Preprocessing; by default the one saved with the model, else one built from the model config
+        (`StreamVGGTImageProcessor.from_model_config`).
+    mode : {"crop", "pad"}, optional
+        Shortcut to build the default image processor in this preprocessing mode.
+
+    Call options (also accepted at construction, as defaults)
+    ----------------------------------------------------------
+    stride, start, max_frames, on_error
+        Frame selection when the input is a path (see `open_frame_source`); ``max_frames`` also caps other inputs.
+    session : StreamVGGTSession, optional
+        Continue this session instead of starting a new stream.
+    cache_config : StreamCacheConfig or dict, optional
+        Per-stream cache settings.
+    **cache_options
+        Any field of `StreamCacheConfig`, e.g. ``compressor="evict", budget=5000`` (passed to ``model.stream``).
+    query_points : torch.Tensor, optional
+        ``[N, 2]`` / ``[1, N, 2]`` pixel (x, y) to track in the first frame (models with a track head).
+    return_tensors : {"np", "pt"}, default "np"
+        Type of the arrays in the results: NumPy (default) or CPU torch tensors.
+
+    Returns
+    -------
+    dict per frame
+        ``frame_index`` (int, index in the stream), ``name`` and ``timestamp`` (from a `Frame`, else ``None``),
+        ``image`` (``[H, W, 3]`` ``uint8``, the frame as the model saw it), ``depth [H, W]``, ``depth_conf [H, W]``,
+        ``world_points [H, W, 3]``, ``world_points_conf [H, W]``, ``extrinsics [3, 4]`` (camera-from-world, OpenCV
+        axes, world = first camera), ``intrinsics [3, 3]`` (pixels of the preprocessed frame), ``pose_enc [9]``;
+        plus ``track [N, 2]``, ``vis [N]``, ``track_conf [N]`` when points are tracked. All float arrays are
+        float32 on the CPU. A field whose head is disabled is ``None``.
+    """
+
+    _load_processor = False
+    _load_image_processor = None  # load the saved processor when there is one; otherwise build it from the config
+    _load_feature_extractor = False
+    _load_tokenizer = False
+
+    def __init__(self, model, image_processor=None, mode: str | None = None, **kwargs: Any) -> None:
+        if image_processor is None:
+            options = {} if mode is None else {"mode": mode}
+            image_processor = StreamVGGTImageProcessor.from_model_config(model.config, **options)
+        elif mode is not None and image_processor.mode != mode:
+            raise ValueError(
+                f"mode={mode!r} conflicts with the given image processor (mode={image_processor.mode!r}); pass one "
+                "of them."
+            )
+        super().__init__(model=model, image_processor=image_processor, **kwargs)
+        self.session: StreamVGGTSession | None = None
+
+    # -- sanitize -----------------------------------------------------------------------------------------------
+
+    def _sanitize_parameters(
+        self,
+        stride: int | None = None,
+        start: int | None = None,
+        max_frames: int | None = None,
+        on_error: str | None = None,
+        session: StreamVGGTSession | None = None,
+        cache_config: StreamCacheConfig | dict | None = None,
+        query_points: torch.Tensor | None = None,
+        return_tensors: str | None = None,
+        **cache_options: Any,
+    ) -> tuple[dict, dict, dict]:
+        unknown = sorted(set(cache_options) - set(StreamCacheConfig.__dataclass_fields__) - {"model_type"})
+        if unknown:
+            raise ValueError(
+                f"Unknown option(s) {unknown} for the streaming-3d-reconstruction pipeline; expected frame selection "
+                f"({', '.join(SOURCE_OPTIONS)}), session, cache_config, query_points, return_tensors or a "
+                "StreamCacheConfig field (compressor, budget, ...)."
+            )
+        if return_tensors is not None and return_tensors not in RETURN_TENSORS:
+            raise ValueError(f"`return_tensors` must be one of {RETURN_TENSORS}, got {return_tensors!r}.")
+        preprocess_params = {
+            name: value
+            for name, value in zip(SOURCE_OPTIONS, (stride, start, max_frames, on_error))
+            if value is not None
+        }
+        forward_params: dict[str, Any] = dict(cache_options)
+        if session is not None:
+            forward_params["session"] = session
+        if cache_config is not None:
+            forward_params["cache_config"] = cache_config
+        if query_points is not None:
+            forward_params["query_points"] = query_points
+        postprocess_params = {} if return_tensors is None else {"return_tensors": return_tensors}
+        return preprocess_params, forward_params, postprocess_params
+
+    # -- the call: inputs -> frames, one stream per call ----------------------------------------------------------
+
+    def __call__(self, inputs: Any, **kwargs: Any) -> dict | list[dict] | Iterator[dict]:
+        """Reconstruct ``inputs`` (see the module docstring for the accepted inputs and the return type)."""
+        for name in ("batch_size", "num_workers"):
+            value = kwargs.pop(name, None)
+            if value not in (None, 1, 0):
+                # Frames of a stream depend on each other: they are processed in order, one per model call.
+                raise ValueError(f"`{name}` must be 1 for a streaming pipeline (frames are sequential), got {value}.")
+        preprocess_params, forward_params, postprocess_params = self._sanitize_parameters(**kwargs)
+        preprocess_params = {**self._preprocess_params, **preprocess_params}
+        forward_params = {**self._forward_params, **forward_params}
+        postprocess_params = {**self._postprocess_params, **postprocess_params}
+
+        source_options = {name: preprocess_params.pop(name) for name in SOURCE_OPTIONS if name in preprocess_params}
+        frames, kind = self._as_frames(inputs, source_options)
+        forward_params = {"stream": self._start_stream(**forward_params)}
+        self.call_count += 1
+
+        # batch_size=1 and num_workers=0: frames are decoded, preprocessed and streamed in order, in this thread.
+        iterator = self.get_iterator(frames, 0, 1, preprocess_params, forward_params, postprocess_params)
+        if kind == "single":
+            return next(iter(iterator))
+        if kind == "list":
+            return list(iterator)
+        return iterator
+
+    def _as_frames(self, inputs: Any, source_options: dict) -> tuple[Any, str]:
+        """Turn the call's input into frames: ``(list or generator, "single" | "list" | "stream")``."""
+        max_frames = source_options.get("max_frames")
+        if isinstance(inputs, (str, os.PathLike, FrameSource)):
+            source = open_frame_source(inputs, **source_options)
+            return (frame for frame in source.iter_frames()), "stream"
+        extra = sorted(set(source_options) - {"max_frames"})
+        if extra:
+            raise ValueError(
+                f"{extra} apply to path inputs (videos, folders, globs) only, got {type(inputs).__name__}."
+            )
+        if isinstance(inputs, torch.Tensor) and inputs.dim() == 4:
+            inputs = list(inputs)  # [S, 3, H, W] preprocessed frames
+        if isinstance(inputs, (list, tuple)):
+            if not inputs:
+                raise ValueError("No frames were given to the pipeline (empty list).")
+            return list(inputs[:max_frames]), "list"
+        if _is_single_frame(inputs):
+            return [inputs], "single"
+        if isinstance(inputs, Iterable):
+            return _take(inputs, max_frames), "stream"
+        raise ValueError(
+            f"Unsupported input of type {type(inputs).__name__}; expected a video / folder / glob path, an iterable "
+            "of frames (PIL images, NumPy arrays, [3, H, W] tensors in [0, 1], Frame objects) or one frame."
+        )
+
+    def _start_stream(
+        self,
+        session: StreamVGGTSession | None = None,
+        cache_config: StreamCacheConfig | dict | None = None,
+        query_points: torch.Tensor | None = None,
+        **cache_options: Any,
+    ) -> _StreamDriver:
+        if session is None:
+            session = self.model.new_session(cache_config, **cache_options)
+        elif cache_config is not None or cache_options:
+            raise ValueError("Pass either `session=` (to continue a stream) or cache options, not both.")
+        self.session = session
+        return _StreamDriver(self.model, session, query_points)
+
+    # -- preprocess -> forward -> postprocess -----------------------------------------------------------------------
+
+    def preprocess(self, frame: Any) -> dict[str, Any]:
+        name = timestamp = None
+        if isinstance(frame, Frame):
+            name, timestamp, frame = frame.name, frame.timestamp, frame.image
+        if isinstance(frame, torch.Tensor):
+            # Tensors are already preprocessed frames in [0, 1] (as in `model.stream`).
+            if frame.dim() != 3 or frame.shape[0] != 3:
+                raise ValueError(f"a tensor frame must be [3, H, W] in [0, 1], got shape {tuple(frame.shape)}")
+            pixel_values = frame.unsqueeze(0)
+        else:
+            pixel_values = self.image_processor(images=[frame], return_tensors="pt")["pixel_values"]
+        return {"pixel_values": pixel_values, "name": name, "timestamp": timestamp}
+
+    def _forward(self, model_inputs: dict[str, Any], stream: _StreamDriver) -> dict[str, Any]:
+        output = stream.step(model_inputs["pixel_values"])
+        # Keep only this frame's predictions (B = S = 1), not the cache: the session stays with the driver.
+        predictions = {
+            name: None if getattr(output, name) is None else getattr(output, name)[0, 0]
+            for name in (*PREDICTION_FIELDS, "track", "vis", "track_conf")
+        }
+        if predictions["depth"] is not None:
+            predictions["depth"] = predictions["depth"][..., 0]
+        predictions["frame_index"] = int(output.frame_indices[0])
+        predictions["pixel_values"] = model_inputs["pixel_values"][0]
+        predictions["name"], predictions["timestamp"] = model_inputs["name"], model_inputs["timestamp"]
+        return predictions
+
+    def postprocess(self, model_outputs: dict[str, Any], return_tensors: str = "np") -> dict[str, Any]:
+        image = (model_outputs.pop("pixel_values").float().clamp(0, 1) * 255).round().to(torch.uint8)
+        result: dict[str, Any] = {
+            "frame_index": model_outputs.pop("frame_index"),
+            "name": model_outputs.pop("name"),
+            "timestamp": model_outputs.pop("timestamp"),
+            "image": image.permute(1, 2, 0).contiguous(),
+        }
+        for name, value in model_outputs.items():
+            if value is None and name in ("track", "vis", "track_conf"):
+                continue
+            result[name] = None if value is None else value.detach().float().cpu()
+        if return_tensors == "np":
+            result = {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in result.items()}
+        return result
+
+
+def _is_single_frame(value: Any) -> bool:
+    if isinstance(value, torch.Tensor):
+        return value.dim() == 3
+    if isinstance(value, np.ndarray):
+        return value.ndim in (2, 3)
+    return isinstance(value, Frame) or hasattr(value, "convert")  # a PIL image
+
+
+def _take(frames: Iterable[Any], max_frames: int | None) -> types.GeneratorType:
+    # A generator (not any iterable) so that the base class machinery treats the input as a lazy stream.
+    for index, frame in enumerate(frames):
+        if max_frames is not None and index >= max_frames:
+            return
+        yield frame
+
+
+__all__ = ["STREAMING_RECONSTRUCTION_TASK", "StreamingReconstructionPipeline"]
