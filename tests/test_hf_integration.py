@@ -62,6 +62,7 @@ def test_fresh_process_loads_and_reproduces(tiny_model, images, reference_depth,
         import torch
         from safetensors.torch import load_file, save_file
         import streamcache_vggt  # registers the Auto classes
+        torch.set_num_threads({torch.get_num_threads()})  # same reduction order as the parent process
         from transformers import AutoModel
         model = AutoModel.from_pretrained({str(tmp_path / "model")!r})
         images = load_file({str(tmp_path / "images.safetensors")!r})["images"]

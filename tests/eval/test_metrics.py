@@ -219,11 +219,19 @@ def test_fixture_recon_b(expected: dict, frame: str) -> None:
         np.testing.assert_allclose(intermediates["icp_transformation"], steps["icp_transformation"], atol=1e-5)
 
 
+@pytest.fixture
+def single_thread():
+    """The reference ran single-threaded; this keeps float summation order stable (restored afterwards)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 @pytest.mark.parametrize("case", ["depth_indoor", "depth_outdoor"])
 @pytest.mark.parametrize("config", ["max_depth_70", "max_depth_None", "max_depth_70_post_clip_70"])
 @pytest.mark.parametrize("mode", ["scale", "scale&shift", "metric"])
-def test_fixture_video_depth(expected: dict, case: str, config: str, mode: str) -> None:
-    torch.set_num_threads(1)  # the reference ran single-threaded; keeps float summation order stable
+def test_fixture_video_depth(expected: dict, case: str, config: str, mode: str, single_thread) -> None:
     data = _load(case)
     settings = expected[case]["configs"][config]
     reference = settings["modes"][mode]
