@@ -123,6 +123,12 @@ class TransformerBlockSettings:
     layer_norm_eps: float
     qk_norm_eps: float = 1e-5
 
+    @classmethod
+    def plain(cls, dim: int, num_heads: int, mlp_ratio: float, layer_norm_eps: float) -> "TransformerBlockSettings":
+        """A block with every bias and no qk-norm (the DINOv2 and camera-trunk blocks)."""
+        return cls(dim, num_heads, mlp_ratio, qkv_bias=True, proj_bias=True, ffn_bias=True, qk_norm=False,
+                   layer_norm_eps=layer_norm_eps)
+
     @property
     def head_dim(self) -> int:
         return self.dim // self.num_heads
@@ -369,15 +375,8 @@ class StreamVGGTConfig(PreTrainedConfig):
             patch_size=self.patch_size,
             num_register_tokens=self.patch_embed_num_register_tokens,
             depth=self.patch_embed_depth,
-            block=TransformerBlockSettings(
-                dim=self.embed_dim,
-                num_heads=self.patch_embed_num_heads,
-                mlp_ratio=self.patch_embed_mlp_ratio,
-                qkv_bias=True,
-                proj_bias=True,
-                ffn_bias=True,
-                qk_norm=False,
-                layer_norm_eps=self.patch_embed_layer_norm_eps,
+            block=TransformerBlockSettings.plain(
+                self.embed_dim, self.patch_embed_num_heads, self.patch_embed_mlp_ratio, self.patch_embed_layer_norm_eps
             ),
         )
         return AggregatorSettings(
@@ -394,15 +393,8 @@ class StreamVGGTConfig(PreTrainedConfig):
             dim_in=self.aggregated_dim,
             trunk_depth=self.camera_trunk_depth,
             iterations=self.camera_iterations,
-            block=TransformerBlockSettings(
-                dim=self.aggregated_dim,
-                num_heads=self.camera_num_heads,
-                mlp_ratio=self.camera_mlp_ratio,
-                qkv_bias=True,
-                proj_bias=True,
-                ffn_bias=True,
-                qk_norm=False,
-                layer_norm_eps=self.layer_norm_eps,
+            block=TransformerBlockSettings.plain(
+                self.aggregated_dim, self.camera_num_heads, self.camera_mlp_ratio, self.layer_norm_eps
             ),
         )
 
