@@ -34,16 +34,17 @@ class BudgetAllocator:
         """Check that the budget can hold the protected set plus one frame; raise a configuration error if not."""
         config = self.cache_config
         protected_max = tokens_per_frame + config.anchor_max * anchor_share(config, grid_size)
-        self.floor = protected_max + tokens_per_frame
+        floor = protected_max + tokens_per_frame
         per_layer = config.budget // self.num_layers
-        if per_layer < self.floor:
+        if per_layer < floor:
             raise ValueError(
                 f"cache budget {config.budget} is too small for this stream: {self.num_layers} global layers x "
-                f"{self.floor} tokens are needed ({tokens_per_frame} tokens of frame 0 + {config.anchor_max} anchors x "
+                f"{floor} tokens are needed ({tokens_per_frame} tokens of frame 0 + {config.anchor_max} anchors x "
                 f"{anchor_share(config, grid_size)} protected tokens + one {tokens_per_frame}-token frame), i.e. "
-                f"budget >= {self.num_layers * self.floor}; got {per_layer} per layer. Raise `budget`, lower "
+                f"budget >= {self.num_layers * floor}; got {per_layer} per layer. Raise `budget`, lower "
                 "`anchor_max`/`anchor_eta`, or use smaller frames"
             )
+        self.floor = floor  # only once valid: a rejected stream leaves the allocator as it was
         self.reallocate()
 
     def reallocate(self) -> None:

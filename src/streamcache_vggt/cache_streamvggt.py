@@ -31,7 +31,12 @@ from .token_meta import TokenMeta
 
 @dataclass
 class LayerStats:
-    """What compression did to one global layer in the last step (counts summed over the streams)."""
+    """What compression did to one global layer in the last step (counts summed over the streams).
+
+    Recorded at compression time, i.e. before the streaming loop's anchor decision for the frame: ``retained`` is
+    the number of stored unprotected tokens after the step (``retained + protected = stored``); ``merged`` and
+    ``evicted`` count the tokens that left the layer in this step.
+    """
 
     layer: int
     retained: int
@@ -206,8 +211,8 @@ class StreamVGGTCache(Cache):
             patch = self.config.patch_size
             grid = (height // patch, width // patch)
             tokens_per_frame = self.config.patch_start_idx + grid[0] * grid[1]
-            self.budgets.configure(tokens_per_frame, grid)  # raises a configuration error with the numbers
             self._check_camera_budget(grid)
+            self.budgets.configure(tokens_per_frame, grid)  # raises a configuration error with the numbers
         self._pending_batch, self._pending_image_size = batch, (height, width)
 
     @property
@@ -286,12 +291,15 @@ class StreamVGGTCache(Cache):
         self._record(layer_idx, layer, result, budget, mean_score, first_new, stored)
 
     def _record(self, layer_idx, layer, result, budget, mean_score, first_new, stored) -> None:
+        # `retained` counts every stored unprotected token after the step (so retained + protected = stored);
+        # `merged` / `evicted` count what left the layer in this step.
+        retained = int((~layer.meta.protected[:, : layer.length]).sum())
         if result is None:
             labels = torch.where(layer.meta.protected[:, first_new:stored], PROTECTED, RETAINED).to(torch.int8)
-            counts = (int((labels == RETAINED).sum()), 0, 0)
+            counts = (retained, 0, 0)
         else:
             labels = result.labels[:, first_new:stored]
-            counts = (int(result.retained.sum()), int(result.merged.sum()), int(result.evicted.sum()))
+            counts = (retained, int(result.merged.sum()), int(result.evicted.sum()))
         self.last_stats.append(
             LayerStats(layer_idx, *counts, stored=layer.length, budget=budget, mean_score=mean_score,
                        bytes=layer.memory_bytes())

@@ -81,14 +81,18 @@ def key_diversity(keys: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
     Returns ``[B, T]`` (meaningful on the candidates). Computed with norms and contractions only, so no normalised
     copy of the cache is materialised.
     """
-    keys32 = keys.float()
-    norms = torch.linalg.vector_norm(keys32, dim=-1).clamp_min(1e-12)  # [B, H, T]
-    weights = candidates.float().unsqueeze(1) / norms  # 1/|k| on candidates, 0 elsewhere
-    count = candidates.float().sum(-1).clamp_min(1.0).view(-1, 1, 1)
-    mean_key = torch.einsum("bhtd,bht->bhd", keys32, weights) / count  # [B, H, D]
+    # Computed in float64 and rounded to 1e-9, so that mathematically equal diversities (two candidates are always
+    # equidistant from their mean) tie exactly and the stable slot order decides, instead of float32 kernel noise
+    # that changes with the batch size (streams must not influence each other's triage). MPS has no float64.
+    dtype = torch.float32 if keys.device.type == "mps" else torch.float64
+    keys_hp = keys.to(dtype)
+    norms = torch.linalg.vector_norm(keys_hp, dim=-1).clamp_min(1e-12)  # [B, H, T]
+    weights = candidates.to(dtype).unsqueeze(1) / norms  # 1/|k| on candidates, 0 elsewhere
+    count = candidates.to(dtype).sum(-1).clamp_min(1.0).view(-1, 1, 1)
+    mean_key = torch.einsum("bhtd,bht->bhd", keys_hp, weights) / count  # [B, H, D]
     mean_norm = torch.linalg.vector_norm(mean_key, dim=-1, keepdim=True).clamp_min(1e-12)  # [B, H, 1]
-    cosine = torch.einsum("bhtd,bhd->bht", keys32, mean_key) / (norms * mean_norm)
-    return (1.0 - cosine).mean(dim=1)
+    cosine = torch.einsum("bhtd,bhd->bht", keys_hp, mean_key) / (norms * mean_norm)
+    return torch.round((1.0 - cosine).mean(dim=1), decimals=9).float()
 
 
 def min_max_normalise(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
