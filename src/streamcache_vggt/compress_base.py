@@ -104,36 +104,40 @@ def merge_into_targets(layer, sources: torch.Tensor, targets: torch.Tensor) -> N
     if not bool(targets.any(-1).all()):
         return  # nothing to merge into (all retained tokens are protected): the sources are evicted
     keys, values, meta = layer.keys[:, :, :stored], layer.values[:, :, :stored], layer.meta
+    head_dim = keys.shape[-1]
     batch_index = torch.arange(batch, device=sources.device).unsqueeze(1)
     source_slots = sources.nonzero()[:, 1].view(batch, -1)  # [B, m]
 
-    normalised = torch.nn.functional.normalize(keys.float(), dim=-1)  # [B, H, T, D]
-    source_keys = normalised[batch_index, :, source_slots]  # [B, m, H, D]
-    similarity = torch.einsum("bmhd,bhtd->bmt", source_keys, normalised) / keys.shape[1]
-    similarity = similarity.masked_fill(~targets.unsqueeze(1), float("-inf"))
-    target_slots = similarity.argmax(dim=-1)  # [B, m]
+    # Head-averaged cosine as one matmul: per-head normalised keys laid out [B, T, H*D], so the dot product of two
+    # rows is the sum over heads of the per-head cosines (the 1/H factor does not change the argmax).
+    normalised = torch.nn.functional.normalize(keys.float().transpose(1, 2), dim=-1).reshape(batch, stored, -1)
+    similarity = torch.bmm(normalised[batch_index, source_slots], normalised.transpose(1, 2))  # [B, m, T]
+    similarity = torch.where(targets.unsqueeze(1), similarity, float("-inf"))
+    target_slots = similarity.max(dim=-1).indices  # [B, m]
 
-    # Accumulate per distinct (stream, target) pair: flat index b * T + j.
-    flat_target = (batch_index * stored + target_slots).flatten()
-    unique_targets, inverse = torch.unique(flat_target, return_inverse=True)
+    # One payload row per source: [m*k | m*v | m | merged count], summed per distinct (stream, target) pair.
+    source_mass = meta.mass[batch_index, source_slots]  # [B, m]
+    source_kv = torch.cat([keys[batch_index, :, source_slots], values[batch_index, :, source_slots]], dim=-1)
+    payload = torch.cat(
+        [
+            (source_kv.float() * source_mass[..., None, None]).flatten(2),
+            source_mass.unsqueeze(-1),
+            meta.merged[batch_index, source_slots].unsqueeze(-1).float(),
+        ],
+        dim=-1,
+    ).flatten(0, 1)
+    unique_targets, inverse = torch.unique((batch_index * stored + target_slots).flatten(), return_inverse=True)
+    sums = payload.new_zeros(unique_targets.numel(), payload.shape[-1]).index_add_(0, inverse, payload)
     target_b, target_j = unique_targets // stored, unique_targets % stored
-    source_mass = meta.mass[batch_index, source_slots].flatten()  # [B*m]
-    weighted_keys = (keys[batch_index, :, source_slots].float() * source_mass.view(batch, -1, 1, 1)).flatten(0, 1)
-    weighted_values = (values[batch_index, :, source_slots].float() * source_mass.view(batch, -1, 1, 1)).flatten(0, 1)
-    count = unique_targets.numel()
-    sum_keys = weighted_keys.new_zeros(count, *weighted_keys.shape[1:]).index_add_(0, inverse, weighted_keys)
-    sum_values = weighted_values.new_zeros(count, *weighted_values.shape[1:]).index_add_(0, inverse, weighted_values)
-    sum_mass = source_mass.new_zeros(count).index_add_(0, inverse, source_mass)
-    sum_merged = meta.merged.new_zeros(count).index_add_(0, inverse, meta.merged[batch_index, source_slots].flatten())
 
+    target_kv = torch.cat([keys[target_b, :, target_j], values[target_b, :, target_j]], dim=-1).float()
     target_mass = meta.mass[target_b, target_j]
-    total_mass = (target_mass + sum_mass).view(-1, 1, 1)
-    fused_keys = (keys[target_b, :, target_j].float() * target_mass.view(-1, 1, 1) + sum_keys) / total_mass
-    fused_values = (values[target_b, :, target_j].float() * target_mass.view(-1, 1, 1) + sum_values) / total_mass
-    layer.keys[target_b, :, target_j] = fused_keys.to(layer.keys.dtype)
-    layer.values[target_b, :, target_j] = fused_values.to(layer.values.dtype)
-    meta.mass[target_b, target_j] = target_mass + sum_mass
-    meta.merged[target_b, target_j] += sum_merged
+    total_mass = target_mass + sums[:, -2]
+    fused = (target_kv * target_mass[:, None, None] + sums[:, :-2].view_as(target_kv)) / total_mass[:, None, None]
+    layer.keys[target_b, :, target_j] = fused[..., :head_dim].to(layer.keys.dtype)
+    layer.values[target_b, :, target_j] = fused[..., head_dim:].to(layer.values.dtype)
+    meta.mass[target_b, target_j] = total_mass
+    meta.merged[target_b, target_j] += sums[:, -1].round().long()
 
 
 @COMPRESSORS.register("none")
