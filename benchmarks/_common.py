@@ -23,7 +23,7 @@ def tiny_model(use_fixture_weights: bool = True, enable_track: bool = False):
     sys.path.insert(0, str(REPO_ROOT / "tests"))
     from conftest import config_from_fixture  # noqa: E402  (benchmarks are scripts, not package code)
 
-    from streamcache_vggt import StreamVGGTModel, convert_official_checkpoint
+    from streamcache_vggt import convert_official_checkpoint
 
     if use_fixture_weights and FIXTURES.exists():
         config = config_from_fixture(json.loads((FIXTURES / "config.json").read_text()), enable_track=enable_track)

@@ -8,7 +8,6 @@ import sys
 
 import pytest
 import torch
-from safetensors.torch import load_file
 
 from streamcache_vggt import StreamVGGTModel, convert_official_checkpoint
 from streamcache_vggt.cli.main import main as cli_main

@@ -26,7 +26,7 @@ def test_stats_and_triage_maps_account_for_every_token(tiny_model, fixture_input
     cache.triage_layer = 1
     with torch.no_grad():
         for step in range(6):
-            output = tiny_model(images[:, step % 3 : step % 3 + 1].roll(step, -1), cache=cache)
+            tiny_model(images[:, step % 3 : step % 3 + 1].roll(step, -1), cache=cache)
             stats = cache.last_stats
             assert [s.layer for s in stats] == [0, 1, 2, 3]
             for s in stats:

@@ -67,7 +67,9 @@ def _resolve_checkpoint(
             if os.path.isfile(os.path.join(checkpoint, filename or candidate)):
                 path = os.path.join(checkpoint, filename or candidate)
                 return load_state_dict_file(path), path
-        raise FileNotFoundError(f"No official checkpoint file (model.safetensors, model.pt, checkpoints.pth) in {checkpoint}")
+        raise FileNotFoundError(
+            f"No official checkpoint file (model.safetensors, model.pt, checkpoints.pth) in {checkpoint}"
+        )
     if os.path.exists(checkpoint) or checkpoint.endswith((".pt", ".pth", ".safetensors", ".bin")):
         return load_state_dict_file(checkpoint), checkpoint
     # Otherwise a Hub repository id.

@@ -118,7 +118,8 @@ class StreamVGGTSession:
         cache = StreamVGGTCache.from_state(model.config, cache_config, tensors, metadata["cache"], device)
         session = cls(model.config, cache=cache, device=device)
         session.stream_state.update(metadata["stream_state"])
-        session.anchor_state = AnchorState.from_dict({k: v.to(device) for k, v in tensors.items() if k.startswith("anchors.")})
+        anchor_tensors = {k: v.to(device) for k, v in tensors.items() if k.startswith("anchors.")}
+        session.anchor_state = AnchorState.from_dict(anchor_tensors)
         for key, tensor in tensors.items():
             if key.startswith("stream_state."):
                 session.stream_state[key[len("stream_state.") :]] = tensor.to(device)

@@ -47,5 +47,6 @@ def run(args: argparse.Namespace) -> int:
         args.checkpoint, config=config, filename=args.filename, revision=args.revision, causal=args.causal
     )
     model.save_pretrained(args.out_dir, max_shard_size=args.max_shard_size)
-    print(f"wrote {args.out_dir} ({sum(p.numel() for p in model.parameters()):,} parameters, causal={model.config.causal})")
+    num_parameters = sum(p.numel() for p in model.parameters())
+    print(f"wrote {args.out_dir} ({num_parameters:,} parameters, causal={model.config.causal})")
     return 0
