@@ -48,8 +48,10 @@ def main() -> None:
     for budget_frames in (int(b) for b in args.budgets.split(",")):
         budget = model.config.depth * budget_frames * tokens_per_frame
         for compressor, scorer in (("evict", "ffn"), ("evict", "clces"), ("merge", "clces"), ("hybrid", "clces")):
+            # Camera caches: the same number of frames as the global layers, plus room for frame 0 and the anchors.
+            camera_budget = 16 * (budget_frames + model.config.cache_config.anchor_max + 1)
             result = collect(model, args, compressor=compressor, scorer=scorer, budget=budget,
-                             camera_budget=16 * budget_frames)
+                             camera_budget=camera_budget)
             errors = [relative_error(result[name], reference[name]) for name in FIELDS]
             print(f"| {budget_frames} | {compressor} | {scorer} | " + " | ".join(f"{e:.4f}" for e in errors) + " |")
 

@@ -89,7 +89,8 @@ class Compressor:
 
 
 def merge_into_targets(layer, sources: torch.Tensor, targets: torch.Tensor) -> None:
-    """Fuse every source token into its most similar target, mass-weighted, in one scatter-add per layer.
+    """Fuse every source token into its most similar target, mass-weighted, with one accumulating scatter
+    (``index_put_(accumulate=True)``) per buffer.
 
     Similarity is the head-averaged cosine of keys. For a target ``j`` with sources ``S_j``:
     ``k_j <- (m_j k_j + sum_i m_i k_i) / (m_j + sum_i m_i)`` (the same for ``v_j``), ``m_j <- m_j + sum_i m_i`` and
@@ -103,8 +104,7 @@ def merge_into_targets(layer, sources: torch.Tensor, targets: torch.Tensor) -> N
     batch, stored = sources.shape
     if not bool(targets.any(-1).all()):
         return  # nothing to merge into (all retained tokens are protected): the sources are evicted
-    keys, values, meta = layer.keys[:, :, :stored], layer.values[:, :, :stored], layer.meta
-    head_dim = keys.shape[-1]
+    keys, meta = layer.keys[:, :, :stored], layer.meta
     batch_index = torch.arange(batch, device=sources.device).unsqueeze(1)
     source_slots = sources.nonzero()[:, 1].view(batch, -1)  # [B, m]
 
@@ -115,29 +115,24 @@ def merge_into_targets(layer, sources: torch.Tensor, targets: torch.Tensor) -> N
     similarity = torch.where(targets.unsqueeze(1), similarity, float("-inf"))
     target_slots = similarity.max(dim=-1).indices  # [B, m]
 
-    # One payload row per source: [m*k | m*v | m | merged count], summed per distinct (stream, target) pair.
+    # k_j <- k_j * (m_j / M_j) + sum_i (m_i / M_j) k_i with M_j = m_j + sum_i m_i. Untouched slots are never
+    # written; a target hit by several sources gets the same rescaled value written once per hit (idempotent),
+    # then every source adds its share with one accumulating index_put.
     source_mass = meta.mass[batch_index, source_slots]  # [B, m]
-    source_kv = torch.cat([keys[batch_index, :, source_slots], values[batch_index, :, source_slots]], dim=-1)
-    payload = torch.cat(
-        [
-            (source_kv.float() * source_mass[..., None, None]).flatten(2),
-            source_mass.unsqueeze(-1),
-            meta.merged[batch_index, source_slots].unsqueeze(-1).float(),
-        ],
-        dim=-1,
-    ).flatten(0, 1)
-    unique_targets, inverse = torch.unique((batch_index * stored + target_slots).flatten(), return_inverse=True)
-    sums = payload.new_zeros(unique_targets.numel(), payload.shape[-1]).index_add_(0, inverse, payload)
-    target_b, target_j = unique_targets // stored, unique_targets % stored
-
-    target_kv = torch.cat([keys[target_b, :, target_j], values[target_b, :, target_j]], dim=-1).float()
-    target_mass = meta.mass[target_b, target_j]
-    total_mass = target_mass + sums[:, -2]
-    fused = (target_kv * target_mass[:, None, None] + sums[:, :-2].view_as(target_kv)) / total_mass[:, None, None]
-    layer.keys[target_b, :, target_j] = fused[..., :head_dim].to(layer.keys.dtype)
-    layer.values[target_b, :, target_j] = fused[..., head_dim:].to(layer.values.dtype)
-    meta.mass[target_b, target_j] = total_mass
-    meta.merged[target_b, target_j] += sums[:, -1].round().long()
+    target_index = (batch_index.expand_as(target_slots), target_slots)
+    total_mass = meta.mass[:, :stored].index_put(target_index, source_mass, accumulate=True)  # M_j on targets
+    target_total = total_mass[batch_index, target_slots]  # [B, m]
+    keep_share = (meta.mass[batch_index, target_slots] / target_total)[..., None, None]  # [B, m, 1, 1]
+    source_share = (source_mass / target_total)[..., None, None]
+    heads = torch.arange(keys.shape[1], device=keys.device).view(1, 1, -1)
+    index = (batch_index.unsqueeze(-1), target_slots.unsqueeze(-1), heads)
+    for buffer in (layer.keys, layer.values):
+        view = buffer.transpose(1, 2)  # [B, capacity, H, D] view: (stream, slot, head) indexing
+        contribution = (view[batch_index, source_slots].float() * source_share).to(buffer.dtype)
+        view[batch_index, target_slots] = (view[batch_index, target_slots].float() * keep_share).to(buffer.dtype)
+        view.index_put_(index, contribution, accumulate=True)
+    meta.merged.index_put_(target_index, meta.merged[batch_index, source_slots], accumulate=True)
+    meta.mass[:, :stored] = total_mass
 
 
 @COMPRESSORS.register("none")
