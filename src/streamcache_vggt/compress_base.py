@@ -45,12 +45,16 @@ class TriageResult:
         return (self.labels == EVICTED).sum(-1)
 
 
-def rank_slots(ranking: torch.Tensor) -> torch.Tensor:
-    """Position of every slot in the descending order of ``ranking`` (0 = best), ``[B, T]``; ties keep slot order."""
+def _order_and_ranks(ranking: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     order = ranking.argsort(dim=-1, descending=True, stable=True)
     ranks = torch.empty_like(order)
     ranks.scatter_(-1, order, torch.arange(order.shape[-1], device=order.device).expand_as(order))
-    return ranks
+    return order, ranks
+
+
+def rank_slots(ranking: torch.Tensor) -> torch.Tensor:
+    """Position of every slot in the descending order of ``ranking`` (0 = best), ``[B, T]``; ties keep slot order."""
+    return _order_and_ranks(ranking)[1]
 
 
 class Compressor:
@@ -72,23 +76,25 @@ class Compressor:
         protected = layer.meta.protected[:, :stored]
         if not self.bounded or stored <= budget:
             return None
-        ranks = rank_slots(ranking)
+        order, ranks = _order_and_ranks(ranking)
         keep = ranks < budget
         num_out = stored - budget
         num_merged = self.merge_count(num_out)
         merged = ~keep & (ranks < budget + num_merged)
         if num_merged:
             targets = keep & (self.merge_into_protected | ~protected)
-            merge_into_targets(layer, merged, targets)
-        labels = torch.full_like(ranks, EVICTED, dtype=torch.int8)
-        labels[keep] = RETAINED
-        labels[merged] = MERGED
-        labels[protected] = PROTECTED
+            merge_into_targets(layer, merged, targets, source_slots=order[:, budget : budget + num_merged])
+        # Labels with `where` rather than masked assignments (each of those would synchronise with the host).
+        labels = torch.where(merged, MERGED, EVICTED)
+        labels = torch.where(keep, RETAINED, labels)
+        labels = torch.where(protected, PROTECTED, labels).to(torch.int8)
         layer.keep_slots(keep)
         return TriageResult(labels=labels)
 
 
-def merge_into_targets(layer, sources: torch.Tensor, targets: torch.Tensor) -> None:
+def merge_into_targets(
+    layer, sources: torch.Tensor, targets: torch.Tensor, source_slots: torch.Tensor | None = None
+) -> None:
     """Fuse every source token into its most similar target, mass-weighted, with one accumulating scatter
     (``index_put_(accumulate=True)``) per buffer.
 
@@ -100,13 +106,15 @@ def merge_into_targets(layer, sources: torch.Tensor, targets: torch.Tensor) -> N
         layer: the `StreamCacheLayer` (its first ``length`` slots).
         sources: ``[B, T]`` bool, the same number per stream.
         targets: ``[B, T]`` bool, candidate targets (at least one per stream).
+        source_slots: ``[B, m]`` slot indices of the sources, if the caller has them (saves a host sync).
     """
     batch, stored = sources.shape
     if not bool(targets.any(-1).all()):
         return  # nothing to merge into (all retained tokens are protected): the sources are evicted
     keys, meta = layer.keys[:, :, :stored], layer.meta
     batch_index = torch.arange(batch, device=sources.device).unsqueeze(1)
-    source_slots = sources.nonzero()[:, 1].view(batch, -1)  # [B, m]
+    if source_slots is None:
+        source_slots = sources.nonzero()[:, 1].view(batch, -1)  # [B, m]
 
     # Head-averaged cosine as one matmul: per-head normalised keys laid out [B, T, H*D], so the dot product of two
     # rows is the sum over heads of the per-head cosines (the 1/H factor does not change the argmax).
