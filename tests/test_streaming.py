@@ -206,3 +206,16 @@ def test_streaming_track_memory_is_bounded(tiny_model, images, fixture_inputs):
         sizes.append(output.cache.tracker.cached_bytes)
         assert output.track.shape == (1, 1, 3, 2) and torch.isfinite(output.track).all()
     assert len(set(sizes)) == 1
+
+
+def test_session_resume_continues_streaming_tracks(tiny_model, images, fixture_inputs, tmp_path):
+    queries = fixture_inputs["query_points"]
+    frames = [images[:, i % 3].roll(i, -1) for i in range(5)]
+    uninterrupted = list(tiny_model.stream(frames, query_points=queries, compressor="none", track_window=3))
+    session = tiny_model.new_session(compressor="none", track_window=3)
+    list(tiny_model.stream(frames[:3], query_points=queries, session=session))
+    session.save(tmp_path / "tracks.safetensors")
+    resumed = StreamVGGTSession.load(tmp_path / "tracks.safetensors", tiny_model)
+    continued = list(tiny_model.stream(frames[3:], session=resumed))
+    for mine, expected in zip(continued, uninterrupted[3:]):
+        assert torch.equal(mine.track, expected.track) and torch.equal(mine.vis, expected.vis)

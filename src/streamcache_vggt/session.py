@@ -84,6 +84,10 @@ class StreamVGGTSession:
         tensors, cache_meta = self.cache.export_state()
         if self.anchor_state is not None:
             tensors.update({k: v.contiguous().cpu() for k, v in self.anchor_state.to_dict().items()})
+        tracker_meta = None
+        if self.cache.tracker is not None:
+            tracker_tensors, tracker_meta = self.cache.tracker.export_state()
+            tensors.update({f"tracker.{k}": v for k, v in tracker_tensors.items()})
         state_meta = {}
         for key, value in self.stream_state.items():
             if isinstance(value, torch.Tensor):
@@ -95,6 +99,7 @@ class StreamVGGTSession:
             "cache": cache_meta,
             "cache_config": self.cache_config.to_dict(),
             "stream_state": state_meta,
+            "tracker": tracker_meta,
             "model_type": self.config.model_type,
         }
         save_file(tensors, os.fspath(path), metadata={"streamvggt_session": json.dumps(metadata)})
@@ -116,6 +121,15 @@ class StreamVGGTSession:
         cache_config = StreamCacheConfig(**_config_fields(metadata["cache_config"]))
         device = torch.device(device) if device is not None else next(model.parameters()).device
         cache = StreamVGGTCache.from_state(model.config, cache_config, tensors, metadata["cache"], device)
+        if metadata.get("tracker") is not None:
+            if getattr(model, "track_head", None) is None:
+                raise ValueError(f"{path} holds streaming tracks but the model has no track head")
+            from .track_streaming import StreamingTracker
+
+            tracker_tensors = {k[len("tracker.") :]: v for k, v in tensors.items() if k.startswith("tracker.")}
+            cache.tracker = StreamingTracker.from_state(
+                model.track_head.tracker, tracker_tensors, metadata["tracker"], device
+            )
         session = cls(model.config, cache=cache, device=device)
         session.stream_state.update(metadata["stream_state"])
         anchor_tensors = {k: v.to(device) for k, v in tensors.items() if k.startswith("anchors.")}

@@ -217,6 +217,42 @@ class StreamingTracker:
         self._num_filled = max(self._num_filled, slot + 1)
         return self._track()
 
+    # ------------------------------------------------------------------ persistence (sessions)
+
+    def export_state(self) -> tuple[dict[str, torch.Tensor], dict]:
+        """Tensors and JSON metadata of the tracker (saved with a `StreamVGGTSession`)."""
+        tensors = {f"level.{i}": level.contiguous().cpu() for i, level in enumerate(self._levels)}
+        for name in ("estimates", "query_coords", "query_features"):
+            value = getattr(self, f"_{name}")
+            if value is not None:
+                tensors[name] = value.contiguous().cpu()
+        metadata = {
+            "window_size": self.window_size,
+            "iters": self.iters,
+            "warm_start": self.warm_start,
+            "frame_shape": list(self._frame_shape) if self._frame_shape is not None else None,
+            "num_filled": self._num_filled,
+            "newest_slot": self._newest_slot,
+            "frame_index": self._frame_index,
+            "num_levels": len(self._levels),
+        }
+        return tensors, metadata
+
+    @classmethod
+    def from_state(
+        cls, tracker: TrackPredictor, tensors: dict, metadata: dict, device: torch.device
+    ) -> "StreamingTracker":
+        streaming = cls(tracker, metadata["window_size"], metadata["iters"], metadata["warm_start"])
+        streaming._levels = [tensors[f"level.{i}"].to(device) for i in range(metadata["num_levels"])]
+        for name in ("estimates", "query_coords", "query_features"):
+            setattr(streaming, f"_{name}", tensors[name].to(device) if name in tensors else None)
+        shape = metadata["frame_shape"]
+        streaming._frame_shape = tuple(shape) if shape is not None else None
+        streaming._num_filled = metadata["num_filled"]
+        streaming._newest_slot = metadata["newest_slot"]
+        streaming._frame_index = metadata["frame_index"]
+        return streaming
+
     def _track(self) -> StreamingTrackOutput:
         filled, slot = self._num_filled, self._newest_slot
         window = [level[:, :filled] for level in self._levels]
