@@ -287,3 +287,14 @@ def test_export_reconstruction_writes_every_format(recon: Reconstruction, tmp_pa
         export_reconstruction(recon, tmp_path, formats="ply,obj")
     with pytest.raises(ValueError, match="not exported"):
         export_reconstruction(recon, tmp_path, formats="ply", options={"glb": {}})
+
+
+def test_colmap_rejects_degenerate_cameras(recon: Reconstruction, tmp_path: Path) -> None:
+    import dataclasses
+
+    intrinsics = recon.intrinsics.copy()
+    intrinsics[1, 0, 0] = np.inf  # a predicted horizontal field of view of 0
+    broken = dataclasses.replace(recon, intrinsics=intrinsics)
+    with pytest.raises(ValueError, match=r"frames \[1\] have degenerate predicted intrinsics"):
+        EXPORTERS["colmap"].write(broken, tmp_path, max_points=10, write_images=False)
+    assert not (tmp_path / "colmap" / "sparse" / "0" / "cameras.txt").exists()

@@ -82,6 +82,15 @@ def write_colmap(
 
     # cameras.txt
     intrinsics = recon.intrinsics
+    focal = np.stack([intrinsics[:, 0, 0], intrinsics[:, 1, 1]], axis=-1)
+    degenerate = ~(np.isfinite(focal) & (focal > 0)).all(axis=-1)
+    if degenerate.any():
+        # COLMAP readers refuse cameras with non-positive or infinite focal lengths (a predicted field of view
+        # <= 0 or >= pi): say which frames instead of writing a model that cannot be read back.
+        raise ValueError(
+            f"frames {np.flatnonzero(degenerate).tolist()} have degenerate predicted intrinsics (focal lengths "
+            f"{focal[degenerate].tolist()}); expected finite positive focal lengths for a COLMAP export"
+        )
     share = shared_camera and np.allclose(intrinsics, intrinsics[:1], rtol=1e-6, atol=0.0)
     if shared_camera and not share:
         logger.warning("Frames have different intrinsics; writing one COLMAP camera per frame.")
