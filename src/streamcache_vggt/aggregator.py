@@ -26,6 +26,12 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+def imagenet_normalisation(device: torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``(mean, std)`` buffers ``[1, 1, 3, 1, 1]`` the model normalises ``[B, S, 3, H, W]`` images with."""
+    shape = (1, 1, 3, 1, 1)
+    return torch.tensor(IMAGENET_MEAN, device=device).view(shape), torch.tensor(IMAGENET_STD, device=device).view(shape)
+
+
 class Aggregator(nn.Module):
     """DINOv2 patch embedding + camera/register tokens + ``L`` x (frame block, global block)."""
 
@@ -43,8 +49,9 @@ class Aggregator(nn.Module):
         # Row 0 is used for the first frame of a stream, row 1 for every later frame.
         self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, dim))
         self.register_token = nn.Parameter(torch.zeros(1, 2, settings.num_register_tokens, dim))
-        self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
-        self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 1, 3, 1, 1), persistent=False)
+        mean, std = imagenet_normalisation()
+        self.register_buffer("image_mean", mean, persistent=False)
+        self.register_buffer("image_std", std, persistent=False)
 
     def special_tokens(self, frame_indices: torch.LongTensor, batch_size: int) -> torch.Tensor:
         """Camera + register tokens for frames with stream indices ``frame_indices [S]``: ``[B*S, 1+R, C]``."""
@@ -83,8 +90,8 @@ class Aggregator(nn.Module):
         positions = patch_positions(grid_h, grid_w, self.patch_start_idx, device=pixel_values.device)
         cos, sin = self.rope.cos_sin(positions, self.head_dim, tokens.dtype)  # [P, head_dim], shared by all blocks
         global_rope = (cos.repeat(frames, 1), sin.repeat(frames, 1))
-        use_mask = cache is not None or causal
-        batch_mask = frame_causal_mask(frames, tokens_per_frame, device=tokens.device) if use_mask else None
+        # Streaming builds a mask per layer (its cache length differs); the batch causal mask is built once.
+        batch_mask = frame_causal_mask(frames, tokens_per_frame, device=tokens.device) if causal else None
         if cache is not None:
             cache.begin_step(frame_indices, grid_h, grid_w, self.patch_start_idx)
 
@@ -97,7 +104,7 @@ class Aggregator(nn.Module):
             # Global attention: [B, S*P, C]
             global_tokens = tokens.view(batch, frames * tokens_per_frame, -1)
             mask = batch_mask
-            if cache is not None and mask is not None:
+            if cache is not None:  # None for a single frame: it attends to everything stored and to itself
                 mask = frame_causal_mask(frames, tokens_per_frame, cache.stored_length(layer), tokens.device)
             global_tokens, score = self.global_blocks[layer](
                 global_tokens,
@@ -124,4 +131,4 @@ class Aggregator(nn.Module):
         )
 
 
-__all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD"]
+__all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD", "imagenet_normalisation"]

@@ -170,11 +170,10 @@ def convert_official_checkpoint(
 
 def _materialize_buffers(model: StreamVGGTModel) -> None:
     """Non-persistent buffers are not in checkpoints: recreate them after a meta-device build."""
-    from .aggregator import IMAGENET_MEAN, IMAGENET_STD
+    from .aggregator import imagenet_normalisation
 
     aggregator = model.aggregator
-    aggregator.image_mean = torch.tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1)
-    aggregator.image_std = torch.tensor(IMAGENET_STD).view(1, 1, 3, 1, 1)
+    aggregator.image_mean, aggregator.image_std = imagenet_normalisation()
     for name, buffer in model.named_buffers():
         if buffer.is_meta:
             raise RuntimeError(f"buffer {name} was not materialised after loading")

@@ -45,7 +45,7 @@ class CameraHead(nn.Module):
         batch, frames, _ = camera_tokens.shape
         pose_tokens = self.token_norm(camera_tokens)
         normalised_tokens = self.adaln_norm(pose_tokens)  # the same for every iteration
-        mask = frame_causal_mask(frames, 1, device=camera_tokens.device) if causal else None
+        mask = frame_causal_mask(frames, 1, device=camera_tokens.device) if causal and camera_cache is None else None
         pred = None
         outputs = []
         for iteration in range(self.iterations):

@@ -14,7 +14,7 @@ from torch import nn
 from transformers import PreTrainedModel
 from transformers import initialization as init
 
-from .aggregator import IMAGENET_MEAN, IMAGENET_STD, Aggregator
+from .aggregator import Aggregator, imagenet_normalisation
 from .blocks import LayerScale
 from .cache_streamvggt import StreamVGGTCache
 from .configuration_streamvggt import StreamVGGTConfig
@@ -49,8 +49,9 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
         if isinstance(module, Aggregator):
             init.normal_(module.camera_token, std=1e-6)
             init.normal_(module.register_token, std=1e-6)
-            init.copy_(module.image_mean, torch.tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1))
-            init.copy_(module.image_std, torch.tensor(IMAGENET_STD).view(1, 1, 3, 1, 1))
+            mean, std = imagenet_normalisation()
+            init.copy_(module.image_mean, mean)
+            init.copy_(module.image_std, std)
         elif module.__class__.__name__ == "DinoV2Backbone":
             init.trunc_normal_(module.pos_embed, std=std)
             init.normal_(module.cls_token, std=1e-6)
@@ -141,7 +142,7 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
         )
 
         # The heads run in fp32 with autocast disabled, whatever the caller's autocast (as the reference).
-        with torch.autocast(device_type=_autocast_device_type(pixel_values.device), enabled=False):
+        with torch.autocast(device_type=autocast_device_type(pixel_values.device), enabled=False):
             if self.camera_head is not None:
                 head_dtype = self.camera_head.embed_pose.weight.dtype
                 pose_enc_list = self.camera_head(
@@ -206,9 +207,9 @@ def _cast_tokens(tokens: tuple[torch.Tensor | None, ...], dtype: torch.dtype) ->
     return tuple(t.to(dtype) if t is not None else None for t in tokens)
 
 
-def _autocast_device_type(device: torch.device) -> str:
+def autocast_device_type(device: torch.device) -> str:
     # torch.autocast knows "cuda", "cpu", "xpu", "hpu", "mps", "npu" (with torch_npu) ...; fall back to cpu.
     return device.type if device.type in ("cuda", "cpu", "xpu", "hpu", "mps", "npu", "mtia") else "cpu"
 
 
-__all__ = ["StreamVGGTModel", "StreamVGGTPreTrainedModel"]
+__all__ = ["StreamVGGTModel", "StreamVGGTPreTrainedModel", "autocast_device_type"]

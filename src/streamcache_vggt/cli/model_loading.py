@@ -111,9 +111,9 @@ def autocast_context(device: torch.device, dtype: torch.dtype) -> contextlib.Abs
     """
     if dtype == torch.float32:
         return contextlib.nullcontext()
-    # torch.autocast knows cuda, cpu, xpu, hpu, mps, npu (with torch_npu), ...; others fall back to the CPU rule.
-    device_type = device.type if device.type in ("cuda", "cpu", "xpu", "hpu", "mps", "npu", "mtia") else "cpu"
-    return torch.autocast(device_type=device_type, dtype=dtype)
+    from streamcache_vggt.modeling_streamvggt import autocast_device_type
+
+    return torch.autocast(device_type=autocast_device_type(device), dtype=dtype)
 
 
 def _looks_like_path(spec: str) -> bool:
