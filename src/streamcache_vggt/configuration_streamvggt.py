@@ -103,6 +103,17 @@ class StreamCacheConfig(PreTrainedConfig):
         _require(self.anchor_min_interval >= 1, "anchor_min_interval", f"{self.anchor_min_interval}; expected >= 1")
         super().__post_init__(**kwargs)
 
+    @classmethod
+    def option_names(cls) -> frozenset[str]:
+        """Names accepted as cache options (the dataclass fields; ``model_type`` is the class's own)."""
+        return frozenset(cls.__dataclass_fields__) - {"model_type"}
+
+    @classmethod
+    def from_options(cls, values: dict) -> "StreamCacheConfig":
+        """Build from a dict such as ``to_dict()`` output, ignoring entries that are not options."""
+        names = cls.option_names()
+        return cls(**{key: value for key, value in values.items() if key in names})
+
 
 # ----------------------------------------------------------------------------------------------------------------
 # Small frozen settings handed to the modules (each module gets only what it needs).

@@ -171,7 +171,7 @@ class StreamingReconstructionPipeline(Pipeline):
         return_tensors: str | None = None,
         **cache_options: Any,
     ) -> tuple[dict, dict, dict]:
-        unknown = sorted(set(cache_options) - set(StreamCacheConfig.__dataclass_fields__) - {"model_type"})
+        unknown = sorted(set(cache_options) - StreamCacheConfig.option_names())
         if unknown:
             raise ValueError(
                 f"Unknown option(s) {unknown} for the streaming-3d-reconstruction pipeline; expected frame selection "

@@ -118,7 +118,7 @@ class StreamVGGTSession:
             tensors = {key: handle.get_tensor(key) for key in handle.keys()}
         if metadata.get("format_version") != SESSION_FORMAT_VERSION:
             raise ValueError(f"{path}: unsupported session format {metadata.get('format_version')}")
-        cache_config = StreamCacheConfig(**_config_fields(metadata["cache_config"]))
+        cache_config = StreamCacheConfig.from_options(metadata["cache_config"])
         device = torch.device(device) if device is not None else next(model.parameters()).device
         cache = StreamVGGTCache.from_state(model.config, cache_config, tensors, metadata["cache"], device)
         if metadata.get("tracker") is not None:
@@ -138,10 +138,6 @@ class StreamVGGTSession:
             if key.startswith("stream_state."):
                 session.stream_state[key[len("stream_state.") :]] = tensor.to(device)
         return session
-
-
-def _config_fields(values: dict) -> dict:
-    return {k: v for k, v in values.items() if k in StreamCacheConfig.__dataclass_fields__ and k != "model_type"}
 
 
 __all__ = ["StreamVGGTSession"]

@@ -26,12 +26,11 @@ def resolve_cache_config(base: StreamCacheConfig, cache_config=None, **overrides
     values = base.to_dict()
     if cache_config is not None:
         values.update(cache_config.to_dict() if isinstance(cache_config, StreamCacheConfig) else dict(cache_config))
-    unknown = sorted(set(overrides) - set(StreamCacheConfig.__dataclass_fields__))
+    unknown = sorted(set(overrides) - StreamCacheConfig.option_names())
     if unknown:
         raise TypeError(f"unknown streaming options {unknown}; cache options are the fields of StreamCacheConfig")
     values.update(overrides)
-    values = {k: v for k, v in values.items() if k in StreamCacheConfig.__dataclass_fields__ and k != "model_type"}
-    return StreamCacheConfig(**values)
+    return StreamCacheConfig.from_options(values)
 
 
 class FrameConverter:

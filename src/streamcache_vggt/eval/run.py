@@ -427,8 +427,8 @@ def _cache_settings(model: StreamVGGTModel, overrides: Mapping[str, Any]) -> dic
         resolved = resolve_cache_config(model.config.cache_config, None, **overrides)
     except TypeError as error:  # unknown field names: a user error, reported as such
         raise ValueError(str(error)) from None
-    fields = StreamCacheConfig.__dataclass_fields__
-    return {key: value for key, value in resolved.to_dict().items() if key in fields and key != "model_type"}
+    names = StreamCacheConfig.option_names()
+    return {key: value for key, value in resolved.to_dict().items() if key in names}
 
 
 def _jsonable(value: Any) -> Any:
