@@ -1,10 +1,10 @@
 """Long streams under a token budget: latency, cache bytes and RSS stay flat with every compressor but ``none``.
 
 A tiny model streams >= 1000 frames of a moving texture with a budget of a few frames per global layer.
-Prints, for ``none``, ``evict``, ``merge`` and ``hybrid``: per-frame latency (median of the ``--window`` frames
-before each checkpoint), cache bytes and process RSS at frames 50, 100, 250, 500, 1000, then the late/early latency ratio
-(frame 1000 vs frame 100) and hybrid's time relative to evict. The streams run in lockstep (frame i of every
-compressor in turn) so that timings are comparable. Seeded, CPU.
+Prints, for ``none``, ``evict``, ``merge`` and ``hybrid``: per-frame latency (median of the ``--window``
+frames before each checkpoint), cache bytes and process RSS at frames 50, 100, 250, 500, 1000, then the late/early
+latency ratio (frame 1000 vs frame 100) and hybrid's time relative to evict. The streams run in lockstep (frame i
+of every compressor in turn) so that timings are comparable. Seeded, CPU.
 
     python benchmarks/long_stream.py --frames 1000 --budget-frames 8
 """
@@ -39,8 +39,10 @@ def run_lockstep(model, compressors: list[str], args) -> dict:
             if index in CHECKPOINTS or index == args.frames:
                 cache = output.cache
                 results[name]["rows"][index] = (
-                    timers[name].median_around(index, window=args.window), cache.memory_bytes(),
-                    sum(cache.stored_tokens()), rss_bytes(),
+                    timers[name].median_around(index, window=args.window),
+                    cache.memory_bytes(),
+                    sum(cache.stored_tokens()),
+                    rss_bytes(),
                 )
     for name in compressors:
         steady = timers[name].times[100:]
@@ -63,16 +65,20 @@ def main() -> None:
     model = tiny_model()
     results = run_lockstep(model, args.compressors.split(","), args)
     first = next(iter(results.values()))
-    print(f"tiny fixture model, {args.height}x{args.width} frames, budget {first['budget']} tokens "
-          f"({args.budget_frames} frames per layer), {args.frames} frames, {args.threads} thread(s)\n")
+    print(
+        f"tiny fixture model, {args.height}x{args.width} frames, budget {first['budget']} tokens "
+        f"({args.budget_frames} frames per layer), {args.frames} frames, {args.threads} thread(s)\n"
+    )
     print("| compressor | frame | latency ms | cache bytes | stored tokens (all layers) | RSS MB |")
     print("|---|---:|---:|---:|---:|---:|")
     for name, result in results.items():
         for frame, (latency, cache_bytes, stored, rss) in sorted(result["rows"].items()):
             print(f"| {name} | {frame} | {latency:.2f} | {cache_bytes:,} | {stored} | {rss / 2**20:.0f} |")
     print()
-    print("| compressor | late/early latency (frame 1000 / frame 100) | cache bytes constant after frame 50 "
-          "| median ms/frame after frame 100 |")
+    print(
+        "| compressor | late/early latency (frame 1000 / frame 100) | cache bytes constant after frame 50 "
+        "| median ms/frame after frame 100 |"
+    )
     print("|---|---:|---|---:|")
     for name, result in results.items():
         rows = result["rows"]

@@ -34,9 +34,13 @@ def main() -> None:
             output = next(stream)
         if index in checkpoints:
             cache = output.cache
-            rows.append((index, timer.median_around(index), cache.stored_tokens()[0], cache.memory_bytes(), rss_bytes()))
-    print(f"tiny fixture model, {args.height}x{args.width} frames, P = {cache.tokens_per_frame} tokens/frame, "
-          f"{len(cache.layers)} global layers, compressor none, {args.threads} thread(s)\n")
+            rows.append(
+                (index, timer.median_around(index), cache.stored_tokens()[0], cache.memory_bytes(), rss_bytes())
+            )
+    print(
+        f"tiny fixture model, {args.height}x{args.width} frames, P = {cache.tokens_per_frame} tokens/frame, "
+        f"{len(cache.layers)} global layers, compressor none, {args.threads} thread(s)\n"
+    )
     print("| frames | latency ms (median of last 10) | stored tokens / layer | cache bytes | process RSS MB |")
     print("|---:|---:|---:|---:|---:|")
     for frame, latency, tokens, cache_bytes, rss in rows:

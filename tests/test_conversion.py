@@ -73,7 +73,9 @@ def test_cli_convert_writes_a_loadable_directory(parity_dir, tiny_config, fixtur
     config_json = tmp_path / "config.json"
     config_json.write_text(json.dumps(tiny_config.to_dict()))
     out_dir = tmp_path / "converted"
-    assert cli_main(["convert", str(parity_dir / "weights.safetensors"), str(out_dir), "--config", str(config_json)]) == 0
+    assert (
+        cli_main(["convert", str(parity_dir / "weights.safetensors"), str(out_dir), "--config", str(config_json)]) == 0
+    )
     assert (out_dir / "model.safetensors").exists() and (out_dir / "config.json").exists()
     model = StreamVGGTModel.from_pretrained(out_dir)
     with torch.no_grad():

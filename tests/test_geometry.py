@@ -27,7 +27,9 @@ def _random_rotations(n: int, seed: int = 0) -> torch.Tensor:
 
 def test_quaternion_matrix_round_trip():
     rotations = _random_rotations(64)
-    assert torch.allclose(rotations @ rotations.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(64, 3, 3), atol=1e-12)
+    assert torch.allclose(
+        rotations @ rotations.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(64, 3, 3), atol=1e-12
+    )
     assert torch.allclose(torch.linalg.det(rotations), torch.ones(64, dtype=torch.float64), atol=1e-12)
     quaternions = matrix_to_quaternion(rotations)
     assert (quaternions[:, 3] >= 0).all()
@@ -44,7 +46,9 @@ def test_hand_made_camera_encoding():
     # 90-degree horizontal FoV on a 100x200 (H x W) image: fx = 100 / tan(45 deg) = 100.
     encoding = torch.tensor([1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0, 2 * math.atan(0.5), math.pi / 2], dtype=torch.float64)
     extrinsics, intrinsics = pose_encoding_to_extrinsics_intrinsics(encoding, (100, 200))
-    assert torch.allclose(extrinsics, torch.tensor([[1.0, 0, 0, 1], [0, 1.0, 0, 2], [0, 0, 1.0, 3]], dtype=torch.float64))
+    assert torch.allclose(
+        extrinsics, torch.tensor([[1.0, 0, 0, 1], [0, 1.0, 0, 2], [0, 0, 1.0, 3]], dtype=torch.float64)
+    )
     expected_k = torch.tensor([[100.0, 0, 100], [0, 100.0, 50], [0, 0, 1]], dtype=torch.float64)
     assert torch.allclose(intrinsics, expected_k, atol=1e-12)
 

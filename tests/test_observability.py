@@ -20,7 +20,12 @@ def test_config_names_match_the_registries():
 def test_stats_and_triage_maps_account_for_every_token(tiny_model, fixture_inputs, tmp_path):
     images = fixture_inputs["images"]
     config = StreamCacheConfig(
-        compressor="hybrid", merge_ratio=0.5, budget=4 * 17 * 3, budget_allocation="uniform", anchor_max=0, camera_budget=48
+        compressor="hybrid",
+        merge_ratio=0.5,
+        budget=4 * 17 * 3,
+        budget_allocation="uniform",
+        anchor_max=0,
+        camera_budget=48,
     )
     cache = StreamVGGTCache(tiny_model.config, config)
     cache.triage_layer = 1
