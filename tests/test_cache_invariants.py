@@ -34,8 +34,8 @@ from default_compressors import (
 )
 from streamcache_vggt.cache_layers import StreamCacheLayer
 from streamcache_vggt.compress_base import EVICTED, MERGED, PROTECTED, RETAINED, merge_into_targets
-from streamcache_vggt.streaming import resolve_cache_config
-from streamcache_vggt.token_meta import TokenMeta
+from streamcache_vggt.stream_loop import resolve_cache_config
+from streamcache_vggt.cache_token_meta import TokenMeta
 
 P = TOKENS_PER_FRAME
 L = NUM_GLOBAL_LAYERS

@@ -47,7 +47,7 @@ from streamcache_vggt.score_base import (
 )
 from streamcache_vggt.score_clces import CLCESScorer
 from streamcache_vggt.score_ffn_norm import FFNNormScorer
-from streamcache_vggt.token_meta import TokenMeta
+from streamcache_vggt.cache_token_meta import TokenMeta
 
 P = TOKENS_PER_FRAME
 L = NUM_GLOBAL_LAYERS

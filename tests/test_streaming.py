@@ -9,7 +9,7 @@ from PIL import Image
 
 from streamcache_vggt import StreamCacheConfig
 from streamcache_vggt.cache_streamvggt import StreamVGGTCache
-from streamcache_vggt.session import StreamVGGTSession
+from streamcache_vggt.stream_session import StreamVGGTSession
 from conftest import assert_matches_reference
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")

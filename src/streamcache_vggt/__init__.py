@@ -19,7 +19,7 @@ from .image_processing_streamvggt import StreamVGGTImageProcessor
 from .modeling_streamvggt import StreamVGGTModel, StreamVGGTPreTrainedModel
 from .outputs import StreamVGGTOutput
 from .pipeline_streamvggt import STREAMING_RECONSTRUCTION_TASK, StreamingReconstructionPipeline
-from .session import StreamVGGTSession
+from .stream_session import StreamVGGTSession
 
 __version__ = "0.1.0"
 

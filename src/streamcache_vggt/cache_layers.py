@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from transformers.cache_utils import DynamicLayer
 
-from .token_meta import TokenMeta
+from .cache_token_meta import TokenMeta
 
 
 class StreamCacheLayer(DynamicLayer):

@@ -26,7 +26,7 @@ from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 from .score_base import MIN_MASS, SCORERS, ScoringContext, hybrid_ranking, key_diversity, smooth_patch_scores
 from .score_clces import CLCESScorer
 from .score_ffn_norm import FFNNormScorer  # noqa: F401  (registers scorer "ffn"; also ships the file to the Hub)
-from .token_meta import TokenMeta
+from .cache_token_meta import TokenMeta
 
 
 @dataclass

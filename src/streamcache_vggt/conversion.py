@@ -170,7 +170,7 @@ def convert_official_checkpoint(
 
 def _materialize_buffers(model: StreamVGGTModel) -> None:
     """Non-persistent buffers are not in checkpoints: recreate them after a meta-device build."""
-    from .aggregator import imagenet_normalisation
+    from .model_aggregator import imagenet_normalisation
 
     aggregator = model.aggregator
     aggregator.image_mean, aggregator.image_std = imagenet_normalisation()

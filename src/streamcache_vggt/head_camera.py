@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .blocks import Block, Mlp, frame_causal_mask
+from .model_blocks import Block, Mlp, frame_causal_mask
 from .configuration_streamvggt import CameraHeadSettings
 from .head_activations import activate_pose
 

@@ -14,8 +14,8 @@ from torch import nn
 from transformers import PreTrainedModel
 from transformers import initialization as init
 
-from .aggregator import Aggregator, imagenet_normalisation
-from .blocks import LayerScale
+from .model_aggregator import Aggregator, imagenet_normalisation
+from .model_blocks import LayerScale
 from .cache_streamvggt import StreamVGGTCache
 from .configuration_streamvggt import StreamVGGTConfig
 from .geometry import pose_encoding_to_extrinsics_intrinsics
@@ -23,7 +23,7 @@ from .head_camera import CameraHead
 from .head_dpt import DPTHead
 from .input_checks import check_pixel_values
 from .outputs import StreamVGGTOutput
-from .streaming import StreamVGGTStreamingMixin
+from .stream_loop import StreamVGGTStreamingMixin
 
 logger = logging.getLogger(__name__)
 

@@ -39,7 +39,7 @@ from transformers import Pipeline
 from .configuration_streamvggt import StreamCacheConfig
 from .frame_sources import Frame, FrameSource, open_frame_source
 from .image_processing_streamvggt import StreamVGGTImageProcessor
-from .session import StreamVGGTSession
+from .stream_session import StreamVGGTSession
 
 logger = logging.getLogger(__name__)
 

@@ -21,7 +21,7 @@ from streamcache_vggt.eval.datasets import (
     sample_indices,
 )
 from streamcache_vggt.eval.registry import DATASETS, build_dataset, get_dataset_class, get_metric
-from streamcache_vggt.eval.synthetic import make_sequence, write_7scenes_layout, write_tum_layout
+from streamcache_vggt.eval.scene_renderer import make_sequence, write_7scenes_layout, write_tum_layout
 
 
 def _save_uint16(path: Path, depth: np.ndarray, scale: float) -> None:

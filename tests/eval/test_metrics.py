@@ -25,7 +25,7 @@ from streamcache_vggt.eval.metrics import (
     umeyama_alignment,
     weighted_average,
 )
-from streamcache_vggt.eval.synthetic import make_sequence
+from streamcache_vggt.eval.scene_renderer import make_sequence
 
 
 REPO_ROOT = Path(__file__).resolve().parents[2]

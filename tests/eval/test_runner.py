@@ -32,7 +32,7 @@ from streamcache_vggt.eval.run import (
     run_evaluation,
     sequence_file_name,
 )
-from streamcache_vggt.eval.synthetic import make_sequence, write_7scenes_layout
+from streamcache_vggt.eval.scene_renderer import make_sequence, write_7scenes_layout
 
 # Three 7-Scenes test-split sequences, so the loader's default split finds them.
 SEQUENCES = (("chess", "seq-03"), ("fire", "seq-03"), ("heads", "seq-01"))

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from streamcache_vggt.eval.metrics import backproject_depth
-from streamcache_vggt.eval.synthetic import make_sequence, write_7scenes_layout, write_tum_layout
+from streamcache_vggt.eval.scene_renderer import make_sequence, write_7scenes_layout, write_tum_layout
 
 
 def test_shapes_dtypes_and_speed() -> None:

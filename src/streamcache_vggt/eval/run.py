@@ -421,7 +421,7 @@ def _evaluation_protocol(config: EvaluationConfig, dataset: BaseSequenceDataset)
 def _cache_settings(model: StreamVGGTModel, overrides: Mapping[str, Any]) -> dict[str, Any]:
     """The full resolved cache config of the stream (unknown fields raise ``ValueError``)."""
     from ..configuration_streamvggt import StreamCacheConfig
-    from ..streaming import resolve_cache_config
+    from ..stream_loop import resolve_cache_config
 
     try:
         resolved = resolve_cache_config(model.config.cache_config, None, **overrides)

@@ -11,7 +11,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from ..synthetic import make_sequence
+from ..scene_renderer import make_sequence
 from .base import BaseSequenceDataset, SequenceData, sample_indices
 
 

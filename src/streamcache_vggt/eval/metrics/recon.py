@@ -19,6 +19,8 @@ Shape symbols: ``S`` views, ``H, W`` image size, ``N`` / ``M`` points.
 
 from __future__ import annotations
 
+import ctypes
+
 import logging
 from typing import Any, Literal
 
@@ -65,14 +67,32 @@ _ICP_RELATIVE_RMSE = 1e-6
 _NORMALS_KNN = 30
 
 
+def _preload_libusb() -> None:
+    """Load the ``libusb-package`` wheel's libusb-1.0 so Open3D imports without the system library.
+
+    Open3D's Linux wheels link against ``libusb-1.0.so.0`` (a system package on Debian / Ubuntu). The
+    ``libusb-package`` wheel ships that library; loading it globally first satisfies Open3D's dynamic link, so the
+    evaluation extra needs nothing outside pip. Where the system library exists, or the wheel is absent, this
+    does nothing and Open3D resolves the library as usual.
+    """
+    try:
+        import libusb_package
+    except ImportError:
+        return
+    library = libusb_package.get_library_path()
+    if library is not None:
+        ctypes.CDLL(str(library), mode=ctypes.RTLD_GLOBAL)
+
+
 def _import_open3d() -> Any:
+    _preload_libusb()
     try:
         import open3d
     except ImportError as error:  # pragma: no cover - depends on the machine
         raise ImportError(
-            "The reference reconstruction protocol uses Open3D for ICP and normals: `pip install open3d` "
-            "(on Linux it also needs the system library libusb-1.0, e.g. `apt-get install libusb-1.0-0`), "
-            "or pass backend='numpy' for the scipy re-implementation (a different protocol)."
+            "The reference reconstruction protocol uses Open3D for ICP and normals: `pip install open3d "
+            "libusb-package` (the `eval` extra), or pass backend='numpy' for the scipy re-implementation "
+            f"(a different protocol). Import failed with: {error}"
         ) from error
     return open3d
 

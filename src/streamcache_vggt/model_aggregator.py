@@ -15,11 +15,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .backbone_dinov2 import DinoV2Backbone
-from .blocks import Block, frame_causal_mask
+from .model_backbone_dinov2 import DinoV2Backbone
+from .model_blocks import Block, frame_causal_mask
 from .configuration_streamvggt import AggregatorSettings
 from .outputs import StreamVGGTAggregatorOutput
-from .rope import RotaryPositionEmbedding2D, patch_positions
+from .model_rope import RotaryPositionEmbedding2D, patch_positions
 
 # ImageNet statistics: the model takes images in [0, 1] and normalises them itself, like the reference.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from .anchors import AnchorPolicy, AnchorState
+from .cache_anchors import AnchorPolicy, AnchorState
 from .cache_streamvggt import StreamVGGTCache
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .configuration_streamvggt import TransformerBlockSettings
-from .rope import RotaryPositionEmbedding2D
+from .model_rope import RotaryPositionEmbedding2D
 
 
 class LayerScale(nn.Module):

@@ -16,7 +16,7 @@ import torch
 
 from .configuration_streamvggt import StreamCacheConfig
 from .outputs import StreamVGGTOutput
-from .session import StreamVGGTSession
+from .stream_session import StreamVGGTSession
 
 logger = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .blocks import Block
+from .model_blocks import Block
 from .configuration_streamvggt import BackboneSettings
 
 
