@@ -1,4 +1,4 @@
-"""Per-layer statistics, triage maps and their rendering; registry/config name sync."""
+"""Per-layer statistics, triage maps and their rendering (the registry/config names: `test_cache_policies.py`)."""
 
 from __future__ import annotations
 
@@ -6,15 +6,9 @@ import numpy as np
 import torch
 
 from streamcache_vggt.cache_streamvggt import StreamVGGTCache
-from streamcache_vggt.compress_base import COMPRESSORS, EVICTED, MERGED, PROTECTED, RETAINED
-from streamcache_vggt.configuration_streamvggt import KNOWN_COMPRESSORS, KNOWN_SCORERS, StreamCacheConfig
-from streamcache_vggt.score_base import SCORERS
+from streamcache_vggt.compress_base import EVICTED, MERGED, PROTECTED, RETAINED
+from streamcache_vggt.configuration_streamvggt import StreamCacheConfig
 from streamcache_vggt.visualization import render_triage_map
-
-
-def test_config_names_match_the_registries():
-    assert sorted(KNOWN_COMPRESSORS) == COMPRESSORS.names()
-    assert sorted(KNOWN_SCORERS) == SCORERS.names()
 
 
 def test_stats_and_triage_maps_account_for_every_token(tiny_model, fixture_inputs, tmp_path):

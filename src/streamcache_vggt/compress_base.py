@@ -3,16 +3,22 @@
 Given a ranking ``r [B, T]`` (higher = keep, protected tokens at ``+inf``) and a budget ``B_l``, the top ``B_l``
 tokens are *retained* and the others are *out*; a policy decides which of the out tokens are merged into retained
 ones and which are evicted. Policies are small classes registered by name (``none``, ``evict``, ``merge``,
-``hybrid``); a new policy is one new class.
+``hybrid``) that build themselves from the cache config (`Compressor.from_cache_config`); a new policy is one new
+class.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, TypeVar
 
 import torch
 
 from .registry import Registry
+
+if TYPE_CHECKING:
+    from .cache_protocols import CompressibleLayer
+    from .configuration_streamvggt import StreamCacheConfig
 
 COMPRESSORS = Registry("compressor")
 
@@ -24,10 +30,12 @@ RETAINED, MERGED, EVICTED, PROTECTED = 0, 1, 2, 3
 class TriageResult:
     """What happened to the ``T`` tokens of one layer in one step.
 
-    Attributes:
-        labels: ``[B, T]`` int8 labels (``RETAINED``, ``MERGED``, ``EVICTED``, ``PROTECTED``) in the slot order
-            before compaction.
-        retained / merged / evicted: counts per stream ``[B]`` (retained excludes protected tokens).
+    Attributes
+    ----------
+    labels : torch.Tensor
+        ``[B, T]`` int8 labels (``RETAINED``, ``MERGED``, ``EVICTED``, ``PROTECTED``) in the slot order before
+        compaction. `retained`, `merged` and `evicted` count them per stream (``[B]``; retained excludes protected
+        tokens).
     """
 
     labels: torch.Tensor
@@ -57,21 +65,30 @@ def rank_slots(ranking: torch.Tensor) -> torch.Tensor:
     return _order_and_ranks(ranking)[1]
 
 
+CompressorT = TypeVar("CompressorT", bound="Compressor")
+
+
 class Compressor:
     """Base policy. Subclasses implement `merge_count` (how many out tokens are merged, the rest are evicted).
 
-    ``compress(layer, ranking, budget)`` runs the triage on a `StreamCacheLayer` in place and returns a
-    `TriageResult`. Nothing happens when the layer holds at most ``budget`` tokens.
+    ``compress(layer, ranking, budget)`` runs the triage on a layer's storage in place and returns a `TriageResult`.
+    Nothing happens when the layer holds at most ``budget`` tokens. A policy with parameters overrides
+    `from_cache_config` to read them from the `StreamCacheConfig`.
     """
 
     #: Whether the policy bounds the cache at all (``none`` does not).
     bounded: bool = True
     merge_into_protected: bool = False
 
+    @classmethod
+    def from_cache_config(cls: type[CompressorT], cache_config: StreamCacheConfig) -> CompressorT:
+        """The policy configured by ``cache_config`` (the base class takes no parameters)."""
+        return cls()
+
     def merge_count(self, num_out: int) -> int:
         raise NotImplementedError
 
-    def compress(self, layer, ranking: torch.Tensor, budget: int) -> TriageResult | None:
+    def compress(self, layer: CompressibleLayer, ranking: torch.Tensor, budget: int) -> TriageResult | None:
         stored = layer.length
         protected = layer.meta.protected[:, :stored]
         if not self.bounded or stored <= budget:
@@ -93,7 +110,7 @@ class Compressor:
 
 
 def merge_into_targets(
-    layer, sources: torch.Tensor, targets: torch.Tensor, source_slots: torch.Tensor | None = None
+    layer: CompressibleLayer, sources: torch.Tensor, targets: torch.Tensor, source_slots: torch.Tensor | None = None
 ) -> None:
     """Fuse every source token into its most similar target, mass-weighted, with one accumulating scatter
     (``index_put_(accumulate=True)``) per buffer.
@@ -102,11 +119,16 @@ def merge_into_targets(
     ``k_j <- (m_j k_j + sum_i m_i k_i) / (m_j + sum_i m_i)`` (the same for ``v_j``), ``m_j <- m_j + sum_i m_i`` and
     the merged counts add up; this equals the paper's sequential fusion with mass accumulation.
 
-    Args:
-        layer: the `StreamCacheLayer` (its first ``length`` slots).
-        sources: ``[B, T]`` bool, the same number per stream.
-        targets: ``[B, T]`` bool, candidate targets (at least one per stream).
-        source_slots: ``[B, m]`` slot indices of the sources, if the caller has them (saves a host sync).
+    Parameters
+    ----------
+    layer : CompressibleLayer
+        The layer's storage (its first ``length`` slots).
+    sources : torch.Tensor
+        ``[B, T]`` bool, the same number per stream.
+    targets : torch.Tensor
+        ``[B, T]`` bool, candidate targets (at least one per stream).
+    source_slots : torch.Tensor, optional
+        ``[B, m]`` slot indices of the sources, if the caller has them (saves a host sync).
     """
     batch, stored = sources.shape
     if not bool(targets.any(-1).all()):

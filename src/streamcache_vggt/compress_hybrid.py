@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from .compress_base import COMPRESSORS, Compressor
 from .compress_evict import EvictCompressor
 from .compress_merge import MergeCompressor
+
+if TYPE_CHECKING:
+    from .configuration_streamvggt import StreamCacheConfig
 
 
 @COMPRESSORS.register("hybrid")
@@ -33,12 +37,20 @@ class HybridCompressor(Compressor):
     merge: MergeCompressor = field(default_factory=MergeCompressor)
     evict: EvictCompressor = field(default_factory=EvictCompressor)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not 0.0 <= self.merge_ratio <= 1.0:
             raise ValueError(f"merge_ratio must be in [0, 1], got {self.merge_ratio}")
 
+    @classmethod
+    def from_cache_config(cls, cache_config: StreamCacheConfig) -> "HybridCompressor":
+        return cls(
+            merge_ratio=cache_config.merge_ratio,
+            merge=MergeCompressor.from_cache_config(cache_config),
+            evict=EvictCompressor.from_cache_config(cache_config),
+        )
+
     @property
-    def merge_into_protected(self) -> bool:
+    def merge_into_protected(self) -> bool:  # type: ignore[override]  # the base's class attribute, delegated here
         return self.merge.merge_into_protected
 
     def merge_count(self, num_out: int) -> int:

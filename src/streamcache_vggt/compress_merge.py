@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from .compress_base import COMPRESSORS, Compressor
+
+if TYPE_CHECKING:
+    from .configuration_streamvggt import StreamCacheConfig
 
 
 @COMPRESSORS.register("merge")
@@ -19,6 +23,10 @@ class MergeCompressor(Compressor):
     """
 
     merge_into_protected: bool = False
+
+    @classmethod
+    def from_cache_config(cls, cache_config: StreamCacheConfig) -> "MergeCompressor":
+        return cls(merge_into_protected=cache_config.merge_into_protected)
 
     def merge_count(self, num_out: int) -> int:
         return num_out

@@ -8,17 +8,14 @@ objects they need (see the ``*_settings`` properties), never the whole config.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from huggingface_hub.dataclasses import strict
-from transformers.configuration_utils import PreTrainedConfig
+from transformers.configuration_utils import PreTrainedConfig, SubConfigSpec
 
-# Names the cache config accepts. The strategy classes register under exactly these names
-# (`compress_*.py`, `score_*.py`); a test pins that the two stay in sync.
-KNOWN_COMPRESSORS = ("none", "evict", "merge", "hybrid")
-KNOWN_SCORERS = ("ffn", "clces")
-KNOWN_BUDGET_ALLOCATIONS = ("uniform", "dynamic")
-KNOWN_CAMERA_CACHE_MODES = ("exact", "reference")
+from .cache_camera import CAMERA_CACHE_MODES
+from .cache_policies import BUDGET_ALLOCATORS, COMPRESSORS, SCORERS
+from .registry import Registry
 
 
 def _require(condition: bool, field: str, message: str) -> None:
@@ -27,15 +24,23 @@ def _require(condition: bool, field: str, message: str) -> None:
         raise ValueError(f"Invalid value for `{field}`: {message}")
 
 
+def _require_registered(registry: Registry, name: str, field: str) -> None:
+    """Policy names are validated by their registry (a newly registered policy is accepted by name at once)."""
+    _require(name in registry, field, f"{name!r}; known: {registry.names()}")
+
+
 @strict
 class StreamCacheConfig(PreTrainedConfig):
     r"""
     How the streaming KV cache of the global blocks and the camera head is bounded (see `docs/cache.md`).
 
-    compressor (`str`, defaults to `"hybrid"`): `"none"` (unbounded), `"evict"`, `"merge"` or `"hybrid"` (HCC).
-    scorer (`str`, defaults to `"clces"`): token scorer, `"ffn"` (FFN-residual magnitude) or `"clces"`.
+    compressor (`str`, defaults to `"hybrid"`): `"none"` (unbounded), `"evict"`, `"merge"` or `"hybrid"` (HCC), or
+        any other name registered in `COMPRESSORS`.
+    scorer (`str`, defaults to `"clces"`): token scorer, `"ffn"` (FFN-residual magnitude) or `"clces"` (or any name
+        registered in `SCORERS`).
     budget (`int`, defaults to 200000): total stored tokens summed over the global layers.
-    budget_allocation (`str`, defaults to `"dynamic"`): `"uniform"` or `"dynamic"` per-layer split.
+    budget_allocation (`str`, defaults to `"dynamic"`): `"uniform"` or `"dynamic"` per-layer split (or any name
+        registered in `BUDGET_ALLOCATORS`).
     budget_temperature (`float`, defaults to 0.5): softmax temperature of the dynamic allocation.
     clces_window (`int`, defaults to 5): number of previous global layers in the rank-consistency window.
     clces_lambda (`float`, defaults to 0.5): strength of the consistency boost (0 reproduces `"ffn"`).
@@ -78,17 +83,13 @@ class StreamCacheConfig(PreTrainedConfig):
     camera_cache_mode: str = "exact"
 
     def __post_init__(self, **kwargs):
-        _require(self.compressor in KNOWN_COMPRESSORS, "compressor", f"{self.compressor!r}; known: {KNOWN_COMPRESSORS}")
-        _require(self.scorer in KNOWN_SCORERS, "scorer", f"{self.scorer!r}; known: {KNOWN_SCORERS}")
+        _require_registered(COMPRESSORS, self.compressor, "compressor")
+        _require_registered(SCORERS, self.scorer, "scorer")
+        _require_registered(BUDGET_ALLOCATORS, self.budget_allocation, "budget_allocation")
         _require(
-            self.budget_allocation in KNOWN_BUDGET_ALLOCATIONS,
-            "budget_allocation",
-            f"{self.budget_allocation!r}; known: {KNOWN_BUDGET_ALLOCATIONS}",
-        )
-        _require(
-            self.camera_cache_mode in KNOWN_CAMERA_CACHE_MODES,
+            self.camera_cache_mode in CAMERA_CACHE_MODES,
             "camera_cache_mode",
-            f"{self.camera_cache_mode!r}; known: {KNOWN_CAMERA_CACHE_MODES}",
+            f"{self.camera_cache_mode!r}; known: {list(CAMERA_CACHE_MODES)}",
         )
         _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
         _require(self.camera_budget > 0, "camera_budget", f"{self.camera_budget}; expected a positive number")
@@ -246,7 +247,7 @@ class StreamVGGTConfig(PreTrainedConfig):
     """
 
     model_type = "streamvggt"
-    sub_configs_defaults = {"cache_config": StreamCacheConfig}
+    sub_configs_defaults = {"cache_config": SubConfigSpec(config_class=StreamCacheConfig)}
 
     img_size: int = 518
     patch_size: int = 14
@@ -289,14 +290,18 @@ class StreamVGGTConfig(PreTrainedConfig):
     cache_config: dict | StreamCacheConfig | None = None
 
     def __post_init__(self, **kwargs):
-        if self.dpt_out_channels is None:
-            self.dpt_out_channels = [256, 512, 1024, 1024]
-        if self.dpt_intermediate_layer_idx is None:
-            self.dpt_intermediate_layer_idx = [4, 11, 17, 23]
-        self.dpt_out_channels = list(self.dpt_out_channels)
-        self.dpt_intermediate_layer_idx = list(self.dpt_intermediate_layer_idx)
+        self.dpt_out_channels = list(self.dpt_out_channels or [256, 512, 1024, 1024])
+        self.dpt_intermediate_layer_idx = list(self.dpt_intermediate_layer_idx or [4, 11, 17, 23])
         self._validate_network()
         super().__post_init__(**kwargs)
+
+    @property
+    def _dpt_channels(self) -> list[int]:
+        return list(self.dpt_out_channels or [])  # filled in __post_init__
+
+    @property
+    def _dpt_layers(self) -> list[int]:
+        return list(self.dpt_intermediate_layer_idx or [])  # filled in __post_init__
 
     def _validate_network(self) -> None:
         for name in ("img_size", "patch_size", "embed_dim", "depth", "num_heads", "patch_embed_depth",
@@ -334,16 +339,16 @@ class StreamVGGTConfig(PreTrainedConfig):
             f"{self.patch_embed_img_size} is not a multiple of patch_size {self.patch_size}",
         )
         _require(
-            len(self.dpt_out_channels) == 4 and all(c > 0 for c in self.dpt_out_channels),
+            len(self._dpt_channels) == 4 and all(c > 0 for c in self._dpt_channels),
             "dpt_out_channels",
             f"{self.dpt_out_channels}; expected 4 positive channel counts (one per DPT stage)",
         )
         _require(
-            len(self.dpt_intermediate_layer_idx) == 4,
+            len(self._dpt_layers) == 4,
             "dpt_intermediate_layer_idx",
             f"{self.dpt_intermediate_layer_idx}; expected 4 aggregator layer indices",
         )
-        for index in self.dpt_intermediate_layer_idx:
+        for index in self._dpt_layers:
             _require(
                 0 <= index < self.depth,
                 "dpt_intermediate_layer_idx",
@@ -411,20 +416,19 @@ class StreamVGGTConfig(PreTrainedConfig):
 
     def dpt_head_settings(self, kind: str) -> DPTHeadSettings:
         """Settings of the ``"depth"`` head, the ``"point"`` head or the ``"track"`` feature extractor."""
-        common = dict(
+        common = DPTHeadSettings(
             dim_in=self.aggregated_dim,
             patch_size=self.patch_size,
-            out_channels=tuple(self.dpt_out_channels),
-            intermediate_layer_idx=tuple(self.dpt_intermediate_layer_idx),
+            features=self.dpt_features,
+            out_channels=tuple(self._dpt_channels),
+            intermediate_layer_idx=tuple(self._dpt_layers),
         )
         if kind == "depth":
-            return DPTHeadSettings(features=self.dpt_features, output_dim=2, activation="exp", **common)
+            return replace(common, output_dim=2, activation="exp")
         if kind == "point":
-            return DPTHeadSettings(features=self.dpt_features, output_dim=4, activation="inv_log", **common)
+            return replace(common, output_dim=4, activation="inv_log")
         if kind == "track":
-            return DPTHeadSettings(
-                features=self.track_features, feature_only=True, down_ratio=2, pos_embed=False, **common
-            )
+            return replace(common, features=self.track_features, feature_only=True, down_ratio=2, pos_embed=False)
         raise ValueError(f"Unknown DPT head kind {kind!r}; expected 'depth', 'point' or 'track'")
 
 

@@ -1,7 +1,8 @@
-"""A tiny name -> class/function registry (compressors, scorers, anchor policies, head activations).
+"""A tiny name -> class/function registry (compressors, scorers, budget allocators, head activations).
 
-Configs store names, never classes; `Registry.build` turns a name into an instance and an unknown name raises a
-`ValueError` that lists the known ones.
+Configs store names, never classes. `Registry.get` turns a name into the registered object, and an unknown name
+raises a `ValueError` that lists the known ones. Cache policies build themselves from the cache config
+(`Registry.from_cache_config`), so a new policy is one registered class and nothing else to edit.
 """
 
 from __future__ import annotations
@@ -10,7 +11,13 @@ from typing import Any, Callable
 
 
 class Registry:
-    """Maps names to objects. ``@REG.register("name")`` decorates a class or function."""
+    """Maps names to objects; ``@REGISTRY.register("name")`` decorates a class or function.
+
+    Parameters
+    ----------
+    kind : str
+        What the registry holds (``"compressor"``, ``"scorer"``, ...), used in error messages.
+    """
 
     def __init__(self, kind: str):
         self.kind = kind
@@ -31,12 +38,17 @@ class Registry:
         return self._entries[name]
 
     def build(self, name: str, **kwargs: Any) -> Any:
+        """``get(name)(**kwargs)``."""
         return self.get(name)(**kwargs)
+
+    def from_cache_config(self, name: str, cache_config: Any, *args: Any) -> Any:
+        """The policy registered as ``name``, built by its own ``from_cache_config(cache_config, *args)``."""
+        return self.get(name).from_cache_config(cache_config, *args)
 
     def names(self) -> list[str]:
         return sorted(self._entries)
 
-    def __contains__(self, name: str) -> bool:
+    def __contains__(self, name: object) -> bool:
         return name in self._entries
 
 

@@ -2,19 +2,23 @@
 
 Order of operations per global layer and frame (`docs/cache.md`): raw FFN-residual score -> scorer enhancement
 (``ffn``: identity, ``clces``: cross-layer rank consistency) -> 3x3 binomial spatial smoothing of patch scores ->
-hybrid ranking against the key diversity of stored tokens -> protection (``+inf``) -> triage.
-Every function here is pure and vectorised; shapes: ``B`` streams, ``S`` new frames, ``P`` tokens per frame,
-``T`` stored tokens, ``H`` heads, ``D`` head dim.
+hybrid ranking against the key diversity of stored tokens -> protection (``+inf``) -> triage. `score_ranking`
+chains these steps (`TokenRanker`); every function here is pure and vectorised. Shapes: ``B`` streams, ``S`` new
+frames, ``P`` tokens per frame, ``T`` stored tokens, ``H`` heads, ``D`` head dim.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, TypeVar
 
 import torch
 import torch.nn.functional as F
 
 from .registry import Registry
+
+if TYPE_CHECKING:
+    from .configuration_streamvggt import StreamCacheConfig
 
 SCORERS = Registry("scorer")
 # Masses are scores; a zero score would make a token weightless in merging.
@@ -25,11 +29,15 @@ MIN_MASS = 1e-6
 class ScoringContext:
     """What a scorer may look at for the current step of one layer.
 
-    Attributes:
-        layer_idx: the global layer being compressed.
-        tokens_per_frame: ``P``.
-        rank_history: normalised ranks ``[B, S, P]`` of the raw scores of the layers already processed in this step
-            (reset every step: CLCES keeps no memory across frames).
+    Attributes
+    ----------
+    layer_idx : int
+        The global layer being compressed.
+    tokens_per_frame : int
+        ``P``.
+    rank_history : list of torch.Tensor
+        Normalised ranks ``[B, S, P]`` of the raw scores of the layers already processed in this step (reset every
+        step: CLCES keeps no memory across frames).
     """
 
     layer_idx: int
@@ -37,8 +45,19 @@ class ScoringContext:
     rank_history: list[torch.Tensor] = field(default_factory=list)
 
 
+ScorerT = TypeVar("ScorerT", bound="TokenScorer")
+
+
 class TokenScorer:
-    """Interface: ``enhance(raw [B, S, P], context) -> [B, S, P]``, higher = keep."""
+    """Interface: ``enhance(raw [B, S, P], context) -> [B, S, P]``, higher = keep.
+
+    A scorer with parameters overrides `from_cache_config` to read them from the `StreamCacheConfig`.
+    """
+
+    @classmethod
+    def from_cache_config(cls: type[ScorerT], cache_config: StreamCacheConfig) -> ScorerT:
+        """The scorer configured by ``cache_config`` (the base class takes no parameters)."""
+        return cls()
 
     def enhance(self, raw_scores: torch.Tensor, context: ScoringContext) -> torch.Tensor:
         raise NotImplementedError
@@ -75,11 +94,18 @@ def smooth_patch_scores(
 def key_diversity(keys: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
     """Diversity ``d_i = mean_h (1 - cos(k_i^h, m_h))`` of stored tokens, ``m_h`` the mean normalised candidate key.
 
-    Args:
-        keys: ``[B, H, T, D]`` stored keys.
-        candidates: ``[B, T]`` bool, the tokens that define the mean (the unprotected stored ones).
-    Returns ``[B, T]`` (meaningful on the candidates). Computed with norms and contractions only, so no normalised
-    copy of the cache is materialised.
+    Parameters
+    ----------
+    keys : torch.Tensor
+        ``[B, H, T, D]`` stored keys.
+    candidates : torch.Tensor
+        ``[B, T]`` bool, the tokens that define the mean (the unprotected stored ones).
+
+    Returns
+    -------
+    torch.Tensor
+        ``[B, T]`` (meaningful on the candidates). Computed with norms and contractions only, so no normalised copy
+        of the cache is materialised.
     """
     # Computed in float64 and rounded to 1e-9, so that mathematically equal diversities (two candidates are always
     # equidistant from their mean) tie exactly and the stable slot order decides, instead of float32 kernel noise
@@ -119,11 +145,16 @@ def hybrid_ranking(
     """Ranking score ``r [B, T]``: ``beta * norm(s)`` for new tokens, ``(1 - beta) * norm(d)`` for old ones, and
     ``+inf`` for protected tokens (so top-k keeps them with no special case).
 
-    Args:
-        new_scores: ``[B, T]`` enhanced, smoothed scores (meaningful where ``is_new``).
-        diversity: ``[B, T]`` key diversity (meaningful on old tokens).
-        is_new: ``[B, T]`` bool, tokens of the current step.
-        protected: ``[B, T]`` bool.
+    Parameters
+    ----------
+    new_scores : torch.Tensor
+        ``[B, T]`` enhanced, smoothed scores (meaningful where ``is_new``).
+    diversity : torch.Tensor
+        ``[B, T]`` key diversity (meaningful on old tokens).
+    is_new, protected : torch.Tensor
+        ``[B, T]`` bool: the tokens of the current step; the protected tokens.
+    beta : float
+        Weight of the new tokens' scores against the old tokens' diversity.
     """
     new_candidates = is_new & ~protected
     old_candidates = ~is_new & ~protected

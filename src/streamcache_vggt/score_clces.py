@@ -12,10 +12,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from .score_base import SCORERS, ScoringContext, TokenScorer, normalised_ranks
+
+if TYPE_CHECKING:
+    from .configuration_streamvggt import StreamCacheConfig
 
 
 @SCORERS.register("clces")
@@ -33,11 +37,15 @@ class CLCESScorer(TokenScorer):
     window: int = 5
     strength: float = 0.5
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.window < 1:
             raise ValueError(f"CLCES window must be >= 1, got {self.window}")
         if self.strength < 0:
             raise ValueError(f"CLCES strength (lambda) must be >= 0, got {self.strength}")
+
+    @classmethod
+    def from_cache_config(cls, cache_config: StreamCacheConfig) -> "CLCESScorer":
+        return cls(window=cache_config.clces_window, strength=cache_config.clces_lambda)
 
     def enhance(self, raw_scores: torch.Tensor, context: ScoringContext) -> torch.Tensor:
         history = context.rank_history

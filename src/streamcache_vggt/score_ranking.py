@@ -1,0 +1,107 @@
+"""`TokenRanker`: the ranking pipeline of cache compression, from raw FFN scores to one ranking per layer.
+
+Per global layer and step (`docs/cache.md`, "Scores"): the scorer enhances the new tokens' raw FFN-residual scores
+(``ffn``: unchanged, ``clces``: cross-layer rank consistency), patch scores are smoothed on the patch grid, the old
+tokens are scored by key diversity, and the two sets are min-max normalised and weighted by ``beta`` into one hybrid
+ranking with protected tokens at ``+inf``. The camera caches rank by key diversity alone.
+
+Shape symbols: ``B`` streams, ``H`` heads, ``T`` stored tokens of a layer, ``D`` head dim, ``N`` new tokens of the
+step (``S`` frames of ``P`` tokens).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import torch
+
+from .score_base import SCORERS, ScoringContext, TokenScorer, hybrid_ranking, key_diversity, smooth_patch_scores
+
+if TYPE_CHECKING:
+    from .configuration_streamvggt import StreamCacheConfig
+
+
+@dataclass
+class TokenRanker:
+    """Ranks the stored and new tokens of a cache layer for the compressors (higher = keep).
+
+    Parameters
+    ----------
+    scorer : TokenScorer
+        Enhances the new tokens' raw scores (``SCORERS`` by name in the cache config).
+    spatial_alpha : float, default 0.5
+        Weight of the 3x3 binomial smoothing of patch scores.
+    hybrid_beta : float, default 0.5
+        Weight of the new tokens' scores against the old tokens' key diversity.
+    """
+
+    scorer: TokenScorer
+    spatial_alpha: float = 0.5
+    hybrid_beta: float = 0.5
+    _context: ScoringContext | None = field(default=None, init=False, repr=False, compare=False)
+    _grid: tuple[int, int] = field(default=(0, 0), init=False, repr=False, compare=False)
+    _patch_start_idx: int = field(default=0, init=False, repr=False, compare=False)
+
+    @classmethod
+    def from_cache_config(cls, cache_config: StreamCacheConfig) -> "TokenRanker":
+        return cls(
+            scorer=SCORERS.from_cache_config(cache_config.scorer, cache_config),
+            spatial_alpha=cache_config.spatial_alpha,
+            hybrid_beta=cache_config.hybrid_beta,
+        )
+
+    def begin_step(self, tokens_per_frame: int, grid_size: tuple[int, int], patch_start_idx: int) -> None:
+        """Start a step: the scorer's cross-layer context is reset (nothing is remembered across frames)."""
+        self._context = ScoringContext(layer_idx=0, tokens_per_frame=tokens_per_frame)
+        self._grid, self._patch_start_idx = grid_size, patch_start_idx
+
+    def end_step(self) -> None:
+        self._context = None
+
+    def new_token_scores(self, layer_idx: int, raw_scores: torch.Tensor) -> torch.Tensor:
+        """Enhanced, smoothed scores ``[B, N]`` of this step's tokens from their raw FFN scores ``[B, N]``.
+
+        Called once per global layer in layer order (the scorer's context accumulates over the layers of a step).
+        """
+        context = self._context
+        if context is None:
+            raise RuntimeError("TokenRanker.new_token_scores called outside a step (call begin_step first)")
+        context.layer_idx = layer_idx
+        batch, num_new = raw_scores.shape
+        raw = raw_scores.float().view(batch, num_new // context.tokens_per_frame, context.tokens_per_frame)
+        enhanced = self.scorer.enhance(raw, context)
+        smoothed = smooth_patch_scores(enhanced, self._grid, self._patch_start_idx, self.spatial_alpha)
+        return smoothed.reshape(batch, num_new)
+
+    def rank(
+        self, keys: torch.Tensor, protected: torch.Tensor, new_scores: torch.Tensor, first_new: int
+    ) -> torch.Tensor:
+        """Hybrid ranking ``[B, T]`` of a layer's filled slots; protected tokens rank at ``+inf``.
+
+        Parameters
+        ----------
+        keys : torch.Tensor
+            ``[B, H, T, D]`` the filled slots (stored tokens, then this step's ``N`` tokens from ``first_new``).
+        protected : torch.Tensor
+            ``[B, T]`` bool.
+        new_scores : torch.Tensor
+            ``[B, N]`` the new tokens' scores from `new_token_scores`.
+        first_new : int
+            Slot of the first new token (``T - N``).
+        """
+        batch, stored = protected.shape
+        is_new = (torch.arange(stored, device=protected.device) >= first_new).unsqueeze(0).expand(batch, -1)
+        diversity = key_diversity(keys, ~is_new & ~protected)
+        scores = torch.zeros(batch, stored, dtype=new_scores.dtype, device=new_scores.device)
+        scores[:, first_new:] = new_scores
+        return hybrid_ranking(scores, diversity, is_new, protected, self.hybrid_beta)
+
+    @staticmethod
+    def rank_by_diversity(keys: torch.Tensor, protected: torch.Tensor) -> torch.Tensor:
+        """Key-diversity ranking ``[B, T]`` of stored tokens (camera caches); protected tokens at ``+inf``."""
+        diversity = key_diversity(keys, ~protected)
+        return torch.where(protected, torch.full_like(diversity, float("inf")), diversity)
+
+
+__all__ = ["TokenRanker"]
