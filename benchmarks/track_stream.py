@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 
 import torch
-
 from _common import Timer, moving_texture_stream, rss_bytes, tiny_model
 
 
@@ -28,8 +27,8 @@ def main() -> None:
     height, width = 42, 56
     queries = torch.rand(1, args.points, 2, generator=generator) * torch.tensor([width - 1.0, height - 1.0])
     budget = model.config.depth * 8 * 17
-    stream = model.stream(moving_texture_stream(args.frames, height, width), query_points=queries,
-                          compressor="evict", budget=budget, camera_budget=128, track_window=args.window)
+    session = model.new_session(compressor="evict", budget=budget, camera_budget=128, track_window=args.window)
+    stream = model.stream(moving_texture_stream(args.frames, height, width), query_points=queries, session=session)
     timer = Timer()
     print(f"tiny fixture model with track head, {height}x{width} frames, {args.points} query points, "
           f"track_window {args.window}, {args.threads} thread(s)\n")
@@ -40,7 +39,7 @@ def main() -> None:
             output = next(stream)
         if index in (10, 50, 100, 200, 300, 500, 1000) or index == args.frames:
             cache = output.cache
-            print(f"| {index} | {timer.median_around(index):.2f} | {cache.tracker.cached_bytes:,} | "
+            print(f"| {index} | {timer.median_around(index):.2f} | {session.tracker.cached_bytes:,} | "
                   f"{cache.memory_bytes():,} | {rss_bytes() / 2**20:.0f} |")
 
 

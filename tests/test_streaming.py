@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conftest import assert_matches_reference
 from PIL import Image
 
 from streamcache_vggt import StreamCacheConfig
 from streamcache_vggt.cache_streamvggt import StreamVGGTCache
 from streamcache_vggt.stream_session import StreamVGGTSession
-from conftest import assert_matches_reference
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 UNBOUNDED = StreamCacheConfig(compressor="none")
@@ -201,9 +201,9 @@ def test_streaming_tracks_equal_the_batch_track_head_on_the_prefix(tiny_model, i
 def test_streaming_track_memory_is_bounded(tiny_model, images, fixture_inputs):
     frames = [images[:, i % 3].roll(i, -1) for i in range(8)]
     sizes = []
-    for output in tiny_model.stream(frames, query_points=fixture_inputs["query_points"], compressor="none",
-                                    track_window=3):
-        sizes.append(output.cache.tracker.cached_bytes)
+    session = tiny_model.new_session(compressor="none", track_window=3)
+    for output in tiny_model.stream(frames, query_points=fixture_inputs["query_points"], session=session):
+        sizes.append(session.tracker.cached_bytes)
         assert output.track.shape == (1, 1, 3, 2) and torch.isfinite(output.track).all()
     assert len(set(sizes)) == 1
 
@@ -219,3 +219,20 @@ def test_session_resume_continues_streaming_tracks(tiny_model, images, fixture_i
     continued = list(tiny_model.stream(frames[3:], session=resumed))
     for mine, expected in zip(continued, uninterrupted[3:]):
         assert torch.equal(mine.track, expected.track) and torch.equal(mine.vis, expected.vis)
+
+
+def test_streaming_tracks_live_on_the_session_not_the_cache(tiny_model, images, fixture_inputs):
+    """The forward takes the session explicitly for streaming tracks (as sam2_video's forward takes its session)."""
+    queries = fixture_inputs["query_points"]
+    session = tiny_model.new_session(compressor="none", track_window=3)
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="StreamVGGTSession"):
+            tiny_model(images[:, :1], query_points=queries, cache=session.cache)
+        assert session.cache.frames_seen == 0  # rejected before anything changed
+        first = tiny_model(images[:, :1], query_points=queries, session=session)
+        assert session.tracker is not None and not hasattr(session.cache, "tracker")
+        second = tiny_model(images[:, 1:2], session=session)  # later steps continue the session's tracks
+    torch.testing.assert_close(first.track[:, 0], queries)
+    assert second.track.shape == first.track.shape
+    with pytest.raises(ValueError, match="not both"), torch.no_grad():
+        tiny_model(images[:, 2:3], session=session, cache=tiny_model.new_session().cache)

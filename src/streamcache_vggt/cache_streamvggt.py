@@ -11,22 +11,22 @@ Shape symbols: ``B`` streams, ``H`` heads, ``T`` stored tokens of a layer, ``D``
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import torch
 from transformers.cache_utils import Cache
 
-from dataclasses import dataclass
-
-from .cache_budget import BudgetAllocator
+from .cache_budget import BUDGET_ALLOCATORS, BudgetAllocator
+from .cache_camera import StreamCameraCache
 from .cache_layers import StreamCacheLayer, export_layer, import_layer
-from .compress_base import COMPRESSORS, PROTECTED, RETAINED, Compressor
-from .compress_evict import EvictCompressor
-from .compress_hybrid import HybridCompressor
-from .compress_merge import MergeCompressor
-from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
-from .score_base import MIN_MASS, SCORERS, ScoringContext, hybrid_ranking, key_diversity, smooth_patch_scores
-from .score_clces import CLCESScorer
-from .score_ffn_norm import FFNNormScorer  # noqa: F401  (registers scorer "ffn"; also ships the file to the Hub)
+from .cache_policies import COMPRESSORS
 from .cache_token_meta import TokenMeta
+from .compress_base import PROTECTED, RETAINED, Compressor, TriageResult
+from .compress_evict import EvictCompressor
+from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
+from .score_base import MIN_MASS
+from .score_ranking import TokenRanker
 
 
 @dataclass
@@ -48,139 +48,48 @@ class LayerStats:
     bytes: int
 
 
-def build_compressor(cache_config: StreamCacheConfig) -> Compressor:
-    """The compressor strategy named by ``cache_config.compressor``, with its parameters."""
-    name = cache_config.compressor
-    if name == "merge":
-        return MergeCompressor(merge_into_protected=cache_config.merge_into_protected)
-    if name == "hybrid":
-        return HybridCompressor(
-            merge_ratio=cache_config.merge_ratio,
-            merge=MergeCompressor(merge_into_protected=cache_config.merge_into_protected),
-            evict=EvictCompressor(),
-        )
-    return COMPRESSORS.build(name)
-
-
-def build_scorer(cache_config: StreamCacheConfig):
-    if cache_config.scorer == "clces":
-        return CLCESScorer(window=cache_config.clces_window, strength=cache_config.clces_lambda)
-    return SCORERS.build(cache_config.scorer)
-
-
-class StreamCameraCache:
-    """KV caches of the camera-head trunk (one token per frame and iteration).
-
-    ``"exact"`` mode keeps ``iterations x trunk_depth`` caches, ``"reference"`` mode ``trunk_depth`` caches shared by
-    the iterations. All caches always hold the same number of tokens, so they live in one `StreamCacheLayer` whose
-    batch dim is ``num_caches x B`` (cache ``c`` of stream ``b`` is row ``c * B + b``): a step compresses every
-    camera cache with one call instead of one per cache. During a step each cache appends its new entries after the
-    committed length; `end_step` commits them.
-    """
-
-    def __init__(self, trunk_depth: int, iterations: int, mode: str):
-        self.mode = mode
-        self.trunk_depth = trunk_depth
-        self.iterations = iterations
-        self.num_caches = trunk_depth * iterations if mode == "exact" else trunk_depth
-        self.storage = StreamCacheLayer()
-        self._pending = [0] * self.num_caches
-        self._step_meta: TokenMeta | None = None
-
-    def layer_index(self, iteration: int, block: int) -> int:
-        return iteration * self.trunk_depth + block if self.mode == "exact" else block
-
-    @property
-    def entries_per_frame(self) -> int:
-        """Tokens a frame adds to one camera cache (every iteration appends to a shared cache)."""
-        return 1 if self.mode == "exact" else self.iterations
-
-    def stored_length(self, layer_idx: int) -> int:
-        return self.storage.length + self._pending[layer_idx]
-
-    def begin_step(self, batch: int, frame_indices: torch.Tensor, device: torch.device) -> None:
-        self._step_meta = TokenMeta.for_new_tokens(batch, frame_indices, 1, device)
-        self._pending = [0] * self.num_caches
-
-    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int):
-        """Append to cache ``layer_idx``; returns its committed + pending entries for this attention call."""
-        storage = self.storage
-        batch, heads, new_tokens, head_dim = key_states.shape
-        if not storage.is_initialized:
-            storage.allocate(self.num_caches * batch, heads, head_dim, 4 * new_tokens, key_states)
-        start = storage.length + self._pending[layer_idx]
-        storage.ensure_capacity(start + new_tokens)
-        rows = slice(layer_idx * batch, (layer_idx + 1) * batch)
-        storage.keys[rows, :, start : start + new_tokens] = key_states
-        storage.values[rows, :, start : start + new_tokens] = value_states
-        storage.meta.write(start, self._step_meta.to(key_states.device), rows=rows)
-        self._pending[layer_idx] += new_tokens
-        return storage.keys[rows, :, : start + new_tokens], storage.values[rows, :, : start + new_tokens]
-
-    def commit(self) -> None:
-        if len(set(self._pending)) > 1:
-            raise RuntimeError(f"camera caches received unequal numbers of entries this step: {self._pending}")
-        self.storage.length += self._pending[0]
-        self.storage.cumulative_length += self._pending[0]
-        self._pending = [0] * self.num_caches
-        self._step_meta = None
-
-    def compress(self, budget: int, compressor: Compressor) -> None:
-        """Evict by key diversity down to ``budget`` tokens per cache (frame 0 and anchors protected)."""
-        storage = self.storage
-        if storage.length <= budget:
-            return
-        stored = storage.length
-        protected = storage.meta.protected[:, :stored]
-        diversity = key_diversity(storage.keys[:, :, :stored], ~protected)
-        ranking = torch.where(protected, torch.full_like(diversity, float("inf")), diversity)
-        compressor.compress(storage, ranking, budget)
-
-    def stored_tokens(self) -> list[int]:
-        return [self.storage.length] * self.num_caches
-
-    def memory_bytes(self) -> int:
-        return self.storage.memory_bytes()
-
-    def reset(self) -> None:
-        self.storage.reset()
-        self._pending = [0] * self.num_caches
-        self._step_meta = None
-
-
 class StreamVGGTCache(Cache):
     """Streaming cache of ``B`` independent streams.
 
     Args:
-        config: the model config (number of global blocks, camera head shape).
-        cache_config: how the cache is bounded; defaults to ``config.cache_config``.
+        config (`StreamVGGTConfig`): the model config (number of global blocks, camera head shape).
+        cache_config (`StreamCacheConfig`, *optional*): how the cache is bounded; defaults to ``config.cache_config``.
+            Its policies (compressor, scorer, budget allocation) are built by name from their registries.
 
     Introspection: `frames_seen`, `stored_tokens()` (one count per global layer), `memory_bytes()`, `reset()`.
     ``get_seq_length()`` returns the tokens ever seen (``frames_seen * P``), never the stored count: positions in
-    this model never derive from cache lengths (2D RoPE is per frame).
+    this model never derive from cache lengths (2D RoPE is per frame). Per-stream state that is not KV storage
+    (anchors, streaming tracks) lives on the `StreamVGGTSession`.
     """
 
     is_compileable = False
+    layers: list[StreamCacheLayer]  # type: ignore[assignment]  # transformers types them as its layer mixins
 
     def __init__(self, config: StreamVGGTConfig, cache_config: StreamCacheConfig | None = None):
         self.config = config
-        self.cache_config = cache_config if cache_config is not None else config.cache_config
+        resolved = cache_config if cache_config is not None else config.cache_config
+        if resolved is None or isinstance(resolved, dict):
+            resolved = StreamCacheConfig.from_options(resolved or {})
+        self.cache_config: StreamCacheConfig = resolved
         super().__init__(layers=[StreamCacheLayer() for _ in range(config.depth)])
         self.camera = StreamCameraCache(
             config.camera_trunk_depth, config.camera_iterations, self.cache_config.camera_cache_mode
         )
-        self.compressor = build_compressor(self.cache_config)
-        self.scorer = build_scorer(self.cache_config)
-        self.budgets = BudgetAllocator(self.cache_config, config.depth)
+        self.compressor: Compressor = COMPRESSORS.from_cache_config(self.cache_config.compressor, self.cache_config)
+        self.ranker = TokenRanker.from_cache_config(self.cache_config)
+        self.budgets: BudgetAllocator = BUDGET_ALLOCATORS.from_cache_config(
+            self.cache_config.budget_allocation, self.cache_config, config.depth
+        )
         self._camera_compressor = EvictCompressor()
         self.frames_seen = 0
         self.num_streams: int | None = None
         self.frame_size: tuple[int, int] | None = None
         self.tokens_per_frame: int | None = None
+        self.grid_size: tuple[int, int] = (0, 0)
+        self.patch_start_idx = 0
+        self._pending_batch: int | None = None
+        self._pending_image_size: tuple[int, int] | None = None
         self._step_meta: TokenMeta | None = None
-        self._scoring_context: ScoringContext | None = None
-        #: Streaming point tracker (`track_streaming.StreamingTracker`) once queries were given.
-        self.tracker = None
         #: Per-layer `LayerStats` of the last step.
         self.last_stats: list[LayerStats] = []
         #: Set to a global layer index to record that layer's triage map of the current frame's patches.
@@ -211,7 +120,7 @@ class StreamVGGTCache(Cache):
             patch = self.config.patch_size
             grid = (height // patch, width // patch)
             tokens_per_frame = self.config.patch_start_idx + grid[0] * grid[1]
-            self._check_camera_budget(grid)
+            self._check_camera_budget()
             self.budgets.configure(tokens_per_frame, grid)  # raises a configuration error with the numbers
         self._pending_batch, self._pending_image_size = batch, (height, width)
 
@@ -219,7 +128,7 @@ class StreamVGGTCache(Cache):
     def camera_layer_budget(self) -> int:
         return self.cache_config.camera_budget // self.camera.num_caches
 
-    def _check_camera_budget(self, grid: tuple[int, int]) -> None:
+    def _check_camera_budget(self) -> None:
         entries = self.camera.entries_per_frame
         needed = entries * (1 + self.cache_config.anchor_max + 1)  # frame 0 + anchors + one new frame
         if self.camera_layer_budget < needed:
@@ -232,21 +141,27 @@ class StreamVGGTCache(Cache):
 
     def begin_step(self, frame_indices: torch.Tensor, grid_height: int, grid_width: int, patch_start_idx: int) -> None:
         """Called by the aggregator once per forward, before the first global block."""
+        if self._pending_batch is None:
+            raise RuntimeError("StreamVGGTCache.begin_step called before check_step (the model calls both)")
         if self.compressor.bounded:
             self.budgets.reallocate()
-        self._scoring_context = ScoringContext(layer_idx=0, tokens_per_frame=patch_start_idx + grid_height * grid_width)
+        tokens_per_frame = patch_start_idx + grid_height * grid_width
+        self.ranker.begin_step(tokens_per_frame, (grid_height, grid_width), patch_start_idx)
         self.last_stats = []
         self.last_triage_map = None
         self.grid_size = (grid_height, grid_width)
         self.patch_start_idx = patch_start_idx
-        tokens_per_frame = patch_start_idx + grid_height * grid_width
         batch = self._pending_batch
         self._step_meta = TokenMeta.for_new_tokens(batch, frame_indices, tokens_per_frame, frame_indices.device)
         self.camera.begin_step(batch, frame_indices, frame_indices.device)
         self.tokens_per_frame = tokens_per_frame
 
-    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int, *args, **kwargs):
+    def update(
+        self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int, *args: Any, **kwargs: Any
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Append this step's keys/values to global layer ``layer_idx``; returns stored + new for attention."""
+        if self._step_meta is None:
+            raise RuntimeError("StreamVGGTCache.update called outside a step (the aggregator calls begin_step first)")
         # With a device_map each layer lives with its block, so the metadata follows the keys' device.
         return self.layers[layer_idx].update(key_states, value_states, token_meta=self._step_meta.to(key_states.device))
 
@@ -256,19 +171,13 @@ class StreamVGGTCache(Cache):
     def compress(self, layer_idx: int, raw_scores: torch.Tensor) -> None:
         """Bring layer ``layer_idx`` back within its budget after its block finished (attend, then compress).
 
-        ``raw_scores [B, S*P]`` are the FFN-residual norms of this step's tokens. With compressor ``"none"`` the
-        cache grows without bound (the scores still become the tokens' masses).
+        ``raw_scores [B, S*P]`` are the FFN-residual norms of this step's tokens; the `TokenRanker` turns them into
+        the new tokens' masses and one ranking of the layer's tokens. With compressor ``"none"`` the cache grows
+        without bound (the scores still become the tokens' masses).
         """
-        config = self.cache_config
         layer = self.layers[layer_idx]
-        batch, num_new = raw_scores.shape
-        tokens_per_frame = self.tokens_per_frame
-        context = self._scoring_context
-        context.layer_idx = layer_idx
-        raw = raw_scores.float().view(batch, num_new // tokens_per_frame, tokens_per_frame)
-        enhanced = self.scorer.enhance(raw, context)
-        smoothed = smooth_patch_scores(enhanced, self.grid_size, self.patch_start_idx, config.spatial_alpha)
-        smoothed = smoothed.reshape(batch, num_new)
+        num_new = raw_scores.shape[1]
+        smoothed = self.ranker.new_token_scores(layer_idx, raw_scores)
         stored = layer.length
         first_new = stored - num_new
         layer.meta.mass[:, first_new:stored] = smoothed.clamp_min(MIN_MASS)
@@ -278,19 +187,23 @@ class StreamVGGTCache(Cache):
         mean_score = float("nan")
         if budget is not None and stored > budget:
             protected = layer.meta.protected[:, :stored]
-            is_new = torch.arange(stored, device=protected.device) >= first_new
-            is_new = is_new.unsqueeze(0).expand(batch, -1)
-            diversity = key_diversity(layer.keys[:, :, :stored], ~is_new & ~protected)
-            new_scores = torch.zeros(batch, stored, dtype=smoothed.dtype, device=smoothed.device)
-            new_scores[:, first_new:] = smoothed
-            ranking = hybrid_ranking(new_scores, diversity, is_new, protected, config.hybrid_beta)
+            ranking = self.ranker.rank(layer.keys[:, :, :stored], protected, smoothed, first_new)
             candidate_scores = ranking[~protected]
             mean_score = float(candidate_scores.mean()) if candidate_scores.numel() else 0.0
             self.budgets.observe(layer_idx, mean_score)
             result = self.compressor.compress(layer, ranking, budget)
         self._record(layer_idx, layer, result, budget, mean_score, first_new, stored)
 
-    def _record(self, layer_idx, layer, result, budget, mean_score, first_new, stored) -> None:
+    def _record(
+        self,
+        layer_idx: int,
+        layer: StreamCacheLayer,
+        result: TriageResult | None,
+        budget: int | None,
+        mean_score: float,
+        first_new: int,
+        stored: int,
+    ) -> None:
         # `retained` counts every stored unprotected token after the step (so retained + protected = stored);
         # `merged` / `evicted` count what left the layer in this step.
         retained = int((~layer.meta.protected[:, : layer.length]).sum())
@@ -304,7 +217,7 @@ class StreamVGGTCache(Cache):
             LayerStats(layer_idx, *counts, stored=layer.length, budget=budget, mean_score=mean_score,
                        bytes=layer.memory_bytes())
         )
-        if self.triage_layer == layer_idx:
+        if self.triage_layer == layer_idx and self.tokens_per_frame is not None:
             batch = labels.shape[0]
             patches = labels.view(batch, -1, self.tokens_per_frame)[..., self.patch_start_idx :]
             self.last_triage_map = patches.reshape(batch, -1, *self.grid_size)
@@ -323,6 +236,8 @@ class StreamVGGTCache(Cache):
 
     def release(self, frames: torch.Tensor) -> None:
         """Make the tokens of frame ``frames[b]`` ordinary candidates again (frame 0 stays protected)."""
+        if self.tokens_per_frame is None:
+            return  # nothing was stored yet
         full = torch.ones(frames.shape[0], self.tokens_per_frame, dtype=torch.bool, device=frames.device)
         for layer in self.layers:
             _set_protection(layer, frames, full, False)
@@ -334,9 +249,10 @@ class StreamVGGTCache(Cache):
         self.camera.commit()
         if self.compressor.bounded:
             self.camera.compress(self.camera_layer_budget, self._camera_compressor)
-        self._scoring_context = None
+        self.ranker.end_step()
         self.frames_seen += frames
         self.num_streams, self.frame_size = self._pending_batch, self._pending_image_size
+        self._pending_batch = self._pending_image_size = None
         self._step_meta = None
 
     # -- introspection --------------------------------------------------------------------------------------------
@@ -356,7 +272,6 @@ class StreamVGGTCache(Cache):
         for layer in self.layers:
             layer.reset()
         self.camera.reset()
-        self.tracker = None
         self.budgets.reset()
         self.frames_seen = 0
         self.num_streams = None
@@ -418,4 +333,4 @@ def _set_protection(layer: StreamCacheLayer, frames: torch.Tensor, token_mask: t
     meta.protected[:, :stored] = torch.where(selected, value, meta.protected[:, :stored])
 
 
-__all__ = ["LayerStats", "StreamCameraCache", "StreamVGGTCache", "build_compressor", "build_scorer"]
+__all__ = ["LayerStats", "StreamVGGTCache"]

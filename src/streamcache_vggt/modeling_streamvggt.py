@@ -8,22 +8,28 @@ streaming step with a `StreamVGGTCache`; ``stream`` is the generate-like frame l
 from __future__ import annotations
 
 import logging
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
 from transformers import PreTrainedModel
 from transformers import initialization as init
 
-from .model_aggregator import Aggregator, imagenet_normalisation
-from .model_blocks import LayerScale
 from .cache_streamvggt import StreamVGGTCache
 from .configuration_streamvggt import StreamVGGTConfig
 from .geometry import pose_encoding_to_extrinsics_intrinsics
 from .head_camera import CameraHead
 from .head_dpt import DPTHead
 from .input_checks import check_pixel_values
+from .model_aggregator import Aggregator, imagenet_normalisation
+from .model_backbone_dinov2 import DinoV2Backbone
+from .model_blocks import LayerScale
 from .outputs import StreamVGGTOutput
 from .stream_loop import StreamVGGTStreamingMixin
+from .stream_session import StreamVGGTSession
+
+if TYPE_CHECKING:
+    from .head_track import TrackHead
 
 logger = logging.getLogger(__name__)
 
@@ -33,7 +39,7 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
     config: StreamVGGTConfig
     base_model_prefix = "streamvggt"
     main_input_name = "pixel_values"
-    input_modalities = ("video",)
+    input_modalities = "video"
     supports_gradient_checkpointing = False
     _supports_sdpa = True
     # Residual blocks and multi-layer-reading heads must stay whole on one device (accelerate device_map).
@@ -49,10 +55,10 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
         if isinstance(module, Aggregator):
             init.normal_(module.camera_token, std=1e-6)
             init.normal_(module.register_token, std=1e-6)
-            mean, std = imagenet_normalisation()
-            init.copy_(module.image_mean, mean)
-            init.copy_(module.image_std, std)
-        elif module.__class__.__name__ == "DinoV2Backbone":
+            image_mean, image_std = imagenet_normalisation()
+            init.copy_(module.image_mean, image_mean)
+            init.copy_(module.image_std, image_std)
+        elif isinstance(module, DinoV2Backbone):
             init.trunc_normal_(module.pos_embed, std=std)
             init.normal_(module.cls_token, std=1e-6)
             init.normal_(module.register_tokens, std=1e-6)
@@ -61,7 +67,7 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
             init.zeros_(module.empty_pose_tokens)
         elif isinstance(module, LayerScale):
             # DINOv2 blocks start at 1.0, aggregator and camera-trunk blocks at 0.01 (the values of the reference).
-            init.constant_(module.gamma, getattr(module, "init_value", 1.0))
+            init.constant_(module.gamma, module.init_value)
         else:
             super()._init_weights(module)
 
@@ -75,7 +81,7 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
         self.camera_head = CameraHead(config.camera_head_settings) if config.enable_camera else None
         self.point_head = DPTHead(config.dpt_head_settings("point")) if config.enable_point else None
         self.depth_head = DPTHead(config.dpt_head_settings("depth")) if config.enable_depth else None
-        self.track_head = None
+        self.track_head: TrackHead | None = None
         if config.enable_track:
             from .head_track import TrackHead
 
@@ -95,34 +101,50 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
         self,
         pixel_values: torch.Tensor,
         query_points: torch.Tensor | None = None,
-        cache=None,
+        cache: StreamVGGTCache | None = None,
+        session: StreamVGGTSession | None = None,
         use_cache: bool = False,
         causal: bool | None = None,
         return_dict: bool = True,
         output_aggregated_tokens: bool = False,
         output_ffn_scores: bool = False,
-        **kwargs,
+        **kwargs: Any,
     ) -> StreamVGGTOutput | tuple:
         """Run the network on ``pixel_values`` ``[B, S, 3, H, W]`` (or ``[S, 3, H, W]`` for B = 1) in [0, 1].
 
         Args:
-            query_points: ``[B, N, 2]`` (or ``[N, 2]``) pixel (x, y) of points to track (needs the track head).
-            cache: a `StreamVGGTCache`: the S frames are the next frames of its B streams (streaming step). A given
-                cache is always used and updated.
-            use_cache: create a new cache when none is given and return it (the first step of a stream).
-            causal: `False` = offline VGGT, `True` = StreamVGGT frame-causal batch forward; default
-                ``config.causal``. Streaming (with a cache) is always frame-causal.
-            output_aggregated_tokens: also return every aggregator layer (memory heavy).
-            output_ffn_scores: also return the global blocks' FFN-residual token scores ``[L, B, S, P]``.
+            query_points (`torch.Tensor`, *optional*): ``[B, N, 2]`` (or ``[N, 2]``) pixel (x, y) of points to track
+                (needs the track head). In a streaming step they start streaming tracks on the step's first frame,
+                kept by the ``session``.
+            cache (`StreamVGGTCache`, *optional*): the S frames are the next frames of its B streams (streaming step).
+                A given cache is always used and updated.
+            session (`StreamVGGTSession`, *optional*): the streaming state (cache, streaming tracker) of the streams,
+                like sam2_video's inference session; its cache is used as ``cache``. Needed for streaming tracks.
+            use_cache (`bool`, defaults to `False`): create a new cache when none is given and return it (the first
+                step of a stream).
+            causal (`bool`, *optional*): `False` = offline VGGT, `True` = StreamVGGT frame-causal batch forward;
+                default ``config.causal``. Streaming (with a cache) is always frame-causal.
+            output_aggregated_tokens (`bool`, defaults to `False`): also return every aggregator layer (memory heavy).
+            output_ffn_scores (`bool`, defaults to `False`): also return the global blocks' FFN-residual token scores
+                ``[L, B, S, P]``.
         """
         if kwargs:
             raise TypeError(f"StreamVGGTModel.forward() got unexpected arguments: {sorted(kwargs)}")
         pixel_values = check_pixel_values(pixel_values, self.config.patch_size)
         causal = self.config.causal if causal is None else causal
+        if session is not None:
+            if cache is not None and cache is not session.cache:
+                raise ValueError("pass either a session or a cache, not both (a session holds its own cache)")
+            cache = session.cache
         if cache is None and use_cache:
             cache = StreamVGGTCache(self.config)
         if query_points is not None and self.track_head is None:
             raise ValueError("query_points were given but the model has no track head (config.enable_track=False)")
+        if query_points is not None and cache is not None and session is None:
+            raise ValueError(
+                "streaming tracks are kept by a StreamVGGTSession: pass session=model.new_session(...) (or "
+                "StreamVGGTSession(model.config, cache=cache)) instead of a bare cache together with query_points"
+            )
         if cache is not None:
             # Validate against the stream before any state changes, so a rejected frame leaves the cache intact.
             cache.check_step(pixel_values)
@@ -146,14 +168,14 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
             if self.camera_head is not None:
                 head_dtype = self.camera_head.embed_pose.weight.dtype
                 pose_enc_list = self.camera_head(
-                    tokens[-1][:, :, 0].to(head_dtype),
+                    _required(tokens[-1])[:, :, 0].to(head_dtype),
                     causal=causal or cache is not None,
                     camera_cache=cache.camera if cache is not None else None,
                 )
                 output.pose_enc_list = pose_enc_list
                 output.pose_enc = pose_enc_list[-1]
                 output.extrinsics, output.intrinsics = pose_encoding_to_extrinsics_intrinsics(
-                    output.pose_enc, (height, width)
+                    pose_enc_list[-1], (height, width)
                 )
             if self.depth_head is not None:
                 head_tokens = _cast_tokens(tokens, self.depth_head.norm.weight.dtype)
@@ -163,44 +185,64 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
                 output.world_points, output.world_points_conf = self.point_head(
                     head_tokens, (height, width), patch_start_idx
                 )
-        if self.track_head is not None and cache is not None and (query_points is not None or cache.tracker):
-            self._track_streaming(output, tokens, (height, width), patch_start_idx, query_points, cache)
-        elif self.track_head is not None and query_points is not None:
-            track_list, output.vis, output.track_conf = self.track_head(
-                tokens, pixel_values, patch_start_idx, query_points
-            )
-            output.track_list = tuple(track_list)
-            output.track = track_list[-1]
+        if self.track_head is not None:
+            if session is not None and (query_points is not None or session.tracker is not None):
+                self._track_streaming(output, tokens, (height, width), patch_start_idx, query_points, session)
+            elif query_points is not None:
+                track_list, output.vis, output.track_conf = self.track_head(
+                    tokens, pixel_values, patch_start_idx, query_points
+                )
+                output.track_list = tuple(track_list)
+                output.track = track_list[-1]
 
         if cache is not None:
             cache.end_step(frames)
             output.cache = cache
         return output if return_dict else output.to_tuple()
 
-
-    def _track_streaming(self, output, tokens, image_size, patch_start_idx, query_points, cache) -> None:
+    def _track_streaming(
+        self,
+        output: StreamVGGTOutput,
+        tokens: tuple[torch.Tensor | None, ...],
+        image_size: tuple[int, int],
+        patch_start_idx: int,
+        query_points: torch.Tensor | None,
+        session: StreamVGGTSession,
+    ) -> None:
         """Streaming tracks: the query frame plus a bounded window of recent frames (`track_streaming.py`).
 
-        Queries given with a step start new tracks on that step's first frame; later steps continue them.
+        Queries given with a step start new tracks on that step's first frame (the tracker lives on the session);
+        later steps continue them.
         """
         from .track_streaming import StreamingTracker
 
-        feature_maps = self.track_head.extract_feature_maps(tokens, image_size, patch_start_idx)  # [B, S, C, h, w]
+        track_head = self.track_head
+        if track_head is None:
+            raise ValueError("streaming tracks need the track head (config.enable_track=True)")
+        feature_maps = track_head.extract_feature_maps(tokens, image_size, patch_start_idx)  # [B, S, C, h, w]
         results = []
         for position in range(feature_maps.shape[1]):
             if position == 0 and query_points is not None:
-                cache.tracker = StreamingTracker(self.track_head.tracker, window_size=cache.cache_config.track_window)
-                results.append(cache.tracker.set_queries(feature_maps[:, 0], query_points, image_size))
-            else:
-                results.append(cache.tracker.step(feature_maps[:, position]))
+                tracker = StreamingTracker(track_head.tracker, window_size=session.cache_config.track_window)
+                session.tracker = tracker
+                results.append(tracker.set_queries(feature_maps[:, 0], query_points, image_size))
+            elif session.tracker is not None:
+                results.append(session.tracker.step(feature_maps[:, position]))
         iterations = len(results[0].coords_list)
         output.track_list = tuple(
             torch.stack([r.coords_list[i] for r in results], dim=1) for i in range(iterations)
         )
         output.track = output.track_list[-1]
         output.vis = torch.stack([r.vis for r in results], dim=1)
-        if results[0].conf is not None:
-            output.track_conf = torch.stack([r.conf for r in results], dim=1)
+        first_conf = results[0].conf
+        if first_conf is not None:
+            output.track_conf = torch.stack([r.conf for r in results if r.conf is not None], dim=1)
+
+
+def _required(tokens: torch.Tensor | None) -> torch.Tensor:
+    if tokens is None:
+        raise RuntimeError("the aggregator did not keep a layer a head reads (keep_layers is out of sync)")
+    return tokens
 
 
 def _cast_tokens(tokens: tuple[torch.Tensor | None, ...], dtype: torch.dtype) -> tuple[torch.Tensor | None, ...]:

@@ -9,21 +9,46 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable, Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import torch
 
-from .configuration_streamvggt import StreamCacheConfig
+from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 from .outputs import StreamVGGTOutput
 from .stream_session import StreamVGGTSession
+
+if TYPE_CHECKING:
+    from .cache_streamvggt import StreamVGGTCache
 
 logger = logging.getLogger(__name__)
 
 
-def resolve_cache_config(base: StreamCacheConfig, cache_config=None, **overrides) -> StreamCacheConfig:
+class _StreamingModel(Protocol):
+    """What the mixin needs from the model it is mixed into (`StreamVGGTModel`)."""
+
+    @property
+    def config(self) -> StreamVGGTConfig: ...
+
+    @property
+    def device(self) -> torch.device: ...
+
+    @property
+    def dtype(self) -> torch.dtype: ...
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any: ...
+
+    def new_session(
+        self, cache_config: StreamCacheConfig | dict | None = None, **options: Any
+    ) -> StreamVGGTSession: ...
+
+
+def resolve_cache_config(
+    base: StreamCacheConfig | dict | None, cache_config: StreamCacheConfig | dict | None = None, **overrides: Any
+) -> StreamCacheConfig:
     """A per-stream cache config: ``base`` updated by a `StreamCacheConfig`/dict and by field overrides."""
-    values = base.to_dict()
+    # Duck-typed: with remote code the config's sub-config may come from another copy of this module.
+    values = dict(base or {}) if isinstance(base, dict) or base is None else base.to_dict()
     if cache_config is not None:
         values.update(cache_config.to_dict() if isinstance(cache_config, StreamCacheConfig) else dict(cache_config))
     unknown = sorted(set(overrides) - StreamCacheConfig.option_names())
@@ -40,11 +65,11 @@ class FrameConverter:
     through the model's `StreamVGGTImageProcessor` (official VGGT preprocessing).
     """
 
-    def __init__(self, config, processor=None):
+    def __init__(self, config: StreamVGGTConfig, processor: Any = None):
         self.config = config
         self.processor = processor
 
-    def _processor(self):
+    def _processor(self) -> Any:
         if self.processor is None:
             from .image_processing_streamvggt import StreamVGGTImageProcessor
 
@@ -71,25 +96,27 @@ class FrameConverter:
 class StreamVGGTStreamingMixin:
     """Adds ``stream`` to `StreamVGGTModel`."""
 
-    def new_session(self, cache_config=None, **options) -> StreamVGGTSession:
+    def new_session(
+        self: _StreamingModel, cache_config: StreamCacheConfig | dict | None = None, **options: Any
+    ) -> StreamVGGTSession:
         """A fresh `StreamVGGTSession` with the model's cache config updated by ``cache_config`` / ``options``."""
         resolved = resolve_cache_config(self.config.cache_config, cache_config, **options)
         return StreamVGGTSession(self.config, cache_config=resolved, device=self.device, dtype=self.dtype)
 
     @torch.inference_mode()
     def stream(
-        self,
+        self: _StreamingModel,
         frames: Iterable[Any],
-        cache=None,
+        cache: StreamVGGTCache | None = None,
         query_points: torch.Tensor | None = None,
         *,
         session: StreamVGGTSession | None = None,
         cache_config: StreamCacheConfig | dict | None = None,
-        streamer=None,
+        streamer: Any = None,
         max_frames: int | None = None,
         progress: bool = False,
-        processor=None,
-        **options,
+        processor: Any = None,
+        **options: Any,
     ) -> Iterator[StreamVGGTOutput]:
         """Stream ``frames`` one at a time; yields a `StreamVGGTOutput` (S = 1) per frame.
 
@@ -129,7 +156,7 @@ class StreamVGGTStreamingMixin:
                 pixels = convert(frame).to(device=self.device, dtype=self.dtype)
                 # Queries start tracks on the first streamed frame; later frames continue them.
                 queries = query_points if step == 0 else None
-                output = self(pixels.unsqueeze(1), query_points=queries, cache=session.cache)
+                output = self(pixels.unsqueeze(1), query_points=queries, session=session)
                 session.after_step(output)
                 if streamer is not None:
                     streamer.put(output)
@@ -142,5 +169,6 @@ class StreamVGGTStreamingMixin:
                 bar.close()
         if streamer is not None:
             streamer.end()
+
 
 __all__ = ["FrameConverter", "StreamVGGTStreamingMixin", "resolve_cache_config"]
