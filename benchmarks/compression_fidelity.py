@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 
 import torch
-
 from _common import moving_texture_stream, tiny_model
 
 FIELDS = ("depth", "world_points", "pose_enc")

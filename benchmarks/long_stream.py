@@ -15,7 +15,6 @@ import argparse
 import statistics
 
 import torch
-
 from _common import Timer, moving_texture_stream, rss_bytes, tiny_model
 
 CHECKPOINTS = (50, 100, 250, 500, 1000)

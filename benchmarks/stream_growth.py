@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 
 import torch
-
 from _common import Timer, moving_texture_stream, rss_bytes, tiny_model
 
 

@@ -6,9 +6,9 @@ import re
 
 import pytest
 import torch
+from conftest import FIXTURES_DIR, require_fixture
 
 from streamcache_vggt import StreamCacheConfig, StreamVGGTConfig, StreamVGGTModel
-from conftest import FIXTURES_DIR, require_fixture
 
 SPEC_ARCHITECTURE = FIXTURES_DIR.parent / "spec" / "architecture.md"
 

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import pytest
 import trimesh
-
 from test_cli_reconstruct import with_fixed_field_of_view, write_video
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"

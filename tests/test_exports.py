@@ -23,7 +23,6 @@ from streamcache_vggt.exports import (
 )
 from streamcache_vggt.exports.glb import OPENCV_TO_GLTF
 
-
 S, H, W = 3, 28, 42
 PLANE_Z = 5.0
 

@@ -18,7 +18,6 @@ from streamcache_vggt.frame_sources import (
     open_frame_source,
 )
 
-
 NUM_VIDEO_FRAMES = 12
 FPS = 10
 

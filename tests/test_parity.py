@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import assert_matches_reference
 
 from streamcache_vggt import convert_official_checkpoint
-from conftest import assert_matches_reference
 
 DENSE_OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 

@@ -15,24 +15,41 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 
 from .geometry import depth_to_world_points, project_points
 
+if TYPE_CHECKING:
+    from .cache_protocols import FramePredictions, ProtectableCache
+    from .configuration_streamvggt import StreamCacheConfig
+
 NO_FRAME = -1
+
+
+def _predicted(output: FramePredictions, name: str) -> torch.Tensor:
+    value = getattr(output, name)
+    if value is None:
+        raise ValueError(f"dynamic anchors need the step's predicted {name} (enable the camera and depth heads)")
+    return value
 
 
 @dataclass
 class AnchorState:
     """Per-stream anchor bookkeeping, all tensors (saved with a session).
 
-    Attributes:
-        reference_points: ``[B, M, 3]`` world points sampled from the latest anchor's depth.
-        reference_valid: ``[B, M]`` which of them are valid.
-        last_anchor: ``[B]`` frame index of the latest anchor (0 = frame 0).
-        anchors: ``[B, K_max]`` history anchor frame indices, oldest first, ``-1`` = empty.
+    Attributes
+    ----------
+    reference_points : torch.Tensor
+        ``[B, M, 3]`` world points sampled from the latest anchor's depth.
+    reference_valid : torch.Tensor
+        ``[B, M]`` which of them are valid.
+    last_anchor : torch.Tensor
+        ``[B]`` frame index of the latest anchor (0 = frame 0).
+    anchors : torch.Tensor
+        ``[B, K_max]`` history anchor frame indices, oldest first, ``-1`` = empty.
     """
 
     reference_points: torch.Tensor
@@ -44,7 +61,7 @@ class AnchorState:
         return {f"anchors.{k}": v for k, v in self.__dict__.items()}
 
     @classmethod
-    def from_dict(cls, values: dict) -> "AnchorState | None":
+    def from_dict(cls, values: dict[str, torch.Tensor]) -> "AnchorState | None":
         if "anchors.anchors" not in values:
             return None
         return cls(**{k[len("anchors.") :]: v for k, v in values.items() if k.startswith("anchors.")})
@@ -74,7 +91,7 @@ class AnchorPolicy:
     stride: int = 10
 
     @classmethod
-    def from_cache_config(cls, cache_config) -> "AnchorPolicy":
+    def from_cache_config(cls, cache_config: StreamCacheConfig) -> "AnchorPolicy":
         return cls(
             tau=cache_config.anchor_tau,
             eta=cache_config.anchor_eta,
@@ -86,26 +103,30 @@ class AnchorPolicy:
     def enabled(self) -> bool:
         return self.max_anchors > 0
 
-    def _sample(self, output, frame: int) -> tuple[torch.Tensor, torch.Tensor]:
-        depth = output.depth[:, frame, ..., 0].float()  # [B, H, W]
-        points = depth_to_world_points(depth, output.intrinsics[:, frame].float(), output.extrinsics[:, frame].float())
+    def _sample(self, output: FramePredictions, frame: int) -> tuple[torch.Tensor, torch.Tensor]:
+        depth = _predicted(output, "depth")[:, frame, ..., 0].float()  # [B, H, W]
+        intrinsics, extrinsics = _predicted(output, "intrinsics"), _predicted(output, "extrinsics")
+        points = depth_to_world_points(depth, intrinsics[:, frame].float(), extrinsics[:, frame].float())
         points = points.flatten(1, 2)[:, :: self.stride]
         valid = torch.isfinite(depth) & (depth > 0)
         return points, valid.flatten(1)[:, :: self.stride]
 
-    def coverage(self, state: AnchorState, output, frame: int) -> torch.Tensor:
+    def coverage(self, state: AnchorState, output: FramePredictions, frame: int) -> torch.Tensor:
         """``rho_t [B]``: fraction of the reference anchor's valid samples visible in frame ``frame`` of ``output``."""
-        height, width = output.depth.shape[2:4]
-        pixels, z = project_points(state.reference_points, output.extrinsics[:, frame].float(),
-                                   output.intrinsics[:, frame].float())
+        height, width = _predicted(output, "depth").shape[2:4]
+        extrinsics, intrinsics = _predicted(output, "extrinsics"), _predicted(output, "intrinsics")
+        pixels, z = project_points(state.reference_points, extrinsics[:, frame].float(), intrinsics[:, frame].float())
         inside = (z > 0) & (pixels[..., 0] >= 0) & (pixels[..., 0] <= width - 1)
         inside &= (pixels[..., 1] >= 0) & (pixels[..., 1] <= height - 1)
         valid = state.reference_valid
         return (inside & valid).sum(-1).float() / valid.sum(-1).clamp_min(1).float()
 
-    def protected_tokens(self, output, frame: int, patch_size: int, patch_start_idx: int) -> torch.Tensor:
+    def protected_tokens(
+        self, output: FramePredictions, frame: int, patch_size: int, patch_start_idx: int
+    ) -> torch.Tensor:
         """``[B, P]`` bool: the camera token and the top ``eta`` patches by patch-averaged depth confidence."""
-        confidence = F.avg_pool2d(output.depth_conf[:, frame].float().unsqueeze(1), patch_size).flatten(1)  # [B, h*w]
+        depth_conf = _predicted(output, "depth_conf")
+        confidence = F.avg_pool2d(depth_conf[:, frame].float().unsqueeze(1), patch_size).flatten(1)  # [B, h*w]
         count = math.ceil(self.eta * confidence.shape[1])
         top = confidence.topk(count, dim=1).indices + patch_start_idx
         mask = torch.zeros(confidence.shape[0], patch_start_idx + confidence.shape[1], dtype=torch.bool,
@@ -114,9 +135,11 @@ class AnchorPolicy:
         mask[:, 0] = True  # the camera token is always kept
         return mask
 
-    def after_frame(self, cache, state: AnchorState | None, output) -> AnchorState:
-        """Update anchors after the heads predicted the frames of ``output`` (one step). Returns the new state."""
-        frames = output.frame_indices.tolist()
+    def after_frame(
+        self, cache: ProtectableCache, state: AnchorState | None, output: FramePredictions
+    ) -> AnchorState | None:
+        """Update anchors after the heads predicted the frames of ``output`` (one step); returns the new state."""
+        frames = _predicted(output, "frame_indices").tolist()
         for position, frame in enumerate(frames):
             if state is None:  # the stream's first frame: frame 0 is the first coverage reference
                 points, valid = self._sample(output, position)
@@ -137,7 +160,15 @@ class AnchorPolicy:
             self._add_anchor(cache, state, output, position, frame, new_anchor)
         return state
 
-    def _add_anchor(self, cache, state: AnchorState, output, position: int, frame: int, streams: torch.Tensor):
+    def _add_anchor(
+        self,
+        cache: ProtectableCache,
+        state: AnchorState,
+        output: FramePredictions,
+        position: int,
+        frame: int,
+        streams: torch.Tensor,
+    ) -> None:
         # FIFO: streams at capacity release their oldest anchor first.
         oldest = state.anchors[:, 0]
         full = streams & (oldest != NO_FRAME) & (state.anchors != NO_FRAME).all(-1)

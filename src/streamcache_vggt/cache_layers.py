@@ -3,8 +3,8 @@
 A layer holds the compressor strategy it was configured with (policies are not layer subclasses). ``update``
 writes the new tokens into the tail of the buffers and returns the filled prefix for this step's attention;
 ``compress`` then shrinks the stored set back to the layer's budget in place ("attend, then compress",
-`docs/cache.md`). Buffers grow geometrically only while the cache is unbounded, so no frame ever copies the
-whole cache.
+`docs/cache.md`). Buffers grow geometrically, so no frame ever copies the whole cache; ``reserve_tokens``
+preallocates a known capacity on first use instead.
 """
 
 from __future__ import annotations
@@ -16,17 +16,32 @@ from .cache_token_meta import TokenMeta
 
 
 class StreamCacheLayer(DynamicLayer):
-    """Keys ``[B, H, T, D]`` (after k-norm and RoPE), values, and `TokenMeta` for one attention layer."""
+    """Keys ``[B, H, T, D]`` (after k-norm and RoPE), values, and `TokenMeta` for one attention layer.
+
+    Args:
+        reserve_tokens (`int`, defaults to 0): capacity to allocate on the first `update`; the buffers are at least
+            twice the first step's tokens and double when they run out.
+
+    Only the first `length` slots are meaningful; `is_initialized` says whether buffers exist at all.
+    """
 
     is_croppable = False  # eviction and merging cannot be undone
     is_compileable = False
+    keys: torch.Tensor
+    values: torch.Tensor
+    meta: TokenMeta
 
     def __init__(self, reserve_tokens: int = 0):
         super().__init__()
-        self.reserve_tokens = reserve_tokens  # capacity to preallocate on first use (budget + one frame)
+        self.reserve_tokens = reserve_tokens
         self.length = 0
         self.cumulative_length = 0
-        self.meta: TokenMeta | None = None
+        self._drop_buffers()
+
+    def _drop_buffers(self) -> None:
+        self.keys = self.values = torch.empty(0)
+        self.meta = TokenMeta.empty(0, 0, torch.device("cpu"))
+        self.is_initialized = False
 
     # -- storage --------------------------------------------------------------------------------------------------
 
@@ -126,9 +141,7 @@ class StreamCacheLayer(DynamicLayer):
         )
 
     def reset(self) -> None:
-        self.keys = self.values = None
-        self.meta = None
-        self.is_initialized = False
+        self._drop_buffers()
         self.length = 0
         self.cumulative_length = 0
 
@@ -138,13 +151,11 @@ class StreamCacheLayer(DynamicLayer):
             for name, tensor in self.meta.items():
                 setattr(self.meta, name, tensor[indices])
 
-    reorder_cache = batch_select_indices
+    def reorder_cache(self, beam_idx: torch.LongTensor) -> None:
+        self.batch_select_indices(beam_idx)
 
     def crop(self, max_length: int) -> None:
         raise NotImplementedError("StreamCacheLayer cannot be cropped: compressed tokens cannot be restored")
-
-
-__all__ = ["StreamCacheLayer"]
 
 
 def export_layer(layer: StreamCacheLayer, prefix: str) -> tuple[dict[str, torch.Tensor], dict]:
@@ -161,7 +172,9 @@ def export_layer(layer: StreamCacheLayer, prefix: str) -> tuple[dict[str, torch.
     return tensors, meta
 
 
-def import_layer(layer: StreamCacheLayer, prefix: str, tensors: dict, meta: dict, device: torch.device) -> None:
+def import_layer(
+    layer: StreamCacheLayer, prefix: str, tensors: dict[str, torch.Tensor], meta: dict, device: torch.device
+) -> None:
     """Restore a layer saved by `export_layer` with the same capacity (so resumed attention is bit-identical)."""
     layer.length, layer.cumulative_length = meta["length"], meta["cumulative_length"]
     if f"{prefix}.keys" not in tensors:
@@ -179,4 +192,4 @@ def import_layer(layer: StreamCacheLayer, prefix: str, tensors: dict, meta: dict
         tensor[:, : layer.length] = tensors[f"{prefix}.meta.{name}"].to(device)
 
 
-__all__ += ["export_layer", "import_layer"]
+__all__ = ["StreamCacheLayer", "export_layer", "import_layer"]

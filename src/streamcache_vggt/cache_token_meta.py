@@ -16,12 +16,18 @@ import torch
 class TokenMeta:
     """Metadata of the tokens of one cache layer, ``[B, T]`` each.
 
-    Attributes:
-        frame: stream frame index the token came from (a merged token keeps its target's).
-        token: index within its frame (0 camera, 1..R registers, then patches row-major).
-        mass: information weight used when merging (> 0).
-        merged: how many original tokens the slot now represents (1 for an untouched token).
-        protected: frame-0 and anchor tokens, never evicted or merged away.
+    Attributes
+    ----------
+    frame
+        stream frame index the token came from (a merged token keeps its target's).
+    token
+        index within its frame (0 camera, 1..R registers, then patches row-major).
+    mass
+        information weight used when merging (> 0).
+    merged
+        how many original tokens the slot now represents (1 for an untouched token).
+    protected
+        frame-0 and anchor tokens, never evicted or merged away.
     """
 
     frame: torch.Tensor

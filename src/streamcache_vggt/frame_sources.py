@@ -27,7 +27,6 @@ from typing import Any
 
 from PIL import Image, UnidentifiedImageError
 
-
 logger = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")

@@ -9,15 +9,28 @@ a per-(iteration, block) KV cache so that streaming equals the batch causal forw
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import nn
 
-from .model_blocks import Block, Mlp, frame_causal_mask
 from .configuration_streamvggt import CameraHeadSettings
 from .head_activations import activate_pose
+from .model_blocks import Block, Mlp, frame_causal_mask
+
+if TYPE_CHECKING:
+    from .cache_protocols import CameraCache
 
 
 class CameraHead(nn.Module):
+    """Camera head of VGGT (official ``CameraHead``): ``iterations`` adaLN-modulated trunk passes, one pose each.
+
+    Parameters
+    ----------
+    settings : CameraHeadSettings
+        Width, trunk depth, iterations and the trunk blocks' settings.
+    """
+
     def __init__(self, settings: CameraHeadSettings):
         super().__init__()
         dim = settings.dim_in
@@ -33,14 +46,16 @@ class CameraHead(nn.Module):
         self.pose_branch = Mlp(dim, dim // 2, out_features=settings.pose_encoding_dim)
 
     def forward(
-        self, camera_tokens: torch.Tensor, causal: bool = False, camera_cache=None
+        self, camera_tokens: torch.Tensor, causal: bool = False, camera_cache: CameraCache | None = None
     ) -> tuple[torch.Tensor, ...]:
         """``camera_tokens [B, S, 2C]`` -> the activated encodings of every iteration, each ``[B, S, 9]``.
 
-        Args:
-            causal: frame-causal trunk attention (batch StreamVGGT).
-            camera_cache: streaming caches with ``layer_index(iteration, block)``, ``stored_length(index)`` and
-                ``update(keys, values, index)`` (see `StreamVGGTCache.camera`); implies causal attention.
+        Parameters
+        ----------
+        causal : bool, default False
+            Frame-causal trunk attention (batch StreamVGGT).
+        camera_cache : CameraCache, optional
+            The streaming camera caches (`StreamVGGTCache.camera`); implies causal attention.
         """
         batch, frames, _ = camera_tokens.shape
         pose_tokens = self.token_norm(camera_tokens)

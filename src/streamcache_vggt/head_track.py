@@ -6,6 +6,7 @@ Shape symbols: ``B`` batch, ``S`` frames, ``N`` query points, ``H, W`` input ima
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -17,13 +18,17 @@ from .track_predictor import TrackerOutput, TrackerSettings, TrackPredictor, che
 class TrackHead(nn.Module):
     """Point tracking head of VGGT (official ``TrackHead``); keys ``feature_extractor.*`` and ``tracker.*``.
 
-    Args:
-        tracker_settings: `TrackerSettings` of the tracker (``latent_dim`` = the extractor's ``features``).
-        feature_extractor: a constructed feature extractor mapping ``(aggregated_tokens, (H, W), patch_start_idx)``
-            to ``[B, S, C, H / stride, W / stride]`` maps. If omitted, a `DPTHead` is built from
-            ``feature_extractor_settings`` (the config's ``dpt_head_settings("track")``).
-        feature_extractor_settings: settings for the default `DPTHead`; required when ``feature_extractor`` is
-            not given.
+    Parameters
+    ----------
+    tracker_settings
+        `TrackerSettings` of the tracker (``latent_dim`` = the extractor's ``features``).
+    feature_extractor
+        a constructed feature extractor mapping ``(aggregated_tokens, (H, W), patch_start_idx)``
+        to ``[B, S, C, H / stride, W / stride]`` maps. If omitted, a `DPTHead` is built from
+        ``feature_extractor_settings`` (the config's ``dpt_head_settings("track")``).
+    feature_extractor_settings
+        settings for the default `DPTHead`; required when ``feature_extractor`` is
+        not given.
     """
 
     def __init__(
@@ -64,7 +69,7 @@ class TrackHead(nn.Module):
 
     def extract_feature_maps(
         self,
-        aggregated_tokens: list[torch.Tensor] | tuple[torch.Tensor, ...],
+        aggregated_tokens: Sequence[torch.Tensor | None],
         image_size: tuple[int, int],
         patch_start_idx: int,
     ) -> torch.Tensor:
@@ -74,7 +79,7 @@ class TrackHead(nn.Module):
 
     def forward(
         self,
-        aggregated_tokens: list[torch.Tensor] | tuple[torch.Tensor, ...],
+        aggregated_tokens: Sequence[torch.Tensor | None],
         images: torch.Tensor,
         patch_start_idx: int,
         query_points: torch.Tensor,
@@ -82,22 +87,30 @@ class TrackHead(nn.Module):
     ) -> TrackerOutput:
         """Track ``query_points`` given on frame 0.
 
-        Args:
-            aggregated_tokens: aggregator layers, each ``[B, S, P, C2]``.
-            images: ``[B, S, 3, H, W]`` input images in [0, 1].
-            patch_start_idx: index of the first patch token.
-            query_points: ``[B, N, 2]`` pixels ``(x, y)`` of frame 0, inside the image.
-            iters: refinement iterations (default: the settings' ``iters``).
+        Parameters
+        ----------
+        aggregated_tokens
+            aggregator layers, each ``[B, S, P, C2]``.
+        images
+            ``[B, S, 3, H, W]`` input images in [0, 1].
+        patch_start_idx
+            index of the first patch token.
+        query_points
+            ``[B, N, 2]`` pixels ``(x, y)`` of frame 0, inside the image.
+        iters
+            refinement iterations (default: the settings' ``iters``).
 
-        Returns:
-            `TrackerOutput`: ``coords_list`` (per iteration, ``[B, S, N, 2]`` pixels), ``vis``, ``conf`` ``[B, S, N]``.
+        Returns
+        -------
+        `TrackerOutput`: ``coords_list`` (per iteration, ``[B, S, N, 2]`` pixels), ``vis``, ``conf`` ``[B, S, N]``.
         """
         if images.ndim != 5:
             raise ValueError(f"images must have shape [B, S, 3, H, W], got {list(images.shape)}")
+        image_size = (int(images.shape[-2]), int(images.shape[-1]))
         # Validate before the (expensive) feature extractor runs.
-        check_query_points(query_points, images.shape[0], tuple(images.shape[-2:]))
-        feature_maps = self.extract_feature_maps(aggregated_tokens, tuple(images.shape[-2:]), patch_start_idx)
-        return self.tracker(query_points, feature_maps, iters=iters, image_size=tuple(images.shape[-2:]))
+        check_query_points(query_points, images.shape[0], image_size)
+        feature_maps = self.extract_feature_maps(aggregated_tokens, image_size, patch_start_idx)
+        return self.tracker(query_points, feature_maps, iters=iters, image_size=image_size)
 
 
 __all__ = ["TrackHead"]

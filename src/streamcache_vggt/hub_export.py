@@ -158,10 +158,7 @@ def export_for_hub(
         pipe.save_pretrained(out_dir, max_shard_size=max_shard_size)
     finally:
         for cls, value in previous:
-            if value is None:
-                cls._auto_class = None
-            else:
-                cls._auto_class = value
+            setattr(cls, "_auto_class", value)
         if had_custom_pipelines:
             model.config.custom_pipelines = previous_pipelines
         elif "custom_pipelines" in model.config.__dict__:

@@ -29,7 +29,6 @@ from transformers.image_utils import ChannelDimension, PILImageResampling, infer
 from transformers.processing_utils import ImagesKwargs, Unpack
 from transformers.utils import TensorType, logging
 
-
 logger = logging.get_logger(__name__)
 
 PREPROCESSING_MODES = ("crop", "pad")
@@ -239,7 +238,7 @@ class StreamVGGTImageProcessor(PilBackend):
             raise ValueError("No images were given to the image processor.")
         return flat
 
-    def process_image(
+    def process_image(  # type: ignore[override]  # a single image in, as the backend calls it
         self,
         image: Any,
         input_data_format: str | ChannelDimension | None = None,
@@ -261,7 +260,7 @@ class StreamVGGTImageProcessor(PilBackend):
 
     # ------------------------------------------------------------------ processing
 
-    def _preprocess(
+    def _preprocess(  # type: ignore[override]  # this processor's own options (valid_kwargs), not the resize ones
         self,
         images: list[np.ndarray],
         mode: str,

@@ -12,14 +12,19 @@ frame-causal batch mode because a frame's tokens only ever attend to themselves 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import nn
 
+from .configuration_streamvggt import AggregatorSettings
 from .model_backbone_dinov2 import DinoV2Backbone
 from .model_blocks import Block, frame_causal_mask
-from .configuration_streamvggt import AggregatorSettings
-from .outputs import StreamVGGTAggregatorOutput
 from .model_rope import RotaryPositionEmbedding2D, patch_positions
+from .outputs import StreamVGGTAggregatorOutput
+
+if TYPE_CHECKING:
+    from .cache_protocols import AggregatorCache
 
 # ImageNet statistics: the model takes images in [0, 1] and normalises them itself, like the reference.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -33,7 +38,16 @@ def imagenet_normalisation(device: torch.device | None = None) -> tuple[torch.Te
 
 
 class Aggregator(nn.Module):
-    """DINOv2 patch embedding + camera/register tokens + ``L`` x (frame block, global block)."""
+    """DINOv2 patch embedding + camera/register tokens + ``L`` x (frame block, global block).
+
+    Parameters
+    ----------
+    settings : AggregatorSettings
+        Depth, register tokens, RoPE frequency, the blocks' and the backbone's settings.
+    """
+
+    image_mean: torch.Tensor
+    image_std: torch.Tensor
 
     def __init__(self, settings: AggregatorSettings):
         super().__init__()
@@ -53,7 +67,7 @@ class Aggregator(nn.Module):
         self.register_buffer("image_mean", mean, persistent=False)
         self.register_buffer("image_std", std, persistent=False)
 
-    def special_tokens(self, frame_indices: torch.LongTensor, batch_size: int) -> torch.Tensor:
+    def special_tokens(self, frame_indices: torch.Tensor, batch_size: int) -> torch.Tensor:
         """Camera + register tokens for frames with stream indices ``frame_indices [S]``: ``[B*S, 1+R, C]``."""
         row = (frame_indices > 0).long()  # 0 for the stream's first frame, 1 afterwards
         tokens = torch.cat([self.camera_token, self.register_token], dim=2)[0, row]  # [S, 1+R, C]
@@ -63,18 +77,23 @@ class Aggregator(nn.Module):
         self,
         pixel_values: torch.Tensor,
         causal: bool = False,
-        cache=None,
+        cache: AggregatorCache | None = None,
         keep_layers: set[int] | None = None,
         return_ffn_scores: bool = False,
     ) -> StreamVGGTAggregatorOutput:
         """Aggregate ``pixel_values [B, S, 3, H, W]`` (in [0, 1]).
 
-        Args:
-            causal: frame-causal global attention (ignored with a cache, which is always causal).
-            cache: a `StreamVGGTCache` holding the earlier frames of the ``B`` streams (streaming mode).
-            keep_layers: aggregated layers to return (`None` = all); the others are returned as `None`, so a
-                forward never holds more ``[B, S, P, 2C]`` tensors than the heads read.
-            return_ffn_scores: also return the global blocks' FFN-residual token scores ``[L, B, S, P]``.
+        Parameters
+        ----------
+        causal : bool, default False
+            Frame-causal global attention (ignored with a cache, which is always causal).
+        cache : AggregatorCache, optional
+            The streaming cache (`StreamVGGTCache`) holding the earlier frames of the ``B`` streams.
+        keep_layers : set of int, optional
+            Aggregated layers to return (`None` = all); the others are returned as `None`, so a forward never holds
+            more ``[B, S, P, 2C]`` tensors than the heads read.
+        return_ffn_scores : bool, default False
+            Also return the global blocks' FFN-residual token scores ``[L, B, S, P]``.
         """
         batch, frames, _, height, width = pixel_values.shape
         grid_h, grid_w = height // self.patch_size, width // self.patch_size

@@ -10,8 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .model_blocks import Block
 from .configuration_streamvggt import BackboneSettings
+from .model_blocks import Block
 
 
 class PatchEmbed(nn.Module):

@@ -8,12 +8,17 @@ load without renaming.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from .configuration_streamvggt import TransformerBlockSettings
 from .model_rope import RotaryPositionEmbedding2D
+
+if TYPE_CHECKING:
+    from .cache_protocols import BlockCache
 
 
 class LayerScale(nn.Module):
@@ -55,6 +60,8 @@ class Attention(nn.Module):
         # Never let an attention backend infer causality from the shapes (hf_conventions.md, trap #3).
         self.is_causal = False
         self.qkv = nn.Linear(settings.dim, 3 * settings.dim, bias=settings.qkv_bias)
+        self.q_norm: nn.Module
+        self.k_norm: nn.Module
         if settings.qk_norm:
             self.q_norm = nn.LayerNorm(self.head_dim, eps=settings.qk_norm_eps)
             self.k_norm = nn.LayerNorm(self.head_dim, eps=settings.qk_norm_eps)
@@ -68,16 +75,21 @@ class Attention(nn.Module):
         hidden_states: torch.Tensor,
         rope: tuple[torch.Tensor, torch.Tensor] | None = None,
         attention_mask: torch.Tensor | None = None,
-        cache=None,
+        cache: BlockCache | None = None,
         cache_layer_idx: int | None = None,
     ) -> torch.Tensor:
         """``hidden_states [B, N, C]`` -> ``[B, N, C]``.
 
-        Args:
-            rope: ``(cos, sin)`` tables broadcastable to ``[B, heads, N, head_dim]``, or `None` for no RoPE.
-            attention_mask: boolean ``[N, N_kv]`` (True = attend), only for the batch frame-causal mode.
-            cache: an object with ``update(keys, values, layer_idx) -> (all_keys, all_values)`` (streaming).
-            cache_layer_idx: index of this block's layer in ``cache``.
+        Parameters
+        ----------
+        rope : tuple of torch.Tensor, optional
+            ``(cos, sin)`` tables broadcastable to ``[B, heads, N, head_dim]``; `None` for no RoPE.
+        attention_mask : torch.Tensor, optional
+            Boolean ``[N, N_kv]`` (True = attend), only for the frame-causal modes with several frames.
+        cache : BlockCache, optional
+            Streaming: ``update(keys, values, layer_idx) -> (all_keys, all_values)``.
+        cache_layer_idx : int, optional
+            Index of this block's layer in ``cache`` (required with a cache).
         """
         batch, num_tokens, channels = hidden_states.shape
         qkv = self.qkv(hidden_states).reshape(batch, num_tokens, 3, self.num_heads, self.head_dim)
@@ -88,6 +100,8 @@ class Attention(nn.Module):
             query = RotaryPositionEmbedding2D.rotate(query, cos, sin)
             key = RotaryPositionEmbedding2D.rotate(key, cos, sin)
         if cache is not None:
+            if cache_layer_idx is None:
+                raise ValueError("an attention block with a cache needs its cache_layer_idx")
             key, value = cache.update(key, value, cache_layer_idx)
         attended = F.scaled_dot_product_attention(query, key, value, attn_mask=attention_mask, is_causal=False)
         attended = attended.transpose(1, 2).reshape(batch, num_tokens, channels)
@@ -111,7 +125,7 @@ class Block(nn.Module):
         hidden_states: torch.Tensor,
         rope: tuple[torch.Tensor, torch.Tensor] | None = None,
         attention_mask: torch.Tensor | None = None,
-        cache=None,
+        cache: BlockCache | None = None,
         cache_layer_idx: int | None = None,
         return_ffn_score: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:

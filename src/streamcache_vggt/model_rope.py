@@ -15,7 +15,7 @@ from torch import nn
 
 def patch_positions(
     grid_height: int, grid_width: int, num_special_tokens: int, device: torch.device | None = None
-) -> torch.LongTensor:
+) -> torch.Tensor:
     """Positions of one frame's tokens: ``[P, 2]`` (row, col), specials at (0, 0), patches row-major from (1, 1)."""
     rows = torch.arange(1, grid_height + 1, device=device)
     cols = torch.arange(1, grid_width + 1, device=device)
@@ -36,7 +36,7 @@ class RotaryPositionEmbedding2D(nn.Module):
         self.base = float(base)
 
     def cos_sin(
-        self, positions: torch.LongTensor, head_dim: int, dtype: torch.dtype
+        self, positions: torch.Tensor, head_dim: int, dtype: torch.dtype
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Tables for ``positions [..., N, 2]``: ``cos, sin`` of shape ``[..., N, head_dim]``.
 

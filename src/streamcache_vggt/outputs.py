@@ -7,9 +7,13 @@ Shape symbols: ``B`` batch (independent streams), ``S`` frames in this call, ``H
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from transformers.utils import ModelOutput
+
+if TYPE_CHECKING:
+    from .cache_streamvggt import StreamVGGTCache
 
 
 @dataclass
@@ -18,15 +22,15 @@ class StreamVGGTAggregatorOutput(ModelOutput):
 
     Args:
         aggregated_tokens (`tuple[torch.FloatTensor]`): one ``[B, S, P, C2]`` tensor per aggregator layer:
-            ``cat(frame_block_i_out, global_block_i_out)`` on channels.
+            ``cat(frame_block_i_out, global_block_i_out)`` on channels (`None` for layers no head reads).
         patch_start_idx (`int`): index of the first patch token in a frame (1 camera + registers).
         ffn_scores (`torch.FloatTensor`, *optional*): ``[L, B, S, P]`` L2 norm of each global block's FFN residual
             (only when requested; the compressors' raw token score).
     """
 
-    aggregated_tokens: tuple[torch.FloatTensor, ...] | None = None
+    aggregated_tokens: tuple[torch.Tensor | None, ...] | None = None
     patch_start_idx: int | None = None
-    ffn_scores: torch.FloatTensor | None = None
+    ffn_scores: torch.Tensor | None = None
 
 
 @dataclass
@@ -56,22 +60,22 @@ class StreamVGGTOutput(ModelOutput):
         frame_indices (`torch.LongTensor` of shape ``[S]``, *optional*): stream frame index of every output frame.
     """
 
-    pose_enc: torch.FloatTensor | None = None
-    pose_enc_list: tuple[torch.FloatTensor, ...] | None = None
-    depth: torch.FloatTensor | None = None
-    depth_conf: torch.FloatTensor | None = None
-    world_points: torch.FloatTensor | None = None
-    world_points_conf: torch.FloatTensor | None = None
-    extrinsics: torch.FloatTensor | None = None
-    intrinsics: torch.FloatTensor | None = None
-    track: torch.FloatTensor | None = None
-    track_list: tuple[torch.FloatTensor, ...] | None = None
-    vis: torch.FloatTensor | None = None
-    track_conf: torch.FloatTensor | None = None
-    aggregated_tokens: tuple[torch.FloatTensor, ...] | None = None
-    ffn_scores: torch.FloatTensor | None = None
-    cache: object | None = None
-    frame_indices: torch.LongTensor | None = None
+    pose_enc: torch.Tensor | None = None
+    pose_enc_list: tuple[torch.Tensor, ...] | None = None
+    depth: torch.Tensor | None = None
+    depth_conf: torch.Tensor | None = None
+    world_points: torch.Tensor | None = None
+    world_points_conf: torch.Tensor | None = None
+    extrinsics: torch.Tensor | None = None
+    intrinsics: torch.Tensor | None = None
+    track: torch.Tensor | None = None
+    track_list: tuple[torch.Tensor, ...] | None = None
+    vis: torch.Tensor | None = None
+    track_conf: torch.Tensor | None = None
+    aggregated_tokens: tuple[torch.Tensor | None, ...] | None = None
+    ffn_scores: torch.Tensor | None = None
+    cache: StreamVGGTCache | None = None
+    frame_indices: torch.Tensor | None = None
 
 
 __all__ = ["StreamVGGTAggregatorOutput", "StreamVGGTOutput"]

@@ -27,10 +27,9 @@ from __future__ import annotations
 
 import logging
 import os
-import types
 from collections import deque
 from collections.abc import Iterable, Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch
@@ -40,6 +39,9 @@ from .configuration_streamvggt import StreamCacheConfig
 from .frame_sources import Frame, FrameSource, open_frame_source
 from .image_processing_streamvggt import StreamVGGTImageProcessor
 from .stream_session import StreamVGGTSession
+
+if TYPE_CHECKING:
+    from .modeling_streamvggt import StreamVGGTModel
 
 logger = logging.getLogger(__name__)
 
@@ -140,10 +142,10 @@ class StreamingReconstructionPipeline(Pipeline):
         float32 on the CPU. A field whose head is disabled is ``None``.
     """
 
-    _load_processor = False
+    _load_processor = False  # type: ignore[assignment]  # the base declares these flags as None ("infer")
     _load_image_processor = None  # load the saved processor when there is one; otherwise build it from the config
-    _load_feature_extractor = False
-    _load_tokenizer = False
+    _load_feature_extractor = False  # type: ignore[assignment]
+    _load_tokenizer = False  # type: ignore[assignment]
 
     def __init__(self, model, image_processor=None, mode: str | None = None, **kwargs: Any) -> None:
         if image_processor is None:
@@ -197,7 +199,9 @@ class StreamingReconstructionPipeline(Pipeline):
 
     # -- the call: inputs -> frames, one stream per call ----------------------------------------------------------
 
-    def __call__(self, inputs: Any, **kwargs: Any) -> dict | list[dict] | Iterator[dict]:
+    def __call__(  # type: ignore[override]  # one input (a stream) per call
+        self, inputs: Any, **kwargs: Any
+    ) -> dict | list[dict] | Iterator[dict]:
         """Reconstruct ``inputs`` (see the module docstring for the accepted inputs and the return type)."""
         for name in ("batch_size", "num_workers"):
             value = kwargs.pop(name, None)
@@ -256,7 +260,7 @@ class StreamingReconstructionPipeline(Pipeline):
         **cache_options: Any,
     ) -> _StreamDriver:
         if session is None:
-            session = self.model.new_session(cache_config, **cache_options)
+            session = cast("StreamVGGTModel", self.model).new_session(cache_config, **cache_options)
         elif cache_config is not None or cache_options:
             raise ValueError("Pass either `session=` (to continue a stream) or cache options, not both.")
         self.session = session
@@ -264,7 +268,7 @@ class StreamingReconstructionPipeline(Pipeline):
 
     # -- preprocess -> forward -> postprocess -----------------------------------------------------------------------
 
-    def preprocess(self, frame: Any) -> dict[str, Any]:
+    def preprocess(self, frame: Any) -> dict[str, Any]:  # type: ignore[override]  # one frame, no parameters
         name = timestamp = None
         if isinstance(frame, Frame):
             name, timestamp, frame = frame.name, frame.timestamp, frame.image
@@ -274,10 +278,13 @@ class StreamingReconstructionPipeline(Pipeline):
                 raise ValueError(f"a tensor frame must be [3, H, W] in [0, 1], got shape {tuple(frame.shape)}")
             pixel_values = frame.unsqueeze(0)
         else:
-            pixel_values = self.image_processor(images=[frame], return_tensors="pt")["pixel_values"]
+            processor = cast(Any, self.image_processor)
+            pixel_values = processor(images=[frame], return_tensors="pt")["pixel_values"]
         return {"pixel_values": pixel_values, "name": name, "timestamp": timestamp}
 
-    def _forward(self, model_inputs: dict[str, Any], stream: _StreamDriver) -> dict[str, Any]:
+    def _forward(  # type: ignore[override]  # the stream driver replaces the generic forward parameters
+        self, model_inputs: dict[str, Any], stream: _StreamDriver
+    ) -> dict[str, Any]:
         output = stream.step(model_inputs["pixel_values"])
         # Keep only this frame's predictions (B = S = 1), not the cache: the session stays with the driver.
         predictions = {
@@ -291,7 +298,9 @@ class StreamingReconstructionPipeline(Pipeline):
         predictions["name"], predictions["timestamp"] = model_inputs["name"], model_inputs["timestamp"]
         return predictions
 
-    def postprocess(self, model_outputs: dict[str, Any], return_tensors: str = "np") -> dict[str, Any]:
+    def postprocess(  # type: ignore[override]  # one frame's predictions
+        self, model_outputs: dict[str, Any], return_tensors: str = "np"
+    ) -> dict[str, Any]:
         image = (model_outputs.pop("pixel_values").float().clamp(0, 1) * 255).round().to(torch.uint8)
         result: dict[str, Any] = {
             "frame_index": model_outputs.pop("frame_index"),
@@ -316,7 +325,7 @@ def _is_single_frame(value: Any) -> bool:
     return isinstance(value, Frame) or hasattr(value, "convert")  # a PIL image
 
 
-def _take(frames: Iterable[Any], max_frames: int | None) -> types.GeneratorType:
+def _take(frames: Iterable[Any], max_frames: int | None) -> Iterator[Any]:
     # A generator (not any iterable) so that the base class machinery treats the input as a lazy stream.
     for index, frame in enumerate(frames):
         if max_frames is not None and index >= max_frames:

@@ -155,10 +155,14 @@ class TrackerSettings:
 class TrackerOutput(NamedTuple):
     """Tracker predictions.
 
-    Attributes:
-        coords_list: one ``[B, S, N, 2]`` tensor per iteration, input-image pixels ``(x, y)``; frame 0 is the query.
-        vis: ``[B, S, N]`` visibility probability.
-        conf: ``[B, S, N]`` confidence probability (``None`` without ``predict_conf``).
+    Attributes
+    ----------
+    coords_list
+        one ``[B, S, N, 2]`` tensor per iteration, input-image pixels ``(x, y)``; frame 0 is the query.
+    vis
+        ``[B, S, N]`` visibility probability.
+    conf
+        ``[B, S, N]`` confidence probability (``None`` without ``predict_conf``).
     """
 
     coords_list: list[torch.Tensor]
@@ -277,16 +281,23 @@ class TrackPredictor(nn.Module):
     ) -> TrackerOutput:
         """Run the refinement iterations.
 
-        Args:
-            pyramid: levels ``[B, S, C, h_i, w_i]`` from `prepare_feature_maps`; frame 0 is the query frame.
-            query_features: ``[B, N, C]`` from `sample_query_features`.
-            query_coords: ``[B, N, 2]`` queries in feature-map pixels.
-            iters: number of iterations (>= 1).
-            init_coords: optional ``[B, S, N, 2]`` starting estimates in feature-map pixels (default: the query in
-                every frame, as in the reference); frame 0 is pinned to the query either way.
+        Parameters
+        ----------
+        pyramid
+            levels ``[B, S, C, h_i, w_i]`` from `prepare_feature_maps`; frame 0 is the query frame.
+        query_features
+            ``[B, N, C]`` from `sample_query_features`.
+        query_coords
+            ``[B, N, 2]`` queries in feature-map pixels.
+        iters
+            number of iterations (>= 1).
+        init_coords
+            optional ``[B, S, N, 2]`` starting estimates in feature-map pixels (default: the query in
+            every frame, as in the reference); frame 0 is pinned to the query either way.
 
-        Returns:
-            `TrackerOutput` with coordinates in input-image pixels.
+        Returns
+        -------
+        `TrackerOutput` with coordinates in input-image pixels.
         """
         if iters < 1:
             raise ValueError(f"iters must be >= 1, got {iters}")
@@ -351,14 +362,20 @@ class TrackPredictor(nn.Module):
     ) -> TrackerOutput:
         """Track ``query_points`` (given on frame 0) through all frames.
 
-        Args:
-            query_points: ``[B, N, 2]`` input-image pixels ``(x, y)`` on frame 0.
-            feature_maps: ``[B, S, C, h, w]`` track features (before ``fmap_norm``).
-            iters: refinement iterations (default ``settings.iters``).
-            image_size: ``(H, W)`` of the input image for the range check (default ``stride * (h, w)``).
+        Parameters
+        ----------
+        query_points
+            ``[B, N, 2]`` input-image pixels ``(x, y)`` on frame 0.
+        feature_maps
+            ``[B, S, C, h, w]`` track features (before ``fmap_norm``).
+        iters
+            refinement iterations (default ``settings.iters``).
+        image_size
+            ``(H, W)`` of the input image for the range check (default ``stride * (h, w)``).
 
-        Returns:
-            `TrackerOutput`: ``coords_list`` (``iters`` x ``[B, S, N, 2]``), ``vis`` and ``conf`` ``[B, S, N]``.
+        Returns
+        -------
+        `TrackerOutput`: ``coords_list`` (``iters`` x ``[B, S, N, 2]``), ``vis`` and ``conf`` ``[B, S, N]``.
         """
         self.check_feature_maps(feature_maps)
         height, width = feature_maps.shape[-2:]

@@ -44,12 +44,18 @@ from .track_predictor import TrackPredictor, check_query_points
 class StreamingTrackOutput(NamedTuple):
     """Tracker output for one streamed frame.
 
-    Attributes:
-        coords: ``[B, N, 2]`` input-image pixels ``(x, y)`` of the last iteration.
-        coords_list: one ``[B, N, 2]`` tensor per iteration.
-        vis: ``[B, N]`` visibility probability.
-        conf: ``[B, N]`` confidence probability (``None`` without ``predict_conf``).
-        frame_index: frames since the query frame (0 = the query frame itself).
+    Attributes
+    ----------
+    coords
+        ``[B, N, 2]`` input-image pixels ``(x, y)`` of the last iteration.
+    coords_list
+        one ``[B, N, 2]`` tensor per iteration.
+    vis
+        ``[B, N]`` visibility probability.
+    conf
+        ``[B, N]`` confidence probability (``None`` without ``predict_conf``).
+    frame_index
+        frames since the query frame (0 = the query frame itself).
     """
 
     coords: torch.Tensor
@@ -161,13 +167,18 @@ class StreamingTracker:
     ) -> StreamingTrackOutput:
         """Start tracking ``query_points`` given on this frame (drops any previous state).
 
-        Args:
-            feature_map: ``[B, C, h, w]`` track feature map of the query frame (before ``fmap_norm``).
-            query_points: ``[B, N, 2]`` input-image pixels ``(x, y)``.
-            image_size: ``(H, W)`` of the input image for the range check (default ``stride * (h, w)``).
+        Parameters
+        ----------
+        feature_map
+            ``[B, C, h, w]`` track feature map of the query frame (before ``fmap_norm``).
+        query_points
+            ``[B, N, 2]`` input-image pixels ``(x, y)``.
+        image_size
+            ``(H, W)`` of the input image for the range check (default ``stride * (h, w)``).
 
-        Returns:
-            The output for the query frame (the batch tracker on this frame alone).
+        Returns
+        -------
+        The output for the query frame (the batch tracker on this frame alone).
         """
         self.reset()
         pyramid = self._frame_pyramid(feature_map)
@@ -192,11 +203,14 @@ class StreamingTracker:
     def step(self, feature_map: torch.Tensor) -> StreamingTrackOutput:
         """Track the queries into a new frame.
 
-        Args:
-            feature_map: ``[B, C, h, w]`` track feature map of the new frame (before ``fmap_norm``).
+        Parameters
+        ----------
+        feature_map
+            ``[B, C, h, w]`` track feature map of the new frame (before ``fmap_norm``).
 
-        Returns:
-            `StreamingTrackOutput` for the new frame.
+        Returns
+        -------
+        `StreamingTrackOutput` for the new frame.
         """
         if not self.has_queries:
             raise RuntimeError("StreamingTracker.step() called before set_queries()")
@@ -257,6 +271,8 @@ class StreamingTracker:
         filled, slot = self._num_filled, self._newest_slot
         window = [level[:, :filled] for level in self._levels]
         init_coords = self._estimates[:, :filled] if self._estimates is not None else None
+        if self._query_features is None or self._query_coords is None:
+            raise RuntimeError("StreamingTracker.step called before set_queries")
         output = self.tracker.refine(window, self._query_features, self._query_coords, self.iters, init_coords)
         if self._estimates is not None:
             self._estimates[:, :filled] = output.coords.detach() / float(self.tracker.settings.stride)

@@ -82,15 +82,23 @@ class EfficientUpdateFormer(nn.Module):
     tracks never attend to each other directly, so the cost is linear in N. Output: residual from the projected
     input, LayerNorm, ``flow_head``.
 
-    Args:
-        input_dim: width of the tracker's transformer input.
-        hidden_size: width D of the blocks.
-        output_dim: ``2 + latent_dim`` (coordinate delta, feature delta).
-        time_depth / space_depth: number of time blocks / space steps (``space_depth`` divides ``time_depth``;
-            0 disables space attention and the virtual tracks).
-        num_heads, mlp_ratio: attention heads and MLP expansion of every block.
-        num_virtual_tracks: K.
-        eps: LayerNorm epsilon.
+    Parameters
+    ----------
+    input_dim
+        width of the tracker's transformer input.
+    hidden_size
+        width D of the blocks.
+    output_dim
+        ``2 + latent_dim`` (coordinate delta, feature delta).
+    time_depth, space_depth
+        number of time blocks / space steps (``space_depth`` divides ``time_depth``;
+        0 disables space attention and the virtual tracks).
+    num_heads, mlp_ratio
+        attention heads and MLP expansion of every block.
+    num_virtual_tracks
+        K.
+    eps
+        LayerNorm epsilon.
     """
 
     def __init__(

@@ -28,15 +28,21 @@ def bilinear_sample(
 ) -> torch.Tensor:
     """Bilinearly sample ``inputs`` at pixel coordinates.
 
-    Args:
-        inputs: ``[M, C, h, w]`` maps.
-        coords: ``[M, H_out, W_out, 2]`` pixel coordinates ``(x, y)`` into the maps.
-        padding_mode: ``"border"`` or ``"zeros"`` (see `torch.nn.functional.grid_sample`).
-        align_corners: pixel-centre convention; ``True`` maps coordinate 0 / ``size - 1`` to the first / last
-            pixel centre.
+    Parameters
+    ----------
+    inputs
+        ``[M, C, h, w]`` maps.
+    coords
+        ``[M, H_out, W_out, 2]`` pixel coordinates ``(x, y)`` into the maps.
+    padding_mode
+        ``"border"`` or ``"zeros"`` (see `torch.nn.functional.grid_sample`).
+    align_corners
+        pixel-centre convention; ``True`` maps coordinate 0 / ``size - 1`` to the first / last
+        pixel centre.
 
-    Returns:
-        ``[M, C, H_out, W_out]`` samples.
+    Returns
+    -------
+    ``[M, C, H_out, W_out]`` samples.
     """
     height, width = inputs.shape[-2:]
     if align_corners:
@@ -51,12 +57,16 @@ def bilinear_sample(
 def sample_point_features(feature_map: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Read the features of ``points`` from one map per batch element (bilinear, border padding).
 
-    Args:
-        feature_map: ``[B, C, h, w]``.
-        points: ``[B, N, 2]`` pixel coordinates ``(x, y)`` of the map.
+    Parameters
+    ----------
+    feature_map
+        ``[B, C, h, w]``.
+    points
+        ``[B, N, 2]`` pixel coordinates ``(x, y)`` of the map.
 
-    Returns:
-        ``[B, N, C]``.
+    Returns
+    -------
+    ``[B, N, C]``.
     """
     samples = bilinear_sample(feature_map, points.unsqueeze(2), padding_mode="border")  # [B, C, N, 1]
     return samples.squeeze(-1).transpose(1, 2)
@@ -69,8 +79,9 @@ def sincos_pos_embed_2d(embed_dim: int, height: int, width: int) -> torch.Tensor
     ``[sin(pos * omega), cos(pos * omega)]`` with ``omega_k = 10000 ** (-k / (D / 4))``. Computed in float64
     on the CPU, then cast to float32, like the reference (so the result does not depend on the device).
 
-    Returns:
-        ``[1, embed_dim, height, width]`` float32.
+    Returns
+    -------
+    ``[1, embed_dim, height, width]`` float32.
     """
     if embed_dim % 4 != 0:
         raise ValueError(f"2-D sin/cos positional embedding needs embed_dim divisible by 4, got {embed_dim}")
@@ -94,12 +105,16 @@ def flow_embedding_2d(flows: torch.Tensor, channels: int, freq_scale: float = 10
     Frequencies are ``arange(0, channels, 2) * (freq_scale / channels)`` (they grow linearly, as in the
     reference; with random weights this makes the tracker sensitive to fp rounding, see the fixture README).
 
-    Args:
-        flows: ``[..., 2]`` displacements ``(dx, dy)`` in feature-map pixels.
-        channels: channels per axis (even).
+    Parameters
+    ----------
+    flows
+        ``[..., 2]`` displacements ``(dx, dy)`` in feature-map pixels.
+    channels
+        channels per axis (even).
 
-    Returns:
-        ``[..., 2 * channels]``: ``[emb(dx), emb(dy)]``, each ``[sin f0, cos f0, sin f1, cos f1, ...]``.
+    Returns
+    -------
+    ``[..., 2 * channels]``: ``[emb(dx), emb(dy)]``, each ``[sin f0, cos f0, sin f1, cos f1, ...]``.
     """
     if channels % 2 != 0:
         raise ValueError(f"flow embedding needs an even number of channels per axis, got {channels}")
@@ -112,12 +127,16 @@ def flow_embedding_2d(flows: torch.Tensor, channels: int, freq_scale: float = 10
 def build_correlation_pyramid(feature_maps: torch.Tensor, num_levels: int) -> list[torch.Tensor]:
     """Average-pool pyramid of (already normalised) feature maps.
 
-    Args:
-        feature_maps: ``[B, S, C, h, w]``.
-        num_levels: number of levels; level ``i`` has size ``floor(h / 2**i) x floor(w / 2**i)``.
+    Parameters
+    ----------
+    feature_maps
+        ``[B, S, C, h, w]``.
+    num_levels
+        number of levels; level ``i`` has size ``floor(h / 2**i) x floor(w / 2**i)``.
 
-    Returns:
-        ``num_levels`` tensors ``[B, S, C, h_i, w_i]`` (level 0 is ``feature_maps`` itself).
+    Returns
+    -------
+    ``num_levels`` tensors ``[B, S, C, h_i, w_i]`` (level 0 is ``feature_maps`` itself).
     """
     batch, frames, channels = feature_maps.shape[:3]
     pyramid = [feature_maps]
@@ -138,14 +157,20 @@ def sample_correlation(
 ) -> torch.Tensor:
     """Correlate track features with every pyramid level and read a ``(2r+1)^2`` window around each estimate.
 
-    Args:
-        pyramid: levels ``[B, S, C, h_i, w_i]`` from `build_correlation_pyramid`.
-        track_features: ``[B, S, N, C]`` current features of every track in every frame.
-        coords: ``[B, S, N, 2]`` current position estimates, level-0 pixels ``(x, y)``.
-        radius: window radius ``r``.
+    Parameters
+    ----------
+    pyramid
+        levels ``[B, S, C, h_i, w_i]`` from `build_correlation_pyramid`.
+    track_features
+        ``[B, S, N, C]`` current features of every track in every frame.
+    coords
+        ``[B, S, N, 2]`` current position estimates, level-0 pixels ``(x, y)``.
+    radius
+        window radius ``r``.
 
-    Returns:
-        ``[B, S, N, L * (2r+1)^2]``, levels concatenated in order (zeros outside the maps).
+    Returns
+    -------
+    ``[B, S, N, L * (2r+1)^2]``, levels concatenated in order (zeros outside the maps).
     """
     batch, frames, points, channels = track_features.shape
     window = 2 * radius + 1

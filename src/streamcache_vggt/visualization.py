@@ -13,10 +13,14 @@ TRIAGE_COLOURS = np.array([[0, 200, 0], [255, 150, 0], [220, 0, 0], [40, 90, 255
 def render_triage_map(image, labels: torch.Tensor, alpha: float = 0.45) -> Image.Image:
     """Overlay a ``[h, w]`` triage map on a frame: green retained, orange merged, red evicted, blue protected.
 
-    Args:
-        image: the frame as a ``[3, H, W]`` tensor in [0, 1], an ``[H, W, 3]`` uint8 array or a PIL image.
-        labels: ``[h, w]`` labels from ``cache.last_triage_map[b, s]`` (one per patch).
-        alpha: opacity of the colours.
+    Parameters
+    ----------
+    image
+        the frame as a ``[3, H, W]`` tensor in [0, 1], an ``[H, W, 3]`` uint8 array or a PIL image.
+    labels
+        ``[h, w]`` labels from ``cache.last_triage_map[b, s]`` (one per patch).
+    alpha
+        opacity of the colours.
     """
     if isinstance(image, torch.Tensor):
         if image.dim() != 3 or image.shape[0] != 3:

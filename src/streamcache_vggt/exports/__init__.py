@@ -29,7 +29,6 @@ from .reconstruction import (
     rotation_matrix_to_quaternion,
 )
 
-
 logger = logging.getLogger(__name__)
 
 

@@ -25,7 +25,6 @@ from PIL import Image
 
 from .reconstruction import Reconstruction, rotation_matrix_to_quaternion
 
-
 logger = logging.getLogger(__name__)
 
 COLMAP_DIRNAME = "colmap"

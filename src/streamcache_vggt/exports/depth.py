@@ -24,7 +24,6 @@ from PIL import Image
 
 from .reconstruction import Reconstruction, confidence_mask
 
-
 logger = logging.getLogger(__name__)
 
 DEPTH_DIRNAME = "depth"
@@ -92,7 +91,7 @@ def write_depth(
     written: list[Path] = []
     frames = []
     for index, stem in enumerate(stems):  # one file per frame; the per-pixel work above is vectorised
-        entry = {"name": recon.frame_names[index], "index": index}
+        entry = {"name": recon.names[index], "index": index}
         if float_format == "npy":
             np.save(depth_dir / f"{stem}.npy", recon.depth[index])
             np.save(depth_dir / f"{stem}_conf.npy", recon.depth_conf[index])

@@ -15,7 +15,6 @@ import numpy as np
 
 from .reconstruction import Reconstruction
 
-
 logger = logging.getLogger(__name__)
 
 GLB_FILENAME = "scene.glb"

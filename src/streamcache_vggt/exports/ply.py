@@ -10,7 +10,6 @@ import numpy as np
 
 from .reconstruction import Reconstruction
 
-
 logger = logging.getLogger(__name__)
 
 PLY_FILENAME = "points.ply"

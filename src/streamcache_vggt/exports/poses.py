@@ -18,7 +18,6 @@ import numpy as np
 
 from .reconstruction import Reconstruction, rotation_matrix_to_quaternion
 
-
 logger = logging.getLogger(__name__)
 
 POSES_FILENAME = "poses.json"
@@ -65,7 +64,7 @@ def write_poses(recon: Reconstruction, out_dir: str | os.PathLike[str]) -> list[
         "height": recon.height,
         "frames": [
             {
-                "name": recon.frame_names[index],
+                "name": recon.names[index],
                 "index": index,
                 "timestamp": float(timestamps[index]),
                 "camera_to_world": camera_to_world[index].tolist(),

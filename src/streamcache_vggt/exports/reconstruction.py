@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-
 logger = logging.getLogger(__name__)
 
 POINT_SOURCES = ("world_points", "depth")
@@ -350,11 +349,16 @@ class Reconstruction:
             "confidence": confidence[frame, row, column].astype(np.float32),
         }
 
+    @property
+    def names(self) -> list[str]:
+        """The frame names (`frame_names` as validated by ``__post_init__``)."""
+        return list(self.frame_names or [])
+
     def file_stems(self) -> list[str]:
         """Frame names without a directory or image extension, safe to use as file names."""
         stems = [
             Path(name).stem if Path(name).suffix.lower() in _IMAGE_SUFFIXES else Path(name).name
-            for name in self.frame_names
+            for name in self.names
         ]
         if len(set(stems)) != len(stems):
             raise ValueError("Frame names collide once their extensions are removed; pass unique `frame_names`.")
