@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 import pytest
 import torch
 import torch.nn.functional as F
-
 from default_compressors import (
     NUM_CAMERA_CACHES,
     NUM_GLOBAL_LAYERS,
@@ -32,10 +31,11 @@ from default_compressors import (
     layer_floor,
     synthetic_stream,
 )
+
 from streamcache_vggt.cache_layers import StreamCacheLayer
+from streamcache_vggt.cache_token_meta import TokenMeta
 from streamcache_vggt.compress_base import EVICTED, MERGED, PROTECTED, RETAINED, merge_into_targets
 from streamcache_vggt.stream_loop import resolve_cache_config
-from streamcache_vggt.cache_token_meta import TokenMeta
 
 P = TOKENS_PER_FRAME
 L = NUM_GLOBAL_LAYERS
@@ -121,7 +121,8 @@ def single_thread():
     torch.set_num_threads(threads)
 
 
-@pytest.fixture(scope="module", params=["fixture", "synthetic"])
+# The synthetic case is a 30-frame stream: its tests carry the declared `slow` marker (they still run by default).
+@pytest.fixture(scope="module", params=["fixture", pytest.param("synthetic", marks=pytest.mark.slow)])
 def case(request, fixture_inputs) -> StreamCase:
     return _fixture_case(fixture_inputs) if request.param == "fixture" else _synthetic_case()
 
@@ -359,6 +360,7 @@ def test_layer_stats_account_for_every_token(tiny_model, case, compressor):
         previous = rec.stored
 
 
+@pytest.mark.slow
 def test_dynamic_allocation_actually_moves_budget_between_layers(tiny_model):
     case = _synthetic_case()
     run = cached_run(tiny_model, case, **case.tight_options(compressor="hybrid", budget_allocation="dynamic"))
@@ -401,6 +403,7 @@ def test_frame0_keys_and_values_never_change(tiny_model, case, compressor, alloc
     assert run.records[-1].camera_stored[0] < case.frames
 
 
+@pytest.mark.slow
 def test_merge_into_protected_may_change_frame0(tiny_model):
     """The exception of §10.3: with merge_into_protected, frame-0 tokens absorb merged tokens (but never leave)."""
     case = _synthetic_case()
@@ -441,6 +444,7 @@ def test_equivalent_configurations_are_bit_identical(tiny_model, case, pair):
         ]
 
 
+@pytest.mark.slow
 def test_the_equivalences_are_not_vacuous(tiny_model, fixture_inputs):
     """evict, merge and a default hybrid really differ on these streams, and lambda > 0 really changes the scores."""
     for case in (_fixture_case(fixture_inputs), _synthetic_case()):
@@ -672,7 +676,11 @@ BATCH_CASES = [("fixture", "evict"), ("fixture", "merge"), ("fixture", "hybrid")
                ("synthetic", "hybrid")]  # (merging on the long stream runs through hybrid)
 
 
-@pytest.mark.parametrize("stream,compressor", BATCH_CASES, ids=["-".join(c) for c in BATCH_CASES])
+@pytest.mark.parametrize(
+    "stream,compressor",
+    [pytest.param(*c, marks=pytest.mark.slow) if c[0] == "synthetic" else c for c in BATCH_CASES],
+    ids=["-".join(c) for c in BATCH_CASES],
+)
 def test_streams_in_a_batch_are_independent(tiny_model, fixture_inputs, stream, compressor):
     case = _fixture_case(fixture_inputs) if stream == "fixture" else _synthetic_case()
     # Uniform budgets: the dynamic split is shared by the batch (batch-mean layer scores, cache.md §7), so only
@@ -683,6 +691,7 @@ def test_streams_in_a_batch_are_independent(tiny_model, fixture_inputs, stream, 
     assert_batch_matches_alone(pair, alone, f"{compressor} batch of 2")
 
 
+@pytest.mark.slow
 def test_a_duplicated_stream_under_dynamic_budgets_matches_running_it_alone(tiny_model):
     """With the batch-shared dynamic split, two copies of one stream must still each equal the stream alone."""
     case = _synthetic_case()
@@ -697,6 +706,7 @@ def test_a_duplicated_stream_under_dynamic_budgets_matches_running_it_alone(tiny
 # ------------------------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("compressor", ["evict", "merge", "hybrid"])
 def test_memory_stops_growing_once_the_budget_is_reached(tiny_model, compressor):
     case = _synthetic_case()

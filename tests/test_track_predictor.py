@@ -289,6 +289,7 @@ def test_streaming_equals_batch_on_prefix(tracker, feature_maps, query_points, w
             assert max_abs(streamed.conf, batch.conf[:, t]) <= tolerance(batch.conf[:, t])
 
 
+@pytest.mark.slow
 def test_streaming_memory_is_bounded_and_window_is_exact(tracker, feature_maps, query_points):
     """A long stream with a 3-frame window: constant cached bytes, and every output equals the batch tracker on
     [query frame, last 2 frames]."""
