@@ -120,8 +120,13 @@ def test_anchors_respect_the_minimum_interval_and_the_fifo():
     # anchors of stream 0 every 3 frames: 3, 6, 9; at most 2 kept (FIFO): 6, 9; stream 1: none
     assert state.anchors.tolist() == [[6, 9], [NO_FRAME, NO_FRAME]]
     assert state.last_anchor.tolist() == [9, 0]
-    assert [frames for frames, _ in cache.protected] == [[3, NO_FRAME], [6, NO_FRAME], [9, NO_FRAME]]
-    assert cache.released == [[3, NO_FRAME]]  # adding anchor 9 released the oldest one, 3
+    # from frame min_interval on, every frame asks the cache (no host decision; frames of -1 are no-ops); before it
+    # no stream can place an anchor, so nothing runs at all
+    assert len(cache.protected) == len(cache.released) == 12 - 3
+    placed = [(frame, frames) for frame, (frames, _) in enumerate(cache.protected, start=3) if frames != [-1, -1]]
+    assert placed == [(3, [3, NO_FRAME]), (6, [6, NO_FRAME]), (9, [9, NO_FRAME])]
+    released = [(frame, frames) for frame, frames in enumerate(cache.released, start=3) if frames != [-1, -1]]
+    assert released == [(9, [3, NO_FRAME])]  # adding anchor 9 released the oldest one, 3
     mask = cache.protected[0][1]
     assert mask.shape == (2, 5 + 25) and bool(mask[:, 0].all())  # the camera token is always protected
 
@@ -133,7 +138,7 @@ def test_disabled_anchors_never_protect():
     for frame in range(5):
         state = policy.after_frame(cache, state, predictions(frame, [3.0 * frame]))
     assert state is not None and state.anchors.shape == (1, 0)
-    assert cache.protected == [] and cache.released == []
+    assert cache.protected == [] and cache.released == []  # not even no-op calls
 
 
 def test_a_missing_prediction_is_a_clear_error():

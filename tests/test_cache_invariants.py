@@ -242,15 +242,16 @@ def _layer_tensors(layer: StreamCacheLayer) -> dict[str, torch.Tensor]:
     return tensors
 
 
-def assert_caches_equal(mine, reference, label: str, protection: bool = True) -> None:
-    """Stored keys, values and metadata equal bit for bit (``protection=False``: except the protected flags)."""
+def assert_caches_equal(mine, reference, label: str, protection: bool = True, masses: bool = True) -> None:
+    """Stored keys, values and metadata equal bit for bit (``protection=False``: except the protected flags;
+    ``masses=False``: except the masses)."""
     assert mine.stored_tokens() == reference.stored_tokens(), label
     assert mine.camera.stored_tokens() == reference.camera.stored_tokens(), label
     pairs = list(zip(mine.layers, reference.layers)) + [(mine.camera.storage, reference.camera.storage)]
     for index, (a, b) in enumerate(pairs):
         ta, tb = _layer_tensors(a), _layer_tensors(b)
         for name in ta:
-            if name == "meta.protected" and not protection:
+            if (name == "meta.protected" and not protection) or (name == "meta.mass" and not masses):
                 continue
             assert torch.equal(ta[name], tb[name]), f"{label}: cache layer {index} {name} differs"
 
@@ -287,9 +288,10 @@ def test_budget_covering_the_whole_stream_equals_none_bit_for_bit(tiny_model, ca
     bounded = cached_run(tiny_model, case, compressor=compressor, **options)
     assert_outputs_equal(bounded, reference, f"{compressor} with a covering budget vs none")
     # History anchors are only placed when the cache is bounded (session.after_step), so protection flags may
-    # differ from `none`; everything else in the cache is bit-identical.
+    # differ from `none`; and `none` computes no scores (issue 14), so its tokens keep the unit mass they are written
+    # with. Everything else in the cache is bit-identical.
     label = f"{compressor} with a covering budget vs none"
-    assert_caches_equal(bounded.cache, reference.cache, label, protection=False)
+    assert_caches_equal(bounded.cache, reference.cache, label, protection=False, masses=False)
     last = bounded.records[-1]
     assert last.stored == [case.frames * P] * L  # the budget was exactly filled, nothing left
     assert last.budgets == [case.frames * P] * L
@@ -718,7 +720,14 @@ def test_memory_stops_growing_once_the_budget_is_reached(tiny_model, compressor)
     assert first_full < case.frames - 10
     plateau = {rec.memory for rec in run.records[first_full:]}
     assert len(plateau) == 1, f"cache bytes kept changing after frame {first_full}: {sorted(plateau)}"
-    assert run.records[first_full].memory > run.records[0].memory
+    # Stronger since the buffers are exact-size (issue 14): allocated once on the first frame at B_l + P slots per
+    # layer and camera budget + 1 entries per camera cache, they never change at all.
+    assert {rec.memory for rec in run.records} == plateau
+    layer, camera = run.cache.layers[0], run.cache.camera.storage
+    expected = L * (layer_budget + P) * layer.bytes_per_slot() + NUM_CAMERA_CACHES * (camera_budget + 1) * (
+        camera.bytes_per_slot()
+    )
+    assert run.records[0].memory == expected
 
 
 def test_streams_in_a_batch_are_independent_at_the_minimum_camera_budget(tiny_model, fixture_inputs):

@@ -284,7 +284,17 @@ def test_ranker_chains_enhance_smoothing_diversity_and_hybrid_ranking():
         padded = torch.zeros(2, stored + tokens_per_frame)
         padded[:, stored:] = expected_new
         expected = hybrid_ranking(padded, diversity, is_new, protected, 0.6)
-        assert torch.equal(ranker.rank(keys, protected, new_scores, first_new=stored), expected)
+        assert torch.equal(ranker.rank(keys, protected, padded, is_new[:1]), expected)
+        # static shapes: unfilled slots after the filled ones change nothing else and rank at -inf
+        spare = torch.randn(2, 2, 4, 4, generator=generator)
+        padded_keys = torch.cat([keys, spare], dim=2)
+        padded_protected = torch.cat([protected, torch.tensor([[True, False, True, False]] * 2)], dim=1)
+        valid = torch.arange(stored + tokens_per_frame + 4).unsqueeze(0) < stored + tokens_per_frame
+        scores = torch.cat([padded, torch.full((2, 4), 99.0)], dim=1)
+        new_slots = torch.cat([is_new[:1], torch.zeros(1, 4, dtype=torch.bool)], dim=1)
+        static = ranker.rank(padded_keys, padded_protected, scores, new_slots, valid)
+        torch.testing.assert_close(static[:, : stored + tokens_per_frame], expected, rtol=0, atol=1e-6)
+        assert bool((static[:, stored + tokens_per_frame :] == float("-inf")).all())
     ranker.end_step()
     with pytest.raises(RuntimeError, match="begin_step"):
         ranker.new_token_scores(0, torch.rand(1, tokens_per_frame))

@@ -136,10 +136,22 @@ class AnchorPolicy:
         return mask
 
     def after_frame(
-        self, cache: ProtectableCache, state: AnchorState | None, output: FramePredictions
+        self,
+        cache: ProtectableCache,
+        state: AnchorState | None,
+        output: FramePredictions,
+        first_frame: int | None = None,
     ) -> AnchorState | None:
-        """Update anchors after the heads predicted the frames of ``output`` (one step); returns the new state."""
-        frames = _predicted(output, "frame_indices").tolist()
+        """Update anchors after the heads predicted the frames of ``output`` (one step); returns the new state.
+
+        The decision is made on the device for every stream at once: a stream that places no anchor gets a no-op
+        protect / release (frame ``-1``), so the step never waits for the host. ``first_frame`` is the stream index
+        of the step's first frame (the session passes it; otherwise it is read from ``output.frame_indices``).
+        """
+        frame_indices = _predicted(output, "frame_indices")
+        if first_frame is None:
+            first_frame = int(frame_indices[0])  # a host synchronisation the session avoids
+        frames = range(first_frame, first_frame + frame_indices.shape[0])
         for position, frame in enumerate(frames):
             if state is None:  # the stream's first frame: frame 0 is the first coverage reference
                 points, valid = self._sample(output, position)
@@ -151,12 +163,11 @@ class AnchorPolicy:
                     anchors=torch.full((batch, self.max_anchors), NO_FRAME, dtype=torch.long, device=points.device),
                 )
                 continue
-            if not self.enabled:
+            if not self.enabled or frame < self.min_interval:
+                # No stream can place an anchor yet (every last anchor is at frame >= 0): skip the device work.
                 continue
             coverage = self.coverage(state, output, position)
             new_anchor = (coverage < self.tau) & (frame - state.last_anchor >= self.min_interval)
-            if not bool(new_anchor.any()):
-                continue
             self._add_anchor(cache, state, output, position, frame, new_anchor)
         return state
 
@@ -172,8 +183,7 @@ class AnchorPolicy:
         # FIFO: streams at capacity release their oldest anchor first.
         oldest = state.anchors[:, 0]
         full = streams & (oldest != NO_FRAME) & (state.anchors != NO_FRAME).all(-1)
-        if bool(full.any()):
-            cache.release(torch.where(full, oldest, torch.full_like(oldest, NO_FRAME)))
+        cache.release(torch.where(full, oldest, torch.full_like(oldest, NO_FRAME)))
         shifted = torch.cat([state.anchors[:, 1:], torch.full_like(oldest[:, None], NO_FRAME)], dim=1)
         anchors = torch.where(full.unsqueeze(1), shifted, state.anchors)
         free_slot = (anchors == NO_FRAME).float().argmax(dim=1)

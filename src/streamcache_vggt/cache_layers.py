@@ -1,10 +1,24 @@
 """Storage of one streaming cache layer: preallocated keys/values plus per-token metadata.
 
-A layer holds the compressor strategy it was configured with (policies are not layer subclasses). ``update``
-writes the new tokens into the tail of the buffers and returns the filled prefix for this step's attention;
-``compress`` then shrinks the stored set back to the layer's budget in place ("attend, then compress",
-`docs/cache.md`). Buffers grow geometrically, so no frame ever copies the whole cache; ``reserve_tokens``
-preallocates a known capacity on first use instead.
+A step writes its new tokens after the stored ones, the block attends, and the compressor then shrinks the stored
+set back to the layer's budget in place ("attend, then compress", `docs/cache.md`): survivors beyond the new count
+move into the freed slots before it, so a step moves at most the tokens that left (about one frame), never the whole
+cache.
+
+Two kinds of layers:
+
+* **bounded** (``reserve_tokens > 0``, a compressing cache): the buffers are allocated once, on the first update, at
+  exactly ``reserve_tokens`` slots — the layer's largest possible budget plus one step of tokens, set by the cache
+  when the frame size is known — and never grow;
+* **unbounded** (``reserve_tokens == 0``, ``compressor="none"``): the buffers grow geometrically.
+
+A bounded layer can also run with **static shapes** (``static_shapes=True``, for `torch.compile`): its stored count
+lives on the device (`count`), new tokens are written with ``index_copy_`` at device positions, and attention and
+compression always span the whole capacity with a validity mask, so no shape depends on the frame index. Without
+static shapes the count is a Python int (`length`) and attention spans exactly the filled prefix.
+
+Keys and values are stored in the compute dtype: the autocast dtype when the first update runs under autocast (the
+global blocks under ``--dtype bfloat16``: half the bytes), otherwise the dtype of the keys.
 """
 
 from __future__ import annotations
@@ -13,16 +27,33 @@ import torch
 from transformers.cache_utils import DynamicLayer
 
 from .cache_token_meta import TokenMeta
+from .model_masks import frame_causal_mask
+
+
+def compute_dtype(tensor: torch.Tensor) -> torch.dtype:
+    """The dtype attention computes in for ``tensor``'s device: the autocast dtype if autocast is on, else its own."""
+    device_type = tensor.device.type
+    try:
+        if torch.is_autocast_enabled(device_type):
+            return torch.get_autocast_dtype(device_type)
+    except RuntimeError:  # a device type autocast does not know (e.g. "meta")
+        pass
+    return tensor.dtype
 
 
 class StreamCacheLayer(DynamicLayer):
-    """Keys ``[B, H, T, D]`` (after k-norm and RoPE), values, and `TokenMeta` for one attention layer.
+    """Keys ``[B, H, C, D]`` (after k-norm and RoPE), values, and `TokenMeta` for one attention layer.
 
     Args:
-        reserve_tokens (`int`, defaults to 0): capacity to allocate on the first `update`; the buffers are at least
-            twice the first step's tokens and double when they run out.
+        reserve_tokens (`int`, defaults to 0): capacity ``C`` of a bounded layer, allocated on the first update and
+            never changed (the cache sets it to the largest budget plus one step of tokens); 0 for an unbounded layer,
+            whose buffers start at twice the first step's tokens and double when full.
+        static_shapes (`bool`, defaults to `False`): keep the stored count on the device and let attention and
+            compression span the whole capacity with a validity mask (bounded layers; for `torch.compile`).
+        min_budget (`int`, defaults to 0): the smallest budget the layer can be given (bounds the per-step work of
+            the static-shape compaction).
 
-    Only the first `length` slots are meaningful; `is_initialized` says whether buffers exist at all.
+    The filled slots are ``[0, length)``; `is_initialized` says whether buffers exist at all.
     """
 
     is_croppable = False  # eviction and merging cannot be undone
@@ -31,82 +62,246 @@ class StreamCacheLayer(DynamicLayer):
     values: torch.Tensor
     meta: TokenMeta
 
-    def __init__(self, reserve_tokens: int = 0):
+    def __init__(self, reserve_tokens: int = 0, static_shapes: bool = False, min_budget: int = 0):
         super().__init__()
         self.reserve_tokens = reserve_tokens
-        self.length = 0
+        self.static_shapes = static_shapes
+        self.min_budget = min_budget
+        self._length = 0
         self.cumulative_length = 0
+        #: Static shapes: the number of filled slots, a 0-dim int64 tensor on the layer's device.
+        self.count: torch.Tensor | None = None
+        self._step_start: int | torch.Tensor = 0
+        self._step_tokens = 0
+        self._step_frames = 1
         self._drop_buffers()
 
     def _drop_buffers(self) -> None:
         self.keys = self.values = torch.empty(0)
-        self.meta = TokenMeta.empty(0, 0, torch.device("cpu"))
+        self.meta = TokenMeta.empty(0, 0, "cpu")
+        self.count = None
         self.is_initialized = False
+
+    def reserve(self, capacity: int, min_budget: int, static_shapes: bool) -> None:
+        """Make the layer bounded with ``capacity`` slots (before its first update)."""
+        if self.is_initialized:
+            raise RuntimeError("StreamCacheLayer.reserve must be called before the layer's first update")
+        self.reserve_tokens, self.min_budget, self.static_shapes = capacity, min_budget, static_shapes
+
+    @property
+    def bounded(self) -> bool:
+        return self.reserve_tokens > 0
+
+    @property
+    def static(self) -> bool:
+        """Whether the layer currently runs with static shapes (bounded layers only)."""
+        return self.static_shapes and self.bounded
 
     # -- storage --------------------------------------------------------------------------------------------------
 
     def lazy_initialization(self, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
         batch, heads, new_tokens, head_dim = key_states.shape
-        self.allocate(batch, heads, head_dim, max(self.reserve_tokens, 2 * new_tokens), key_states)
+        capacity = self.reserve_tokens if self.bounded else 2 * new_tokens
+        self.allocate(batch, heads, head_dim, capacity, key_states, dtype=compute_dtype(key_states))
 
-    def allocate(self, batch: int, heads: int, head_dim: int, capacity: int, like: torch.Tensor) -> None:
-        """Allocate empty buffers with the device and dtype of ``like``."""
-        self.device, self.dtype = like.device, like.dtype
-        self.keys = like.new_empty(batch, heads, capacity, head_dim)
-        self.values = like.new_empty(batch, heads, capacity, head_dim)
+    def allocate(
+        self,
+        batch: int,
+        heads: int,
+        head_dim: int,
+        capacity: int,
+        like: torch.Tensor,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        """Allocate zero-filled buffers on the device of ``like``, in ``dtype`` (default: ``like``'s dtype)."""
+        self.device, self.dtype = like.device, dtype if dtype is not None else like.dtype
+        self.keys = torch.zeros(batch, heads, capacity, head_dim, dtype=self.dtype, device=like.device)
+        self.values = torch.zeros(batch, heads, capacity, head_dim, dtype=self.dtype, device=like.device)
         self.meta = TokenMeta.empty(batch, capacity, like.device)
+        if self.static:
+            self.count = torch.zeros((), dtype=torch.long, device=like.device)
         self.is_initialized = True
 
     @property
     def capacity(self) -> int:
         return self.keys.shape[2] if self.is_initialized else 0
 
+    @property
+    def length(self) -> int:
+        """Filled slots (with static shapes this reads the device count: a host synchronisation)."""
+        if self.count is not None:
+            return int(self.count)
+        return self._length
+
+    @length.setter
+    def length(self, value: int) -> None:
+        self._length = value
+        if self.count is not None:
+            self.count.fill_(value)
+
+    @property
+    def filled(self) -> int | torch.Tensor:
+        """Filled slots as the step sees them: a Python int, or the device count with static shapes."""
+        return self.count if self.count is not None else self._length
+
+    @property
+    def extent(self) -> int:
+        """Slots a step's attention and compression span: the filled prefix, or the whole capacity (static)."""
+        return self.capacity if self.static else self._length
+
     def ensure_capacity(self, needed: int) -> None:
         if needed <= self.capacity:
             return
+        # A bounded layer only outgrows its reservation if a step has more frames than the first one.
         capacity = max(needed, 2 * self.capacity)
+        length = self._length
         for name in ("keys", "values"):
             old = getattr(self, name)
-            new = old.new_empty(old.shape[0], old.shape[1], capacity, old.shape[3])
-            new[:, :, : self.length] = old[:, :, : self.length]
+            new = old.new_zeros(old.shape[0], old.shape[1], capacity, old.shape[3])
+            new[:, :, :length] = old[:, :, :length]
             setattr(self, name, new)
-        self.meta = self.meta.grown(capacity, self.length)
+        self.meta = self.meta.grown(capacity, length)
+        if self.bounded:
+            self.reserve_tokens = capacity
 
     def update(
-        self, key_states: torch.Tensor, value_states: torch.Tensor, token_meta: TokenMeta | None = None, **kwargs
+        self,
+        key_states: torch.Tensor,
+        value_states: torch.Tensor,
+        token_meta: TokenMeta | None = None,
+        num_frames: int = 1,
+        **kwargs: object,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Append ``[B, H, n, D]`` new keys/values and return all stored + new ones for this step's attention."""
+        """Append ``[B, H, n, D]`` new keys/values (``num_frames`` frames of ``n / num_frames`` tokens); return the
+        keys/values to attend to (see `attention_mask` for which of them are valid)."""
+        if token_meta is None:
+            raise ValueError("StreamCacheLayer.update needs the new tokens' metadata (use StreamVGGTCache.update)")
         if not self.is_initialized:
             self.lazy_initialization(key_states, value_states)
         new_tokens = key_states.shape[2]
-        self.ensure_capacity(self.length + new_tokens)
-        end = self.length + new_tokens
-        self.keys[:, :, self.length : end] = key_states
-        self.values[:, :, self.length : end] = value_states
-        if token_meta is None:
-            raise ValueError("StreamCacheLayer.update needs the new tokens' metadata (use StreamVGGTCache.update)")
-        self.meta.write(self.length, token_meta)
-        self.length = end
+        self._step_tokens, self._step_frames = new_tokens, num_frames
+        if self.count is not None:
+            first = self.count.clone()
+            positions = first + torch.arange(new_tokens, device=self.keys.device)
+            self.keys.index_copy_(2, positions, key_states.to(self.dtype))
+            self.values.index_copy_(2, positions, value_states.to(self.dtype))
+            self.meta.write(first, token_meta)
+            self.count.add_(new_tokens)
+            self._step_start = first
+            return self.keys, self.values
+        start = self._length
+        self.ensure_capacity(start + new_tokens)
+        end = start + new_tokens
+        self.keys[:, :, start:end] = key_states
+        self.values[:, :, start:end] = value_states
+        self.meta.write(start, token_meta)
+        self._length = end
         self.cumulative_length += new_tokens
+        self._step_start = start
         return self.keys[:, :, :end], self.values[:, :, :end]
 
-    def keep_slots(self, keep: torch.Tensor) -> None:
-        """Keep the slots where ``keep [B, length]`` is True (same count per stream), compacting in place.
+    def attention_mask(self) -> torch.Tensor | None:
+        """Boolean mask (True = attend) of the last update's queries over the returned keys, or `None` for all.
 
-        Survivors beyond the new length move into the freed slots before it, so a step moves at most as many
-        tokens as it dropped (about one frame), never the whole cache.
+        Frame-causal among the step's own frames; with static shapes it also hides the unfilled slots, so it is
+        ``[1, 1, n, C]`` (or ``[1, 1, 1, C]`` for one frame) whatever the frame index.
         """
-        kept = int(keep[0].sum())
-        # Per stream, the holes before `kept` and the survivors after it are equally many, so the i-th hole and
-        # the i-th mover of the flattened (stream-major) lists belong to the same stream.
-        holes = (~keep[:, :kept]).nonzero()
-        movers = keep[:, kept:].nonzero()
-        if holes.numel():
-            streams, destination, source = holes[:, 0], holes[:, 1], movers[:, 1] + kept
-            self.keys[streams, :, destination] = self.keys[streams, :, source]
-            self.values[streams, :, destination] = self.values[streams, :, source]
-            self.meta.move(streams, destination, source)
-        self.length = kept
+        frames, new_tokens = self._step_frames, self._step_tokens
+        per_frame = new_tokens // max(frames, 1)
+        start = self._step_start
+        if isinstance(start, int):
+            return frame_causal_mask(frames, per_frame, start, self.keys.device)
+        slots = torch.arange(self.capacity, device=self.keys.device)
+        if frames == 1:
+            return (slots < start + new_tokens).view(1, 1, 1, -1)
+        limits = start + per_frame * torch.arange(1, frames + 1, device=slots.device).repeat_interleave(per_frame)
+        return (slots.unsqueeze(0) < limits.unsqueeze(1)).view(1, 1, new_tokens, -1)
+
+    # -- what the step's scoring and compression read ---------------------------------------------------------------
+
+    def valid_slots(self) -> torch.Tensor | None:
+        """``[1, extent]`` bool of the filled slots (static shapes), or `None` when the extent is exactly filled."""
+        if self.count is None:
+            return None
+        return (torch.arange(self.capacity, device=self.count.device) < self.count).unsqueeze(0)
+
+    def new_slots(self) -> torch.Tensor:
+        """``[1, extent]`` bool: the slots written by the last update."""
+        slots = torch.arange(self.extent, device=self.keys.device)
+        start = self._step_start
+        return ((slots >= start) & (slots < start + self._step_tokens)).unsqueeze(0)
+
+    def place_new(self, values: torch.Tensor) -> torch.Tensor:
+        """``[B, extent]``: ``values [B, n]`` of the last update's tokens at their slots, zeros elsewhere."""
+        placed = values.new_zeros(values.shape[0], self.extent)
+        start = self._step_start
+        if isinstance(start, int):
+            placed[:, start : start + values.shape[1]] = values
+            return placed
+        positions = start + torch.arange(values.shape[1], device=values.device)
+        return placed.index_copy(1, positions, values)
+
+    def write_new_mass(self, mass: torch.Tensor) -> None:
+        """Set the masses ``[B, n]`` of the last update's tokens."""
+        start = self._step_start
+        if isinstance(start, int):
+            self.meta.mass[:, start : start + mass.shape[1]] = mass
+        else:
+            self.meta.mass.index_copy_(1, start + torch.arange(mass.shape[1], device=mass.device), mass)
+
+    def new_token_labels(self, labels: torch.Tensor) -> torch.Tensor:
+        """The columns of ``labels [B, extent]`` that belong to the last update's tokens, ``[B, n]``."""
+        start = self._step_start
+        if isinstance(start, int):
+            return labels[:, start : start + self._step_tokens]
+        return labels.index_select(1, start + torch.arange(self._step_tokens, device=labels.device))
+
+    def max_out(self, budget: int | torch.Tensor) -> int:
+        """A Python bound on the tokens that can leave in one compression to ``budget``: exact without static
+        shapes, ``extent - min_budget`` with them."""
+        if self.count is None and isinstance(budget, int):
+            return max(0, self._length - budget)
+        return max(0, self.extent - self.min_budget)
+
+    def keep_slots(
+        self, keep: torch.Tensor, new_count: int | torch.Tensor | None = None, max_movers: int | None = None
+    ) -> None:
+        """Keep the slots where ``keep [B, extent]`` is True (``new_count`` per stream), compacting in place.
+
+        The i-th kept slot at or beyond ``new_count`` moves into the i-th freed slot before it, so a step moves at
+        most as many tokens as left (about one frame), never the whole cache. The movers are looked for in a window
+        of ``max_movers`` slots from ``new_count`` (static shapes) — no shape depends on how many actually move.
+        """
+        if new_count is None:
+            new_count = int(keep[0].sum())  # a host synchronisation; the compressors pass the count they know
+        if max_movers is None:
+            max_movers = self.extent - new_count if isinstance(new_count, int) else self.extent
+        batch, extent = keep.shape
+        if max_movers > 0:
+            device = keep.device
+            if isinstance(new_count, int):  # the exact window [new_count, new_count + max_movers) and holes
+                window = torch.arange(new_count, new_count + max_movers, device=device).expand(batch, -1)
+                movers = keep[:, new_count : new_count + max_movers]
+                holes = ~keep[:, :new_count]
+            else:
+                window = new_count + torch.arange(max_movers, device=device)  # [W] slots from the new count
+                in_range = window < extent
+                window = window.clamp_max(extent - 1).unsqueeze(0).expand(batch, -1)
+                movers = keep.gather(1, window) & in_range  # [B, W]
+                holes = ~keep & (torch.arange(extent, device=device) < new_count)  # [B, extent]
+            # The k-th mover goes to the k-th hole: the first slot where the running hole count reaches k.
+            destination = torch.searchsorted(holes.cumsum(1), movers.cumsum(1), side="left")
+            destination = torch.where(movers, destination.clamp_max(extent - 1), window)
+            streams = torch.arange(batch, device=device).unsqueeze(1)
+            self.keys[streams, :, destination] = self.keys[streams, :, window]
+            self.values[streams, :, destination] = self.values[streams, :, window]
+            self.meta.move(streams, destination, window)
+        if self.count is None:
+            self._length = int(new_count)
+        elif isinstance(new_count, torch.Tensor):
+            self.count.copy_(new_count)
+        else:
+            self.count.fill_(new_count)
 
     # -- introspection ----------------------------------------------------------------------------------------------
 
@@ -115,10 +310,10 @@ class StreamCacheLayer(DynamicLayer):
         return self.cumulative_length
 
     def get_mask_sizes(self, query_length: int) -> tuple[int, int]:
-        return self.length + query_length, 0
+        return self.extent + query_length, 0
 
     def get_max_length(self) -> int:
-        return -1
+        return self.reserve_tokens if self.bounded else -1
 
     @property
     def stored_tokens(self) -> int:
@@ -129,6 +324,13 @@ class StreamCacheLayer(DynamicLayer):
 
     def stored_values(self) -> torch.Tensor | None:
         return self.values[:, :, : self.length] if self.is_initialized else None
+
+    def bytes_per_slot(self) -> int:
+        """Bytes one slot of one stream holds: its key and value (all heads) plus its metadata."""
+        if not self.is_initialized:
+            return 0
+        heads, head_dim = self.keys.shape[1], self.keys.shape[3]
+        return 2 * heads * head_dim * self.keys.element_size() + TokenMeta.bytes_per_slot()
 
     def memory_bytes(self) -> int:
         """Bytes held by this layer's buffers (allocated capacity, not only the filled part)."""
@@ -142,7 +344,7 @@ class StreamCacheLayer(DynamicLayer):
 
     def reset(self) -> None:
         self._drop_buffers()
-        self.length = 0
+        self._length = 0
         self.cumulative_length = 0
 
     def batch_select_indices(self, indices: torch.Tensor) -> None:
@@ -160,15 +362,22 @@ class StreamCacheLayer(DynamicLayer):
 
 def export_layer(layer: StreamCacheLayer, prefix: str) -> tuple[dict[str, torch.Tensor], dict]:
     """Tensors (filled part only) and metadata of a layer, for saving a session."""
-    meta = {"length": layer.length, "cumulative_length": layer.cumulative_length, "capacity": layer.capacity}
+    length = layer.length
+    meta = {
+        "length": length,
+        "cumulative_length": layer.cumulative_length,
+        "capacity": layer.capacity,
+        "reserve_tokens": layer.reserve_tokens,
+        "min_budget": layer.min_budget,
+    }
     if not layer.is_initialized:
         return {}, meta
     tensors = {
-        f"{prefix}.keys": layer.keys[:, :, : layer.length].contiguous().cpu(),
-        f"{prefix}.values": layer.values[:, :, : layer.length].contiguous().cpu(),
+        f"{prefix}.keys": layer.keys[:, :, :length].contiguous().cpu(),
+        f"{prefix}.values": layer.values[:, :, :length].contiguous().cpu(),
     }
     for name, tensor in layer.meta.items():
-        tensors[f"{prefix}.meta.{name}"] = tensor[:, : layer.length].contiguous().cpu()
+        tensors[f"{prefix}.meta.{name}"] = tensor[:, :length].contiguous().cpu()
     return tensors, meta
 
 
@@ -176,20 +385,20 @@ def import_layer(
     layer: StreamCacheLayer, prefix: str, tensors: dict[str, torch.Tensor], meta: dict, device: torch.device
 ) -> None:
     """Restore a layer saved by `export_layer` with the same capacity (so resumed attention is bit-identical)."""
-    layer.length, layer.cumulative_length = meta["length"], meta["cumulative_length"]
+    layer.reserve_tokens = meta.get("reserve_tokens", 0)
+    layer.min_budget = meta.get("min_budget", 0)
+    layer.cumulative_length = meta["cumulative_length"]
     if f"{prefix}.keys" not in tensors:
+        layer._length = meta["length"]
         return
     keys, values = tensors[f"{prefix}.keys"].to(device), tensors[f"{prefix}.values"].to(device)
-    capacity = meta["capacity"]
-    layer.lazy_initialization(keys[:, :, :0], values[:, :, :0])
     batch, heads, _, head_dim = keys.shape
-    layer.keys = keys.new_empty(batch, heads, capacity, head_dim)
-    layer.values = values.new_empty(batch, heads, capacity, values.shape[-1])
-    layer.keys[:, :, : layer.length] = keys
-    layer.values[:, :, : layer.length] = values
-    layer.meta = TokenMeta.empty(batch, capacity, device)
+    layer.allocate(batch, heads, head_dim, meta["capacity"], keys)
+    layer.length = meta["length"]
+    layer.keys[:, :, : meta["length"]] = keys
+    layer.values[:, :, : meta["length"]] = values
     for name, tensor in layer.meta.items():
-        tensor[:, : layer.length] = tensors[f"{prefix}.meta.{name}"].to(device)
+        tensor[:, : meta["length"]] = tensors[f"{prefix}.meta.{name}"].to(device)
 
 
-__all__ = ["StreamCacheLayer", "export_layer", "import_layer"]
+__all__ = ["StreamCacheLayer", "compute_dtype", "export_layer", "import_layer"]

@@ -23,23 +23,24 @@ class BlockCache(Protocol):
     def update(
         self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Append ``[B, H, n, D]`` keys/values to layer ``layer_idx``; return its stored + new ones."""
+        """Append ``[B, H, n, D]`` keys/values to layer ``layer_idx``; return the keys/values to attend to."""
+        ...
+
+    def attention_mask(self, layer_idx: int) -> torch.Tensor | None:
+        """Boolean mask (True = attend) of the last update's queries over what it returned; `None` = attend all."""
         ...
 
 
 class AggregatorCache(BlockCache, Protocol):
-    """What the aggregator asks the streaming cache around its global blocks."""
+    """What the aggregator asks the streaming cache around its global blocks (the model starts the step)."""
 
     @property
-    def frames_seen(self) -> int: ...
+    def step_frame_indices(self) -> torch.Tensor | None: ...
 
-    def begin_step(
-        self, frame_indices: torch.Tensor, grid_height: int, grid_width: int, patch_start_idx: int
-    ) -> None: ...
+    @property
+    def needs_scores(self) -> bool: ...
 
-    def stored_length(self, layer_idx: int) -> int: ...
-
-    def compress(self, layer_idx: int, raw_scores: torch.Tensor) -> None: ...
+    def compress(self, layer_idx: int, raw_scores: torch.Tensor | None) -> None: ...
 
 
 class CameraCache(BlockCache, Protocol):
@@ -47,14 +48,12 @@ class CameraCache(BlockCache, Protocol):
 
     def layer_index(self, iteration: int, block: int) -> int: ...
 
-    def stored_length(self, layer_idx: int) -> int: ...
-
 
 class CompressibleLayer(Protocol):
     """What a compressor may touch: the filled slots of one layer's storage, and the compaction it asks for."""
 
     @property
-    def length(self) -> int: ...
+    def filled(self) -> int | torch.Tensor: ...
 
     @property
     def keys(self) -> torch.Tensor: ...
@@ -65,7 +64,13 @@ class CompressibleLayer(Protocol):
     @property
     def meta(self) -> TokenMeta: ...
 
-    def keep_slots(self, keep: torch.Tensor) -> None: ...
+    def valid_slots(self) -> torch.Tensor | None: ...
+
+    def max_out(self, budget: int | torch.Tensor) -> int: ...
+
+    def keep_slots(
+        self, keep: torch.Tensor, new_count: int | torch.Tensor | None = None, max_movers: int | None = None
+    ) -> None: ...
 
 
 class ProtectableCache(Protocol):

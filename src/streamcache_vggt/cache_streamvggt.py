@@ -1,10 +1,15 @@
 """`StreamVGGTCache`: the streaming KV cache of StreamVGGT (a transformers `Cache`).
 
-One `StreamCacheLayer` per global block of the aggregator, plus the camera-head caches: in the default ``"exact"``
-mode one cache per (refinement iteration, trunk block) so that iteration ``j`` of frame ``t`` sees iteration ``j``
-of frames ``0..t`` — exactly the batch frame-causal camera head; in ``"reference"`` mode one cache per trunk block
-shared by all iterations, as upstream StreamVGGT's streaming code does. Frame blocks, the backbone and the DPT
-heads are per-frame and keep nothing.
+One `StreamCacheLayer` per global block of the aggregator, plus the camera-head caches (`cache_camera`): in the
+default ``"exact"`` mode one cache per (refinement iteration, trunk block) so that iteration ``j`` of frame ``t``
+sees iteration ``j`` of frames ``0..t`` — exactly the batch frame-causal camera head; in ``"reference"`` mode one
+cache per trunk block shared by all iterations, as upstream StreamVGGT's streaming code does. Frame blocks, the
+backbone and the DPT heads are per-frame and keep nothing.
+
+A bounded cache allocates every layer once, on the first frame, at its final capacity (largest budget plus one
+step of tokens), and its streaming path never synchronises with the host: counts and statistics stay on the device
+until someone reads them (`last_stats`, `stored_tokens()`). With ``static_shapes=True`` (`torch.compile`) no shape
+of a step depends on the frame index either.
 
 Shape symbols: ``B`` streams, ``H`` heads, ``T`` stored tokens of a layer, ``D`` head dim, ``P`` tokens per frame.
 """
@@ -35,7 +40,8 @@ class LayerStats:
 
     Recorded at compression time, i.e. before the streaming loop's anchor decision for the frame: ``retained`` is
     the number of stored unprotected tokens after the step (``retained + protected = stored``); ``merged`` and
-    ``evicted`` count the tokens that left the layer in this step.
+    ``evicted`` count the tokens that left the layer in this step; ``mean_score`` is the mean ranking score of the
+    unprotected tokens when the layer was compressed (NaN when it was within its budget).
     """
 
     layer: int
@@ -48,6 +54,36 @@ class LayerStats:
     bytes: int
 
 
+@dataclass
+class _StepRecord:
+    """One layer's statistics as the step left them: tensors stay on the device until `LayerStats` are read."""
+
+    layer: int
+    retained: torch.Tensor
+    merged: torch.Tensor | int
+    evicted: torch.Tensor | int
+    stored: torch.Tensor | int
+    budget: torch.Tensor | int | None
+    mean_score: torch.Tensor | float
+    bytes: int
+
+    def read(self) -> LayerStats:
+        def number(value: Any) -> Any:
+            return value.item() if isinstance(value, torch.Tensor) else value
+
+        mean = number(self.mean_score)
+        return LayerStats(
+            self.layer,
+            int(number(self.retained)),
+            int(number(self.merged)),
+            int(number(self.evicted)),
+            int(number(self.stored)),
+            None if self.budget is None else int(number(self.budget)),
+            float(mean),
+            self.bytes,
+        )
+
+
 class StreamVGGTCache(Cache):
     """Streaming cache of ``B`` independent streams.
 
@@ -55,17 +91,22 @@ class StreamVGGTCache(Cache):
         config (`StreamVGGTConfig`): the model config (number of global blocks, camera head shape).
         cache_config (`StreamCacheConfig`, *optional*): how the cache is bounded; defaults to ``config.cache_config``.
             Its policies (compressor, scorer, budget allocation) are built by name from their registries.
+        static_shapes (`bool`, defaults to `False`): fixed-capacity buffers with a validity mask for attention and
+            the stored counts on the device, so that `torch.compile` of the streaming step sees the same shapes at
+            every frame (a bounded cache only; an unbounded one grows).
 
-    Introspection: `frames_seen`, `stored_tokens()` (one count per global layer), `memory_bytes()`, `reset()`.
-    ``get_seq_length()`` returns the tokens ever seen (``frames_seen * P``), never the stored count: positions in
-    this model never derive from cache lengths (2D RoPE is per frame). Per-stream state that is not KV storage
-    (anchors, streaming tracks) lives on the `StreamVGGTSession`.
+    Introspection: `frames_seen`, `stored_tokens()` (one count per global layer), `memory_bytes()`, `last_stats`,
+    `reset()`. ``get_seq_length()`` returns the tokens ever seen (``frames_seen * P``), never the stored count:
+    positions in this model never derive from cache lengths (2D RoPE is per frame). Per-stream state that is not KV
+    storage (anchors, streaming tracks) lives on the `StreamVGGTSession`.
     """
 
     is_compileable = False
     layers: list[StreamCacheLayer]  # type: ignore[assignment]  # transformers types them as its layer mixins
 
-    def __init__(self, config: StreamVGGTConfig, cache_config: StreamCacheConfig | None = None):
+    def __init__(
+        self, config: StreamVGGTConfig, cache_config: StreamCacheConfig | None = None, static_shapes: bool = False
+    ):
         self.config = config
         resolved = cache_config if cache_config is not None else config.cache_config
         if resolved is None or isinstance(resolved, dict):
@@ -80,6 +121,7 @@ class StreamVGGTCache(Cache):
         self.budgets: BudgetAllocator = BUDGET_ALLOCATORS.from_cache_config(
             self.cache_config.budget_allocation, self.cache_config, config.depth
         )
+        self.static_shapes = static_shapes
         self._camera_compressor = EvictCompressor()
         self.frames_seen = 0
         self.num_streams: int | None = None
@@ -87,15 +129,23 @@ class StreamVGGTCache(Cache):
         self.tokens_per_frame: int | None = None
         self.grid_size: tuple[int, int] = (0, 0)
         self.patch_start_idx = 0
+        #: ``[S]`` stream frame indices of the current step (on the model's device).
+        self.step_frame_indices: torch.Tensor | None = None
+        self._step_frames = 1
         self._pending_batch: int | None = None
         self._pending_image_size: tuple[int, int] | None = None
         self._step_meta: TokenMeta | None = None
-        #: Per-layer `LayerStats` of the last step.
-        self.last_stats: list[LayerStats] = []
+        self._step_budgets: list[int] | torch.Tensor | None = None
+        self._records: list[_StepRecord] = []
         #: Set to a global layer index to record that layer's triage map of the current frame's patches.
         self.triage_layer: int | None = None
         #: ``[B, S, h, w]`` int8 labels (0 retained, 1 merged, 2 evicted, 3 protected) of the last step.
         self.last_triage_map: torch.Tensor | None = None
+
+    @property
+    def needs_scores(self) -> bool:
+        """Whether the global blocks must hand their FFN scores to `compress` (``none`` computes no scores)."""
+        return self.compressor.bounded
 
     # -- the step protocol used by the model ----------------------------------------------------------------------
 
@@ -139,88 +189,136 @@ class StreamVGGTCache(Cache):
                 f"{needed * self.camera.num_caches}"
             )
 
-    def begin_step(self, frame_indices: torch.Tensor, grid_height: int, grid_width: int, patch_start_idx: int) -> None:
-        """Called by the aggregator once per forward, before the first global block."""
+    def begin_step(
+        self, num_frames: int, grid_height: int, grid_width: int, patch_start_idx: int, device: torch.device
+    ) -> None:
+        """Called by the model once per forward, after `check_step` and before the network runs."""
         if self._pending_batch is None:
             raise RuntimeError("StreamVGGTCache.begin_step called before check_step (the model calls both)")
-        if self.compressor.bounded:
-            self.budgets.reallocate()
         tokens_per_frame = patch_start_idx + grid_height * grid_width
+        if self.compressor.bounded:
+            if self.frames_seen == 0:
+                self._reserve(num_frames * tokens_per_frame, num_frames)
+            self.budgets.reallocate()
+            # Without static shapes the layers need Python budgets; the dynamic split then reads its budgets from
+            # the device once per step (the only host synchronisation of a step; uniform budgets are Python ints).
+            budget_tensor = self.budgets.budget_tensor
+            static = self.static_shapes and budget_tensor is not None
+            self._step_budgets = budget_tensor if static else self.budgets.budgets
         self.ranker.begin_step(tokens_per_frame, (grid_height, grid_width), patch_start_idx)
-        self.last_stats = []
+        self._records = []
         self.last_triage_map = None
         self.grid_size = (grid_height, grid_width)
         self.patch_start_idx = patch_start_idx
+        self._step_frames = num_frames
+        frame_indices = torch.arange(self.frames_seen, self.frames_seen + num_frames, device=device)
+        self.step_frame_indices = frame_indices
         batch = self._pending_batch
-        self._step_meta = TokenMeta.for_new_tokens(batch, frame_indices, tokens_per_frame, frame_indices.device)
-        self.camera.begin_step(batch, frame_indices, frame_indices.device)
+        self._step_meta = TokenMeta.for_new_tokens(batch, frame_indices, tokens_per_frame, device)
+        self.camera.begin_step(batch, frame_indices, device)
         self.tokens_per_frame = tokens_per_frame
+
+    def _reserve(self, step_tokens: int, frames_per_step: int) -> None:
+        """Size every bounded buffer once: the largest budget plus one step (allocated by the first update)."""
+        capacity = self.budgets.max_layer_budget() + step_tokens
+        minimum = self.budgets.min_layer_budget()
+        for layer in self.layers:
+            layer.reserve(capacity, minimum, self.static_shapes)
+        self.camera.reserve(self.camera_layer_budget, frames_per_step, self.static_shapes)
 
     def update(
         self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int, *args: Any, **kwargs: Any
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Append this step's keys/values to global layer ``layer_idx``; returns stored + new for attention."""
+        """Append this step's keys/values to global layer ``layer_idx``; returns the keys/values to attend to."""
         if self._step_meta is None:
-            raise RuntimeError("StreamVGGTCache.update called outside a step (the aggregator calls begin_step first)")
+            raise RuntimeError("StreamVGGTCache.update called outside a step (the model calls begin_step first)")
         # With a device_map each layer lives with its block, so the metadata follows the keys' device.
-        return self.layers[layer_idx].update(key_states, value_states, token_meta=self._step_meta.to(key_states.device))
+        meta = self._step_meta.to(key_states.device)
+        return self.layers[layer_idx].update(key_states, value_states, token_meta=meta, num_frames=self._step_frames)
+
+    def attention_mask(self, layer_idx: int) -> torch.Tensor | None:
+        """The mask (True = attend) of the last `update` of layer ``layer_idx`` over what it returned, or `None`."""
+        return self.layers[layer_idx].attention_mask()
 
     def stored_length(self, layer_idx: int) -> int:
         return self.layers[layer_idx].length
 
-    def compress(self, layer_idx: int, raw_scores: torch.Tensor) -> None:
+    def layer_budget(self, layer_idx: int) -> int | torch.Tensor | None:
+        """This step's budget of layer ``layer_idx`` (a device tensor with static shapes and dynamic budgets)."""
+        if self._step_budgets is None:
+            return None
+        return self._step_budgets[layer_idx]
+
+    def compress(self, layer_idx: int, raw_scores: torch.Tensor | None) -> None:
         """Bring layer ``layer_idx`` back within its budget after its block finished (attend, then compress).
 
         ``raw_scores [B, S*P]`` are the FFN-residual norms of this step's tokens; the `TokenRanker` turns them into
-        the new tokens' masses and one ranking of the layer's tokens. With compressor ``"none"`` the cache grows
-        without bound (the scores still become the tokens' masses).
+        the new tokens' masses and one ranking of the layer's tokens. Compressor ``"none"`` computes no scores
+        (the blocks pass `None`) and the cache grows without bound.
         """
         layer = self.layers[layer_idx]
-        num_new = raw_scores.shape[1]
+        budget = self.layer_budget(layer_idx) if self.compressor.bounded else None
+        if raw_scores is None or budget is None:
+            self._record(layer_idx, layer, None, None, float("nan"))
+            return
         smoothed = self.ranker.new_token_scores(layer_idx, raw_scores)
-        stored = layer.length
-        first_new = stored - num_new
-        layer.meta.mass[:, first_new:stored] = smoothed.clamp_min(MIN_MASS)
-
-        budget = self.budgets.layer_budget(layer_idx) if self.compressor.bounded else None
-        result = None
-        mean_score = float("nan")
-        if budget is not None and stored > budget:
-            protected = layer.meta.protected[:, :stored]
-            ranking = self.ranker.rank(layer.keys[:, :, :stored], protected, smoothed, first_new)
-            candidate_scores = ranking[~protected]
-            mean_score = float(candidate_scores.mean()) if candidate_scores.numel() else 0.0
-            self.budgets.observe(layer_idx, mean_score)
-            result = self.compressor.compress(layer, ranking, budget)
-        self._record(layer_idx, layer, result, budget, mean_score, first_new, stored)
+        layer.write_new_mass(smoothed.clamp_min(MIN_MASS))
+        stored = layer.filled
+        over = stored > budget  # a Python bool, or a device bool with static shapes
+        if isinstance(over, bool) and not over:
+            self._record(layer_idx, layer, None, budget, float("nan"))
+            return
+        extent = layer.extent
+        protected = layer.meta.protected[:, :extent]
+        valid = layer.valid_slots()
+        new_scores = layer.place_new(smoothed)
+        ranking = self.ranker.rank(layer.keys[:, :, :extent], protected, new_scores, layer.new_slots(), valid)
+        candidates = ~protected if valid is None else valid & ~protected
+        count = candidates.sum()
+        total = torch.where(candidates, ranking, 0.0).double().sum()
+        mean_score = torch.where(count > 0, total / count.clamp_min(1), 0.0)
+        self.budgets.observe(layer_idx, mean_score, over)
+        result = self.compressor.compress(layer, ranking, budget)
+        recorded = mean_score if isinstance(over, bool) else torch.where(over, mean_score, float("nan"))
+        self._record(layer_idx, layer, result, budget, recorded)
 
     def _record(
         self,
         layer_idx: int,
         layer: StreamCacheLayer,
         result: TriageResult | None,
-        budget: int | None,
-        mean_score: float,
-        first_new: int,
-        stored: int,
+        budget: int | torch.Tensor | None,
+        mean_score: torch.Tensor | float,
     ) -> None:
         # `retained` counts every stored unprotected token after the step (so retained + protected = stored);
         # `merged` / `evicted` count what left the layer in this step.
-        retained = int((~layer.meta.protected[:, : layer.length]).sum())
-        if result is None:
-            labels = torch.where(layer.meta.protected[:, first_new:stored], PROTECTED, RETAINED).to(torch.int8)
-            counts = (retained, 0, 0)
-        else:
-            labels = result.labels[:, first_new:stored]
-            counts = (retained, int(result.merged.sum()), int(result.evicted.sum()))
-        self.last_stats.append(
-            LayerStats(layer_idx, *counts, stored=layer.length, budget=budget, mean_score=mean_score,
-                       bytes=layer.memory_bytes())
-        )
+        extent = layer.extent
+        unprotected = ~layer.meta.protected[:, :extent]
+        valid = layer.valid_slots()
+        retained = (unprotected if valid is None else unprotected & valid).sum()
+        merged: torch.Tensor | int = 0
+        evicted: torch.Tensor | int = 0
+        if result is not None:
+            merged, evicted = result.merged.sum(), result.evicted.sum()
+        stored = layer.filled
+        if isinstance(stored, torch.Tensor):
+            stored = stored.clone()  # the device count changes in place at the next step
+        record = _StepRecord(layer_idx, retained, merged, evicted, stored, budget, mean_score, layer.memory_bytes())
+        self._records.append(record)
         if self.triage_layer == layer_idx and self.tokens_per_frame is not None:
+            if result is not None:
+                labels = layer.new_token_labels(result.labels)
+            else:
+                new_protected = layer.new_token_labels(layer.meta.protected[:, :extent])
+                labels = torch.where(new_protected, PROTECTED, RETAINED).to(torch.int8)
             batch = labels.shape[0]
             patches = labels.view(batch, -1, self.tokens_per_frame)[..., self.patch_start_idx :]
             self.last_triage_map = patches.reshape(batch, -1, *self.grid_size)
+
+    @property
+    def last_stats(self) -> list[LayerStats]:
+        """Per-layer `LayerStats` of the last step (reading them synchronises with the device)."""
+        return [record.read() for record in self._records]
 
     # -- protection (dynamic anchors, decided by the streaming loop) ----------------------------------------------
 
@@ -249,6 +347,9 @@ class StreamVGGTCache(Cache):
         self.camera.commit()
         if self.compressor.bounded:
             self.camera.compress(self.camera_layer_budget, self._camera_compressor)
+        for layer in self.layers:
+            if layer.count is not None:  # static shapes: the host counter is kept here, outside the compiled step
+                layer.cumulative_length += layer._step_tokens
         self.ranker.end_step()
         self.frames_seen += frames
         self.num_streams, self.frame_size = self._pending_batch, self._pending_image_size
@@ -264,6 +365,10 @@ class StreamVGGTCache(Cache):
         """Stored tokens per global layer (what compression bounds)."""
         return [layer.length for layer in self.layers]
 
+    def capacity_tokens(self) -> list[int]:
+        """Allocated slots per global layer (a bounded layer's never change after the first frame)."""
+        return [layer.capacity for layer in self.layers]
+
     def memory_bytes(self) -> int:
         """Bytes held by all buffers: global layers and camera caches, keys, values and metadata."""
         return sum(layer.memory_bytes() for layer in self.layers) + self.camera.memory_bytes()
@@ -271,14 +376,17 @@ class StreamVGGTCache(Cache):
     def reset(self) -> None:
         for layer in self.layers:
             layer.reset()
+            layer.reserve_tokens = 0  # the next stream sizes its buffers for its own frames
         self.camera.reset()
         self.budgets.reset()
         self.frames_seen = 0
         self.num_streams = None
         self.frame_size = None
         self.tokens_per_frame = None
+        self.step_frame_indices = None
         self._step_meta = None
-        self.last_stats = []
+        self._step_budgets = None
+        self._records = []
         self.last_triage_map = None
 
     # -- persistence (used by StreamVGGTSession) ----------------------------------------------------------------
@@ -286,7 +394,8 @@ class StreamVGGTCache(Cache):
     _SCALARS = ("frames_seen", "num_streams", "frame_size", "tokens_per_frame")
 
     def export_state(self) -> tuple[dict[str, torch.Tensor], dict]:
-        tensors, metadata = {}, {name: getattr(self, name) for name in self._SCALARS}
+        tensors: dict[str, torch.Tensor] = {}
+        metadata: dict[str, Any] = {name: getattr(self, name) for name in self._SCALARS}
         metadata["budgets"] = self.budgets.state()
         metadata["layers"] = []
         for index, layer in enumerate(self.layers):
@@ -299,7 +408,12 @@ class StreamVGGTCache(Cache):
 
     @classmethod
     def from_state(
-        cls, config: StreamVGGTConfig, cache_config: StreamCacheConfig, tensors: dict, metadata: dict, device
+        cls,
+        config: StreamVGGTConfig,
+        cache_config: StreamCacheConfig,
+        tensors: dict[str, torch.Tensor],
+        metadata: dict,
+        device: torch.device,
     ) -> "StreamVGGTCache":
         cache = cls(config, cache_config)
         if len(metadata["layers"]) != len(cache.layers):
@@ -321,16 +435,21 @@ class StreamVGGTCache(Cache):
 
 
 def _set_protection(layer: StreamCacheLayer, frames: torch.Tensor, token_mask: torch.Tensor, value: bool) -> None:
-    if not layer.is_initialized or layer.length == 0:
+    """Set the protected flag of the slots holding frame ``frames[b]``'s tokens selected by ``token_mask [B, P]``.
+
+    Works on the layer's whole extent without reading its count: a flag set on an unfilled slot is overwritten when
+    the slot is written again.
+    """
+    if not layer.is_initialized:
         return
-    stored = layer.length
+    extent = layer.extent
     meta = layer.meta
     frames = frames.to(meta.frame.device)
     token_mask = token_mask.to(meta.frame.device)
-    in_frame = meta.frame[:, :stored] == frames.unsqueeze(1)
-    selected = in_frame & token_mask.gather(1, meta.token[:, :stored].clamp_max(token_mask.shape[1] - 1))
-    selected &= meta.frame[:, :stored] != 0  # frame 0 is protected forever
-    meta.protected[:, :stored] = torch.where(selected, value, meta.protected[:, :stored])
+    in_frame = meta.frame[:, :extent] == frames.unsqueeze(1)
+    selected = in_frame & token_mask.gather(1, meta.token[:, :extent].long().clamp_max(token_mask.shape[1] - 1))
+    selected &= meta.frame[:, :extent] != 0  # frame 0 is protected forever
+    meta.protected[:, :extent] = torch.where(selected, value, meta.protected[:, :extent])
 
 
 __all__ = ["LayerStats", "StreamVGGTCache"]

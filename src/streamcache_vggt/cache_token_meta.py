@@ -2,32 +2,35 @@
 
 Every stored token remembers where it came from and what it stands for, so that compressors can protect frame 0,
 merge tokens with mass-weighted means and report triage maps without re-deriving anything. All fields are
-``[B, capacity]`` buffers; only the first ``length`` slots of a layer are meaningful.
+``[B, capacity]`` buffers; only the filled slots of a layer are meaningful.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
+
+#: The fields, in storage order (a tuple rather than `dataclasses.fields`, so that compiled code can loop over it).
+META_FIELDS = ("frame", "token", "mass", "merged", "protected")
 
 
 @dataclass
 class TokenMeta:
-    """Metadata of the tokens of one cache layer, ``[B, T]`` each.
+    """Metadata of the tokens of one cache layer, ``[B, T]`` each (int32 indices and counts, float32 mass).
 
     Attributes
     ----------
     frame
-        stream frame index the token came from (a merged token keeps its target's).
+        Stream frame index the token came from (a merged token keeps its target's).
     token
-        index within its frame (0 camera, 1..R registers, then patches row-major).
+        Index within its frame (0 camera, 1..R registers, then patches row-major).
     mass
-        information weight used when merging (> 0).
+        Information weight used when merging (> 0).
     merged
-        how many original tokens the slot now represents (1 for an untouched token).
+        How many original tokens the slot now represents (1 for an untouched token).
     protected
-        frame-0 and anchor tokens, never evicted or merged away.
+        Frame-0 and anchor tokens, never evicted or merged away.
     """
 
     frame: torch.Tensor
@@ -37,12 +40,13 @@ class TokenMeta:
     protected: torch.Tensor
 
     @classmethod
-    def empty(cls, batch: int, capacity: int, device: torch.device) -> "TokenMeta":
+    def empty(cls, batch: int, capacity: int, device: torch.device | str) -> "TokenMeta":
+        """Zero-filled buffers (so never-written slots hold finite values: masked arithmetic stays finite)."""
         return cls(
-            frame=torch.zeros(batch, capacity, dtype=torch.long, device=device),
-            token=torch.zeros(batch, capacity, dtype=torch.long, device=device),
+            frame=torch.zeros(batch, capacity, dtype=torch.int32, device=device),
+            token=torch.zeros(batch, capacity, dtype=torch.int32, device=device),
             mass=torch.zeros(batch, capacity, dtype=torch.float32, device=device),
-            merged=torch.zeros(batch, capacity, dtype=torch.long, device=device),
+            merged=torch.zeros(batch, capacity, dtype=torch.int32, device=device),
             protected=torch.zeros(batch, capacity, dtype=torch.bool, device=device),
         )
 
@@ -67,18 +71,26 @@ class TokenMeta:
             return self
         return TokenMeta(**{name: tensor.to(device) for name, tensor in self.items()})
 
-    def items(self):
-        return [(f.name, getattr(self, f.name)) for f in fields(self)]
+    def items(self) -> list[tuple[str, torch.Tensor]]:
+        return [(name, getattr(self, name)) for name in META_FIELDS]
 
     @property
     def capacity(self) -> int:
         return self.frame.shape[1]
 
-    def write(self, start: int, new: "TokenMeta", rows: slice = slice(None)) -> None:
-        """Copy ``new`` into slots ``start : start + T_new`` (of batch ``rows``) in place."""
-        for name, tensor in self.items():
-            source = getattr(new, name)
-            tensor[rows, start : start + source.shape[1]] = source
+    def write(self, start: int | torch.Tensor, new: "TokenMeta", rows: slice = slice(None)) -> None:
+        """Copy ``new`` into slots ``start : start + T_new`` (of batch ``rows``) in place.
+
+        ``start`` may be a device tensor (static-shape streaming): the slots are then written with ``index_copy_``,
+        so no shape depends on its value.
+        """
+        for name in META_FIELDS:
+            tensor, source = getattr(self, name), getattr(new, name)
+            if isinstance(start, int):
+                tensor[rows, start : start + source.shape[1]] = source
+            else:
+                positions = start + torch.arange(source.shape[1], device=tensor.device)
+                tensor[rows].index_copy_(1, positions, source.to(tensor.dtype))
 
     def grown(self, capacity: int, length: int) -> "TokenMeta":
         """A copy with a larger capacity holding the first ``length`` slots (amortised growth, never per frame)."""
@@ -90,11 +102,17 @@ class TokenMeta:
 
     def move(self, batch_index: torch.Tensor, destination: torch.Tensor, source: torch.Tensor) -> None:
         """In place: slot ``destination[b, i]`` takes the metadata of slot ``source[b, i]``."""
-        for _, tensor in self.items():
+        for name in META_FIELDS:
+            tensor = getattr(self, name)
             tensor[batch_index, destination] = tensor[batch_index, source]
 
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for _, t in self.items())
 
+    @staticmethod
+    def bytes_per_slot() -> int:
+        """Bytes of metadata per stored token and stream (frame, token, merged: int32; mass: float32; protected)."""
+        return 3 * 4 + 4 + 1
 
-__all__ = ["TokenMeta"]
+
+__all__ = ["META_FIELDS", "TokenMeta"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from .compress_base import COMPRESSORS, Compressor
 
@@ -12,7 +13,7 @@ from .compress_base import COMPRESSORS, Compressor
 class EvictCompressor(Compressor):
     """Keep the top ``B_l`` tokens by ranking score; evict the rest."""
 
-    def merge_count(self, num_out: int) -> int:
+    def merge_count(self, num_out: Any) -> Any:
         return 0
 
 

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
+
+import torch
 
 from .compress_base import COMPRESSORS, Compressor
 from .compress_evict import EvictCompressor
@@ -53,8 +55,12 @@ class HybridCompressor(Compressor):
     def merge_into_protected(self) -> bool:  # type: ignore[override]  # the base's class attribute, delegated here
         return self.merge.merge_into_protected
 
-    def merge_count(self, num_out: int) -> int:
-        merged = math.ceil(self.merge_ratio * num_out - 1e-9)
+    def merge_count(self, num_out: Any) -> Any:
+        # ceil(r_m * |out|), computed in float64 for an int64 tensor too, so both give the same count.
+        if isinstance(num_out, torch.Tensor):
+            merged = torch.ceil(num_out.double() * self.merge_ratio - 1e-9).long()
+        else:
+            merged = math.ceil(self.merge_ratio * num_out - 1e-9)
         return self.merge.merge_count(merged) + self.evict.merge_count(num_out - merged)
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from .compress_base import COMPRESSORS, Compressor
 
@@ -28,7 +28,7 @@ class MergeCompressor(Compressor):
     def from_cache_config(cls, cache_config: StreamCacheConfig) -> "MergeCompressor":
         return cls(merge_into_protected=cache_config.merge_into_protected)
 
-    def merge_count(self, num_out: int) -> int:
+    def merge_count(self, num_out: Any) -> Any:
         return num_out
 
 

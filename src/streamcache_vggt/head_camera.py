@@ -16,7 +16,8 @@ from torch import nn
 
 from .configuration_streamvggt import CameraHeadSettings
 from .head_activations import activate_pose
-from .model_blocks import Block, Mlp, frame_causal_mask
+from .model_blocks import Block, Mlp
+from .model_masks import frame_causal_mask
 
 if TYPE_CHECKING:
     from .cache_protocols import CameraCache
@@ -71,10 +72,8 @@ class CameraHead(nn.Module):
             shift, scale, gate = self.poseLN_modulation(pose_input).chunk(3, dim=-1)
             hidden_states = gate * (normalised_tokens * (1 + scale) + shift) + pose_tokens
             for block_idx, block in enumerate(self.trunk):
-                layer_idx = None
-                if camera_cache is not None:
-                    layer_idx = camera_cache.layer_index(iteration, block_idx)
-                    mask = frame_causal_mask(frames, 1, camera_cache.stored_length(layer_idx), camera_tokens.device)
+                # With a camera cache the cache gives each block's mask (committed entries + this step's, causal).
+                layer_idx = None if camera_cache is None else camera_cache.layer_index(iteration, block_idx)
                 hidden_states, _ = block(
                     hidden_states, attention_mask=mask, cache=camera_cache, cache_layer_idx=layer_idx
                 )

@@ -19,7 +19,8 @@ from torch import nn
 
 from .configuration_streamvggt import AggregatorSettings
 from .model_backbone_dinov2 import DinoV2Backbone
-from .model_blocks import Block, frame_causal_mask
+from .model_blocks import Block
+from .model_masks import frame_causal_mask
 from .model_rope import RotaryPositionEmbedding2D, patch_positions
 from .outputs import StreamVGGTAggregatorOutput
 
@@ -101,18 +102,21 @@ class Aggregator(nn.Module):
         images = ((pixel_values - self.image_mean) / self.image_std).to(self.camera_token.dtype)
         patch_tokens = self.patch_embed(images.flatten(0, 1))  # [B*S, h*w, C]
 
-        first_frame_index = cache.frames_seen if cache is not None else 0
-        frame_indices = torch.arange(first_frame_index, first_frame_index + frames, device=pixel_values.device)
+        frame_indices = cache.step_frame_indices if cache is not None else None
+        if frame_indices is None:
+            frame_indices = torch.arange(frames, device=pixel_values.device)
         tokens = torch.cat([self.special_tokens(frame_indices, batch).to(patch_tokens.dtype), patch_tokens], dim=1)
         tokens_per_frame = tokens.shape[1]
 
         positions = patch_positions(grid_h, grid_w, self.patch_start_idx, device=pixel_values.device)
         cos, sin = self.rope.cos_sin(positions, self.head_dim, tokens.dtype)  # [P, head_dim], shared by all blocks
         global_rope = (cos.repeat(frames, 1), sin.repeat(frames, 1))
-        # Streaming builds a mask per layer (its cache length differs); the batch causal mask is built once.
-        batch_mask = frame_causal_mask(frames, tokens_per_frame, device=tokens.device) if causal else None
-        if cache is not None:
-            cache.begin_step(frame_indices, grid_h, grid_w, self.patch_start_idx)
+        # The batch causal mask is built once; in streaming the cache gives each layer's mask (its layout differs).
+        batch_mask = None
+        if causal and cache is None:
+            batch_mask = frame_causal_mask(frames, tokens_per_frame, device=tokens.device)
+        # FFN scores only where something reads them ("none" compresses nothing and scores nothing).
+        score_layers = return_ffn_scores or (cache is not None and cache.needs_scores)
 
         aggregated: list[torch.Tensor | None] = []
         ffn_scores = []
@@ -122,21 +126,18 @@ class Aggregator(nn.Module):
             frame_out = tokens.view(batch, frames, tokens_per_frame, -1)
             # Global attention: [B, S*P, C]
             global_tokens = tokens.view(batch, frames * tokens_per_frame, -1)
-            mask = batch_mask
-            if cache is not None:  # None for a single frame: it attends to everything stored and to itself
-                mask = frame_causal_mask(frames, tokens_per_frame, cache.stored_length(layer), tokens.device)
             global_tokens, score = self.global_blocks[layer](
                 global_tokens,
                 rope=global_rope,
-                attention_mask=mask,
+                attention_mask=batch_mask,
                 cache=cache,
                 cache_layer_idx=layer,
-                return_ffn_score=return_ffn_scores or cache is not None,
+                return_ffn_score=score_layers,
             )
             if cache is not None:
                 # Attend, then compress: the layer's own FFN score ranks old + new tokens (cache.md §3).
                 cache.compress(layer, score)
-            if return_ffn_scores:
+            if return_ffn_scores and score is not None:
                 ffn_scores.append(score.view(batch, frames, tokens_per_frame))
             tokens = global_tokens.view(batch * frames, tokens_per_frame, -1)
             global_out = global_tokens.view(batch, frames, tokens_per_frame, -1)

@@ -85,9 +85,10 @@ class Attention(nn.Module):
         rope : tuple of torch.Tensor, optional
             ``(cos, sin)`` tables broadcastable to ``[B, heads, N, head_dim]``; `None` for no RoPE.
         attention_mask : torch.Tensor, optional
-            Boolean ``[N, N_kv]`` (True = attend), only for the frame-causal modes with several frames.
+            Boolean ``[N, N_kv]`` (True = attend), only for the batch frame-causal mode.
         cache : BlockCache, optional
-            Streaming: ``update(keys, values, layer_idx) -> (all_keys, all_values)``.
+            Streaming: ``update(keys, values, layer_idx) -> (all_keys, all_values)`` and the matching
+            ``attention_mask(layer_idx)``.
         cache_layer_idx : int, optional
             Index of this block's layer in ``cache`` (required with a cache).
         """
@@ -103,6 +104,10 @@ class Attention(nn.Module):
             if cache_layer_idx is None:
                 raise ValueError("an attention block with a cache needs its cache_layer_idx")
             key, value = cache.update(key, value, cache_layer_idx)
+            # The cache knows which of the returned slots are filled and the causal order of a multi-frame step.
+            cache_mask = cache.attention_mask(cache_layer_idx)
+            if cache_mask is not None:
+                attention_mask = cache_mask if attention_mask is None else attention_mask & cache_mask
         attended = F.scaled_dot_product_attention(query, key, value, attn_mask=attention_mask, is_causal=False)
         attended = attended.transpose(1, 2).reshape(batch, num_tokens, channels)
         return self.proj(attended)
@@ -145,28 +150,3 @@ class Block(nn.Module):
 
 
 __all__ = ["Attention", "Block", "LayerScale", "Mlp"]
-
-
-def frame_causal_mask(
-    num_frames: int, tokens_per_frame: int, num_past_tokens: int = 0, device: torch.device | None = None
-) -> torch.Tensor | None:
-    """Boolean frame-causal attention mask (True = attend) for ``num_frames`` new frames.
-
-    A token of new frame ``s`` attends to every past (cached) token, to all tokens of new frames ``0..s`` and not
-    to later frames; within its own frame attention is bidirectional. Shape
-    ``[num_frames * tokens_per_frame, num_past_tokens + num_frames * tokens_per_frame]``. Returns `None` when a
-    single frame is processed (nothing to mask), so streaming frame by frame never materialises a mask.
-    A boolean mask (rather than the reference's additive ``finfo.min``) gives identical softmax weights and is the
-    form NPU SDPA kernels keep intact (hf_conventions.md, trap #12).
-    """
-    if num_frames == 1:
-        return None
-    frame_of_token = torch.arange(num_frames, device=device).repeat_interleave(tokens_per_frame)
-    new_tokens = frame_of_token.unsqueeze(1) >= frame_of_token.unsqueeze(0)
-    if num_past_tokens == 0:
-        return new_tokens
-    past = torch.ones(new_tokens.shape[0], num_past_tokens, dtype=torch.bool, device=device)
-    return torch.cat([past, new_tokens], dim=1)
-
-
-__all__ += ["frame_causal_mask"]

@@ -86,6 +86,7 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
             from .head_track import TrackHead
 
             self.track_head = TrackHead.from_config(config)
+        self._compiled_steps: dict[str, Any] = {}  # torch.compile'd `_predict`, by compile options (not weights)
         self.post_init()
 
     # ------------------------------------------------------------------------------------------------------------
@@ -150,41 +151,26 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
             cache.check_step(pixel_values)
 
         batch, frames, _, height, width = pixel_values.shape
-        frame_offset = cache.frames_seen if cache is not None else 0
+        if cache is not None:
+            patch = self.config.patch_size
+            cache.begin_step(frames, height // patch, width // patch, self.config.patch_start_idx, pixel_values.device)
+            frame_indices = cache.step_frame_indices
+        else:
+            frame_indices = torch.arange(frames, device=pixel_values.device)
         keep_layers = None if output_aggregated_tokens else self._layers_read_by_heads()
-        aggregated = self.aggregator(
-            pixel_values, causal=causal, cache=cache, keep_layers=keep_layers, return_ffn_scores=output_ffn_scores
-        )
-        tokens = aggregated.aggregated_tokens
-        patch_start_idx = aggregated.patch_start_idx
+        predict = self._predict
+        if session is not None and session.compile and cache is not None and cache.frames_seen > 0:
+            # The first frame allocates the cache and runs eagerly; every later step has the same shapes.
+            predict = self._compiled_predict(session.compile_options)
+        predictions = predict(pixel_values, causal, cache, frozenset(keep_layers or ()), keep_layers is None,
+                              output_ffn_scores)
+        tokens = predictions.pop("tokens")
+        patch_start_idx = self.config.patch_start_idx
         output = StreamVGGTOutput(
             aggregated_tokens=tokens if output_aggregated_tokens else None,
-            ffn_scores=aggregated.ffn_scores,
-            frame_indices=torch.arange(frame_offset, frame_offset + frames, device=pixel_values.device),
+            frame_indices=frame_indices,
+            **predictions,
         )
-
-        # The heads run in fp32 with autocast disabled, whatever the caller's autocast (as the reference).
-        with torch.autocast(device_type=autocast_device_type(pixel_values.device), enabled=False):
-            if self.camera_head is not None:
-                head_dtype = self.camera_head.embed_pose.weight.dtype
-                pose_enc_list = self.camera_head(
-                    _required(tokens[-1])[:, :, 0].to(head_dtype),
-                    causal=causal or cache is not None,
-                    camera_cache=cache.camera if cache is not None else None,
-                )
-                output.pose_enc_list = pose_enc_list
-                output.pose_enc = pose_enc_list[-1]
-                output.extrinsics, output.intrinsics = pose_encoding_to_extrinsics_intrinsics(
-                    pose_enc_list[-1], (height, width)
-                )
-            if self.depth_head is not None:
-                head_tokens = _cast_tokens(tokens, self.depth_head.norm.weight.dtype)
-                output.depth, output.depth_conf = self.depth_head(head_tokens, (height, width), patch_start_idx)
-            if self.point_head is not None:
-                head_tokens = _cast_tokens(tokens, self.point_head.norm.weight.dtype)
-                output.world_points, output.world_points_conf = self.point_head(
-                    head_tokens, (height, width), patch_start_idx
-                )
         if self.track_head is not None:
             if session is not None and (query_points is not None or session.tracker is not None):
                 self._track_streaming(output, tokens, (height, width), patch_start_idx, query_points, session)
@@ -199,6 +185,65 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
             cache.end_step(frames)
             output.cache = cache
         return output if return_dict else output.to_tuple()
+
+    def _predict(
+        self,
+        pixel_values: torch.Tensor,
+        causal: bool,
+        cache: StreamVGGTCache | None,
+        keep_layers: frozenset[int],
+        keep_all: bool,
+        output_ffn_scores: bool,
+    ) -> dict[str, Any]:
+        """The network: aggregator, camera head, DPT heads (the part `torch.compile` compiles when streaming).
+
+        Returns the predictions as a dict of `StreamVGGTOutput` fields plus ``"tokens"`` (the aggregated layers).
+        """
+        height, width = pixel_values.shape[-2:]
+        aggregated = self.aggregator(
+            pixel_values,
+            causal=causal,
+            cache=cache,
+            keep_layers=None if keep_all else set(keep_layers),
+            return_ffn_scores=output_ffn_scores,
+        )
+        tokens = aggregated.aggregated_tokens
+        patch_start_idx = self.config.patch_start_idx
+        predictions: dict[str, Any] = {"tokens": tokens, "ffn_scores": aggregated.ffn_scores}
+        # The heads run in fp32 with autocast disabled, whatever the caller's autocast (as the reference).
+        with torch.autocast(device_type=autocast_device_type(pixel_values.device), enabled=False):
+            if self.camera_head is not None:
+                head_dtype = self.camera_head.embed_pose.weight.dtype
+                pose_enc_list = self.camera_head(
+                    _required(tokens[-1])[:, :, 0].to(head_dtype),
+                    causal=causal or cache is not None,
+                    camera_cache=cache.camera if cache is not None else None,
+                )
+                predictions["pose_enc_list"] = pose_enc_list
+                predictions["pose_enc"] = pose_enc_list[-1]
+                predictions["extrinsics"], predictions["intrinsics"] = pose_encoding_to_extrinsics_intrinsics(
+                    pose_enc_list[-1], (height, width)
+                )
+            if self.depth_head is not None:
+                head_tokens = _cast_tokens(tokens, self.depth_head.norm.weight.dtype)
+                predictions["depth"], predictions["depth_conf"] = self.depth_head(
+                    head_tokens, (height, width), patch_start_idx
+                )
+            if self.point_head is not None:
+                head_tokens = _cast_tokens(tokens, self.point_head.norm.weight.dtype)
+                predictions["world_points"], predictions["world_points_conf"] = self.point_head(
+                    head_tokens, (height, width), patch_start_idx
+                )
+        return predictions
+
+    def _compiled_predict(self, options: dict[str, Any]) -> Any:
+        """`_predict` under `torch.compile` (``fullgraph=True``: a graph break is an error), built once per options."""
+        key = repr(sorted(options.items()))
+        compiled = self._compiled_steps.get(key)
+        if compiled is None:
+            compiled = torch.compile(self._predict, fullgraph=True, **options)
+            self._compiled_steps[key] = compiled
+        return compiled
 
     def _track_streaming(
         self,

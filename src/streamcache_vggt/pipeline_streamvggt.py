@@ -130,6 +130,9 @@ class StreamingReconstructionPipeline(Pipeline):
         ``[N, 2]`` / ``[1, N, 2]`` pixel (x, y) to track in the first frame (models with a track head).
     return_tensors : {"np", "pt"}, default "np"
         Type of the arrays in the results: NumPy (default) or CPU torch tensors.
+    compile : bool or dict, default False
+        Compile every streaming step after the first with `torch.compile` (a dict: its options); a new stream's
+        cache then keeps static shapes (see ``model.stream``).
 
     Returns
     -------
@@ -171,13 +174,14 @@ class StreamingReconstructionPipeline(Pipeline):
         cache_config: StreamCacheConfig | dict | None = None,
         query_points: torch.Tensor | None = None,
         return_tensors: str | None = None,
+        compile: bool | dict[str, Any] | None = None,
         **cache_options: Any,
     ) -> tuple[dict, dict, dict]:
         unknown = sorted(set(cache_options) - StreamCacheConfig.option_names())
         if unknown:
             raise ValueError(
                 f"Unknown option(s) {unknown} for the streaming-3d-reconstruction pipeline; expected frame selection "
-                f"({', '.join(SOURCE_OPTIONS)}), session, cache_config, query_points, return_tensors or a "
+                f"({', '.join(SOURCE_OPTIONS)}), session, cache_config, query_points, return_tensors, compile or a "
                 "StreamCacheConfig field (compressor, budget, ...)."
             )
         if return_tensors is not None and return_tensors not in RETURN_TENSORS:
@@ -194,6 +198,8 @@ class StreamingReconstructionPipeline(Pipeline):
             forward_params["cache_config"] = cache_config
         if query_points is not None:
             forward_params["query_points"] = query_points
+        if compile is not None:
+            forward_params["compile"] = compile
         postprocess_params = {} if return_tensors is None else {"return_tensors": return_tensors}
         return preprocess_params, forward_params, postprocess_params
 
@@ -257,12 +263,16 @@ class StreamingReconstructionPipeline(Pipeline):
         session: StreamVGGTSession | None = None,
         cache_config: StreamCacheConfig | dict | None = None,
         query_points: torch.Tensor | None = None,
+        compile: bool | dict[str, Any] = False,
         **cache_options: Any,
     ) -> _StreamDriver:
         if session is None:
-            session = cast("StreamVGGTModel", self.model).new_session(cache_config, **cache_options)
+            model = cast("StreamVGGTModel", self.model)
+            session = model.new_session(cache_config, compile=compile, **cache_options)
         elif cache_config is not None or cache_options:
             raise ValueError("Pass either `session=` (to continue a stream) or cache options, not both.")
+        elif compile and not session.compile:
+            raise ValueError("This session was created without compile; pass compile=True when it is created.")
         self.session = session
         return _StreamDriver(self.model, session, query_points)
 

@@ -75,33 +75,44 @@ class TokenRanker:
         return smoothed.reshape(batch, num_new)
 
     def rank(
-        self, keys: torch.Tensor, protected: torch.Tensor, new_scores: torch.Tensor, first_new: int
+        self,
+        keys: torch.Tensor,
+        protected: torch.Tensor,
+        new_scores: torch.Tensor,
+        is_new: torch.Tensor,
+        valid: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Hybrid ranking ``[B, T]`` of a layer's filled slots; protected tokens rank at ``+inf``.
+        """Hybrid ranking ``[B, T]`` of a layer's slots; protected tokens at ``+inf``, unfilled slots at ``-inf``.
 
         Parameters
         ----------
         keys : torch.Tensor
-            ``[B, H, T, D]`` the filled slots (stored tokens, then this step's ``N`` tokens from ``first_new``).
+            ``[B, H, T, D]`` the slots (stored tokens and this step's new ones).
         protected : torch.Tensor
             ``[B, T]`` bool.
         new_scores : torch.Tensor
-            ``[B, N]`` the new tokens' scores from `new_token_scores`.
-        first_new : int
-            Slot of the first new token (``T - N``).
+            ``[B, T]`` the new tokens' scores from `new_token_scores` at their slots (anything elsewhere).
+        is_new : torch.Tensor
+            ``[1 or B, T]`` bool: the slots of this step's tokens.
+        valid : torch.Tensor, optional
+            ``[1 or B, T]`` bool: the filled slots (static shapes); `None` when all ``T`` slots are filled.
         """
-        batch, stored = protected.shape
-        is_new = (torch.arange(stored, device=protected.device) >= first_new).unsqueeze(0).expand(batch, -1)
-        diversity = key_diversity(keys, ~is_new & ~protected)
-        scores = torch.zeros(batch, stored, dtype=new_scores.dtype, device=new_scores.device)
-        scores[:, first_new:] = new_scores
-        return hybrid_ranking(scores, diversity, is_new, protected, self.hybrid_beta)
+        is_new = is_new.expand_as(protected)
+        excluded = protected if valid is None else protected | ~valid
+        diversity = key_diversity(keys, ~is_new & ~excluded)
+        ranking = hybrid_ranking(new_scores, diversity, is_new, excluded, self.hybrid_beta)
+        return ranking if valid is None else torch.where(valid, ranking, float("-inf"))
 
     @staticmethod
-    def rank_by_diversity(keys: torch.Tensor, protected: torch.Tensor) -> torch.Tensor:
-        """Key-diversity ranking ``[B, T]`` of stored tokens (camera caches); protected tokens at ``+inf``."""
-        diversity = key_diversity(keys, ~protected)
-        return torch.where(protected, torch.full_like(diversity, float("inf")), diversity)
+    def rank_by_diversity(
+        keys: torch.Tensor, protected: torch.Tensor, valid: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Key-diversity ranking ``[B, T]`` of stored tokens (camera caches); protected tokens at ``+inf``, unfilled
+        slots at ``-inf``."""
+        excluded = protected if valid is None else protected | ~valid
+        diversity = key_diversity(keys, ~excluded)
+        ranking = torch.where(protected, torch.full_like(diversity, float("inf")), diversity)
+        return ranking if valid is None else torch.where(valid, ranking, float("-inf"))
 
 
 __all__ = ["TokenRanker"]

@@ -39,7 +39,8 @@ class _StreamingModel(Protocol):
     def __call__(self, *args: Any, **kwargs: Any) -> Any: ...
 
     def new_session(
-        self, cache_config: StreamCacheConfig | dict | None = None, **options: Any
+        self, cache_config: StreamCacheConfig | dict | None = None, compile: bool | dict[str, Any] = False,
+        **options: Any,
     ) -> StreamVGGTSession: ...
 
 
@@ -97,11 +98,17 @@ class StreamVGGTStreamingMixin:
     """Adds ``stream`` to `StreamVGGTModel`."""
 
     def new_session(
-        self: _StreamingModel, cache_config: StreamCacheConfig | dict | None = None, **options: Any
+        self: _StreamingModel,
+        cache_config: StreamCacheConfig | dict | None = None,
+        compile: bool | dict[str, Any] = False,
+        **options: Any,
     ) -> StreamVGGTSession:
-        """A fresh `StreamVGGTSession` with the model's cache config updated by ``cache_config`` / ``options``."""
+        """A fresh `StreamVGGTSession` with the model's cache config updated by ``cache_config`` / ``options``;
+        ``compile=True`` (or a dict of `torch.compile` options) compiles every streaming step after the first."""
         resolved = resolve_cache_config(self.config.cache_config, cache_config, **options)
-        return StreamVGGTSession(self.config, cache_config=resolved, device=self.device, dtype=self.dtype)
+        return StreamVGGTSession(
+            self.config, cache_config=resolved, device=self.device, dtype=self.dtype, compile=compile
+        )
 
     @torch.inference_mode()
     def stream(
@@ -116,6 +123,7 @@ class StreamVGGTStreamingMixin:
         max_frames: int | None = None,
         progress: bool = False,
         processor: Any = None,
+        compile: bool | dict[str, Any] = False,
         **options: Any,
     ) -> Iterator[StreamVGGTOutput]:
         """Stream ``frames`` one at a time; yields a `StreamVGGTOutput` (S = 1) per frame.
@@ -131,17 +139,23 @@ class StreamVGGTStreamingMixin:
             max_frames: stop after this many frames.
             progress: show a tqdm progress bar (frames, FPS, cache size).
             processor: the image processor for PIL/numpy frames (default: built from the config).
+            compile: run every step after the first through `torch.compile` (``True`` or a dict of its options);
+                the cache keeps static shapes, so the compiled step never recompiles (see `docs/devices.md`).
         """
         # 1. prepare: resolve the per-stream cache config and the session holding the cache
         if session is None:
             if cache is not None:
                 if cache_config is not None or options:
                     raise ValueError("pass cache options when creating the cache, not with an existing cache")
-                session = StreamVGGTSession(self.config, cache=cache, device=self.device, dtype=self.dtype)
+                session = StreamVGGTSession(
+                    self.config, cache=cache, device=self.device, dtype=self.dtype, compile=compile
+                )
             else:
-                session = self.new_session(cache_config, **options)
+                session = self.new_session(cache_config, compile=compile, **options)
         elif cache is not None or cache_config is not None or options:
             raise ValueError("pass either a session or a cache / cache options, not both")
+        elif compile and not session.compile:
+            raise ValueError("this session was created without compile: pass compile=True to new_session instead")
         convert = FrameConverter(self.config, processor)
         bar = None
         if progress:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -36,6 +36,9 @@ class StreamVGGTSession:
         cache (`StreamVGGTCache`, *optional*): an existing cache to continue (its cache config wins).
         device (`torch.device` or `str`, *optional*), dtype (`torch.dtype`, *optional*): where and in which
             precision frames are fed to the model.
+        compile (`bool` or `dict`, defaults to `False`): run every step after the first through `torch.compile`
+            (a dict: the options for `torch.compile`, e.g. ``{"mode": "max-autotune"}``); the cache then keeps
+            static shapes (fixed-capacity buffers with a validity mask), so no step recompiles.
 
     Attributes:
         cache (`StreamVGGTCache`): the KV storage of the streams.
@@ -50,9 +53,18 @@ class StreamVGGTSession:
         cache: StreamVGGTCache | None = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
+        compile: bool | dict[str, Any] = False,
     ):
         self.config = config
-        self.cache = cache if cache is not None else StreamVGGTCache(config, cache_config)
+        self.compile = bool(compile)
+        self.compile_options: dict[str, Any] = dict(compile) if isinstance(compile, dict) else {}
+        if cache is None:
+            cache = StreamVGGTCache(config, cache_config, static_shapes=self.compile)
+        elif self.compile and not cache.static_shapes:
+            if cache.frames_seen:
+                raise ValueError("compile=True needs a cache with static shapes from its first frame")
+            cache.static_shapes = True
+        self.cache = cache
         self.device = torch.device(device) if device is not None else None
         self.dtype = dtype
         self.tracker: StreamingTracker | None = None
@@ -74,7 +86,9 @@ class StreamVGGTSession:
         """
         if not self.cache.compressor.bounded or output.depth is None or output.extrinsics is None:
             return
-        self.anchor_state = self.anchor_policy.after_frame(self.cache, self.anchor_state, output)
+        frames = output.frame_indices.shape[0] if output.frame_indices is not None else 1
+        first_frame = self.cache.frames_seen - frames  # known on the host: no read of output.frame_indices
+        self.anchor_state = self.anchor_policy.after_frame(self.cache, self.anchor_state, output, first_frame)
 
     @property
     def anchors(self) -> torch.Tensor | None:

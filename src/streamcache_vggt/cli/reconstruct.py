@@ -57,6 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="official checkpoint's architecture: JSON file or object (default VGGT-1B)")
     parser.add_argument("--revision", help="Hub revision of --model")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--compile", action="store_true", help="torch.compile every streaming step after the first")
 
 
 def parse_conf_threshold(value: str | None) -> float | str | None:
@@ -142,7 +143,7 @@ def _run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     try:
         with autocast_context(device, dtype):
-            for result in pipe(source, **cache_options):
+            for result in pipe(source, compile=args.compile, **cache_options):
                 missing = [name for name in fields if result[name] is None]
                 if missing:
                     raise ValueError(

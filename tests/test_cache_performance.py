@@ -1,0 +1,340 @@
+"""The cache side of performance (issue 14): exact-size buffers, a sync-free streaming step, static shapes under
+`torch.compile`, and reduced-precision K/V under autocast — on the fixture model.
+
+Numbers: frames 42x56, P = 17 tokens per frame, 4 global layers of width 64 (fp32 K + V: 512 bytes per token),
+16 camera caches of width 128 (1024 bytes per token), 17 bytes of metadata per stored token (`TokenMeta`).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import traceback
+
+import pytest
+import torch
+from conftest import config_from_fixture, load_tiny_model
+from default_compressors import (
+    NUM_CAMERA_CACHES,
+    NUM_GLOBAL_LAYERS,
+    TOKENS_PER_FRAME,
+    layer_floor,
+    synthetic_stream,
+)
+
+from streamcache_vggt.cache_token_meta import TokenMeta
+from streamcache_vggt.model_blocks import Block
+from streamcache_vggt.score_ranking import TokenRanker
+
+P = TOKENS_PER_FRAME
+L = NUM_GLOBAL_LAYERS
+FRAMES = 12
+GLOBAL_KV_BYTES = 2 * 64 * 4  # key + value of one token of one global layer, fp32
+CAMERA_KV_BYTES = 2 * 128 * 4
+OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def single_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def stream() -> torch.Tensor:
+    return synthetic_stream(FRAMES, seed=4, step=(1, 3))
+
+
+@pytest.fixture
+def fresh_model(tiny_config, fixture_weights):
+    """A private copy of the fixture model (compiled steps are cached on the model object)."""
+    return load_tiny_model(tiny_config, fixture_weights)
+
+
+def options(compressor: str, allocation: str = "uniform", **extra) -> dict:
+    # about three frames per layer (uniform B_l = 55), two anchors, 5 entries per camera cache
+    return dict(
+        compressor=compressor,
+        budget=L * (layer_floor(2) + P),
+        budget_allocation=allocation,
+        anchor_max=2,
+        anchor_min_interval=3,
+        camera_budget=NUM_CAMERA_CACHES * 5,
+        **extra,
+    )
+
+
+def largest_dynamic_share(budget: int, floor: int, beta: float = 0.5, temperature: float = 0.5) -> int:
+    """``floor + floor(spare * w_max)`` with ``w_max = 1 / (1 + (L - 1) exp(-max(beta, 1 - beta) / T))`` (+1)."""
+    spare = budget - L * floor
+    share = 1.0 / (1.0 + (L - 1) * math.exp(-max(beta, 1 - beta) / temperature))
+    return floor + math.floor(spare * share) + 1
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# 1. exact-size buffers
+# ------------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("allocation", ["uniform", "dynamic"])
+@pytest.mark.parametrize("compressor", ["evict", "merge", "hybrid"])
+def test_bounded_buffers_are_allocated_once_at_their_final_capacity(tiny_model, stream, compressor, allocation):
+    opts = options(compressor, allocation)
+    seen = []
+    for output in tiny_model.stream([stream[:, t] for t in range(FRAMES)], **opts):
+        cache = output.cache
+        buffers = [(layer.keys.data_ptr(), layer.values.data_ptr(), layer.meta.frame.data_ptr())
+                   for layer in [*cache.layers, cache.camera.storage]]
+        seen.append((cache.capacity_tokens(), cache.camera.storage.capacity, cache.memory_bytes(), buffers))
+    # allocated on the first frame, never grown or reallocated afterwards (same sizes, same memory)
+    assert all(record == seen[0] for record in seen), "a buffer changed after the first frame"
+    assert cache.stored_tokens() != [FRAMES * P] * L  # not vacuous: the budget was reached
+    floor = layer_floor(2)
+    if allocation == "uniform":
+        expected_layer = opts["budget"] // L + P  # its budget plus one step of tokens
+    else:
+        expected_layer = largest_dynamic_share(opts["budget"], floor) + P  # the largest possible share
+    expected_camera = opts["camera_budget"] // NUM_CAMERA_CACHES + 1
+    capacities, camera_capacity, memory, _ = seen[0]
+    assert capacities == [expected_layer] * L and camera_capacity == expected_camera
+    # the bytes are exactly the slots' keys, values and metadata ...
+    meta = TokenMeta.bytes_per_slot()
+    exact = L * expected_layer * (GLOBAL_KV_BYTES + meta) + NUM_CAMERA_CACHES * expected_camera * (
+        CAMERA_KV_BYTES + meta
+    )
+    assert memory == exact
+    # ... within 5% of the stored capacity times the key/value bytes per token
+    kv_only = L * expected_layer * GLOBAL_KV_BYTES + NUM_CAMERA_CACHES * expected_camera * CAMERA_KV_BYTES
+    assert memory <= 1.05 * kv_only
+
+
+def test_exact_capacities_by_hand(tiny_model, stream):
+    """B_l = 55 plus one 17-token frame: 72 slots per layer (growing from two frames would have doubled 34 -> 68 ->
+    136), and 5 + 1 entries per camera cache (growth: 4 -> 8)."""
+    output = None
+    for output in tiny_model.stream([stream[:, t] for t in range(FRAMES)], **options("hybrid")):
+        pass
+    assert output is not None
+    assert output.cache.capacity_tokens() == [55 + P] * L and output.cache.camera.storage.capacity == 6
+
+
+def test_unbounded_cache_keeps_geometric_growth(tiny_model, stream):
+    capacities = []
+    for output in tiny_model.stream([stream[:, t] for t in range(6)], compressor="none"):
+        capacities.append(output.cache.capacity_tokens()[0])
+        assert output.cache.stored_tokens() == [len(capacities) * P] * L
+    assert capacities == [2 * P, 2 * P, 4 * P, 4 * P, 8 * P, 8 * P]
+
+
+def test_reset_sizes_the_next_stream_for_its_own_frames(tiny_model, stream):
+    session = tiny_model.new_session(**options("evict"))
+    with torch.no_grad():
+        tiny_model(stream[:, :1], session=session)
+        first = session.cache.capacity_tokens()
+        session.reset()
+        tiny_model(stream[:, :2], session=session)  # a step of two frames: one more frame of room
+    assert session.cache.capacity_tokens() == [c + P for c in first]
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# 2. no work that is not needed: no host conversions on the streaming path; `none` computes no scores
+# ------------------------------------------------------------------------------------------------------------------
+
+CONVERSIONS = ("item", "tolist", "cpu", "numpy", "__bool__", "__int__", "__float__", "__index__")
+# Listed exceptions (issue 14): (method, calling function) -> reason.
+ALLOWED = {
+    ("__bool__", "check_pixel_values"): "a frame with NaN/Inf must be rejected before the cache changes",
+}
+DYNAMIC_ALLOWED = {
+    ("tolist", "budgets"): "the dynamic split is read once per step to give the layers Python budgets (eager)",
+}
+
+
+class ConversionCounter:
+    """Counts tensor-to-host conversions by (method, calling function) while active (patched on `torch.Tensor`)."""
+
+    def __init__(self, monkeypatch):
+        self.active = False
+        self.sites: collections.Counter = collections.Counter()
+        for name in CONVERSIONS:
+            monkeypatch.setattr(torch.Tensor, name, self._wrap(name, getattr(torch.Tensor, name)))
+
+    def _wrap(self, name, original):
+        def counted(tensor, *args, **kwargs):
+            if self.active:
+                caller = traceback.extract_stack(limit=2)[0]
+                self.sites[(name, caller.name)] += 1
+            return original(tensor, *args, **kwargs)
+
+        return counted
+
+
+@pytest.mark.parametrize(
+    "compressor,allocation",
+    [("none", "uniform"), ("evict", "uniform"), ("merge", "uniform"), ("hybrid", "uniform"), ("hybrid", "dynamic")],
+)
+def test_streamed_steps_make_no_host_conversions(tiny_model, stream, monkeypatch, compressor, allocation):
+    counter = ConversionCounter(monkeypatch)
+    steps = tiny_model.stream([stream[:, t] for t in range(8)], **options(compressor, allocation))
+    next(steps)  # the first frame configures and allocates the cache
+    counter.active = True
+    for _ in steps:  # streamed steps after the first: forward, compression, anchors, camera caches
+        pass
+    counter.active = False
+    allowed = {**ALLOWED, **(DYNAMIC_ALLOWED if allocation == "dynamic" else {})}
+    unexpected = {site: count for site, count in counter.sites.items() if site not in allowed}
+    assert unexpected == {}, f"host conversions on the streaming path: {unexpected}"
+    assert counter.sites[("__bool__", "check_pixel_values")] == 7  # one per step, the listed exception
+    if allocation == "dynamic":
+        assert 0 < counter.sites[("tolist", "budgets")] <= 7  # at most once per step
+
+
+def test_none_computes_no_scores(tiny_model, stream, monkeypatch):
+    calls = collections.Counter()
+    original_forward = Block.forward
+
+    def forward(block, *args, return_ffn_score=False, **kwargs):
+        calls["scored blocks" if return_ffn_score else "unscored blocks"] += 1
+        return original_forward(block, *args, return_ffn_score=return_ffn_score, **kwargs)
+
+    monkeypatch.setattr(Block, "forward", forward)
+    for name in ("new_token_scores", "rank"):
+        original = getattr(TokenRanker, name)
+        monkeypatch.setattr(TokenRanker, name, lambda self, *a, _o=original, _n=name, **k: calls.update([_n]) or
+                            _o(self, *a, **k))
+    for output in tiny_model.stream([stream[:, t] for t in range(3)], compressor="none"):
+        pass
+    assert calls["scored blocks"] == 0 and calls["new_token_scores"] == 0 and calls["rank"] == 0
+    assert all(bool((layer.meta.mass[:, : layer.length] == 1.0).all()) for layer in output.cache.layers)
+    calls.clear()
+    for output in tiny_model.stream([stream[:, t] for t in range(3)], **options("evict")):
+        pass
+    assert calls["scored blocks"] == 3 * L and calls["new_token_scores"] == 3 * L  # a bounded cache does score
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# 3. static shapes and torch.compile
+# ------------------------------------------------------------------------------------------------------------------
+
+
+def _run(model, frames, names=OUTPUTS, **kwargs) -> tuple[list[dict[str, torch.Tensor]], object]:
+    outputs, session = [], model.new_session(**kwargs)
+    for output in model.stream([frames[:, t] for t in range(frames.shape[1])], session=session):
+        outputs.append({name: getattr(output, name).clone() for name in names})
+    return outputs, session
+
+
+def _identities(layer) -> list[list[tuple[int, int]]]:
+    stored = layer.length
+    frames, tokens = layer.meta.frame[:, :stored].tolist(), layer.meta.token[:, :stored].tolist()
+    return [sorted(zip(f, t)) for f, t in zip(frames, tokens)]
+
+
+def _assert_close(mine: list[dict], reference: list[dict], tolerance: float, label: str) -> None:
+    assert len(mine) == len(reference)
+    for t, (a, b) in enumerate(zip(mine, reference)):
+        for name in b:
+            bound = tolerance * max(1.0, b[name].abs().max().item())
+            diff = (a[name] - b[name]).abs().max().item()
+            assert diff <= bound, f"{label}: frame {t} {name} differs by {diff:.2e} > {bound:.2e}"
+
+
+@pytest.mark.parametrize("allocation", ["uniform", "dynamic"])
+def test_static_shapes_keep_the_stream_and_the_triage(tiny_model, stream, allocation):
+    """Fixed-capacity buffers with a validity mask attend to the same tokens as the exact prefix: the outputs agree
+    to float rounding and the same tokens are kept."""
+    def counts(cache) -> list[tuple]:
+        return [(s.retained, s.merged, s.evicted, s.stored, s.budget, s.bytes) for s in cache.last_stats]
+
+    prefix, prefix_stats = [], []
+    prefix_session = tiny_model.new_session(**options("hybrid", allocation))
+    for output in tiny_model.stream([stream[:, t] for t in range(FRAMES)], session=prefix_session):
+        prefix.append({name: getattr(output, name).clone() for name in OUTPUTS})
+        prefix_stats.append(counts(output.cache))
+    session = tiny_model.new_session(**options("hybrid", allocation))
+    session.cache.static_shapes = True  # what compile=True selects, here without compiling
+    static, static_session = [], session
+    for t, output in enumerate(tiny_model.stream([stream[:, t] for t in range(FRAMES)], session=session)):
+        static.append({name: getattr(output, name).clone() for name in OUTPUTS})
+        assert output.cache.layers[0].count is not None  # the stored count lives on the device
+        assert counts(output.cache) == prefix_stats[t], f"frame {t}: the statistics differ"
+    assert sum(s[1] + s[2] for frame in prefix_stats for s in frame) > 0  # tokens did leave
+    _assert_close(static, prefix, 1e-5, "static shapes vs prefix")
+    for a, b in zip(static_session.cache.layers, prefix_session.cache.layers):
+        assert _identities(a) == _identities(b)
+    assert static_session.cache.stored_tokens() == prefix_session.cache.stored_tokens()
+
+
+def _compile_counter(backend: str):
+    from torch._dynamo.testing import CompileCounterWithBackend
+
+    torch._dynamo.reset()
+    return CompileCounterWithBackend(backend)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("compressor,allocation", [("hybrid", "uniform"), ("merge", "dynamic")])
+def test_compiled_step_has_no_graph_breaks_and_no_recompilation(fresh_model, stream, compressor, allocation):
+    """``fullgraph=True`` makes any graph break an error; one graph serves every step after the first."""
+    counter = _compile_counter("aot_eager")
+    reference, _ = _run(fresh_model, stream, **options(compressor, allocation))
+    graphs: list[int] = []
+    session = fresh_model.new_session(compile={"backend": counter}, **options(compressor, allocation))
+    compiled = []
+    for output in fresh_model.stream([stream[:, t] for t in range(FRAMES)], session=session):
+        compiled.append({name: getattr(output, name).clone() for name in OUTPUTS})
+        graphs.append(counter.frame_count)
+    assert graphs[0] == 0 and set(graphs[1:]) == {1}, graphs  # frame 0 eager; one compilation, no recompiles
+    assert session.cache.static_shapes
+    _assert_close(compiled, reference, 1e-5, f"compiled ({compressor}, {allocation}) vs eager")
+
+
+@pytest.mark.slow
+def test_inductor_compiled_step_matches_eager_within_1e_5(fixture_config, fixture_weights, stream):
+    """The default backend (inductor, C++ kernels on the CPU). Without the point and track heads, to keep the C++
+    compilation of this test within a few minutes; the aggregator, its cache and the camera and depth heads run."""
+    config = config_from_fixture(fixture_config, enable_point=False, enable_track=False)
+    weights = {k: v for k, v in fixture_weights.items() if not k.startswith(("point_head.", "track_head."))}
+    model = load_tiny_model(config, weights)
+    counter = _compile_counter("inductor")
+    frames, names = stream[:, :5], ("pose_enc", "depth", "depth_conf")
+    reference, _ = _run(model, frames, names, **options("hybrid"))
+    compiled, _ = _run(model, frames, names, compile={"backend": counter}, **options("hybrid"))
+    assert counter.frame_count == 1
+    _assert_close(compiled, reference, 1e-5, "inductor vs eager")
+
+
+def test_compile_needs_a_session_created_with_it(tiny_model, stream):
+    session = tiny_model.new_session(**options("evict"))
+    with pytest.raises(ValueError, match="compile"):
+        next(tiny_model.stream([stream[:, 0]], session=session, compile=True))
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# 4. reduced precision that reduces memory
+# ------------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("compressor", ["none", "hybrid"])
+def test_bf16_autocast_stores_global_keys_and_values_in_half_the_bytes(tiny_model, stream, compressor):
+    frames = [stream[:, t] for t in range(4)]
+    opts = options(compressor) if compressor != "none" else {"compressor": "none"}
+    for output in tiny_model.stream(frames, **opts):
+        fp32 = output.cache
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        for output in tiny_model.stream(frames, **opts):
+            assert torch.isfinite(output.depth).all() and output.depth.dtype == torch.float32  # heads stay fp32
+    bf16 = output.cache
+    for half, full in zip(bf16.layers, fp32.layers):
+        assert half.keys.dtype == half.values.dtype == torch.bfloat16 and full.keys.dtype == torch.float32
+        assert half.capacity == full.capacity
+        kv = lambda layer: layer.keys.numel() * layer.keys.element_size() + layer.values.numel() * (  # noqa: E731
+            layer.values.element_size()
+        )
+        assert 2 * kv(half) == kv(full)
+        assert half.memory_bytes() == kv(full) // 2 + half.meta.nbytes()
+    # the camera head runs in fp32 with autocast off: its caches stay fp32
+    assert bf16.camera.storage.keys.dtype == torch.float32
+    assert bf16.camera.memory_bytes() == fp32.camera.memory_bytes()
