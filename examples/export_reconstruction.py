@@ -13,7 +13,7 @@ import argparse
 import numpy as np
 
 from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel
-from streamcache_vggt.cli.model_loading import resolve_device
+from streamcache_vggt.loading import resolve_device
 from streamcache_vggt.exports import Reconstruction, export_reconstruction
 
 FIELDS = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics")

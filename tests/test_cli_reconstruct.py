@@ -16,7 +16,7 @@ import trimesh
 from safetensors.torch import save_file
 
 from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel
-from streamcache_vggt.cli import model_loading
+from streamcache_vggt import loading
 from streamcache_vggt.cli.main import main
 from streamcache_vggt.exports import confidence_mask, invert_extrinsics, quaternion_to_rotation_matrix
 
@@ -180,7 +180,7 @@ def test_stride_max_frames_compressor_and_bfloat16(model_dir, video, tmp_path, c
 
 
 def test_official_checkpoint_is_converted_once_and_cached(fixture_weights, tiny_config, video, tmp_path, monkeypatch):
-    monkeypatch.setenv(model_loading.CACHE_ENV_VAR, str(tmp_path / "cache"))
+    monkeypatch.setenv(loading.CACHE_ENV_VAR, str(tmp_path / "cache"))
     checkpoint = tmp_path / "official.safetensors"
     save_file({k: v.contiguous() for k, v in fixture_weights.items()}, checkpoint)
     config = tmp_path / "config.json"
@@ -245,14 +245,14 @@ def test_rerun_missing_gives_an_install_hint(model_dir, video, tmp_path, monkeyp
 
 def test_device_resolution_never_hard_codes_cuda(monkeypatch):
     monkeypatch.setattr(torch.accelerator, "is_available", lambda: False)
-    assert model_loading.resolve_device("auto") == torch.device("cpu")
+    assert loading.resolve_device("auto") == torch.device("cpu")
     monkeypatch.setattr(torch.accelerator, "is_available", lambda: True)
     # Any non-CUDA accelerator: the default must come from torch.accelerator, not from a hard-coded "cuda".
     monkeypatch.setattr(torch.accelerator, "current_accelerator", lambda: torch.device("xpu", 0))
-    assert model_loading.resolve_device(None) == torch.device("xpu")
-    assert model_loading.resolve_device("cpu") == torch.device("cpu")
+    assert loading.resolve_device(None) == torch.device("xpu")
+    assert loading.resolve_device("cpu") == torch.device("cpu")
     with pytest.raises(ValueError, match="Invalid device"):
-        model_loading.resolve_device("gpu-please")
-    assert model_loading.parse_dtype("bf16") is torch.bfloat16
+        loading.resolve_device("gpu-please")
+    assert loading.parse_dtype("bf16") is torch.bfloat16
     with pytest.raises(ValueError, match="float32"):
-        model_loading.parse_dtype("int8")
+        loading.parse_dtype("int8")

@@ -1,9 +1,13 @@
-"""Loading the official VGGT-1B / StreamVGGT checkpoints.
+"""Official VGGT-1B / StreamVGGT checkpoints: where they are, reading them, converting them.
 
 The port's parameter names equal the official ones (Appendix A of the architecture spec), so conversion is a
 strict, checked load: no renaming table is needed and a converted model re-saves under the official names. All
 official checkpoints (VGGT-1B ``model.pt`` / ``model.safetensors``, VGGT-1B-Commercial, StreamVGGT
 ``checkpoints.pth``) share one layout; they differ only in whether the network was trained frame-causal.
+
+`resolve_checkpoint_file` is the one place that turns a checkpoint spec (a file, a folder holding one, or a Hub repo
+id) into a local file; `convert_official_checkpoint` and `streamcache_vggt.loading.load_model` both go through it.
+This module is not part of the hub core: nothing the registered classes import imports it.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Mapping
+from pathlib import Path
 
 import torch
 
@@ -25,8 +30,114 @@ OFFICIAL_CHECKPOINT_FILES = {
     "facebook/VGGT-1B-Commercial": "model.pt",
     "lch01/StreamVGGT": "checkpoints.pth",
 }
+# The files looked for in a folder holding an official checkpoint, in this order.
+OFFICIAL_FOLDER_FILES = ("model.safetensors", "model.pt", "checkpoints.pth")
+CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors", ".bin")
 TRACK_HEAD_PREFIX = "track_head."
 _MAX_LISTED_KEYS = 20
+
+
+class ModelNotFoundError(FileNotFoundError):
+    """A model or checkpoint spec names nothing that exists locally and could not be fetched from the Hub."""
+
+
+class HubFileNotFoundError(ModelNotFoundError):
+    """The Hub repo exists but has no such file (the Hub said so; not a network problem)."""
+
+
+def hub_download(repo_id: str, filename: str, revision: str | None = None) -> str:
+    """``hf_hub_download`` with user-facing errors (offline, unknown repo, missing file).
+
+    Parameters
+    ----------
+    repo_id, filename : str
+        The Hub repository and the file inside it.
+    revision : str, optional
+        Branch, tag or commit.
+
+    Returns
+    -------
+    str
+        The local path of the downloaded (or cached) file.
+
+    Raises
+    ------
+    HubFileNotFoundError
+        When the repo has no such file.
+    ModelNotFoundError
+        When the repo does not exist, or the Hub cannot be reached and the file is not cached.
+    """
+    from huggingface_hub import constants, hf_hub_download
+    from huggingface_hub.errors import LocalEntryNotFoundError, RemoteEntryNotFoundError
+
+    try:
+        return hf_hub_download(repo_id=repo_id, filename=filename, revision=revision)
+    except RemoteEntryNotFoundError:
+        raise HubFileNotFoundError(f"Hub repo {repo_id!r} has no file {filename!r}.") from None
+    except LocalEntryNotFoundError:
+        # Raised when the file is not in the local Hugging Face cache and the Hub cannot be reached (or is disabled).
+        offline = " (offline mode is on: HF_HUB_OFFLINE=1)" if constants.is_offline_mode() else ""
+        raise ModelNotFoundError(
+            f"Model {repo_id!r} is not a local file or folder, and {filename!r} is neither in the Hugging Face cache "
+            f"nor downloadable{offline}. Pass a local converted folder or checkpoint file, or go online once to "
+            "download it."
+        ) from None
+    except (OSError, ValueError) as error:  # unknown repo, bad revision, invalid repo id, network errors
+        raise ModelNotFoundError(
+            f"Model {repo_id!r} is not a local file or folder and could not be fetched from the Hugging Face Hub: "
+            f"{type(error).__name__}: {error}"
+        ) from None
+
+
+def looks_like_path(spec: str) -> bool:
+    """Whether ``spec`` (that does not exist locally) is a mistyped path rather than a Hub repo id.
+
+    Hub repo ids are ``name`` or ``owner/name``; anything with a path prefix, more slashes or a checkpoint suffix is
+    meant as a path.
+    """
+    return spec.startswith((".", "/", "~")) or "\\" in spec or spec.count("/") > 1 or spec.endswith(CHECKPOINT_SUFFIXES)
+
+
+def resolve_checkpoint_file(
+    checkpoint: str | os.PathLike[str], filename: str | None = None, revision: str | None = None
+) -> str:
+    """The local file of an official checkpoint spec.
+
+    Parameters
+    ----------
+    checkpoint : str or Path
+        A ``.pt`` / ``.pth`` / ``.safetensors`` / ``.bin`` file; a folder holding one (``filename``, or the first of
+        ``model.safetensors``, ``model.pt``, ``checkpoints.pth``); or a Hub repo id, whose ``filename`` (default:
+        the repo's official file, else ``model.safetensors``) is downloaded.
+    filename : str, optional
+        File inside the folder or the Hub repo.
+    revision : str, optional
+        Hub revision.
+
+    Returns
+    -------
+    str
+        Path of a local checkpoint file.
+
+    Raises
+    ------
+    ModelNotFoundError
+        When the spec names no local file and no reachable Hub file.
+    """
+    text = os.fspath(checkpoint)
+    path = Path(text).expanduser()
+    if path.is_dir():
+        for candidate in (filename,) if filename else OFFICIAL_FOLDER_FILES:
+            if (path / candidate).is_file():
+                return str(path / candidate)
+        wanted = filename or ", ".join(OFFICIAL_FOLDER_FILES)
+        raise ModelNotFoundError(f"No official checkpoint file ({wanted}) in {path}")
+    if path.is_file():
+        return str(path)
+    if looks_like_path(text):
+        raise ModelNotFoundError(f"Checkpoint file not found: {text} (and it is not a Hub repo id).")
+    hub_file = filename or OFFICIAL_CHECKPOINT_FILES.get(text, "model.safetensors")
+    return hub_download(text, hub_file, revision)
 
 
 def load_state_dict_file(path: str | os.PathLike) -> dict[str, torch.Tensor]:
@@ -61,23 +172,8 @@ def _resolve_checkpoint(
 ) -> tuple[dict[str, torch.Tensor], str]:
     if isinstance(checkpoint, Mapping):
         return _unwrap_state_dict(checkpoint, "the given state dict"), "state dict"
-    checkpoint = os.fspath(checkpoint)
-    if os.path.isdir(checkpoint):
-        for candidate in ("model.safetensors", "model.pt", "checkpoints.pth"):
-            if os.path.isfile(os.path.join(checkpoint, filename or candidate)):
-                path = os.path.join(checkpoint, filename or candidate)
-                return load_state_dict_file(path), path
-        raise FileNotFoundError(
-            f"No official checkpoint file (model.safetensors, model.pt, checkpoints.pth) in {checkpoint}"
-        )
-    if os.path.exists(checkpoint) or checkpoint.endswith((".pt", ".pth", ".safetensors", ".bin")):
-        return load_state_dict_file(checkpoint), checkpoint
-    # Otherwise a Hub repository id.
-    from huggingface_hub import hf_hub_download
-
-    filename = filename or OFFICIAL_CHECKPOINT_FILES.get(checkpoint, "model.safetensors")
-    path = hf_hub_download(repo_id=checkpoint, filename=filename, revision=revision)
-    return load_state_dict_file(path), f"{checkpoint}/{filename}"
+    path = resolve_checkpoint_file(checkpoint, filename, revision)
+    return load_state_dict_file(path), path
 
 
 def _looks_causal(source: str) -> bool:
@@ -179,4 +275,15 @@ def _materialize_buffers(model: StreamVGGTModel) -> None:
             raise RuntimeError(f"buffer {name} was not materialised after loading")
 
 
-__all__ = ["OFFICIAL_CHECKPOINT_FILES", "convert_official_checkpoint", "load_state_dict_file"]
+__all__ = [
+    "CHECKPOINT_SUFFIXES",
+    "HubFileNotFoundError",
+    "OFFICIAL_CHECKPOINT_FILES",
+    "OFFICIAL_FOLDER_FILES",
+    "ModelNotFoundError",
+    "convert_official_checkpoint",
+    "hub_download",
+    "load_state_dict_file",
+    "looks_like_path",
+    "resolve_checkpoint_file",
+]

@@ -107,7 +107,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
     from ..pipeline_streamvggt import StreamingReconstructionPipeline
     from .convert import load_config_argument
-    from .model_loading import autocast_context, load_model, parse_dtype, resolve_device
+    from ..loading import autocast_context, load_model, parse_dtype, resolve_device
 
     # Validate everything cheap before loading the model.
     formats = parse_formats(args.export)

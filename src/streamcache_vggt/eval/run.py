@@ -38,8 +38,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-# The model loader shared with the other command-line tools (folders, Hub repos, official checkpoints).
-from ..cli.model_loading import load_model, parse_dtype, resolve_device
+from ..loading import load_model, parse_dtype, resolve_device
 from .datasets.base import BaseSequenceDataset, SequenceData
 from .metrics import (
     RECON_METRIC_KEYS,
@@ -779,7 +778,7 @@ def run_evaluation(
     config : EvaluationConfig
         The run (dataset, protocol options, model, cache settings, output folder).
     model : StreamVGGTModel, optional
-        An already loaded model (moved to the run's device); default: ``cli.model_loading.load_model`` on
+        An already loaded model (moved to the run's device); default: `streamcache_vggt.loading.load_model` on
         ``config.model``.
     state : accelerate.PartialState, optional
         The process state (default: ``PartialState()``, which also initialises the process group under

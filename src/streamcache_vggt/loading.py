@@ -1,6 +1,8 @@
 """Building a `StreamVGGTModel` from whatever a user names: a converted folder, a Hub repo or an official checkpoint.
 
-Shared by the command-line tools (``reconstruct``, ``evaluate``). Resolution order for ``spec``:
+Used by the command-line tools (``reconstruct``, ``eval``), the benchmark runner (`streamcache_vggt.eval`) and
+scripts; it sits beside `conversion` (whose `resolve_checkpoint_file` finds official checkpoint files) and, like it,
+is not part of the hub core. Resolution order for ``spec``:
 
 1. an existing folder with a ``config.json`` of model type ``streamvggt``: ``StreamVGGTModel.from_pretrained``;
 2. an existing folder without one, or a ``.pt`` / ``.pth`` / ``.safetensors`` / ``.bin`` file: an official
@@ -30,12 +32,20 @@ from typing import Any
 
 import torch
 
+from . import conversion
+from .conversion import (
+    CHECKPOINT_SUFFIXES,
+    OFFICIAL_CHECKPOINT_FILES,
+    OFFICIAL_FOLDER_FILES,
+    HubFileNotFoundError,
+    ModelNotFoundError,
+    hub_download,
+    looks_like_path,
+)
+
 logger = logging.getLogger(__name__)
 
 CACHE_ENV_VAR = "STREAMCACHE_VGGT_CACHE"
-CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors", ".bin")
-# The files `convert_official_checkpoint` looks for in a folder.
-OFFICIAL_FOLDER_FILES = ("model.safetensors", "model.pt", "checkpoints.pth")
 # Bump when the converted layout changes, so stale conversions are not reused.
 CONVERSION_FORMAT_VERSION = 1
 DTYPES = {
@@ -46,10 +56,6 @@ DTYPES = {
     "float16": torch.float16,
     "fp16": torch.float16,
 }
-
-
-class ModelNotFoundError(FileNotFoundError):
-    """The model spec names nothing that exists locally and could not be fetched from the Hub."""
 
 
 @dataclass(frozen=True)
@@ -111,14 +117,9 @@ def autocast_context(device: torch.device, dtype: torch.dtype) -> contextlib.Abs
     """
     if dtype == torch.float32:
         return contextlib.nullcontext()
-    from streamcache_vggt.modeling_streamvggt import autocast_device_type
+    from .modeling_streamvggt import autocast_device_type
 
     return torch.autocast(device_type=autocast_device_type(device), dtype=dtype)
-
-
-def _looks_like_path(spec: str) -> bool:
-    # Hub repo ids are "name" or "owner/name"; anything else that does not exist locally is a mistyped path.
-    return spec.startswith((".", "/", "~")) or "\\" in spec or spec.count("/") > 1 or spec.endswith(CHECKPOINT_SUFFIXES)
 
 
 def _read_model_type(config_file: Path) -> str | None:
@@ -130,8 +131,6 @@ def _read_model_type(config_file: Path) -> str | None:
 
 def resolve_model_source(spec: str | os.PathLike[str], revision: str | None = None) -> ModelSource:
     """Decide how to load ``spec`` (see the module docstring); touches the Hub only for unknown repo ids."""
-    from ..conversion import OFFICIAL_CHECKPOINT_FILES
-
     text = os.fspath(spec)
     path = Path(text).expanduser()
     if path.is_dir():
@@ -153,41 +152,15 @@ def resolve_model_source(spec: str | os.PathLike[str], revision: str | None = No
         return ModelSource("official", str(path), True)
     if text in OFFICIAL_CHECKPOINT_FILES:
         return ModelSource("official", text, False)
-    if _looks_like_path(text):
+    if looks_like_path(text):
         raise ModelNotFoundError(f"Model {text!r} not found: no such file or folder (and it is not a Hub repo id).")
-    config_file = _hub_download(text, "config.json", revision, required=False)
-    if config_file is not None and _read_model_type(Path(config_file)) == "streamvggt":
+    try:
+        hub_config = hub_download(text, "config.json", revision)
+    except HubFileNotFoundError:  # a repo holding only a checkpoint
+        return ModelSource("official", text, False)
+    if _read_model_type(Path(hub_config)) == "streamvggt":
         return ModelSource("pretrained", text, False)
     return ModelSource("official", text, False)
-
-
-def _hub_download(repo_id: str, filename: str, revision: str | None, required: bool = True) -> str | None:
-    """``hf_hub_download`` with user-facing errors (offline, unknown repo, missing file).
-
-    With ``required=False`` a file that the Hub says does not exist gives ``None`` instead of an error.
-    """
-    from huggingface_hub import constants, hf_hub_download
-    from huggingface_hub.errors import LocalEntryNotFoundError, RemoteEntryNotFoundError
-
-    try:
-        return hf_hub_download(repo_id=repo_id, filename=filename, revision=revision)
-    except RemoteEntryNotFoundError:
-        if not required:
-            return None
-        raise ModelNotFoundError(f"Hub repo {repo_id!r} has no file {filename!r}.") from None
-    except LocalEntryNotFoundError:
-        # Raised when the file is not in the local Hugging Face cache and the Hub cannot be reached (or is disabled).
-        offline = " (offline mode is on: HF_HUB_OFFLINE=1)" if constants.is_offline_mode() else ""
-        raise ModelNotFoundError(
-            f"Model {repo_id!r} is not a local file or folder, and {filename!r} is neither in the Hugging Face cache "
-            f"nor downloadable{offline}. Pass a local converted folder or checkpoint file, or go online once to "
-            "download it."
-        ) from None
-    except (OSError, ValueError) as error:  # unknown repo, bad revision, invalid repo id, network errors
-        raise ModelNotFoundError(
-            f"Model {repo_id!r} is not a local file or folder and could not be fetched from the Hugging Face Hub: "
-            f"{type(error).__name__}: {error}"
-        ) from None
 
 
 def _source_fingerprint(source: ModelSource, filename: str | None, revision: str | None) -> dict[str, Any]:
@@ -223,20 +196,13 @@ def converted_cache_dir(
 def _convert_and_cache(
     source: ModelSource, config: dict | None, causal: bool | None, filename: str | None, revision: str | None
 ) -> Path:
-    from ..conversion import OFFICIAL_CHECKPOINT_FILES, convert_official_checkpoint
-
     target = converted_cache_dir(source, config, causal, filename, revision)
     if (target / "config.json").is_file():
         logger.info(f"Using the cached conversion of {source.location} at {target}")
         return target
-    checkpoint: Any = source.location
-    if not source.is_local:
-        # Download here (not inside the converter) so that an offline or unknown repo gives a clear error.
-        hub_file = filename or OFFICIAL_CHECKPOINT_FILES.get(source.location, "model.safetensors")
-        checkpoint = _hub_download(source.location, hub_file, revision)
     logger.info(f"Converting the official checkpoint {source.location} (once; cached at {target})")
-    model = convert_official_checkpoint(
-        checkpoint, config=config, filename=filename if source.is_local else None, causal=causal
+    model = conversion.convert_official_checkpoint(
+        source.location, config=config, filename=filename, revision=revision, causal=causal
     )
     target.parent.mkdir(parents=True, exist_ok=True)
     # Write next to the target and rename, so an interrupted conversion never leaves a half-written cache entry.
@@ -297,7 +263,7 @@ def load_model(
     ValueError
         When the files exist but do not describe a StreamVGGT model (with the reason).
     """
-    from ..modeling_streamvggt import StreamVGGTModel
+    from .modeling_streamvggt import StreamVGGTModel
 
     target_device = resolve_device(device)
     weights_dtype = parse_dtype(dtype)
@@ -312,10 +278,11 @@ def load_model(
             raise ValueError(f"`config` applies to official checkpoints only; {source.location} has its own config.")
         location = source.location
     try:
-        model = StreamVGGTModel.from_pretrained(location, revision=revision, dtype=weights_dtype)
+        model = StreamVGGTModel.from_pretrained(location, revision=revision or "main", dtype=weights_dtype)
     except OSError as error:
         raise ModelNotFoundError(f"Cannot load model {os.fspath(spec)!r} from {location}: {error}") from None
-    return model.to(target_device).eval()
+    model.to(target_device)  # type: ignore[arg-type]  # transformers wraps `to` in an untyped decorator
+    return model.eval()
 
 
 __all__ = [

@@ -1,0 +1,70 @@
+"""The import layering of the package: the library never imports its command-line tools, the hub core stays flat.
+
+Layers, bottom to top: the flat hub core (what the registered classes import, copied to the Hub) < the library
+tools beside it (`conversion`, `loading`, `hub_export`, ...) < `exports/`, `eval/` < `cli/`. Nothing imports `cli/`.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import streamcache_vggt
+from streamcache_vggt.hub_export import hub_code_files
+
+PACKAGE_DIR = Path(streamcache_vggt.__file__).resolve().parent
+PACKAGE = "streamcache_vggt"
+
+
+def imported_modules(path: Path, package_dir: Path = PACKAGE_DIR) -> set[str]:
+    """Absolute names of the package modules that ``path`` imports (relative imports resolved)."""
+    package_parts = list(path.relative_to(package_dir.parent).parts[:-1])  # the package holding the module
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package_parts[: len(package_parts) - node.level + 1]
+                module = ".".join(base + ([node.module] if node.module else []))
+            else:
+                module = node.module or ""
+            names.add(module)
+            names.update(f"{module}.{alias.name}" for alias in node.names)  # `from . import cli`
+    return {name for name in names if name == PACKAGE or name.startswith(PACKAGE + ".")}
+
+
+def library_files() -> list[Path]:
+    return [path for path in sorted(PACKAGE_DIR.rglob("*.py")) if "cli" not in path.relative_to(PACKAGE_DIR).parts]
+
+
+def test_no_library_module_imports_the_cli():
+    offenders = {
+        str(path.relative_to(PACKAGE_DIR)): sorted(name for name in imported_modules(path) if "cli" in name.split("."))
+        for path in library_files()
+    }
+    assert {name: found for name, found in offenders.items() if found} == {}
+    assert len(offenders) > 40  # the scan really read the package
+
+
+def test_the_scan_sees_relative_and_absolute_cli_imports(tmp_path):
+    # The checker itself: a module importing the CLI in each spelling is caught.
+    fake_package = tmp_path / PACKAGE
+    (fake_package / "eval").mkdir(parents=True)
+    module = fake_package / "eval" / "runner.py"
+    module.write_text("from ..cli.main import main\nfrom .. import cli\nimport streamcache_vggt.cli.convert\n")
+    assert imported_modules(module, fake_package) >= {
+        "streamcache_vggt.cli.main",
+        "streamcache_vggt.cli",
+        "streamcache_vggt.cli.convert",
+    }
+
+
+def test_loading_tools_are_not_hub_code():
+    files = hub_code_files()
+    assert "modeling_streamvggt.py" in files and "configuration_streamvggt.py" in files
+    assert not {"loading.py", "conversion.py", "hub_export.py"} & set(files)
+    for name in files:  # and nothing the hub core imports reaches a loading tool or a sub-package
+        imports = imported_modules(PACKAGE_DIR / name)
+        assert not {f"{PACKAGE}.loading", f"{PACKAGE}.conversion"} & imports, name
+        assert not any(part in module.split(".") for module in imports for part in ("cli", "eval", "exports")), name
