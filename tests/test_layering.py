@@ -68,3 +68,10 @@ def test_loading_tools_are_not_hub_code():
         imports = imported_modules(PACKAGE_DIR / name)
         assert not {f"{PACKAGE}.loading", f"{PACKAGE}.conversion"} & imports, name
         assert not any(part in module.split(".") for module in imports for part in ("cli", "eval", "exports")), name
+
+
+def test_no_module_is_over_600_lines():
+    files = sorted(PACKAGE_DIR.rglob("*.py"))
+    lengths = {str(path.relative_to(PACKAGE_DIR)): len(path.read_text().splitlines()) for path in files}
+    assert len(lengths) > 40 and "cli/main.py" in lengths
+    assert {name: count for name, count in lengths.items() if count > 600} == {}

@@ -50,7 +50,7 @@ def test_seven_scenes(tmp_path: Path) -> None:
     write_7scenes_layout(sequence, tmp_path, scene="chess", sequence_name="seq-03")
     write_7scenes_layout(sequence, tmp_path, scene="chess", sequence_name="seq-01")  # a training sequence
 
-    dataset = SevenScenesDataset(tmp_path, kf_every=3)
+    dataset = SevenScenesDataset(tmp_path, stride=3)
     assert isinstance(dataset, SequenceDataset)
     assert dataset.sequence_names() == ["chess/seq-03"]
     assert SevenScenesDataset(tmp_path, split="all").sequence_names() == ["chess/seq-01", "chess/seq-03"]
@@ -61,7 +61,7 @@ def test_seven_scenes(tmp_path: Path) -> None:
     assert data.depths[0, 0, 0] == 0.0 and data.depths[0, 0, 1] == 0.0
     np.testing.assert_allclose(data.intrinsics, sequence.intrinsics[[0, 3, 6]], atol=1e-9)
     np.testing.assert_allclose(data.cam2world, sequence.cam2world[[0, 3, 6]], atol=1e-9)
-    raw = SevenScenesDataset(tmp_path, kf_every=3, depth_file="raw").load_sequence("chess/seq-03")
+    raw = SevenScenesDataset(tmp_path, stride=3, depth_file="raw").load_sequence("chess/seq-03")
     assert raw.depths[0, 0, 0] == 0.0
     np.testing.assert_array_equal(raw.depths, data.depths)
     assert dataset.protocol()["depth_file"] == "depth.proj.png"
@@ -105,7 +105,7 @@ def test_nrgbd(tmp_path: Path) -> None:
     np.testing.assert_allclose(data.cam2world, sequence.cam2world[[0, 3]], atol=1e-9)
     np.testing.assert_allclose(data.depths, sequence.depths[[0, 3]], atol=6e-4)
     assert data.intrinsics[0, 0, 0] == pytest.approx(554.2562584220408)
-    dense = NRGBDDataset(tmp_path, kf_every=2).load_sequence("kitchen")  # frames 0, 2, 4 -> 4 has a NaN pose
+    dense = NRGBDDataset(tmp_path, stride=2).load_sequence("kitchen")  # frames 0, 2, 4 -> 4 has a NaN pose
     assert dense.frame_ids == ["img0", "img2"]
 
 
@@ -140,7 +140,7 @@ def test_eth3d(tmp_path: Path) -> None:
     _write_eth3d(tmp_path, sequence)
     dataset = ETH3DDataset(tmp_path, distortion="ignore")
     assert dataset.sequence_names() == ["office"]
-    data = dataset.load_sequence("office")  # kf_every 5: frames 0, 5
+    data = dataset.load_sequence("office")  # stride 5: frames 0, 5
     assert data.frame_ids == ["DSC_0000", "DSC_0005"]
     np.testing.assert_allclose(data.cam2world, sequence.cam2world[[0, 5]], atol=1e-9)
     np.testing.assert_allclose(data.intrinsics, sequence.intrinsics[[0, 5]], atol=1e-9)
@@ -161,7 +161,7 @@ def test_bonn(tmp_path: Path) -> None:
         _save_uint16(folder / "depth" / f"{1000 + index:.6f}.png", sequence.depths[index], 5000.0)
     write_tum_layout(sequence, tmp_path / "scratch")
     (folder / "groundtruth.txt").write_text((tmp_path / "scratch/rgbd_dataset_synthetic/groundtruth.txt").read_text())
-    dataset = BonnDataset(tmp_path, start=2, num_frames=4, with_poses=True)
+    dataset = BonnDataset(tmp_path, start=2, max_frames=4, with_poses=True)
     assert dataset.sequence_names() == ["crowd2"]
     data = dataset.load_sequence("crowd2")
     np.testing.assert_array_equal(data.images, sequence.images[2:6])
@@ -178,7 +178,7 @@ def test_bonn_prepared_layout(tmp_path: Path) -> None:
     for index in range(3):
         _save_rgb(folder / "rgb_3" / f"{index:04d}.png", sequence.images[index])
         _save_uint16(folder / "depth_3" / f"{index:04d}.png", sequence.depths[index], 5000.0)
-    data = BonnDataset(tmp_path, num_frames=3).load_sequence("balloon2")  # start 30 + prepared folder: as is
+    data = BonnDataset(tmp_path, max_frames=3).load_sequence("balloon2")  # start 30 + prepared folder: as is
     np.testing.assert_array_equal(data.images, sequence.images)
 
 
@@ -193,7 +193,7 @@ def test_kitti(tmp_path: Path) -> None:
             name = f"{drive}_image_{index:010d}_image_02.png"
             _save_uint16(base / "groundtruth_depth_gathered" / f"{drive}_02" / name, sequence.depths[index], 256.0)
             _save_rgb(base / "image_gathered" / f"{drive}_02" / name, sequence.images[index])
-    dataset = KITTIDepthDataset(tmp_path, num_frames=3)
+    dataset = KITTIDepthDataset(tmp_path, max_frames=3)
     assert dataset.sequence_names() == sorted(sequences)
     assert dataset.protocol()["max_depth"] is None
     data = dataset.load_sequence("2011_09_26_drive_0005_sync")
@@ -221,7 +221,7 @@ def test_tum(tmp_path: Path) -> None:
 def test_resolution_option_crop_resizes(tmp_path: Path) -> None:
     sequence = make_sequence(num_frames=2, height=48, width=64, seed=6, fov_deg=np.degrees(2 * np.arctan(32 / 52.5)))
     write_7scenes_layout(sequence, tmp_path, scene="heads", sequence_name="seq-01")
-    data = SevenScenesDataset(tmp_path, kf_every=1, resolution=(28, 28)).load_sequence("heads/seq-01")
+    data = SevenScenesDataset(tmp_path, stride=1, resolution=(28, 28)).load_sequence("heads/seq-01")
     assert data.images.shape == (2, 28, 28, 3) and data.depths.shape == (2, 28, 28)
     assert data.intrinsics[0, 0, 0] == pytest.approx(52.5 * (28 / 48 + 1e-8))
 

@@ -27,7 +27,6 @@ from streamcache_vggt.eval.metrics import (
 )
 from streamcache_vggt.eval.scene_renderer import make_sequence
 
-
 REPO_ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = REPO_ROOT.parent / "shared" / "fixtures" / "metrics"
 

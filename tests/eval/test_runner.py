@@ -25,14 +25,11 @@ import torch
 
 from streamcache_vggt.cli.main import main as cli_main
 from streamcache_vggt.eval.registry import build_dataset, get_dataset_class
-from streamcache_vggt.eval.run import (
-    TABLE_COLUMNS,
-    EvaluationConfig,
-    model_input_size,
-    run_evaluation,
-    sequence_file_name,
-)
+from streamcache_vggt.eval.report import TABLE_COLUMNS
+from streamcache_vggt.eval.results import sequence_file_name
+from streamcache_vggt.eval.run import EvaluationConfig, run_evaluation
 from streamcache_vggt.eval.scene_renderer import make_sequence, write_7scenes_layout
+from streamcache_vggt.eval.sequence import model_input_size
 
 # Three 7-Scenes test-split sequences, so the loader's default split finds them.
 SEQUENCES = (("chess", "seq-03"), ("fire", "seq-03"), ("heads", "seq-01"))
@@ -125,7 +122,7 @@ def test_single_process_writes_json_and_table(single_run):
                 assert math.isfinite(value), (name, group, key, value)
         assert record["peak_cache_bytes"] > 0 and record["fps"] > 0
         assert record["signature"]["cache"]["compressor"] == "none"
-        assert record["signature"]["dataset"]["kf_every"] == 1
+        assert record["signature"]["dataset"]["stride"] == 1
         assert record["signature"]["evaluation"]["crop_size"] is None
 
     summary = json.loads((out / "results.json").read_text())

@@ -60,8 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--cache-option", action="append", type=_key_value, default=[], metavar="KEY=VALUE",
         help="further StreamCacheConfig field, e.g. camera_cache_mode=reference (repeatable)",
     )  # fmt: skip
-    parser.add_argument("--frames", type=_positive_int, help="frame cap per sequence (loader max_frames / num_frames)")
-    parser.add_argument("--stride", type=_positive_int, help="frame stride (loader kf_every / stride)")
+    parser.add_argument("--frames", type=_positive_int, help="frame cap per sequence (the loader's max_frames)")
+    parser.add_argument("--stride", type=_positive_int, help="frame stride (the loader's stride, kf_every)")
     parser.add_argument(
         "--dataset-option", action="append", type=_key_value, default=[], metavar="KEY=VALUE",
         help="further loader argument, e.g. depth_file=raw or split=all (repeatable)",

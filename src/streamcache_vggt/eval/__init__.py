@@ -2,10 +2,13 @@
 
 Not part of the hub core: nothing under ``streamcache_vggt/*.py`` imports this subpackage. It holds
 
-* :mod:`.synthetic` -- deterministic posed RGB-D sequences rendered by vectorised ray casting,
+* :mod:`.scene_renderer` -- deterministic posed RGB-D sequences rendered by vectorised ray casting,
 * :mod:`.metrics` -- the benchmarks' metrics (3D reconstruction, video depth, camera pose),
-* :mod:`.datasets` -- loaders for 7-Scenes, NRGBD, ETH3D, Bonn, KITTI (depth) and TUM RGB-D,
-* :mod:`.registry` -- name -> loader / metric look-ups used by the runner.
+* :mod:`.datasets` -- loaders for 7-Scenes, NRGBD, ETH3D, Bonn, KITTI (depth) and TUM RGB-D, each stating its
+  protocol defaults,
+* :mod:`.registry` -- name -> loader / metric look-ups used by the runner,
+* the runner: :mod:`.config` (one run), :mod:`.protocol`, :mod:`.sequence`, :mod:`.results`, :mod:`.report`,
+  :mod:`.distributed` and :mod:`.run` (``run_evaluation``).
 
 The protocol they implement is ``shared/spec/evaluation.md``; see ``docs/evaluation.md``.
 """

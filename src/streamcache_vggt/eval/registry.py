@@ -1,6 +1,9 @@
 """Name -> dataset loader and name -> metric function look-ups for the evaluation runner.
 
-Unknown names raise ``ValueError`` listing the known ones, so typos in a CLI flag or YAML file fail loudly.
+The runner builds its loader through :data:`DATASETS` and scores every sequence through :data:`METRICS`: the
+keys of its metric groups (:data:`METRIC_GROUPS`: ``recon``, ``depth``, ``pose``) name the per-sequence metric
+functions here. Unknown names raise ``ValueError`` listing the known ones, so typos in a CLI flag or YAML file fail
+loudly.
 """
 
 from __future__ import annotations
@@ -28,8 +31,7 @@ from .metrics import (
     weighted_average,
 )
 
-
-__all__ = ["DATASETS", "METRICS", "build_dataset", "get_dataset_class", "get_metric"]
+__all__ = ["DATASETS", "METRICS", "METRIC_GROUPS", "build_dataset", "get_dataset_class", "get_metric"]
 
 #: Dataset name -> loader class.
 DATASETS: dict[str, type[BaseSequenceDataset]] = {
@@ -42,16 +44,19 @@ DATASETS: dict[str, type[BaseSequenceDataset]] = {
     "synthetic": SyntheticDataset,  # generated in memory: runner tests and smoke benchmarks without downloads
 }
 
-#: Metric name -> function.
+#: Metric name -> function. The first three are the runner's metric groups, computed once per sequence.
 METRICS: dict[str, Callable[..., Any]] = {
-    "recon": evaluate_reconstruction,
+    "recon": evaluate_reconstruction,  # 3D reconstruction: alignment, ICP, Acc / Comp / NC
+    "depth": evaluate_video_depth,  # video depth: per-video scale, Abs Rel, δ < 1.25, ...
+    "pose": evaluate_trajectory,  # camera pose: Sim(3) alignment, ATE, RPE
     "recon_clouds": reconstruction_metrics,
-    "video_depth": evaluate_video_depth,
-    "video_depth_average": weighted_average,
-    "pose": evaluate_trajectory,
+    "depth_average": weighted_average,
     "ate": absolute_trajectory_error,
     "rpe": relative_pose_error,
 }
+
+#: Metric groups the runner can compute per sequence (keys of :data:`METRICS`).
+METRIC_GROUPS: tuple[str, ...] = ("recon", "depth", "pose")
 
 
 def _lookup(table: dict[str, Any], kind: str, name: str) -> Any:

@@ -26,7 +26,6 @@ import numpy as np
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-
 __all__ = [
     "SyntheticSequence",
     "make_sequence",

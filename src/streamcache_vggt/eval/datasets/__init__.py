@@ -16,7 +16,6 @@ from .nrgbd import NRGBD_INTRINSICS, NRGBD_SCENES, NRGBDDataset
 from .seven_scenes import SEVEN_SCENES_INTRINSICS, SEVEN_SCENES_TEST_SPLIT, SevenScenesDataset
 from .tum import TUM_INTRINSICS, TUMRGBDDataset, read_tum_trajectory
 
-
 __all__ = [
     "BONN_SEQUENCES",
     "ETH3D_SCENES",

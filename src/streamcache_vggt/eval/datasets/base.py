@@ -4,7 +4,9 @@ A loader enumerates a benchmark's evaluation sequences (protocol split and frame
 sequence at a time into :class:`SequenceData`: RGB, metric depth (0 = invalid), intrinsics and camera-to-world
 poses in OpenCV axes. Protocol options that differ between papers (depth file, stride, frame cap, resolution)
 are explicit constructor arguments and are echoed by :meth:`BaseSequenceDataset.protocol` so the runner can
-write them into every result file (spec §8).
+write them into every result file (spec §8). Every loader names its frame sampling ``stride`` (the protocols'
+``kf_every``) and ``max_frames``, and states the runner's per-dataset defaults (metric groups, crop, alignment,
+default resolution) as class attributes.
 
 Shape symbols: ``N`` frames, ``H, W`` image size.
 """
@@ -16,11 +18,10 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 from PIL import Image
-
 
 __all__ = [
     "BaseSequenceDataset",
@@ -112,12 +113,41 @@ class BaseSequenceDataset(ABC):
         Dataset root folder (layout documented by each subclass).
     resolution : tuple[int, int], optional
         ``(W, H)`` target of the crop-resize of spec §2.3 (e.g. ``(518, 392)``); ``None`` keeps native size.
+
+    Attributes
+    ----------
+    name, task : str
+        Registry name and task (``"mv_recon"``, ``"video_depth"`` or ``"pose"``).
+    frame_options : tuple[str, ...]
+        The frame-sampling arguments the constructor takes, among ``"stride"`` and ``"max_frames"``; the runner's
+        ``stride`` / ``frames`` options map onto them by these shared names.
+    default_metrics : tuple[str, ...]
+        Metric groups the runner computes by default (spec §1-§4).
+    default_crop_size : int or None
+        Central crop of the reconstruction metrics (224 in the CUT3R family; ``None`` = full image).
+    default_recon_alignment : {"median", "umeyama"}
+        Coarse reconstruction alignment.
+    default_aspect : float or None
+        ``H / W`` of the runner's default crop-resize: width = the model's ``img_size``, height rounded to the patch
+        size as VGGT's preprocessing does (518 -> 518x392 for 3:4). ``None`` keeps the native size (video depth and
+        pose evaluate at GT size after the model-input resize of spec §3.1).
+    max_depth, post_clip_max : float or None
+        Video-depth validity range of the protocol.
     """
 
-    name: str = ""
-    task: str = ""
+    name: ClassVar[str] = ""
+    task: ClassVar[str] = ""
+    frame_options: ClassVar[tuple[str, ...]] = ("stride", "max_frames")
+    default_metrics: ClassVar[tuple[str, ...]] = ()
+    default_crop_size: ClassVar[int | None] = 224
+    default_recon_alignment: ClassVar[str] = "median"
+    default_aspect: ClassVar[float | None] = None
+    max_depth: ClassVar[float | None] = None
+    post_clip_max: ClassVar[float | None] = None
 
-    def __init__(self, root: str | Path, resolution: tuple[int, int] | None = None) -> None:
+    def __init__(self, root: str | Path | None, resolution: tuple[int, int] | None = None) -> None:
+        if root is None:
+            raise ValueError(f"{type(self).__name__} needs `root`, the folder holding the dataset.")
         self.root = Path(root)
         if not self.root.is_dir():
             raise ValueError(f"{type(self).__name__}: dataset root {str(self.root)!r} is not a folder.")
@@ -152,7 +182,7 @@ class BaseSequenceDataset(ABC):
         data.images = np.stack([item[0] for item in resized])
         data.depths = np.stack([item[1] for item in resized])
         if data.intrinsics is not None:
-            data.intrinsics = np.stack([item[2] for item in resized])
+            data.intrinsics = np.stack([item[2] for item in resized if item[2] is not None])
         return data
 
     def __len__(self) -> int:
@@ -171,7 +201,7 @@ def sample_indices(
 ) -> np.ndarray:
     """Frame indices ``start, start + stride, ...`` below ``num_frames``, at most ``max_frames`` of them.
 
-    This is ``kf_every`` of the protocol (every k-th frame from frame 0), optionally capped.
+    ``stride`` is ``kf_every`` of the protocols (every k-th frame from frame 0); ``max_frames`` caps the result.
     """
     if stride < 1:
         raise ValueError(f"`stride` must be >= 1, got {stride}.")

@@ -8,7 +8,7 @@ Layout (``rgbd_bonn_dataset.zip`` extracted; optionally prepared as the referenc
 
 The evaluation keeps the sorted frames ``[30:140]`` (110 consecutive frames, stride 1; the "stride 2" comment in
 the reference preparation script is not what it does). Raw folders are sliced here; prepared ``*_110`` folders are
-used as they are. Long variants (TTT3R / OVGGT ``bonn_500``): ``start=30, num_frames=500``. RGB and depth are
+used as they are. Long variants (TTT3R / OVGGT ``bonn_500``): ``start=30, max_frames=500``. RGB and depth are
 paired by sorted position, like the reference. Intrinsics are not needed for depth evaluation (``None``).
 """
 
@@ -22,7 +22,6 @@ import numpy as np
 
 from .base import BaseSequenceDataset, SequenceData, read_depth_png, read_rgb
 from .tum import read_tum_trajectory
-
 
 __all__ = ["BONN_SEQUENCES", "BonnDataset"]
 
@@ -41,8 +40,9 @@ class BonnDataset(BaseSequenceDataset):
     ----------
     root : str or Path
         Folder holding ``rgbd_bonn_<seq>/``.
-    start, num_frames : int
-        Slice ``[start : start + num_frames]`` of the sorted frames (protocol: 30 and 110).
+    start, max_frames : int
+        The window ``[start : start + max_frames]`` of the sorted frames (protocol: 30 and 110); the window is
+        fixed, so a sequence with fewer frames is an error. There is no stride option (consecutive frames).
     sequences : tuple[str, ...], optional
         Sequence names without the ``rgbd_bonn_`` prefix (default: :data:`BONN_SEQUENCES` present).
     with_poses : bool
@@ -54,40 +54,42 @@ class BonnDataset(BaseSequenceDataset):
 
     name = "bonn"
     task = "video_depth"
+    frame_options = ("max_frames",)
+    default_metrics = ("depth",)
     max_depth = 70.0
 
     def __init__(
         self,
-        root: str | Path,
+        root: str | Path | None,
         start: int = 30,
-        num_frames: int = 110,
+        max_frames: int = 110,
         sequences: tuple[str, ...] | None = None,
         with_poses: bool = False,
         resolution: tuple[int, int] | None = None,
     ) -> None:
         super().__init__(root, resolution)
-        if start < 0 or num_frames < 1:
-            raise ValueError(f"Need start >= 0 and num_frames >= 1, got start={start}, num_frames={num_frames}.")
-        self.start, self.num_frames, self.with_poses = start, num_frames, with_poses
+        if start < 0 or max_frames < 1:
+            raise ValueError(f"Need start >= 0 and max_frames >= 1, got start={start}, max_frames={max_frames}.")
+        self.start, self.max_frames, self.with_poses = start, max_frames, with_poses
         self.sequences = tuple(sequences) if sequences is not None else BONN_SEQUENCES
 
     def protocol(self) -> dict[str, Any]:
-        return super().protocol() | {"start": self.start, "num_frames": self.num_frames, "max_depth": self.max_depth}
+        return super().protocol() | {"start": self.start, "max_frames": self.max_frames, "max_depth": self.max_depth}
 
     def sequence_names(self) -> list[str]:
         return [name for name in self.sequences if (self.root / f"rgbd_bonn_{name}").is_dir()]
 
     def _load(self, name: str) -> SequenceData:
         folder = self.root / f"rgbd_bonn_{name}"
-        suffix = f"_{self.num_frames}"
+        suffix = f"_{self.max_frames}"
         prepared = self.start == 30 and (folder / f"rgb{suffix}").is_dir() and (folder / f"depth{suffix}").is_dir()
         rgb_dir, depth_dir = (f"rgb{suffix}", f"depth{suffix}") if prepared else ("rgb", "depth")
-        window = slice(0, self.num_frames) if prepared else slice(self.start, self.start + self.num_frames)
+        window = slice(0, self.max_frames) if prepared else slice(self.start, self.start + self.max_frames)
         rgb_files = sorted((folder / rgb_dir).glob("*.png"))[window]
         depth_files = sorted((folder / depth_dir).glob("*.png"))[window]
-        if len(rgb_files) != self.num_frames or len(depth_files) != self.num_frames:
+        if len(rgb_files) != self.max_frames or len(depth_files) != self.max_frames:
             raise ValueError(
-                f"Bonn {name}: expected {self.num_frames} frames from index {self.start}, found "
+                f"Bonn {name}: expected {self.max_frames} frames from index {self.start}, found "
                 f"{len(rgb_files)} RGB and {len(depth_files)} depth files in {str(folder)!r}."
             )
         cam2world = timestamps = None
@@ -95,7 +97,7 @@ class BonnDataset(BaseSequenceDataset):
             trajectory = folder / (f"groundtruth{suffix}.txt" if prepared else "groundtruth.txt")
             times, poses = read_tum_trajectory(trajectory)
             timestamps, cam2world = times[window], poses[window]
-            if cam2world.shape[0] != self.num_frames:
+            if cam2world.shape[0] != self.max_frames:
                 raise ValueError(f"Bonn {name}: {trajectory.name} has too few poses for the frame window.")
         return SequenceData(
             name=name,

@@ -25,7 +25,6 @@ from scipy.spatial.transform import Rotation
 
 from .base import BaseSequenceDataset, SequenceData, read_rgb, sample_indices
 
-
 __all__ = ["ETH3D_SCENES", "ETH3DDataset", "read_colmap_cameras", "read_colmap_images", "undistort_fisheye"]
 
 logger = logging.getLogger(__name__)
@@ -141,8 +140,8 @@ class ETH3DDataset(BaseSequenceDataset):
     ----------
     root : str or Path
         Folder holding ``<scene>/`` (see module docstring).
-    kf_every : int
-        Every ``kf_every``-th image (Pi3: 5, giving 3-16 frames per scene).
+    stride : int
+        Every ``stride``-th image (the protocol's ``kf_every``; Pi3: 5, giving 3-16 frames per scene).
     max_frames : int, optional
         Cap on sampled frames.
     distortion : {"fisheye", "ignore"}
@@ -155,11 +154,15 @@ class ETH3DDataset(BaseSequenceDataset):
 
     name = "eth3d"
     task = "mv_recon"
+    default_metrics = ("recon",)
+    default_crop_size = None  # Pi3 evaluates full images
+    default_recon_alignment = "umeyama"
+    default_aspect = 2 / 3  # 518x350: Pi3 resizes the 3:2 frames to width 518 (likely)
 
     def __init__(
         self,
-        root: str | Path,
-        kf_every: int = 5,
+        root: str | Path | None,
+        stride: int = 5,
         max_frames: int | None = None,
         distortion: Literal["fisheye", "ignore"] = "fisheye",
         scenes: tuple[str, ...] | None = None,
@@ -168,13 +171,13 @@ class ETH3DDataset(BaseSequenceDataset):
         super().__init__(root, resolution)
         if distortion not in ("fisheye", "ignore"):
             raise ValueError(f"`distortion` must be 'fisheye' or 'ignore', got {distortion!r}.")
-        sample_indices(1, kf_every, max_frames)
-        self.kf_every, self.max_frames, self.distortion = kf_every, max_frames, distortion
+        sample_indices(1, stride, max_frames)
+        self.stride, self.max_frames, self.distortion = stride, max_frames, distortion
         self.scenes = tuple(scenes) if scenes is not None else ETH3D_SCENES
 
     def protocol(self) -> dict[str, Any]:
         return super().protocol() | {
-            "kf_every": self.kf_every,
+            "stride": self.stride,
             "max_frames": self.max_frames,
             "distortion": self.distortion,
             "min_depth": _MIN_DEPTH,
@@ -190,7 +193,7 @@ class ETH3DDataset(BaseSequenceDataset):
         cameras = read_colmap_cameras(folder / "dslr_calibration_jpg" / "cameras.txt")
         entries = read_colmap_images(folder / "dslr_calibration_jpg" / "images.txt")
         names = sorted(entries)
-        indices = sample_indices(len(names), self.kf_every, self.max_frames)
+        indices = sample_indices(len(names), self.stride, self.max_frames)
         images, depths, intrinsics, poses = [], [], [], []
         for index in indices:
             image_name = names[index]

@@ -19,7 +19,6 @@ import numpy as np
 
 from .base import BaseSequenceDataset, SequenceData, read_depth_png, read_rgb
 
-
 __all__ = ["KITTI_VAL_DRIVES", "KITTIDepthDataset"]
 
 logger = logging.getLogger(__name__)
@@ -43,8 +42,8 @@ class KITTIDepthDataset(BaseSequenceDataset):
     ----------
     root : str or Path
         KITTI root (see module docstring).
-    num_frames : int
-        First GT frames per drive (protocol: 110; long variants up to 500).
+    max_frames : int
+        First GT frames per drive (protocol: 110; long variants up to 500). There is no stride option.
     drives : tuple[str, ...], optional
         Drive names without the ``_02`` suffix (default: every gathered drive present, sorted).
     resolution : tuple[int, int], optional
@@ -53,26 +52,27 @@ class KITTIDepthDataset(BaseSequenceDataset):
 
     name = "kitti"
     task = "video_depth"
-    max_depth = None
+    frame_options = ("max_frames",)
+    default_metrics = ("depth",)
 
     def __init__(
         self,
-        root: str | Path,
-        num_frames: int = 110,
+        root: str | Path | None,
+        max_frames: int = 110,
         drives: tuple[str, ...] | None = None,
         resolution: tuple[int, int] | None = None,
     ) -> None:
         super().__init__(root, resolution)
-        if num_frames < 1:
-            raise ValueError(f"`num_frames` must be >= 1, got {num_frames}.")
-        self.num_frames, self.drives = num_frames, drives
+        if max_frames < 1:
+            raise ValueError(f"`max_frames` must be >= 1, got {max_frames}.")
+        self.max_frames, self.drives = max_frames, drives
         nested = self.root / "depth_selection" / "val_selection_cropped"
         self.base = nested if nested.is_dir() else self.root
         if not (self.base / "groundtruth_depth_gathered").is_dir():
             raise ValueError(f"No groundtruth_depth_gathered/ under {str(self.root)!r} (see the KITTI layout).")
 
     def protocol(self) -> dict[str, Any]:
-        return super().protocol() | {"num_frames": self.num_frames, "max_depth": self.max_depth}
+        return super().protocol() | {"max_frames": self.max_frames, "max_depth": self.max_depth}
 
     def sequence_names(self) -> list[str]:
         found = sorted(
@@ -86,9 +86,9 @@ class KITTIDepthDataset(BaseSequenceDataset):
         return names
 
     def _load(self, name: str) -> SequenceData:
-        gt_files = sorted((self.base / "groundtruth_depth_gathered" / f"{name}_02").glob("*.png"))[: self.num_frames]
-        if len(gt_files) < self.num_frames:
-            logger.warning("KITTI %s: only %d of %d GT frames.", name, len(gt_files), self.num_frames)
+        gt_files = sorted((self.base / "groundtruth_depth_gathered" / f"{name}_02").glob("*.png"))[: self.max_frames]
+        if len(gt_files) < self.max_frames:
+            logger.warning("KITTI %s: only %d of %d GT frames.", name, len(gt_files), self.max_frames)
         if not gt_files:
             raise ValueError(f"KITTI {name}: no GT depth PNG.")
         image_dir = self.base / "image_gathered" / f"{name}_02"

@@ -8,7 +8,7 @@ Layout (``neural_rgbd_data.zip`` extracted)::
 
 Poses are converted to OpenCV axes by negating columns 1 and 2 (camera y and z). A pose containing ``nan`` is
 invalid; such frames are dropped after sampling (with a warning). Intrinsics: ``fx = fy = 554.2562584220408,
-cx = 320, cy = 240``. Depths > 10 m or < 1e-3 m become invalid. Sampling: every ``min(kf_every, N // 2)``-th frame
+cx = 320, cy = 240``. Depths > 10 m or < 1e-3 m become invalid. Sampling: every ``min(stride, N // 2)``-th frame
 from frame 0 (CUT3R / StreamVGGT: ``kf_every = 500``, 1-4 frames).
 """
 
@@ -22,7 +22,6 @@ from typing import Any
 import numpy as np
 
 from .base import BaseSequenceDataset, SequenceData, read_depth_png, read_rgb, sample_indices
-
 
 __all__ = ["NRGBD_INTRINSICS", "NRGBD_SCENES", "NRGBDDataset", "read_nrgbd_poses"]
 
@@ -47,7 +46,7 @@ def read_nrgbd_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if values.size % 16:
         raise ValueError(f"{str(path)!r} does not hold whole 4x4 matrices ({values.size} numbers).")
     poses = values.reshape(-1, 4, 4)
-    valid = np.isfinite(poses).all(axis=(1, 2))
+    valid = np.asarray(np.isfinite(poses).all(axis=(1, 2)))
     return poses @ _OPENGL_TO_OPENCV, valid
 
 
@@ -65,9 +64,9 @@ class NRGBDDataset(BaseSequenceDataset):
     ----------
     root : str or Path
         Folder holding ``<scene>/`` (see module docstring).
-    kf_every : int
-        Stride upper bound: the stride is ``min(kf_every, N // 2)`` (500 in CUT3R / StreamVGGT; Spann3R 40;
-        Pi3 dense 100).
+    stride : int
+        Stride upper bound (the protocols' ``kf_every``): the stride used is ``min(stride, N // 2)`` (500 in CUT3R /
+        StreamVGGT; Spann3R 40; Pi3 dense 100).
     max_frames : int, optional
         Cap on sampled frames.
     scenes : tuple[str, ...], optional
@@ -78,25 +77,27 @@ class NRGBDDataset(BaseSequenceDataset):
 
     name = "nrgbd"
     task = "mv_recon"
+    default_metrics = ("recon",)
+    default_aspect = 3 / 4
 
     def __init__(
         self,
-        root: str | Path,
-        kf_every: int = 500,
+        root: str | Path | None,
+        stride: int = 500,
         max_frames: int | None = None,
         scenes: tuple[str, ...] | None = None,
         resolution: tuple[int, int] | None = None,
     ) -> None:
         super().__init__(root, resolution)
-        sample_indices(1, kf_every, max_frames)
-        self.kf_every, self.max_frames = kf_every, max_frames
+        sample_indices(1, stride, max_frames)
+        self.stride, self.max_frames = stride, max_frames
         self.scenes = tuple(scenes) if scenes is not None else NRGBD_SCENES
 
     def protocol(self) -> dict[str, Any]:
         return super().protocol() | {
-            "kf_every": self.kf_every,
+            "stride": self.stride,
             "max_frames": self.max_frames,
-            "stride": "min(kf_every, N // 2)",
+            "effective_stride": "min(stride, N // 2)",
         }
 
     def sequence_names(self) -> list[str]:
@@ -110,7 +111,7 @@ class NRGBDDataset(BaseSequenceDataset):
         poses, valid = read_nrgbd_poses(folder / "poses.txt")
         if poses.shape[0] < len(image_files):
             raise ValueError(f"{name}: {poses.shape[0]} poses for {len(image_files)} images.")
-        stride = max(1, min(self.kf_every, len(image_files) // 2))
+        stride = max(1, min(self.stride, len(image_files) // 2))
         indices = sample_indices(len(image_files), stride, self.max_frames)
         numbers = np.array([_frame_number(image_files[index]) for index in indices])
         keep = valid[numbers]

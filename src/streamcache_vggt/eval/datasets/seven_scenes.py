@@ -22,7 +22,6 @@ import numpy as np
 
 from .base import BaseSequenceDataset, SequenceData, read_depth_png, read_rgb, sample_indices
 
-
 __all__ = ["SEVEN_SCENES_INTRINSICS", "SEVEN_SCENES_TEST_SPLIT", "SevenScenesDataset"]
 
 logger = logging.getLogger(__name__)
@@ -48,9 +47,9 @@ class SevenScenesDataset(BaseSequenceDataset):
     ----------
     root : str or Path
         Folder holding ``<scene>/seq-XX/`` (see module docstring).
-    kf_every : int
-        Take every ``kf_every``-th frame from frame 0: 200 (CUT3R / StreamVGGT: 5 frames, 3 for stairs),
-        20 (Spann3R), 2 (TTT3R, OVGGT), 40 (Pi3 dense).
+    stride : int
+        Take every ``stride``-th frame from frame 0 (the protocols' ``kf_every``): 200 (CUT3R / StreamVGGT: 5
+        frames, 3 for stairs), 20 (Spann3R), 2 (TTT3R, OVGGT), 40 (Pi3 dense).
     max_frames : int, optional
         Cap on sampled frames (TTT3R: 200; OVGGT's is commented out upstream: ``None``).
     depth_file : {"proj", "raw"}
@@ -63,11 +62,13 @@ class SevenScenesDataset(BaseSequenceDataset):
 
     name = "7scenes"
     task = "mv_recon"
+    default_metrics = ("recon",)
+    default_aspect = 3 / 4  # 518x392, the StreamVGGT / OVGGT setting
 
     def __init__(
         self,
-        root: str | Path,
-        kf_every: int = 200,
+        root: str | Path | None,
+        stride: int = 200,
         max_frames: int | None = None,
         depth_file: Literal["proj", "raw"] = "proj",
         split: Literal["test", "all"] = "test",
@@ -78,12 +79,12 @@ class SevenScenesDataset(BaseSequenceDataset):
             raise ValueError(f"`depth_file` must be 'proj' or 'raw', got {depth_file!r}.")
         if split not in ("test", "all"):
             raise ValueError(f"`split` must be 'test' or 'all', got {split!r}.")
-        sample_indices(1, kf_every, max_frames)  # validates the sampling arguments
-        self.kf_every, self.max_frames, self.depth_file, self.split = kf_every, max_frames, depth_file, split
+        sample_indices(1, stride, max_frames)  # validates the sampling arguments
+        self.stride, self.max_frames, self.depth_file, self.split = stride, max_frames, depth_file, split
 
     def protocol(self) -> dict[str, Any]:
         return super().protocol() | {
-            "kf_every": self.kf_every,
+            "stride": self.stride,
             "max_frames": self.max_frames,
             "depth_file": "depth.proj.png" if self.depth_file == "proj" else "depth.png",
             "split": self.split,
@@ -103,7 +104,7 @@ class SevenScenesDataset(BaseSequenceDataset):
         if not colour_files:
             raise ValueError(f"No frame-*.color.png in {str(folder)!r}.")
         stems = [path.name[: -len(".color.png")] for path in colour_files]
-        indices = sample_indices(len(stems), self.kf_every, self.max_frames)
+        indices = sample_indices(len(stems), self.stride, self.max_frames)
         suffix, invalid = (".depth.proj.png", (0,)) if self.depth_file == "proj" else (".depth.png", (0, 65535))
         images, depths, poses = [], [], []
         for index in indices:

@@ -1,4 +1,4 @@
-"""In-memory synthetic dataset: deterministic posed RGB-D sequences from :func:`..synthetic.make_sequence`.
+"""In-memory synthetic dataset: deterministic posed RGB-D sequences from :func:`..scene_renderer.make_sequence`.
 
 Lets the runner (and its tests, examples and smoke benchmarks) exercise every metric without downloading data:
 the sequences carry exact z-depth, intrinsics and camera-to-world poses, so 3D reconstruction, video depth and
@@ -13,7 +13,6 @@ from typing import Any
 
 from ..scene_renderer import make_sequence
 from .base import BaseSequenceDataset, SequenceData, sample_indices
-
 
 __all__ = ["SyntheticDataset"]
 
@@ -37,7 +36,7 @@ class SyntheticDataset(BaseSequenceDataset):
     seed : int
         Seed of sequence 0; sequence ``k`` uses ``seed + k``.
     stride, max_frames : int
-        Frame sampling applied to the rendered frames (as ``kf_every`` / ``max_frames`` of the real loaders).
+        Frame sampling applied to the rendered frames (as in the real loaders).
     fov_deg : float
         Horizontal field of view of the rendering camera.
     hole_fraction : float
@@ -48,7 +47,10 @@ class SyntheticDataset(BaseSequenceDataset):
 
     name = "synthetic"
     task = "mv_recon"
-    max_depth = None
+    # Tiny generated frames: the 224 crop would not fit, and every metric applies (exact depth and poses).
+    default_metrics = ("recon", "depth", "pose")
+    default_crop_size = None
+    default_aspect = 3 / 4
 
     def __init__(
         self,

@@ -25,7 +25,6 @@ from scipy.spatial.transform import Rotation
 from ..metrics.pose import associate_timestamps
 from .base import BaseSequenceDataset, SequenceData, read_depth_png, read_rgb, sample_indices
 
-
 __all__ = ["TUM_INTRINSICS", "TUMRGBDDataset", "read_tum_file_list", "read_tum_trajectory", "tum_to_cam2world"]
 
 logger = logging.getLogger(__name__)
@@ -95,10 +94,11 @@ class TUMRGBDDataset(BaseSequenceDataset):
 
     name = "tum"
     task = "pose"
+    default_metrics = ("pose",)
 
     def __init__(
         self,
-        root: str | Path,
+        root: str | Path | None,
         stride: int = 3,
         max_frames: int | None = 90,
         sequences: tuple[str, ...] | None = None,

@@ -33,7 +33,6 @@ from .recon import (
     reconstruction_metrics,
 )
 
-
 __all__ = [
     "DEPTH_ALIGNMENT_MODES",
     "DEPTH_METRIC_KEYS",

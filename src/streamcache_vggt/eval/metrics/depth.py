@@ -21,7 +21,6 @@ from typing import Literal
 import numpy as np
 import torch
 
-
 __all__ = [
     "DEPTH_ALIGNMENT_MODES",
     "DEPTH_METRIC_KEYS",

@@ -11,7 +11,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-
 __all__ = [
     "absolute_trajectory_error",
     "align_trajectory",

@@ -20,7 +20,6 @@ Shape symbols: ``S`` views, ``H, W`` image size, ``N`` / ``M`` points.
 from __future__ import annotations
 
 import ctypes
-
 import logging
 from typing import Any, Literal
 
@@ -28,7 +27,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .pose import umeyama_alignment
-
 
 __all__ = [
     "RECON_METRIC_KEYS",
