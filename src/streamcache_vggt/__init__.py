@@ -7,6 +7,7 @@ Importing the package registers the config, model and image processor with trans
 from transformers import AutoConfig, AutoImageProcessor, AutoModel
 from transformers.pipelines import PIPELINE_REGISTRY
 
+from .cache_streamvggt import StreamVGGTCache
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 from .conversion import convert_official_checkpoint, load_state_dict_file
 from .frame_sources import open_frame_source
@@ -36,6 +37,7 @@ PIPELINE_REGISTRY.register_pipeline(
 __all__ = [
     "STREAMING_RECONSTRUCTION_TASK",
     "StreamCacheConfig",
+    "StreamVGGTCache",
     "StreamVGGTConfig",
     "StreamVGGTImageProcessor",
     "StreamVGGTModel",

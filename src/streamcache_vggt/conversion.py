@@ -176,6 +176,21 @@ def _resolve_checkpoint(
     return load_state_dict_file(path), path
 
 
+def save_converted(
+    model: StreamVGGTModel, directory: str | os.PathLike[str], max_shard_size: str | int = "5GB"
+) -> None:
+    """Write a converted model as a folder the Auto classes load as is.
+
+    ``save_pretrained`` writes the weights (safetensors) and ``config.json``; the image processor matching the
+    model config (`StreamVGGTImageProcessor.from_model_config`) writes ``preprocessor_config.json``, so that
+    ``AutoImageProcessor.from_pretrained(directory)`` works too.
+    """
+    from .image_processing_streamvggt import StreamVGGTImageProcessor
+
+    model.save_pretrained(directory, max_shard_size=max_shard_size)
+    StreamVGGTImageProcessor.from_model_config(model.config).save_pretrained(directory)
+
+
 def _looks_causal(source: str) -> bool:
     """StreamVGGT checkpoints were trained frame-causal; VGGT-1B is bidirectional."""
     lowered = source.lower()
@@ -196,6 +211,8 @@ def convert_official_checkpoint(
     revision: str | None = None,
     causal: bool | None = None,
     dtype: torch.dtype | None = None,
+    save_directory: str | os.PathLike[str] | None = None,
+    max_shard_size: str | int = "5GB",
 ) -> StreamVGGTModel:
     """Build a `StreamVGGTModel` from an official VGGT / StreamVGGT checkpoint.
 
@@ -207,6 +224,8 @@ def convert_official_checkpoint(
         causal: the model's default attention mode; default: `True` for StreamVGGT checkpoints (recognised by
             name), `False` otherwise.
         dtype: cast the weights (e.g. ``torch.bfloat16``); the heads stay fp32.
+        save_directory: also write the converted model there (`save_converted`: weights, ``config.json`` and
+            ``preprocessor_config.json``), sharded at ``max_shard_size``.
 
     Raises:
         ValueError: if keys are missing or unexpected, or shapes differ — listing them. The usual cause is a
@@ -261,7 +280,10 @@ def convert_official_checkpoint(
     # `assign=True` keeps the checkpoint tensors' requires_grad=False; restore trainable parameters.
     for name, parameter in model.named_parameters():
         parameter.requires_grad_(not name.endswith("mask_token"))
-    return model.eval()
+    model.eval()
+    if save_directory is not None:
+        save_converted(model, save_directory, max_shard_size)
+    return model
 
 
 def _materialize_buffers(model: StreamVGGTModel) -> None:
@@ -286,4 +308,5 @@ __all__ = [
     "load_state_dict_file",
     "looks_like_path",
     "resolve_checkpoint_file",
+    "save_converted",
 ]

@@ -47,7 +47,8 @@ logger = logging.getLogger(__name__)
 
 CACHE_ENV_VAR = "STREAMCACHE_VGGT_CACHE"
 # Bump when the converted layout changes, so stale conversions are not reused.
-CONVERSION_FORMAT_VERSION = 1
+# 2: converted folders carry preprocessor_config.json.
+CONVERSION_FORMAT_VERSION = 2
 DTYPES = {
     "float32": torch.float32,
     "fp32": torch.float32,
@@ -201,14 +202,13 @@ def _convert_and_cache(
         logger.info(f"Using the cached conversion of {source.location} at {target}")
         return target
     logger.info(f"Converting the official checkpoint {source.location} (once; cached at {target})")
-    model = conversion.convert_official_checkpoint(
-        source.location, config=config, filename=filename, revision=revision, causal=causal
-    )
     target.parent.mkdir(parents=True, exist_ok=True)
     # Write next to the target and rename, so an interrupted conversion never leaves a half-written cache entry.
     staging = Path(tempfile.mkdtemp(prefix=f".{target.name}-", dir=target.parent))
     try:
-        model.save_pretrained(staging)
+        conversion.convert_official_checkpoint(
+            source.location, config=config, filename=filename, revision=revision, causal=causal, save_directory=staging
+        )
         (staging / "conversion.json").write_text(
             json.dumps({"source": source.location, "filename": filename, "revision": revision}, indent=2)
         )

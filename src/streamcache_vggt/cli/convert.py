@@ -11,7 +11,9 @@ HELP = "convert an official checkpoint (.pt/.pth/.safetensors or Hub repo id) to
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", help="official checkpoint file, a folder holding one, or a Hub repo id")
-    parser.add_argument("out_dir", help="output directory (written with save_pretrained, safetensors)")
+    parser.add_argument(
+        "out_dir", help="output directory: safetensors weights, config.json and preprocessor_config.json"
+    )
     parser.add_argument(
         "--config",
         help="StreamVGGTConfig as a JSON file or an inline JSON object (default: VGGT-1B)",
@@ -44,9 +46,14 @@ def run(args: argparse.Namespace) -> int:
         config.pop("model_type", None)
         config.pop("transformers_version", None)
     model = convert_official_checkpoint(
-        args.checkpoint, config=config, filename=args.filename, revision=args.revision, causal=args.causal
+        args.checkpoint,
+        config=config,
+        filename=args.filename,
+        revision=args.revision,
+        causal=args.causal,
+        save_directory=args.out_dir,
+        max_shard_size=args.max_shard_size,
     )
-    model.save_pretrained(args.out_dir, max_shard_size=args.max_shard_size)
     num_parameters = sum(p.numel() for p in model.parameters())
     print(f"wrote {args.out_dir} ({num_parameters:,} parameters, causal={model.config.causal})")
     return 0

@@ -52,6 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"comma-separated formats among ply, glb, colmap, depth, poses, or 'all' (default {DEFAULT_EXPORTS})",
     )
     parser.add_argument("--mode", default="crop", choices=("crop", "pad"), help="preprocessing mode (default crop)")
+    parser.add_argument(
+        "--size",
+        type=positive_int,
+        help="model input size: frame width (crop) or square side (pad) in pixels, a multiple of the model's patch "
+        "size (default: the model's img_size, 518 for VGGT-1B)",
+    )
     parser.add_argument("--on-error", default="raise", choices=("raise", "skip"), help="unreadable image in a folder")
     parser.add_argument("--rerun", metavar="FILE.rrd", help="log every frame to a Rerun recording (needs rerun-sdk)")
     parser.add_argument("--config", help="official checkpoint's architecture: JSON file or object (default VGGT-1B)")
@@ -72,6 +78,29 @@ def parse_conf_threshold(value: str | None) -> float | str | None:
         raise ValueError(
             f"--conf-threshold must be a percentile like '50%' or a number like 3.0, got {value!r}"
         ) from None
+
+
+def positive_int(value: str) -> int:
+    try:
+        number = int(value)
+    except ValueError:
+        number = 0
+    if number < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
+    return number
+
+
+def input_size(size: int | None, config) -> int:
+    """``--size`` checked against the model (default: its ``img_size``)."""
+    if size is None:
+        return config.img_size
+    patch = config.patch_size
+    if size % patch:
+        lower, upper = max(patch, size // patch * patch), (size // patch + 1) * patch
+        raise ValueError(
+            f"--size {size} is not a multiple of the model's patch size {patch}; use e.g. {lower} or {upper}"
+        )
+    return size
 
 
 def format_bytes(count: float) -> str:
@@ -123,7 +152,8 @@ def _run(args: argparse.Namespace) -> int:
         require_rerun()  # fail before the (possibly long) model load
 
     model = load_model(args.model, device=device, config=load_config_argument(args.config), revision=args.revision)
-    processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=args.mode)
+    size = input_size(args.size, model.config)
+    processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=args.mode, target_size=size)
     pipe = StreamingReconstructionPipeline(model=model, image_processor=processor, device=device)
     recorder = None
     if args.rerun:
