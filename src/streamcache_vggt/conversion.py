@@ -216,20 +216,36 @@ def convert_official_checkpoint(
 ) -> StreamVGGTModel:
     """Build a `StreamVGGTModel` from an official VGGT / StreamVGGT checkpoint.
 
-    Args:
-        checkpoint: a path to an official ``.pt`` / ``.pth`` / ``.safetensors`` state dict (or a folder holding
-            one), a state dict, or a Hub repo id (``facebook/VGGT-1B``, ``lch01/StreamVGGT``, ...) whose ``filename``
-            (default: the repo's official file) is downloaded with `huggingface_hub`.
-        config: the architecture (default: VGGT-1B). A tiny or custom model needs its own config.
-        causal: the model's default attention mode; default: `True` for StreamVGGT checkpoints (recognised by
-            name), `False` otherwise.
-        dtype: cast the weights (e.g. ``torch.bfloat16``); the heads stay fp32.
-        save_directory: also write the converted model there (`save_converted`: weights, ``config.json`` and
-            ``preprocessor_config.json``), sharded at ``max_shard_size``.
+    Parameters
+    ----------
+    checkpoint : str, Path or dict
+        An official ``.pt`` / ``.pth`` / ``.safetensors`` state dict file (or a folder holding one), a state dict, or
+        a Hub repo id (``facebook/VGGT-1B``, ``lch01/StreamVGGT``, ...); see `resolve_checkpoint_file`.
+    config : StreamVGGTConfig or dict, optional
+        The architecture (default: VGGT-1B). A tiny or custom model needs its own config.
+    filename, revision : str, optional
+        File inside the folder / Hub repo (default: the repo's official file) and Hub revision.
+    causal : bool, optional
+        The model's default attention mode; default: ``True`` for StreamVGGT checkpoints (recognised by name),
+        ``False`` otherwise.
+    dtype : torch.dtype, optional
+        Cast the weights (e.g. ``torch.bfloat16``); the heads stay fp32.
+    save_directory : str or Path, optional
+        Also write the converted model there (`save_converted`: weights, ``config.json`` and
+        ``preprocessor_config.json``), sharded at ``max_shard_size``.
 
-    Raises:
-        ValueError: if keys are missing or unexpected, or shapes differ — listing them. The usual cause is a
-            config that does not match the checkpoint.
+    Returns
+    -------
+    StreamVGGTModel
+        In eval mode, on the CPU.
+
+    Raises
+    ------
+    ValueError
+        If keys are missing or unexpected, or shapes differ (listing them; the usual cause is a config that does not
+        match the checkpoint).
+    ModelNotFoundError
+        If ``checkpoint`` names no local file and no reachable Hub file.
     """
     state_dict, source = _resolve_checkpoint(checkpoint, filename, revision)
     if config is None:

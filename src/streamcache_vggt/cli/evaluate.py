@@ -11,17 +11,9 @@ import json
 import sys
 from typing import Any
 
+from .arguments import positive_int
+
 HELP = "evaluate a model on a benchmark dataset (7scenes, nrgbd, eth3d, bonn, kitti, tum, synthetic)"
-
-def _positive_int(value: str) -> int:
-    try:
-        number = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}") from None
-    if number < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
-    return number
-
 
 def _resolution(value: str) -> tuple[int, int]:
     parts = value.lower().split("x")
@@ -31,7 +23,7 @@ def _resolution(value: str) -> tuple[int, int]:
 
 
 def _crop_size(value: str) -> int | str:
-    return "full" if value.lower() in ("full", "none") else _positive_int(value)
+    return "full" if value.lower() in ("full", "none") else positive_int(value)
 
 
 def _key_value(value: str) -> tuple[str, Any]:
@@ -55,13 +47,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", default=None, help="output folder (default: eval-results/<dataset>)")
     parser.add_argument("--compressor", help="cache compressor: none, evict, merge, hybrid (default: the model's)")
-    parser.add_argument("--budget", type=_positive_int, help="cache token budget (default: the model's)")
+    parser.add_argument("--budget", type=positive_int, help="cache token budget (default: the model's)")
     parser.add_argument(
         "--cache-option", action="append", type=_key_value, default=[], metavar="KEY=VALUE",
         help="further StreamCacheConfig field, e.g. camera_cache_mode=reference (repeatable)",
     )  # fmt: skip
-    parser.add_argument("--frames", type=_positive_int, help="frame cap per sequence (the loader's max_frames)")
-    parser.add_argument("--stride", type=_positive_int, help="frame stride (the loader's stride, kf_every)")
+    parser.add_argument("--frames", type=positive_int, help="frame cap per sequence (the loader's max_frames)")
+    parser.add_argument("--stride", type=positive_int, help="frame stride (the loader's stride, kf_every)")
     parser.add_argument(
         "--dataset-option", action="append", type=_key_value, default=[], metavar="KEY=VALUE",
         help="further loader argument, e.g. depth_file=raw or split=all (repeatable)",

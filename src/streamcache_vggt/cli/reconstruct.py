@@ -13,6 +13,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from .arguments import positive_int
+
 HELP = "stream a video / image folder through a (Stream)VGGT model and export point clouds, cameras and depth"
 DEFAULT_EXPORTS = "ply,poses"
 
@@ -80,16 +82,6 @@ def parse_conf_threshold(value: str | None) -> float | str | None:
         ) from None
 
 
-def positive_int(value: str) -> int:
-    try:
-        number = int(value)
-    except ValueError:
-        number = 0
-    if number < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
-    return number
-
-
 def input_size(size: int | None, config) -> int:
     """``--size`` checked against the model (default: its ``img_size``)."""
     if size is None:
@@ -134,9 +126,9 @@ def _run(args: argparse.Namespace) -> int:
     from ..exports import Reconstruction, export_reconstruction, parse_formats
     from ..frame_sources import open_frame_source
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
+    from ..loading import autocast_context, load_model, parse_dtype, resolve_device
     from ..pipeline_streamvggt import StreamingReconstructionPipeline
     from .convert import load_config_argument
-    from ..loading import autocast_context, load_model, parse_dtype, resolve_device
 
     # Validate everything cheap before loading the model.
     formats = parse_formats(args.export)
