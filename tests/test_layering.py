@@ -1,7 +1,8 @@
 """The import layering of the package: the library never imports its command-line tools, the hub core stays flat.
 
 Layers, bottom to top: the flat hub core (what the registered classes import, copied to the Hub) < the library
-tools beside it (`conversion`, `loading`, `hub_export`, ...) < `exports/`, `eval/` < `cli/`. Nothing imports `cli/`.
+tools beside it (`checkpoints` < `conversion` < `loading`, `hub_export`, ...) < `exports/`, `eval/` < `cli/`.
+Nothing imports `cli/`.
 """
 
 from __future__ import annotations
@@ -63,10 +64,10 @@ def test_the_scan_sees_relative_and_absolute_cli_imports(tmp_path):
 def test_loading_tools_are_not_hub_code():
     files = hub_code_files()
     assert "modeling_streamvggt.py" in files and "configuration_streamvggt.py" in files
-    assert not {"loading.py", "conversion.py", "hub_export.py"} & set(files)
+    assert not {"loading.py", "conversion.py", "checkpoints.py", "hub_export.py"} & set(files)
     for name in files:  # and nothing the hub core imports reaches a loading tool or a sub-package
         imports = imported_modules(PACKAGE_DIR / name)
-        assert not {f"{PACKAGE}.loading", f"{PACKAGE}.conversion"} & imports, name
+        assert not {f"{PACKAGE}.loading", f"{PACKAGE}.conversion", f"{PACKAGE}.checkpoints"} & imports, name
         assert not any(part in module.split(".") for module in imports for part in ("cli", "eval", "exports")), name
 
 

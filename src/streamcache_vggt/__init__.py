@@ -8,8 +8,9 @@ from transformers import AutoConfig, AutoImageProcessor, AutoModel
 from transformers.pipelines import PIPELINE_REGISTRY
 
 from .cache_streamvggt import StreamVGGTCache
+from .checkpoints import load_state_dict_file
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
-from .conversion import convert_official_checkpoint, load_state_dict_file
+from .conversion import convert_official_checkpoint
 from .frame_sources import open_frame_source
 from .geometry import (
     depth_to_world_points,

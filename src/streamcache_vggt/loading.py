@@ -1,8 +1,8 @@
 """Building a `StreamVGGTModel` from whatever a user names: a converted folder, a Hub repo or an official checkpoint.
 
 Used by the command-line tools (``reconstruct``, ``eval``), the benchmark runner (`streamcache_vggt.eval`) and
-scripts; it sits beside `conversion` (whose `resolve_checkpoint_file` finds official checkpoint files) and, like it,
-is not part of the hub core. Resolution order for ``spec``:
+scripts. It sits on `conversion` (official checkpoint -> model) and `checkpoints` (whose `resolve_checkpoint_file`
+finds official checkpoint files) and, like them, is not part of the hub core. Resolution order for ``spec``:
 
 1. an existing folder with a ``config.json`` of model type ``streamvggt``: ``StreamVGGTModel.from_pretrained``;
 2. an existing folder without one, or a ``.pt`` / ``.pth`` / ``.safetensors`` / ``.bin`` file: an official
@@ -33,7 +33,7 @@ from typing import Any
 import torch
 
 from . import conversion
-from .conversion import (
+from .checkpoints import (
     CHECKPOINT_SUFFIXES,
     OFFICIAL_CHECKPOINT_FILES,
     OFFICIAL_FOLDER_FILES,
