@@ -9,9 +9,13 @@ objects they need (see the ``*_settings`` properties), never the whole config.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from huggingface_hub.dataclasses import strict
 from transformers.configuration_utils import PreTrainedConfig
+
+if TYPE_CHECKING:
+    from .loss_vggt import LossSettings
 
 # Names the cache config accepts. The strategy classes register under exactly these names
 # (`compress_*.py`, `score_*.py`); a test pins that the two stay in sync.
@@ -173,6 +177,7 @@ class AggregatorSettings:
     rope_freq: float
     block: TransformerBlockSettings
     backbone: BackboneSettings
+    layer_scale_init: float = 0.01
 
     @property
     def patch_start_idx(self) -> int:
@@ -190,6 +195,7 @@ class CameraHeadSettings:
     block: TransformerBlockSettings
     pose_encoding_dim: int = 9
     adaln_eps: float = 1e-6
+    layer_scale_init: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -242,6 +248,23 @@ class StreamVGGTConfig(PreTrainedConfig):
     enable_camera / enable_depth / enable_point / enable_track (`bool`): which heads exist.
     causal (`bool`, defaults to `False`): default attention mode of `forward` — `False` is offline VGGT
         (bidirectional global attention), `True` the StreamVGGT frame-causal batch forward.
+    initializer_range (`float`, defaults to 0.02): std of the truncated-normal init of linear layers (training from
+        scratch; loading a checkpoint overwrites every initialised weight). Convolutions get PyTorch's default init.
+    layer_scale_init (`float`, defaults to 0.01): initial LayerScale of the aggregator and camera-trunk blocks (the
+        reference's 0.01; DINOv2 blocks start at 1.0). Only affects a fresh initialisation.
+    special_token_init_std (`float`, defaults to 1e-6): std of the normal init of the camera and register tokens.
+    loss_camera_weight (`float`, defaults to 5.0), loss_depth_weight (`float`, defaults to 1.0),
+    loss_point_weight (`float`, defaults to 0.0): weights of the camera, depth and point terms of
+        `forward(labels=...)` (VGGT's training defaults; 0 switches a term off).
+    loss_camera_gamma (`float`, defaults to 0.6): iteration ``k`` of ``K`` of the camera head is weighted
+        ``gamma^(K-1-k)``.
+    loss_camera_fov_weight (`float`, defaults to 0.5): weight of the field-of-view part of the camera loss.
+    loss_conf_gamma (`float`, defaults to 1.0) and loss_conf_alpha (`float`, defaults to 0.2): the dense
+        regression ``gamma * ||pred - gt|| * conf - alpha * log(conf)``.
+    loss_gradient_weight (`float`, defaults to 1.0), loss_gradient_scales (`int`, defaults to 3): the multi-scale
+        gradient term of the dense losses.
+    loss_quantile (`float`, defaults to 0.98): per-pixel dense losses above this quantile are dropped (0 keeps all).
+    loss_min_valid_pixels (`int`, defaults to 100): frames with fewer valid GT pixels get no camera loss.
     cache_config (`StreamCacheConfig`): how the streaming cache is bounded.
     """
 
@@ -286,6 +309,19 @@ class StreamVGGTConfig(PreTrainedConfig):
     enable_track: bool = True
     causal: bool = False
     initializer_range: float = 0.02
+    layer_scale_init: float = 0.01
+    special_token_init_std: float = 1e-6
+    loss_camera_weight: float = 5.0
+    loss_depth_weight: float = 1.0
+    loss_point_weight: float = 0.0
+    loss_camera_gamma: float = 0.6
+    loss_camera_fov_weight: float = 0.5
+    loss_conf_gamma: float = 1.0
+    loss_conf_alpha: float = 0.2
+    loss_gradient_weight: float = 1.0
+    loss_gradient_scales: int = 3
+    loss_quantile: float = 0.98
+    loss_min_valid_pixels: int = 100
     cache_config: dict | StreamCacheConfig | None = None
 
     def __post_init__(self, **kwargs):
@@ -350,6 +386,16 @@ class StreamVGGTConfig(PreTrainedConfig):
                 f"index {index} is outside the aggregator's {self.depth} layers (valid: 0..{self.depth - 1})",
             )
         _require(self.dpt_features % 2 == 0, "dpt_features", f"{self.dpt_features}; expected an even number")
+        for name in ("loss_camera_weight", "loss_depth_weight", "loss_point_weight", "loss_camera_fov_weight",
+                     "loss_gradient_weight", "loss_conf_gamma", "loss_conf_alpha", "layer_scale_init",
+                     "special_token_init_std", "initializer_range"):
+            _require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected >= 0")
+        _require(0 < self.loss_camera_gamma <= 1, "loss_camera_gamma", f"{self.loss_camera_gamma}; expected in (0, 1]")
+        _require(0 <= self.loss_quantile <= 1, "loss_quantile", f"{self.loss_quantile}; expected in [0, 1]")
+        _require(self.loss_gradient_scales >= 1, "loss_gradient_scales", f"{self.loss_gradient_scales}; expected >= 1")
+        _require(
+            self.loss_min_valid_pixels >= 0, "loss_min_valid_pixels", f"{self.loss_min_valid_pixels}; expected >= 0"
+        )
 
     # ------------------------------------------------------------------------------------------------------------
     # Derived numbers, named (never literals in the modules).
@@ -396,6 +442,7 @@ class StreamVGGTConfig(PreTrainedConfig):
             rope_freq=self.rope_freq,
             block=block,
             backbone=backbone,
+            layer_scale_init=self.layer_scale_init,
         )
 
     @property
@@ -407,6 +454,26 @@ class StreamVGGTConfig(PreTrainedConfig):
             block=TransformerBlockSettings.plain(
                 self.aggregated_dim, self.camera_num_heads, self.camera_mlp_ratio, self.layer_norm_eps
             ),
+            layer_scale_init=self.layer_scale_init,
+        )
+
+    @property
+    def loss_settings(self) -> "LossSettings":
+        """The constants of the training objective (`loss_vggt.py`)."""
+        from .loss_vggt import LossSettings
+
+        return LossSettings(
+            camera_weight=self.loss_camera_weight,
+            depth_weight=self.loss_depth_weight,
+            point_weight=self.loss_point_weight,
+            camera_gamma=self.loss_camera_gamma,
+            camera_fov_weight=self.loss_camera_fov_weight,
+            conf_gamma=self.loss_conf_gamma,
+            conf_alpha=self.loss_conf_alpha,
+            gradient_weight=self.loss_gradient_weight,
+            gradient_scales=self.loss_gradient_scales,
+            quantile=self.loss_quantile,
+            min_valid_pixels=self.loss_min_valid_pixels,
         )
 
     def dpt_head_settings(self, kind: str) -> DPTHeadSettings:

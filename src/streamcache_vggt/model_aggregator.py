@@ -44,8 +44,12 @@ class Aggregator(nn.Module):
         self.head_dim = settings.block.head_dim
         self.patch_embed = DinoV2Backbone(settings.backbone)
         self.rope = RotaryPositionEmbedding2D(settings.rope_freq)
-        self.frame_blocks = nn.ModuleList([Block(settings.block, layer_scale_init=0.01) for _ in range(self.depth)])
-        self.global_blocks = nn.ModuleList([Block(settings.block, layer_scale_init=0.01) for _ in range(self.depth)])
+        self.frame_blocks = nn.ModuleList([Block(settings.block, settings.layer_scale_init) for _ in range(self.depth)])
+        self.global_blocks = nn.ModuleList(
+            [Block(settings.block, settings.layer_scale_init) for _ in range(self.depth)]
+        )
+        # Set by `PreTrainedModel.gradient_checkpointing_enable` (training only; never with a streaming cache).
+        self.gradient_checkpointing = False
         # Row 0 is used for the first frame of a stream, row 1 for every later frame.
         self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, dim))
         self.register_token = nn.Parameter(torch.zeros(1, 2, settings.num_register_tokens, dim))
@@ -99,21 +103,26 @@ class Aggregator(nn.Module):
         ffn_scores = []
         for layer in range(self.depth):
             # Frame attention: [B*S, P, C]
-            tokens, _ = self.frame_blocks[layer](tokens, rope=(cos, sin))
+            tokens, _ = self._run_block(self.frame_blocks[layer], tokens, (cos, sin), None, cache is None)
             frame_out = tokens.view(batch, frames, tokens_per_frame, -1)
             # Global attention: [B, S*P, C]
             global_tokens = tokens.view(batch, frames * tokens_per_frame, -1)
             mask = batch_mask
             if cache is not None:  # None for a single frame: it attends to everything stored and to itself
                 mask = frame_causal_mask(frames, tokens_per_frame, cache.stored_length(layer), tokens.device)
-            global_tokens, score = self.global_blocks[layer](
-                global_tokens,
-                rope=global_rope,
-                attention_mask=mask,
-                cache=cache,
-                cache_layer_idx=layer,
-                return_ffn_score=return_ffn_scores or cache is not None,
-            )
+            if cache is None:
+                global_tokens, score = self._run_block(
+                    self.global_blocks[layer], global_tokens, global_rope, mask, True, return_ffn_scores
+                )
+            else:
+                global_tokens, score = self.global_blocks[layer](
+                    global_tokens,
+                    rope=global_rope,
+                    attention_mask=mask,
+                    cache=cache,
+                    cache_layer_idx=layer,
+                    return_ffn_score=True,
+                )
             if cache is not None:
                 # Attend, then compress: the layer's own FFN score ranks old + new tokens (cache.md §3).
                 cache.compress(layer, score)
@@ -129,6 +138,13 @@ class Aggregator(nn.Module):
             patch_start_idx=self.patch_start_idx,
             ffn_scores=torch.stack(ffn_scores) if return_ffn_scores else None,
         )
+
+
+    def _run_block(self, block, tokens, rope, mask, checkpointable: bool, return_ffn_score: bool = False):
+        """One block, recomputed in the backward pass when gradient checkpointing is on (training, no cache)."""
+        if checkpointable and self.gradient_checkpointing and self.training and torch.is_grad_enabled():
+            return self._gradient_checkpointing_func(block.__call__, tokens, rope, mask, None, None, return_ffn_score)
+        return block(tokens, rope=rope, attention_mask=mask, return_ffn_score=return_ffn_score)
 
 
 __all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD", "imagenet_normalisation"]

@@ -8,6 +8,7 @@ streaming step with a `StreamVGGTCache`; ``stream`` is the generate-like frame l
 from __future__ import annotations
 
 import logging
+import math
 
 import torch
 from torch import nn
@@ -22,6 +23,8 @@ from .geometry import pose_encoding_to_extrinsics_intrinsics
 from .head_camera import CameraHead
 from .head_dpt import DPTHead
 from .input_checks import check_pixel_values
+from .loss_vggt import vggt_loss
+from .model_backbone_dinov2 import DinoV2Backbone
 from .outputs import StreamVGGTOutput
 from .stream_loop import StreamVGGTStreamingMixin
 
@@ -34,7 +37,7 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
     base_model_prefix = "streamvggt"
     main_input_name = "pixel_values"
     input_modalities = ("video",)
-    supports_gradient_checkpointing = False
+    supports_gradient_checkpointing = True
     _supports_sdpa = True
     # Residual blocks and multi-layer-reading heads must stay whole on one device (accelerate device_map).
     _no_split_modules = ["Block", "CameraHead", "DPTHead", "TrackHead"]
@@ -45,14 +48,21 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
 
     @torch.no_grad()
     def _init_weights(self, module: nn.Module) -> None:
+        """Initialisation for training from scratch (loading a checkpoint overwrites all of it).
+
+        Linear layers: truncated normal (``initializer_range``), zero bias. Convolutions (patch embedding, DPT):
+        PyTorch's default (Kaiming-uniform, a = sqrt(5)), so the dense heads' outputs vary at init. Special tokens:
+        normal (``special_token_init_std``); LayerScale: the value its block was built with.
+        """
         std = self.config.initializer_range
+        token_std = self.config.special_token_init_std
         if isinstance(module, Aggregator):
-            init.normal_(module.camera_token, std=1e-6)
-            init.normal_(module.register_token, std=1e-6)
-            mean, std = imagenet_normalisation()
+            init.normal_(module.camera_token, std=token_std)
+            init.normal_(module.register_token, std=token_std)
+            mean, image_std = imagenet_normalisation()
             init.copy_(module.image_mean, mean)
-            init.copy_(module.image_std, std)
-        elif module.__class__.__name__ == "DinoV2Backbone":
+            init.copy_(module.image_std, image_std)
+        elif isinstance(module, DinoV2Backbone):
             init.trunc_normal_(module.pos_embed, std=std)
             init.normal_(module.cls_token, std=1e-6)
             init.normal_(module.register_tokens, std=1e-6)
@@ -60,8 +70,18 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
         elif isinstance(module, CameraHead):
             init.zeros_(module.empty_pose_tokens)
         elif isinstance(module, LayerScale):
-            # DINOv2 blocks start at 1.0, aggregator and camera-trunk blocks at 0.01 (the values of the reference).
-            init.constant_(module.gamma, getattr(module, "init_value", 1.0))
+            # DINOv2 blocks start at 1.0, aggregator and camera-trunk blocks at `config.layer_scale_init`.
+            init.constant_(module.gamma, module.init_value)
+        elif isinstance(module, nn.Linear):
+            init.trunc_normal_(module.weight, std=std)
+            if module.bias is not None:
+                init.zeros_(module.bias)
+        elif isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
+            init.kaiming_uniform_(module.weight, a=math.sqrt(5))
+            if module.bias is not None:
+                fan_in, _ = nn.init._calculate_fan_in_and_fan_out(module.weight)
+                bound = 1.0 / math.sqrt(fan_in) if fan_in > 0 else 0.0
+                init.uniform_(module.bias, -bound, bound)
         else:
             super()._init_weights(module)
 
@@ -101,6 +121,7 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
         return_dict: bool = True,
         output_aggregated_tokens: bool = False,
         output_ffn_scores: bool = False,
+        labels: dict[str, torch.Tensor] | None = None,
         **kwargs,
     ) -> StreamVGGTOutput | tuple:
         """Run the network on ``pixel_values`` ``[B, S, 3, H, W]`` (or ``[S, 3, H, W]`` for B = 1) in [0, 1].
@@ -114,6 +135,11 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
                 ``config.causal``. Streaming (with a cache) is always frame-causal.
             output_aggregated_tokens: also return every aggregator layer (memory heavy).
             output_ffn_scores: also return the global blocks' FFN-residual token scores ``[L, B, S, P]``.
+            labels: ground truth for training (VGGT's objective, `loss_vggt.py`): ``depth [B, S, H, W]``,
+                ``extrinsics [B, S, 3, 4]`` (camera-from-world, OpenCV), ``intrinsics [B, S, 3, 3]``, optional
+                ``world_points [B, S, H, W, 3]``, ``valid_mask [B, S, H, W]`` and ``weights [B, S, H, W]``
+                (per-pixel loss weights, e.g. a distillation teacher's confidence). The output then carries
+                ``loss`` and ``loss_dict``.
         """
         if kwargs:
             raise TypeError(f"StreamVGGTModel.forward() got unexpected arguments: {sorted(kwargs)}")
@@ -172,6 +198,12 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
             output.track_list = tuple(track_list)
             output.track = track_list[-1]
 
+        if labels is not None:
+            if cache is not None:
+                raise ValueError("labels cannot be combined with a streaming cache; train on whole clips")
+            losses = vggt_loss(output, labels, self.config.loss_settings)
+            output.loss = losses.pop("loss")
+            output.loss_dict = {key: value.detach() for key, value in losses.items()}
         if cache is not None:
             cache.end_step(frames)
             output.cache = cache

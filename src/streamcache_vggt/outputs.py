@@ -34,6 +34,7 @@ class StreamVGGTOutput(ModelOutput):
     """Output of [`StreamVGGTModel`].
 
     Args:
+        loss (`torch.FloatTensor`, *optional*): the training objective (only when ``labels`` are given).
         pose_enc (`torch.FloatTensor` of shape ``[B, S, 9]``): camera pose encoding of the last refinement
             iteration, ``[t(3), quaternion XYZW(4), fov_h, fov_w]``.
         pose_enc_list (`tuple[torch.FloatTensor]`): the encodings of every refinement iteration, each ``[B, S, 9]``.
@@ -54,8 +55,10 @@ class StreamVGGTOutput(ModelOutput):
             (only with ``output_ffn_scores=True``).
         cache (`StreamVGGTCache`, *optional*): the updated streaming cache (only with ``use_cache=True``).
         frame_indices (`torch.LongTensor` of shape ``[S]``, *optional*): stream frame index of every output frame.
+        loss_dict (`dict[str, torch.Tensor]`, *optional*): the loss components, detached (with ``labels``).
     """
 
+    loss: torch.FloatTensor | None = None
     pose_enc: torch.FloatTensor | None = None
     pose_enc_list: tuple[torch.FloatTensor, ...] | None = None
     depth: torch.FloatTensor | None = None
@@ -72,6 +75,7 @@ class StreamVGGTOutput(ModelOutput):
     ffn_scores: torch.FloatTensor | None = None
     cache: object | None = None
     frame_indices: torch.LongTensor | None = None
+    loss_dict: dict | None = None
 
 
 __all__ = ["StreamVGGTAggregatorOutput", "StreamVGGTOutput"]

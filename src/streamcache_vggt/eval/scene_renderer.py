@@ -142,6 +142,79 @@ def _random_scene(rng: np.random.Generator) -> dict:
     }
 
 
+# Defaults of the camera path (the "classic" scenes use exactly these).
+_PATH_AMPLITUDE = (0.45, 0.15, 0.45)
+_PATH_FREQUENCY = (0.5, 0.7, 0.35)
+_PITCH_BASE, _PITCH_AMPLITUDE, _PITCH_FREQUENCY = 0.3, 0.1, 0.6
+SCENE_STYLES = ("classic", "varied")
+
+
+def _varied_scene(rng: np.random.Generator) -> dict:
+    """A room drawn from a wider distribution than `_random_scene` (training data).
+
+    Room size, number (2-7), size and height of the boxes, light direction, texture frequencies, colours and the
+    camera path's amplitudes, frequencies, pan and pitch are all random; the panel and the sphere float anywhere
+    around the viewing directions.
+    """
+    half = np.array([rng.uniform(1.8, 3.5), rng.uniform(1.1, 1.8), rng.uniform(1.8, 3.5)])
+    yaw0, yaw_sweep = rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 1.4) * rng.choice([-1.0, 1.0])
+
+    def angle_in_view() -> float:
+        return np.pi / 2 - (yaw0 + yaw_sweep * rng.uniform(-0.4, 1.4))
+
+    num_boxes = int(rng.integers(2, 8))
+    boxes_lo, boxes_hi = [], []
+    for _ in range(num_boxes):
+        size = rng.uniform([0.25, 0.2, 0.25], [1.0, 1.4, 1.0])
+        angle = angle_in_view()
+        radius = rng.uniform(1.4, max(1.5, 1.0 + min(half[0], half[2]) - 0.55))
+        center_xz = radius * np.array([np.cos(angle), np.sin(angle)])
+        low = np.array([center_xz[0] - size[0] / 2, half[1] - size[1], center_xz[1] - size[2] / 2])
+        boxes_lo.append(low)
+        boxes_hi.append(low + size)
+    panel_angle = angle_in_view()
+    panel_radius = rng.uniform(1.4, max(1.5, min(half[0], half[2]) - 0.2))
+    panel_center = np.array(
+        [panel_radius * np.cos(panel_angle), rng.uniform(-0.7, 0.4), panel_radius * np.sin(panel_angle)]
+    )
+    tilt = Rotation.from_euler("yx", [rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 1.2)]).as_matrix()
+    sphere_angle = angle_in_view()
+    sphere_radius = rng.uniform(0.15, 0.5)
+    sphere_distance = rng.uniform(1.5, max(1.6, min(half[0], half[2]) - sphere_radius - 0.1))
+    sphere_center = np.array(
+        [sphere_distance * np.cos(sphere_angle), rng.uniform(-0.7, 0.3), sphere_distance * np.sin(sphere_angle)]
+    )
+    num_surfaces = 6 + num_boxes + 2
+    textures = rng.integers(0, 3, size=num_surfaces)
+    flat = rng.random(num_surfaces) < 0.2
+    textures[flat] = _TEXTURES.index("flat")
+    textures[3] = _TEXTURES.index("flat")
+    light = rng.normal(size=3) + np.array([0.0, -1.5, 0.0])
+    return {
+        "half": half,
+        "boxes_lo": np.stack(boxes_lo),
+        "boxes_hi": np.stack(boxes_hi),
+        "panel_center": panel_center,
+        "panel_axes": tilt[:, :2].T,
+        "panel_half": rng.uniform([0.25, 0.2], [0.8, 0.6]),
+        "sphere_center": sphere_center,
+        "sphere_radius": sphere_radius,
+        "textures": textures,
+        "colors_a": rng.uniform(0.2, 1.0, size=(num_surfaces, 3)),
+        "colors_b": rng.uniform(0.0, 0.65, size=(num_surfaces, 3)),
+        "frequencies": rng.uniform(1.0, 6.0, size=num_surfaces),
+        "noise": rng.uniform(0, 1, size=(num_surfaces, _NOISE_GRID, _NOISE_GRID)),
+        "light": light / np.linalg.norm(light),
+        "path_phase": rng.uniform(0, 2 * np.pi, size=3),
+        "path_amplitude": np.array(_PATH_AMPLITUDE) * rng.uniform(0.4, 1.4, size=3),
+        "path_frequency": np.array(_PATH_FREQUENCY) * rng.uniform(0.6, 1.5, size=3),
+        "pitch_base": rng.uniform(0.05, 0.45),
+        "pitch_amplitude": rng.uniform(0.0, 0.15),
+        "yaw0": yaw0,
+        "yaw_sweep": yaw_sweep,
+    }
+
+
 def _intersect(scene: dict, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, ...]:
     """Nearest hit of every ray: ``(t [R], surface id [R], normal [R, 3], texture uv [R, 2])``."""
     num_rays = directions.shape[0]
@@ -186,7 +259,8 @@ def _intersect(scene: dict, origins: np.ndarray, directions: np.ndarray) -> tupl
     local = (origins + t_panel[:, None] * directions - scene["panel_center"]) @ axes.T  # [R, 2]
     panel_hit = (t_panel > 1e-6) & (np.abs(local) <= scene["panel_half"]).all(axis=1) & (t_panel < best_t)
     best_t = np.where(panel_hit, t_panel, best_t)
-    best_id = np.where(panel_hit, 10, best_id)
+    num_boxes = scene["boxes_lo"].shape[0]  # surface ids: 6 room faces, the boxes, the panel, the sphere
+    best_id = np.where(panel_hit, 6 + num_boxes, best_id)
     best_normal = np.where(panel_hit[:, None], panel_normal * -np.sign(denominator)[:, None], best_normal)
 
     # Sphere.
@@ -198,7 +272,7 @@ def _intersect(scene: dict, origins: np.ndarray, directions: np.ndarray) -> tupl
     t_sphere = (-b - np.sqrt(np.maximum(discriminant, 0))) / (2 * a)
     sphere_hit = (discriminant > 0) & (t_sphere > 1e-6) & (t_sphere < best_t)
     best_t = np.where(sphere_hit, t_sphere, best_t)
-    best_id = np.where(sphere_hit, 11, best_id)
+    best_id = np.where(sphere_hit, 7 + num_boxes, best_id)
     points = origins + best_t[:, None] * directions
     sphere_normal = (points - scene["sphere_center"]) / scene["sphere_radius"]
     best_normal = np.where(sphere_hit[:, None], sphere_normal, best_normal)
@@ -251,6 +325,10 @@ def make_sequence(
     fps: float = 30.0,
     motion_scale: float = 1.0,
     hole_fraction: float = 0.0,
+    path_frames: int | None = None,
+    first_frame: float = 0.0,
+    frame_stride: float = 1.0,
+    scene_style: str = "classic",
 ) -> SyntheticSequence:
     """Render a deterministic posed RGB-D sequence of a random textured room.
 
@@ -270,6 +348,16 @@ def make_sequence(
         Multiplies the camera's translation amplitude and pan (0 gives a static camera).
     hole_fraction : float
         Share of pixels (random, per frame) whose depth is set to 0 (invalid), like sensor drop-outs.
+    path_frames : int, optional
+        ``None`` (default): the camera path is spanned over the ``num_frames`` frames whatever their number.
+        An integer: the path advances ``1 / path_frames`` of its length per frame, so the per-frame motion does not
+        depend on the clip length (frame ``i`` is at path position ``(first_frame + i * frame_stride) /
+        path_frames``; positions past 1 continue the same smooth path).
+    first_frame, frame_stride : float
+        Start and step on the path, in frames (only with ``path_frames``): a clip of a longer sequence.
+    scene_style : {"classic", "varied"}
+        ``"classic"``: the evaluation rooms; ``"varied"``: a wider distribution of rooms and camera paths
+        (training data, see `_varied_scene`). The two styles draw different scenes from the same seed.
 
     Returns
     -------
@@ -286,25 +374,33 @@ def make_sequence(
         raise ValueError(f"`hole_fraction` must be in [0, 1), got {hole_fraction}.")
     if fps <= 0:
         raise ValueError(f"`fps` must be positive, got {fps}.")
+    if scene_style not in SCENE_STYLES:
+        raise ValueError(f"`scene_style` must be one of {SCENE_STYLES}, got {scene_style!r}.")
+    if path_frames is not None and path_frames < 1:
+        raise ValueError(f"`path_frames` must be >= 1 (or None), got {path_frames}.")
+    if frame_stride <= 0 or first_frame < 0:
+        raise ValueError(f"`frame_stride` must be > 0 and `first_frame` >= 0, got {frame_stride} and {first_frame}.")
     rng = np.random.default_rng(seed)
-    scene = _random_scene(rng)
+    scene = _random_scene(rng) if scene_style == "classic" else _varied_scene(rng)
 
     focal = (width / 2) / np.tan(np.radians(fov_deg) / 2)
     intrinsics = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
 
     # Smooth camera path: Lissajous translation around the room centre, steady pan, gentle pitch.
-    phase = np.linspace(0.0, 1.0, num_frames) if num_frames > 1 else np.zeros(1)
+    if path_frames is None:
+        phase = np.linspace(0.0, 1.0, num_frames) if num_frames > 1 else np.zeros(1)
+    else:
+        phase = (first_frame + frame_stride * np.arange(num_frames, dtype=np.float64)) / path_frames
     offsets = scene["path_phase"]
-    positions = motion_scale * np.stack(
-        [
-            0.45 * np.sin(2 * np.pi * 0.5 * phase + offsets[0]),
-            0.15 * np.sin(2 * np.pi * 0.7 * phase + offsets[1]),
-            0.45 * np.sin(2 * np.pi * 0.35 * phase + offsets[2]),
-        ],
-        axis=1,
+    amplitude = np.asarray(scene.get("path_amplitude", _PATH_AMPLITUDE))
+    frequency = np.asarray(scene.get("path_frequency", _PATH_FREQUENCY))
+    positions = motion_scale * amplitude * np.sin(
+        2 * np.pi * frequency * phase[:, None] + offsets
     ) + np.array([0.0, -0.1, 0.0])
     yaw = scene["yaw0"] + motion_scale * scene["yaw_sweep"] * phase
-    pitch = 0.1 * np.sin(2 * np.pi * 0.6 * phase + offsets[1]) + 0.3
+    pitch = scene.get("pitch_amplitude", _PITCH_AMPLITUDE) * np.sin(
+        2 * np.pi * _PITCH_FREQUENCY * phase + offsets[1]
+    ) + scene.get("pitch_base", _PITCH_BASE)
     forward = np.stack([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)], axis=1)
     cam2world = np.tile(np.eye(4), (num_frames, 1, 1))
     cam2world[:, :3, :3] = _look_rotation(forward)

@@ -1,0 +1,265 @@
+"""Train a StreamVGGT (causal) or VGGT (bidirectional) model with VGGT's losses on transformers' `Trainer`.
+
+Data: synthetic rooms rendered on the fly (default), or clips of an RGB-D dataset in one of the evaluation
+layouts (``--data 7scenes:ROOT`` ...). ``--distill-from MODEL`` trains against a frozen bidirectional teacher
+instead of ground truth. Checkpoints (``checkpoint-N/``, `save_pretrained` folders plus optimiser state) go to
+``--out``; ``--resume`` continues from the last one; the final model, ``metrics.csv`` and ``loss_curve.png`` are
+written to ``--out`` at the end. Runs under ``accelerate launch`` / ``torchrun`` unchanged. See docs/training.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shlex
+import sys
+from pathlib import Path
+
+HELP = "train a model (synthetic scenes or an RGB-D dataset; ground truth or distillation) on transformers' Trainer"
+
+logger = logging.getLogger(__name__)
+
+DATA_LAYOUTS = ("synthetic", "7scenes", "nrgbd", "tum", "bonn", "eth3d", "kitti")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="output folder (checkpoints, final model, metrics.csv, curves)")
+    model = parser.add_argument_group("model")
+    model.add_argument("--preset", default="tiny", help="network size for training from scratch: tiny, small, test")
+    model.add_argument("--init-from", help="start from this model (folder / Hub id / 'demo') instead of scratch")
+    mode = model.add_mutually_exclusive_group()
+    mode.add_argument("--causal", dest="causal", action="store_true", default=True,
+                      help="train StreamVGGT's frame-causal model (default)")
+    mode.add_argument("--bidirectional", dest="causal", action="store_false", help="train offline VGGT")
+    model.add_argument("--config-overrides", default="{}",
+                       help="JSON object of StreamVGGTConfig fields, e.g. '{\"loss_camera_weight\": 10}'")
+    model.add_argument("--freeze", action="append", default=[],
+                       help="freeze parameters by module name or glob (repeatable), e.g. aggregator.patch_embed")
+    model.add_argument("--distill-from", help="frozen bidirectional teacher model: distil instead of using GT")
+    data = parser.add_argument_group("data")
+    data.add_argument("--data", default="synthetic",
+                      help="'synthetic' or LAYOUT:ROOT with LAYOUT in 7scenes, nrgbd, tum, bonn, eth3d, kitti")
+    data.add_argument("--image-size", type=int, nargs=2, default=(70, 98), metavar=("H", "W"),
+                      help="training image size (multiples of 14)")
+    data.add_argument("--clip-frames", type=int, default=8, help="frames S per clip")
+    data.add_argument("--num-clips", type=int, default=100_000, help="synthetic clips (each a new scene)")
+    data.add_argument("--path-frames", type=int, default=24, help="synthetic: frames per reference camera path")
+    data.add_argument("--stride", type=int, nargs=2, default=(1, 3), metavar=("MIN", "MAX"), help="frame strides")
+    data.add_argument("--max-start", type=float, default=12.0, help="synthetic: largest random start on the path")
+    data.add_argument("--scene-style", default="varied", help="synthetic rooms: varied or classic")
+    data.add_argument("--aspect-range", type=float, nargs=2, metavar=("LO", "HI"),
+                      help="random aspect-ratio crops (W/H), resized back")
+    data.add_argument("--color-jitter", type=float, default=0.2, help="brightness / contrast / saturation jitter")
+    data.add_argument("--cache-dir", help="synthetic: store rendered clips here and reuse them")
+    data.add_argument("--eval-seeds", type=int, default=4, help="held-out synthetic sequences per evaluation")
+    data.add_argument("--eval-frames", type=int, default=32, help="frames per held-out sequence")
+    optim = parser.add_argument_group("optimisation")
+    optim.add_argument("--max-steps", type=int, default=8000)
+    optim.add_argument("--batch-size", type=int, default=4)
+    optim.add_argument("--grad-accum", type=int, default=1)
+    optim.add_argument("--lr", type=float, default=1e-3)
+    optim.add_argument("--camera-lr-scale", type=float, default=1.0, help="learning-rate multiplier of the camera head")
+    optim.add_argument("--min-lr-rate", type=float, default=0.05, help="cosine schedule floor (fraction of --lr)")
+    optim.add_argument("--warmup-steps", type=int, default=200)
+    optim.add_argument("--weight-decay", type=float, default=0.05)
+    optim.add_argument("--max-grad-norm", type=float, default=1.0)
+    optim.add_argument("--gradient-checkpointing", action="store_true", help="recompute aggregator blocks")
+    precision = optim.add_mutually_exclusive_group()
+    precision.add_argument("--bf16", action="store_true", help="bf16 autocast (heads stay fp32)")
+    precision.add_argument("--fp16", action="store_true", help="fp16 autocast with loss scaling (GPU)")
+    run = parser.add_argument_group("run")
+    run.add_argument("--seed", type=int, default=0, help="seed of the initialisation and the data order")
+    data.add_argument("--data-seed", type=int, default=0, help="synthetic: seed of the first training scene")
+    run.add_argument("--workers", type=int, default=1, help="data-loader worker processes (render in parallel)")
+    run.add_argument("--logging-steps", type=int, default=25)
+    run.add_argument("--save-steps", type=int, default=500)
+    run.add_argument("--eval-steps", type=int, default=500)
+    run.add_argument("--save-total-limit", type=int, help="keep at most this many checkpoints")
+    run.add_argument("--resume", action="store_true", help="resume from the last checkpoint in --out")
+    run.add_argument("--device", help="cpu, cuda, ... (default: what accelerate picks)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _parse_overrides(text: str) -> dict:
+    try:
+        overrides = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"--config-overrides must be a JSON object, got {text!r} ({error})") from None
+    if not isinstance(overrides, dict):
+        raise ValueError(f"--config-overrides must be a JSON object, got {text!r}")
+    return overrides
+
+
+def _rgbd_source(spec: str, image_size):
+    from streamcache_vggt.eval import datasets as loaders
+
+    layout, _, root = spec.partition(":")
+    classes = {
+        "7scenes": loaders.SevenScenesDataset,
+        "nrgbd": loaders.NRGBDDataset,
+        "tum": loaders.TUMRGBDDataset,
+        "bonn": loaders.BonnDataset,
+        "eth3d": loaders.ETH3DDataset,
+        "kitti": loaders.KITTIDepthDataset,
+    }
+    if layout not in classes or not root:
+        raise ValueError(f"--data must be 'synthetic' or LAYOUT:ROOT with LAYOUT in {sorted(classes)}, got {spec!r}")
+    return classes[layout](root)
+
+
+def build_datasets(args):
+    from streamcache_vggt.training import HELD_OUT_SEED_BASE, AugmentSettings, RGBDClipDataset, SyntheticClipDataset
+
+    jitter = args.color_jitter
+    augment = AugmentSettings(
+        aspect_range=tuple(args.aspect_range) if args.aspect_range else None,
+        brightness=jitter, contrast=jitter, saturation=jitter,
+    )
+    height, width = args.image_size
+    common = dict(
+        clip_frames=args.clip_frames, image_size=(height, width), path_frames=args.path_frames,
+        stride_min=args.stride[0], stride_max=args.stride[1], max_start=args.max_start, scene_style=args.scene_style,
+    )
+    if args.data == "synthetic":
+        if args.num_clips >= HELD_OUT_SEED_BASE:
+            raise ValueError(f"--num-clips must stay below {HELD_OUT_SEED_BASE} (held-out seeds start there)")
+        train = SyntheticClipDataset(args.num_clips, seed=args.data_seed, augment=augment, cache_dir=args.cache_dir,
+                                     **common)
+    else:
+        source = _rgbd_source(args.data, args.image_size)
+        train = RGBDClipDataset(source, clip_frames=args.clip_frames, image_size=(height, width),
+                                stride_min=args.stride[0], stride_max=args.stride[1], augment=augment, seed=args.seed)
+    # Held-out clips for the eval loss: seeds far above the training range.
+    evaluation = SyntheticClipDataset(16, seed=HELD_OUT_SEED_BASE + 500_000, **common)
+    return train, evaluation
+
+
+def build_model(args):
+    from streamcache_vggt import StreamVGGTModel
+    from streamcache_vggt.training import preset_config
+
+    overrides = _parse_overrides(args.config_overrides)
+    if args.init_from:
+        from streamcache_vggt.cli.model_loading import load_model
+
+        model = load_model(args.init_from)
+        for key, value in {**overrides, "causal": args.causal}.items():
+            if not hasattr(model.config, key):
+                raise ValueError(f"--config-overrides: StreamVGGTConfig has no field {key!r}")
+            setattr(model.config, key, value)
+        return model
+    height, width = args.image_size
+    config = preset_config(args.preset, width, causal=args.causal, **overrides)
+    return StreamVGGTModel(config)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+    from transformers import TrainingArguments, set_seed
+
+    from streamcache_vggt import StreamVGGTImageProcessor
+    from streamcache_vggt.training import (
+        HELD_OUT_SEED_BASE,
+        SequenceSpec,
+        StreamVGGTTrainer,
+        TrainingReportCallback,
+        collate_clips,
+        freeze_modules,
+        held_out_sequences,
+    )
+
+    height, width = args.image_size
+    if height % 14 or width % 14:
+        raise ValueError(f"--image-size must be multiples of the patch size 14, got {height} {width}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    command = "streamcache-vggt train " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    with (out / "command.txt").open("a") as handle:
+        handle.write(command + "\n")
+    set_seed(args.seed)
+    model = build_model(args)
+    frozen = freeze_modules(model, args.freeze) if args.freeze else []
+    teacher = None
+    if args.distill_from:
+        from streamcache_vggt.cli.model_loading import load_model
+
+        teacher = load_model(args.distill_from)
+        teacher.config.causal = False
+    train_dataset, eval_dataset = build_datasets(args)
+    spec = SequenceSpec(num_frames=args.eval_frames, height=height, width=width, path_frames=args.path_frames,
+                        scene_style=args.scene_style)
+    eval_sequences = held_out_sequences(range(HELD_OUT_SEED_BASE, HELD_OUT_SEED_BASE + args.eval_seeds), spec)
+    processor = StreamVGGTImageProcessor.from_model_config(model.config)
+    use_cpu = args.device == "cpu" or (args.device is None and not torch.cuda.is_available())
+    training_args = _training_arguments(TrainingArguments, args, out, use_cpu)
+    trainer = StreamVGGTTrainer(
+        model=model,
+        args=training_args,
+        train_dataset=train_dataset,
+        eval_dataset=eval_dataset,
+        data_collator=collate_clips,
+        processing_class=processor,
+        callbacks=[TrainingReportCallback()],
+        teacher=teacher,
+        eval_sequences=eval_sequences,
+        camera_lr_scale=args.camera_lr_scale,
+    )
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    print(f"training {trainable:,} parameters ({len(frozen)} frozen tensors), causal={model.config.causal}, "
+          f"distillation={'yes' if teacher is not None else 'no'}; {command}", flush=True)
+    trainer.train(resume_from_checkpoint=True if args.resume and _has_checkpoint(out) else None)
+    trainer.save_model(str(out))
+    final = trainer.evaluate()
+    (out / "final_eval.json").write_text(json.dumps(final, indent=2))
+    TrainingReportCallback()._write(training_args, trainer.state)
+    print(f"wrote {out} (step {trainer.state.global_step}); metrics.csv, loss_curve.png", flush=True)
+    return 0
+
+
+def _has_checkpoint(folder: Path) -> bool:
+    return any(path.is_dir() for path in folder.glob("checkpoint-*"))
+
+
+def _training_arguments(cls, args, out: Path, use_cpu: bool):
+    return cls(
+        output_dir=str(out),
+        max_steps=args.max_steps,
+        per_device_train_batch_size=args.batch_size,
+        per_device_eval_batch_size=args.batch_size,
+        gradient_accumulation_steps=args.grad_accum,
+        learning_rate=args.lr,
+        weight_decay=args.weight_decay,
+        adam_beta1=0.9,
+        adam_beta2=0.95,
+        max_grad_norm=args.max_grad_norm,
+        lr_scheduler_type="cosine_with_min_lr",
+        lr_scheduler_kwargs={"min_lr_rate": args.min_lr_rate},
+        warmup_steps=args.warmup_steps,
+        logging_steps=args.logging_steps,
+        save_strategy="steps",
+        save_steps=args.save_steps,
+        save_total_limit=args.save_total_limit,
+        eval_strategy="steps",
+        eval_steps=args.eval_steps,
+        dataloader_num_workers=args.workers,
+        dataloader_persistent_workers=args.workers > 0,
+        dataloader_prefetch_factor=4 if args.workers > 0 else None,
+        **_checkpointing_arguments(cls, args.gradient_checkpointing),
+        bf16=args.bf16,
+        fp16=args.fp16,
+        use_cpu=use_cpu,
+        seed=args.seed,
+        report_to="none",
+        disable_tqdm=args.no_progress,
+        remove_unused_columns=False,
+    )
+
+
+def _checkpointing_arguments(cls, enabled: bool) -> dict:
+    """Non-reentrant activation checkpointing, under the argument name this transformers version uses."""
+    if not enabled:
+        return {}
+    fields = getattr(cls, "__dataclass_fields__", {})
+    name = "activation_checkpointing" if "activation_checkpointing" in fields else "gradient_checkpointing"
+    return {name: True, f"{name}_kwargs": {"use_reentrant": False}}
