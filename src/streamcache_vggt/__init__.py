@@ -4,6 +4,8 @@ Importing the package registers the config, model and image processor with trans
 ``"streaming-3d-reconstruction"`` pipeline task with the pipeline registry.
 """
 
+from pathlib import Path
+
 from transformers import AutoConfig, AutoImageProcessor, AutoModel
 from transformers.pipelines import PIPELINE_REGISTRY
 
@@ -23,6 +25,10 @@ from .stream_session import StreamVGGTSession
 
 __version__ = "0.1.0"
 
+# A small causal StreamVGGT trained on the package's synthetic rooms (offline demo; see model_cards/demo.md):
+# `StreamVGGTModel.from_pretrained(streamcache_vggt.DEMO_MODEL)`, or `--model demo` on the command line.
+DEMO_MODEL = str(Path(__file__).resolve().parent / "demo_model")
+
 AutoConfig.register(StreamVGGTConfig.model_type, StreamVGGTConfig, exist_ok=True)
 AutoConfig.register(StreamCacheConfig.model_type, StreamCacheConfig, exist_ok=True)
 AutoModel.register(StreamVGGTConfig, StreamVGGTModel, exist_ok=True)
@@ -34,6 +40,7 @@ PIPELINE_REGISTRY.register_pipeline(
 )
 
 __all__ = [
+    "DEMO_MODEL",
     "STREAMING_RECONSTRUCTION_TASK",
     "StreamCacheConfig",
     "StreamVGGTConfig",

@@ -119,7 +119,7 @@ def normalize_labels(labels: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]
         valid &= torch.isfinite(world).all(-1)
         world = torch.where(valid[..., None], world, torch.zeros_like(world))
         # Express the given points in frame 0's camera.
-        ref = extrinsics[:, :1, None]  # [B, 1, 1, 3, 4]
+        ref = extrinsics[:, :1, None, None]  # [B, 1, 1, 1, 3, 4]
         points = (ref[..., :3, :3] @ world[..., None]).squeeze(-1) + ref[..., :3, 3]
     else:
         camera_points = depth_to_camera_points(depth, intrinsics)

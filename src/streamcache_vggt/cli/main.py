@@ -13,6 +13,7 @@ SUBCOMMANDS = {
     "reconstruct": "reconstruct",
     "eval": "evaluate",
     "train": "train",
+    "demo": "demo",
 }
 
 

@@ -2,6 +2,8 @@
 
 Shared by the command-line tools (``reconstruct``, ``evaluate``). Resolution order for ``spec``:
 
+0. ``"demo"``: the small model trained on synthetic rooms that ships inside the package
+   (`streamcache_vggt.DEMO_MODEL`, offline);
 1. an existing folder with a ``config.json`` of model type ``streamvggt``: ``StreamVGGTModel.from_pretrained``;
 2. an existing folder without one, or a ``.pt`` / ``.pth`` / ``.safetensors`` / ``.bin`` file: an official
    checkpoint, converted with `convert_official_checkpoint`;
@@ -33,6 +35,8 @@ import torch
 logger = logging.getLogger(__name__)
 
 CACHE_ENV_VAR = "STREAMCACHE_VGGT_CACHE"
+# `--model demo`: `streamcache_vggt.DEMO_MODEL`, the package's own small model (offline, synthetic scenes).
+DEMO_MODEL_NAME = "demo"
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors", ".bin")
 # The files `convert_official_checkpoint` looks for in a folder.
 OFFICIAL_FOLDER_FILES = ("model.safetensors", "model.pt", "checkpoints.pth")
@@ -133,6 +137,10 @@ def resolve_model_source(spec: str | os.PathLike[str], revision: str | None = No
     from ..conversion import OFFICIAL_CHECKPOINT_FILES
 
     text = os.fspath(spec)
+    if text == DEMO_MODEL_NAME:  # the small synthetic-scene model shipped inside the package
+        from .. import DEMO_MODEL
+
+        return ModelSource("pretrained", DEMO_MODEL, True)
     path = Path(text).expanduser()
     if path.is_dir():
         config_file = path / "config.json"

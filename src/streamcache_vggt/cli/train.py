@@ -91,21 +91,24 @@ def _parse_overrides(text: str) -> dict:
     return overrides
 
 
-def _rgbd_source(spec: str, image_size):
+def rgbd_source(spec: str):
+    """The evaluation loader for ``LAYOUT:ROOT`` with every frame of every sequence (training, not the protocol's
+    sparse evaluation sampling). KITTI depth has no poses: use it for distillation only."""
     from streamcache_vggt.eval import datasets as loaders
 
     layout, _, root = spec.partition(":")
     classes = {
-        "7scenes": loaders.SevenScenesDataset,
-        "nrgbd": loaders.NRGBDDataset,
-        "tum": loaders.TUMRGBDDataset,
-        "bonn": loaders.BonnDataset,
-        "eth3d": loaders.ETH3DDataset,
-        "kitti": loaders.KITTIDepthDataset,
+        "7scenes": (loaders.SevenScenesDataset, {"kf_every": 1, "split": "all"}),
+        "nrgbd": (loaders.NRGBDDataset, {"kf_every": 1}),
+        "tum": (loaders.TUMRGBDDataset, {"stride": 1, "max_frames": None}),
+        "bonn": (loaders.BonnDataset, {"with_poses": True}),
+        "eth3d": (loaders.ETH3DDataset, {"kf_every": 1}),
+        "kitti": (loaders.KITTIDepthDataset, {}),
     }
     if layout not in classes or not root:
         raise ValueError(f"--data must be 'synthetic' or LAYOUT:ROOT with LAYOUT in {sorted(classes)}, got {spec!r}")
-    return classes[layout](root)
+    cls, options = classes[layout]
+    return cls(root, **options)
 
 
 def build_datasets(args):
@@ -127,9 +130,10 @@ def build_datasets(args):
         train = SyntheticClipDataset(args.num_clips, seed=args.data_seed, augment=augment, cache_dir=args.cache_dir,
                                      **common)
     else:
-        source = _rgbd_source(args.data, args.image_size)
+        source = rgbd_source(args.data)
         train = RGBDClipDataset(source, clip_frames=args.clip_frames, image_size=(height, width),
-                                stride_min=args.stride[0], stride_max=args.stride[1], augment=augment, seed=args.seed)
+                                stride_min=args.stride[0], stride_max=args.stride[1], augment=augment, seed=args.seed,
+                                require_poses=not args.distill_from)
     # Held-out clips for the eval loss: seeds far above the training range.
     evaluation = SyntheticClipDataset(16, seed=HELD_OUT_SEED_BASE + 500_000, **common)
     return train, evaluation

@@ -79,7 +79,7 @@ def clip_from_arrays(
 def augment_clip(clip: dict[str, torch.Tensor], settings: AugmentSettings, rng: np.random.Generator):
     """Apply `AugmentSettings` to a clip from `clip_from_arrays` (returns a new dict)."""
     clip = dict(clip)
-    frames, _, height, width = clip["pixel_values"].shape
+    height, width = clip["pixel_values"].shape[-2:]
     if settings.aspect_range is not None:
         aspect = rng.uniform(*settings.aspect_range)
         crop_h, crop_w = height, width
@@ -93,10 +93,11 @@ def augment_clip(clip: dict[str, torch.Tensor], settings: AugmentSettings, rng: 
         clip["pixel_values"] = F.interpolate(images, size=(height, width), mode="bilinear", align_corners=False)
         clip["depth"] = F.interpolate(depth[:, None], size=(height, width), mode="nearest")[:, 0]
         clip["valid_mask"] = clip["depth"] > 0
-        intrinsics = clip["intrinsics"].clone()
-        intrinsics[:, 0, 0] *= width / crop_w
-        intrinsics[:, 1, 1] *= height / crop_h
-        clip["intrinsics"] = intrinsics
+        if "intrinsics" in clip:
+            intrinsics = clip["intrinsics"].clone()
+            intrinsics[:, 0, 0] *= width / crop_w
+            intrinsics[:, 1, 1] *= height / crop_h
+            clip["intrinsics"] = intrinsics
     if settings.brightness or settings.contrast or settings.saturation:
         images = clip["pixel_values"]
         factor = rng.uniform(1 - settings.brightness, 1 + settings.brightness)
@@ -108,7 +109,6 @@ def augment_clip(clip: dict[str, torch.Tensor], settings: AugmentSettings, rng: 
         clip["pixel_values"] = images.clamp(0.0, 1.0)
     if settings.reverse_probability > 0 and rng.random() < settings.reverse_probability:
         clip = {key: value.flip(0) for key, value in clip.items()}
-    del frames
     return clip
 
 
@@ -264,7 +264,9 @@ class RGBDClipDataset(Dataset):
 
     Each sequence is loaded once (lazily) and kept in memory; item ``i`` is clip ``i`` of the list of all windows
     ``(sequence, start, stride)`` with strides in ``[stride_min, stride_max]`` and starts every ``window_step``
-    frames. Frames are resized to ``image_size`` (intrinsics scaled alike).
+    frames. Frames are resized to ``image_size`` (intrinsics scaled alike). With ``require_poses=False``,
+    sequences without intrinsics or poses (KITTI depth) give clips of ``pixel_values``, ``depth`` and
+    ``valid_mask`` only: enough for distillation, which needs no ground truth.
     """
 
     def __init__(
@@ -277,6 +279,7 @@ class RGBDClipDataset(Dataset):
         window_step: int | None = None,
         augment: AugmentSettings | None = None,
         seed: int = 0,
+        require_poses: bool = True,
     ) -> None:
         if clip_frames < 1 or not 1 <= stride_min <= stride_max:
             raise ValueError("clip_frames must be >= 1 and 1 <= stride_min <= stride_max")
@@ -285,6 +288,7 @@ class RGBDClipDataset(Dataset):
         self.image_size = image_size
         self.augment = augment or AugmentSettings()
         self.seed = int(seed)
+        self.require_poses = require_poses
         self._sequences: dict[str, Any] = {}
         step = window_step or clip_frames
         self.windows: list[tuple[str, int, int]] = []
@@ -299,8 +303,11 @@ class RGBDClipDataset(Dataset):
     def _sequence(self, name: str):
         if name not in self._sequences:
             data = self.source.load_sequence(name)
-            if data.intrinsics is None or data.cam2world is None:
-                raise ValueError(f"Sequence {name!r} has no intrinsics or poses; training needs both")
+            if self.require_poses and (data.intrinsics is None or data.cam2world is None):
+                raise ValueError(
+                    f"Sequence {name!r} has no intrinsics or poses; training on ground truth needs both "
+                    "(distillation does not: require_poses=False)"
+                )
             self._sequences[name] = data
         return self._sequences[name]
 
@@ -311,8 +318,15 @@ class RGBDClipDataset(Dataset):
         name, start, stride = self.windows[index]
         data = self._sequence(name)
         frames = slice(start, start + (self.clip_frames - 1) * stride + 1, stride)
-        clip = clip_from_arrays(data.images[frames], data.depths[frames], data.intrinsics[frames],
-                                data.cam2world[frames])
+        has_geometry = data.intrinsics is not None and data.cam2world is not None
+        if has_geometry:
+            clip = clip_from_arrays(data.images[frames], data.depths[frames], data.intrinsics[frames],
+                                    data.cam2world[frames])
+        else:
+            count = len(data.images[frames])
+            clip = clip_from_arrays(data.images[frames], data.depths[frames], np.tile(np.eye(3), (count, 1, 1)),
+                                    np.tile(np.eye(4), (count, 1, 1)))
+            del clip["extrinsics"], clip["intrinsics"]
         if self.image_size is not None:
             height, width = clip["depth"].shape[-2:]
             target_h, target_w = self.image_size
@@ -321,6 +335,7 @@ class RGBDClipDataset(Dataset):
             )
             clip["depth"] = F.interpolate(clip["depth"][:, None], size=(target_h, target_w), mode="nearest")[:, 0]
             clip["valid_mask"] = clip["depth"] > 0
-            scale = torch.tensor([target_w / width, target_h / height, 1.0])
-            clip["intrinsics"] = clip["intrinsics"] * scale[None, :, None]
+            if "intrinsics" in clip:
+                scale = torch.tensor([target_w / width, target_h / height, 1.0])
+                clip["intrinsics"] = clip["intrinsics"] * scale[None, :, None]
         return augment_clip(clip, self.augment, np.random.default_rng([self.seed + index, 13]))

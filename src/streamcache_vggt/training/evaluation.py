@@ -40,7 +40,7 @@ class SequenceSpec:
     num_frames: int = 32
     height: int = 70
     width: int = 98
-    path_frames: int = 32
+    path_frames: int = 24
     scene_style: str = "varied"
     fov_deg: float = 65.0
 
