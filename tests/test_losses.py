@@ -15,7 +15,6 @@ from streamcache_vggt.loss_vggt import (
     gradient_loss,
     normalize_labels,
     regression_loss,
-    vggt_loss,
 )
 from streamcache_vggt.training import preset_config
 
@@ -194,7 +193,8 @@ def test_gradients_reach_every_trainable_parameter() -> None:
                  if p.requires_grad and (p.grad is None or p.grad.abs().sum() == 0)]
     assert untouched == []
     # The DINOv2 mask token is the only frozen parameter (unused at inference, kept for checkpoints).
-    assert [name for name, p in model.named_parameters() if not p.requires_grad] == ["aggregator.patch_embed.mask_token"]
+    frozen = [name for name, p in model.named_parameters() if not p.requires_grad]
+    assert frozen == ["aggregator.patch_embed.mask_token"]
 
 
 def test_a_few_optimiser_steps_reduce_the_loss_on_a_fixed_batch() -> None:

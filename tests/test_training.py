@@ -287,8 +287,8 @@ def test_trainer_distillation_mode(tmp_path) -> None:
     trainer.train()
     losses = [entry["loss"] for entry in trainer.state.log_history if "loss" in entry]
     assert len(losses) == 2 and all(math.isfinite(value) for value in losses)
-    camera_groups = [g for g in trainer.optimizer.param_groups if g["params"][0] is student.camera_head.token_norm.weight
-                     or any(p is student.camera_head.embed_pose.weight for p in g["params"])]
+    camera_weight = student.camera_head.embed_pose.weight
+    camera_groups = [g for g in trainer.optimizer.param_groups if any(p is camera_weight for p in g["params"])]
     assert camera_groups and all(g["initial_lr"] == pytest.approx(2 * args.learning_rate) for g in camera_groups)
     # The teacher is never updated.
     assert all(p.grad is None for p in teacher.parameters())

@@ -159,7 +159,8 @@ def camera_loss(
     """
     iterations = len(pose_enc_list)
     total_weight = frame_weights.sum().clamp(min=1e-6)
-    parts = {"loss_T": 0.0, "loss_R": 0.0, "loss_FL": 0.0}
+    zero = gt_pose_encoding.new_zeros(())
+    parts: dict[str, torch.Tensor] = {"loss_T": zero, "loss_R": zero, "loss_FL": zero}
     slices = {"loss_T": slice(0, 3), "loss_R": slice(3, 7), "loss_FL": slice(7, 9)}
     for index, prediction in enumerate(pose_enc_list):
         weight = settings.camera_gamma ** (iterations - 1 - index)
@@ -298,7 +299,7 @@ def vggt_loss(outputs, labels: dict[str, torch.Tensor], settings: LossSettings) 
     gt = normalize_labels(labels)
     valid = gt["valid_mask"]
     weights = gt.get("weights")
-    image_size = tuple(valid.shape[-2:])
+    image_size = (int(valid.shape[-2]), int(valid.shape[-1]))
     components: dict[str, torch.Tensor] = {}
     total = None
 

@@ -12,6 +12,8 @@ frame-causal batch mode because a frame's tokens only ever attend to themselves 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import nn
 
@@ -50,6 +52,7 @@ class Aggregator(nn.Module):
         )
         # Set by `PreTrainedModel.gradient_checkpointing_enable` (training only; never with a streaming cache).
         self.gradient_checkpointing = False
+        self._gradient_checkpointing_func: Callable | None = None
         # Row 0 is used for the first frame of a stream, row 1 for every later frame.
         self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, dim))
         self.register_token = nn.Parameter(torch.zeros(1, 2, settings.num_register_tokens, dim))
@@ -142,8 +145,10 @@ class Aggregator(nn.Module):
 
     def _run_block(self, block, tokens, rope, mask, checkpointable: bool, return_ffn_score: bool = False):
         """One block, recomputed in the backward pass when gradient checkpointing is on (training, no cache)."""
-        if checkpointable and self.gradient_checkpointing and self.training and torch.is_grad_enabled():
-            return self._gradient_checkpointing_func(block.__call__, tokens, rope, mask, None, None, return_ffn_score)
+        checkpoint = self._gradient_checkpointing_func
+        if checkpointable and self.gradient_checkpointing and checkpoint is not None and self.training and \
+                torch.is_grad_enabled():
+            return checkpoint(block.__call__, tokens, rope, mask, None, None, return_ffn_score)
         return block(tokens, rope=rope, attention_mask=mask, return_ffn_score=return_ffn_score)
 
 

@@ -48,8 +48,13 @@ def _run(args: argparse.Namespace) -> int:
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
     from ..pipeline_streamvggt import StreamingReconstructionPipeline
     from ..training.demo_sheet import write_demo_sheet
-    from ..training.evaluation import HELD_OUT_SEED_BASE, SequenceSpec, baseline_predictions, evaluate_predictions
-    from ..training.evaluation import held_out_sequences
+    from ..training.evaluation import (
+        HELD_OUT_SEED_BASE,
+        SequenceSpec,
+        baseline_predictions,
+        evaluate_predictions,
+        held_out_sequences,
+    )
     from .model_loading import load_model, resolve_device
 
     if args.frames < 2:
@@ -84,11 +89,13 @@ def _run(args: argparse.Namespace) -> int:
                 collected[name].append(result[name])
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(cache=f"{pipe.session.cache.memory_bytes() / 2**20:.2f} MiB", refresh=False)
+                bar.set_postfix(cache=f"{pipe.session.cache.memory_bytes() / 2**20:.2f} MiB", refresh=False)  # type: ignore[union-attr]
     finally:
         if bar is not None:
             bar.close()
     elapsed = time.perf_counter() - started
+    session = pipe.session
+    assert session is not None  # set by the pipeline's first frame
     stacked = {name: np.stack(collected[name])[None] for name in fields}
     if stacked["depth"].shape[2:4] != sequence.depths.shape[1:]:
         raise ValueError(
@@ -109,8 +116,8 @@ def _run(args: argparse.Namespace) -> int:
     baseline = evaluate_predictions(baseline_predictions(sequence), sequence)
     sheet = write_demo_sheet(sequence, prediction, out_dir / "demo.png")
     report = {"seed": seed, "frames": len(sequence), "image_size": [height, width], "model": metrics,
-              "baseline": baseline, "seconds": elapsed, "compressor": pipe.session.cache_config.compressor,
-              "budget": pipe.session.cache_config.budget}
+              "baseline": baseline, "seconds": elapsed, "compressor": session.cache_config.compressor,
+              "budget": session.cache_config.budget}
     (out_dir / "metrics.json").write_text(json.dumps(report, indent=2))
 
     print(f"reconstructed {len(sequence)} frames of held-out scene {seed} ({height}x{width}) in {elapsed:.1f} s "

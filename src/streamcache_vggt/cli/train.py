@@ -97,7 +97,7 @@ def rgbd_source(spec: str):
     from streamcache_vggt.eval import datasets as loaders
 
     layout, _, root = spec.partition(":")
-    classes = {
+    classes: dict[str, tuple[type, dict]] = {
         "7scenes": (loaders.SevenScenesDataset, {"kf_every": 1, "split": "all"}),
         "nrgbd": (loaders.NRGBDDataset, {"kf_every": 1}),
         "tum": (loaders.TUMRGBDDataset, {"stride": 1, "max_frames": None}),

@@ -52,7 +52,7 @@ def write_demo_sheet(sequence, prediction: dict, path: str | Path, num_frames: i
         tiles = (sequence.images[index], colorize_depth(pred_depth[index], low, high),
                  colorize_depth(gt_depth[index], low, high))
         for column, tile in enumerate(tiles):
-            image = Image.fromarray(tile).resize((tile_w, tile_h), Image.NEAREST)
+            image = Image.fromarray(tile).resize((tile_w, tile_h), Image.Resampling.NEAREST)
             sheet.paste(image, (column * tile_w, label_h + row * tile_h))
         draw.text((4, label_h + row * tile_h + 2), f"#{index}", fill="white")
 

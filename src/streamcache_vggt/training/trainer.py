@@ -161,13 +161,14 @@ class StreamVGGTTrainer(Trainer):
         metrics: dict[str, float] = {}
         dataset = eval_dataset if eval_dataset is not None else self.eval_dataset
         model = self.model
+        assert model is not None
         was_training = model.training
         model.eval()
         try:
             if dataset is not None:
                 losses = []
                 with torch.no_grad():
-                    for batch in self.get_eval_dataloader(dataset):
+                    for batch in self.get_eval_dataloader(dataset):  # type: ignore[arg-type]
                         batch = self._prepare_inputs(batch)
                         with self.compute_loss_context_manager():
                             losses.append(float(self.compute_loss(model, batch)))
