@@ -306,3 +306,17 @@ def test_report_writers(tmp_path) -> None:
         pixels = np.asarray(image)
     # The loss curve's colour is present (drawn), the background is white.
     assert (np.abs(pixels.astype(int) - [31, 119, 180]).sum(-1) < 10).sum() > 50
+
+
+def test_dpt_frame_chunks_bound_memory_without_changing_outputs() -> None:
+    batch = _batch(frames=5)
+    whole = _model(dpt_frames_chunk_size=8)
+    chunked = _model(dpt_frames_chunk_size=2)
+    assert chunked.depth_head.settings.frames_chunk_size == 2
+    with torch.no_grad():
+        reference = whole(batch["pixel_values"])
+        result = chunked(batch["pixel_values"])
+    assert torch.allclose(reference.depth, result.depth, atol=1e-6)
+    assert torch.allclose(reference.world_points, result.world_points, atol=1e-6)
+    with pytest.raises(ValueError, match="dpt_frames_chunk_size"):
+        preset_config("test", 42, dpt_frames_chunk_size=0)

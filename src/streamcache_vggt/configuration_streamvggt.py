@@ -253,6 +253,8 @@ class StreamVGGTConfig(PreTrainedConfig):
     layer_scale_init (`float`, defaults to 0.01): initial LayerScale of the aggregator and camera-trunk blocks (the
         reference's 0.01; DINOv2 blocks start at 1.0). Only affects a fresh initialisation.
     special_token_init_std (`float`, defaults to 1e-6): std of the normal init of the camera and register tokens.
+    dpt_frames_chunk_size (`int`, defaults to 8): frames the DPT heads decode at a time; their full-resolution
+        feature maps dominate activation memory, so a smaller chunk fits longer clips (training and inference).
     loss_camera_weight (`float`, defaults to 5.0), loss_depth_weight (`float`, defaults to 1.0),
     loss_point_weight (`float`, defaults to 0.0): weights of the camera, depth and point terms of
         `forward(labels=...)` (VGGT's training defaults; 0 switches a term off).
@@ -311,6 +313,7 @@ class StreamVGGTConfig(PreTrainedConfig):
     initializer_range: float = 0.02
     layer_scale_init: float = 0.01
     special_token_init_std: float = 1e-6
+    dpt_frames_chunk_size: int = 8
     loss_camera_weight: float = 5.0
     loss_depth_weight: float = 1.0
     loss_point_weight: float = 0.0
@@ -390,6 +393,7 @@ class StreamVGGTConfig(PreTrainedConfig):
                      "loss_gradient_weight", "loss_conf_gamma", "loss_conf_alpha", "layer_scale_init",
                      "special_token_init_std", "initializer_range"):
             _require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected >= 0")
+        _require(self.dpt_frames_chunk_size >= 1, "dpt_frames_chunk_size", f"{self.dpt_frames_chunk_size}; expected >= 1")
         _require(0 < self.loss_camera_gamma <= 1, "loss_camera_gamma", f"{self.loss_camera_gamma}; expected in (0, 1]")
         _require(0 <= self.loss_quantile <= 1, "loss_quantile", f"{self.loss_quantile}; expected in [0, 1]")
         _require(self.loss_gradient_scales >= 1, "loss_gradient_scales", f"{self.loss_gradient_scales}; expected >= 1")
@@ -483,6 +487,7 @@ class StreamVGGTConfig(PreTrainedConfig):
             patch_size=self.patch_size,
             out_channels=tuple(self.dpt_out_channels),
             intermediate_layer_idx=tuple(self.dpt_intermediate_layer_idx),
+            frames_chunk_size=self.dpt_frames_chunk_size,
         )
         if kind == "depth":
             return DPTHeadSettings(features=self.dpt_features, output_dim=2, activation="exp", **common)
