@@ -37,7 +37,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--model", default="demo", help="'demo' (the shipped model), a folder or a checkpoint")
     parser.add_argument("--seeds", type=int, default=5, help="number of held-out sequences")
     parser.add_argument("--frames", type=int, default=32, help="frames per sequence")
-    parser.add_argument("--path-frames", type=int, default=24, help="frames per camera path (the demo's training)")
+    parser.add_argument("--path-frames", type=int, default=40, help="frames per camera path (the demo's training)")
     parser.add_argument("--height", type=int, default=70)
     parser.add_argument("--width", type=int, default=98)
     parser.add_argument("--batch", action="store_true", help="one frame-causal batch forward instead of streaming")

@@ -35,12 +35,12 @@ HELD_OUT_SEED_BASE = 1_000_000
 
 @dataclass(frozen=True)
 class SequenceSpec:
-    """How held-out sequences are rendered (defaults: the demo model's evaluation)."""
+    """How held-out sequences are rendered (defaults: the demo model's evaluation, `streamcache-vggt demo`)."""
 
     num_frames: int = 32
     height: int = 70
     width: int = 98
-    path_frames: int = 24
+    path_frames: int = 40
     scene_style: str = "varied"
     fov_deg: float = 65.0
 
