@@ -4,6 +4,8 @@ Used by the command-line tools (``reconstruct``, ``eval``), the benchmark runner
 scripts. It sits on `conversion` (official checkpoint -> model) and `checkpoints` (whose `resolve_checkpoint_file`
 finds official checkpoint files) and, like them, is not part of the hub core. Resolution order for ``spec``:
 
+0. ``"demo"``: the small model trained on synthetic rooms that ships inside the package
+   (`streamcache_vggt.DEMO_MODEL`, offline);
 1. an existing folder with a ``config.json`` of model type ``streamvggt``: ``StreamVGGTModel.from_pretrained``;
 2. an existing folder without one, or a ``.pt`` / ``.pth`` / ``.safetensors`` / ``.bin`` file: an official
    checkpoint, converted with `convert_official_checkpoint`;
@@ -46,6 +48,8 @@ from .checkpoints import (
 logger = logging.getLogger(__name__)
 
 CACHE_ENV_VAR = "STREAMCACHE_VGGT_CACHE"
+# `--model demo`: `streamcache_vggt.DEMO_MODEL`, the package's own small model (offline, synthetic scenes).
+DEMO_MODEL_NAME = "demo"
 # Bump when the converted layout changes, so stale conversions are not reused.
 # 2: converted folders carry preprocessor_config.json.
 CONVERSION_FORMAT_VERSION = 2
@@ -133,6 +137,10 @@ def _read_model_type(config_file: Path) -> str | None:
 def resolve_model_source(spec: str | os.PathLike[str], revision: str | None = None) -> ModelSource:
     """Decide how to load ``spec`` (see the module docstring); touches the Hub only for unknown repo ids."""
     text = os.fspath(spec)
+    if text == DEMO_MODEL_NAME:  # the small synthetic-scene model shipped inside the package
+        from . import DEMO_MODEL
+
+        return ModelSource("pretrained", DEMO_MODEL, True)
     path = Path(text).expanduser()
     if path.is_dir():
         config_file = path / "config.json"

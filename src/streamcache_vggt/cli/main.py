@@ -12,6 +12,8 @@ SUBCOMMANDS = {
     "convert": "convert",
     "reconstruct": "reconstruct",
     "eval": "evaluate",
+    "train": "train",
+    "demo": "demo",
 }
 
 
