@@ -14,19 +14,28 @@ from torch import nn
 
 from .configuration_streamvggt import DPTHeadSettings
 from .head_activations import activate_dense_head
+from .model_table_cache import ConstantTableCache
 
 POS_EMBED_RATIO = 0.1
 POS_EMBED_OMEGA_0 = 100.0
 
 
-def uv_grid(height: int, width: int, aspect_ratio: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """Normalised ``[height, width, 2]`` (x, y) grid spanning the image diagonal, centred on pixel centres."""
+def uv_axes(
+    height: int, width: int, aspect_ratio: float, dtype: torch.dtype, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The x ``[width]`` and y ``[height]`` coordinates of `uv_grid`: pixel centres spanning the image diagonal."""
     diagonal = (aspect_ratio**2 + 1.0) ** 0.5
     span_x, span_y = aspect_ratio / diagonal, 1.0 / diagonal
     x = torch.linspace(-span_x * (width - 1) / width, span_x * (width - 1) / width, width, dtype=dtype, device=device)
     y = torch.linspace(
         -span_y * (height - 1) / height, span_y * (height - 1) / height, height, dtype=dtype, device=device
     )
+    return x, y
+
+
+def uv_grid(height: int, width: int, aspect_ratio: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """Normalised ``[height, width, 2]`` (x, y) grid spanning the image diagonal, centred on pixel centres."""
+    x, y = uv_axes(height, width, aspect_ratio, dtype, device)
     grid_x, grid_y = torch.meshgrid(x, y, indexing="xy")
     return torch.stack([grid_x, grid_y], dim=-1)
 
@@ -43,20 +52,46 @@ def sincos_embedding(positions: torch.Tensor, dim: int, omega_0: float = POS_EMB
     return torch.cat([angles.sin(), angles.cos()], dim=1).float()
 
 
+def uv_position_tables(
+    channels: int, height: int, width: int, image_height: int, image_width: int, dtype: torch.dtype, device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The DPT UV embedding of a ``[N, channels, height, width]`` map, scaled by ``POS_EMBED_RATIO``, as two tables.
+
+    The embedding is separable: its first ``channels/2`` channels are the sin/cos embedding of the pixel's x
+    coordinate, the others that of its y coordinate. Returns ``x_table [channels/2, 1, width]`` and
+    ``y_table [channels/2, height, 1]``, which broadcast over the map; every value equals the reference's full
+    ``[channels, height, width]`` embedding (float64 trigonometry, cast to ``dtype``, times 0.1) bit for bit.
+    """
+    if channels % 4:
+        raise ValueError(f"The DPT position embedding needs a channel count divisible by 4, got {channels}")
+    x, y = uv_axes(height, width, image_width / image_height, dtype, device)
+    half = channels // 2
+    x_table = sincos_embedding(x, half).to(dtype).t().unsqueeze(1)
+    y_table = sincos_embedding(y, half).to(dtype).t().unsqueeze(2)
+    return POS_EMBED_RATIO * x_table, POS_EMBED_RATIO * y_table
+
+
+def add_uv_position_tables_(features: torch.Tensor, tables: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Add `uv_position_tables` to ``features [N, C, h, w]`` in place (x half, then y half) and return it."""
+    half = features.shape[1] // 2
+    features[:, :half] += tables[0]
+    features[:, half:] += tables[1]
+    return features
+
+
 def add_uv_position_embedding(features: torch.Tensor, image_height: int, image_width: int) -> torch.Tensor:
-    """Add the DPT sin/cos UV embedding (x then y, each ``C/2`` channels), scaled by 0.1, to ``[N, C, h, w]``."""
+    """``features [N, C, h, w]`` plus the DPT sin/cos UV embedding (x then y, each ``C/2`` channels) times 0.1."""
     _, channels, height, width = features.shape
-    grid = uv_grid(height, width, image_width / image_height, features.dtype, features.device).reshape(-1, 2)
-    embedding = torch.cat([sincos_embedding(grid[:, 0], channels // 2), sincos_embedding(grid[:, 1], channels // 2)], 1)
-    embedding = embedding.view(height, width, channels).permute(2, 0, 1).to(features.dtype)
-    return features + POS_EMBED_RATIO * embedding.unsqueeze(0)
+    tables = uv_position_tables(channels, height, width, image_height, image_width, features.dtype, features.device)
+    return add_uv_position_tables_(features.clone(), tables)
 
 
 class ResidualConvUnit(nn.Module):
-    """``conv2(relu(conv1(relu(x)))) + relu(x)``.
+    """``conv2(relu(conv1(relu(x)))) + relu(x)``, with the reference's in-place ReLUs.
 
-    The reference uses an in-place ReLU that mutates the unit's input, so the skip connection adds ``relu(x)``,
-    not ``x``; we write that explicitly instead of relying on the side effect.
+    As in the reference, the first ReLU runs in place on the unit's input, so the skip connection adds ``relu(x)``
+    and the input tensor is overwritten with ``relu(x)``; callers pass tensors nothing else reads (a fresh
+    convolution or sum). The second ReLU and the residual sum run in place on fresh convolution outputs.
     """
 
     def __init__(self, features: int):
@@ -65,8 +100,8 @@ class ResidualConvUnit(nn.Module):
         self.conv2 = nn.Conv2d(features, features, kernel_size=3, padding=1)
 
     def forward(self, hidden_states: torch.Tensor) -> torch.Tensor:
-        activated = F.relu(hidden_states)
-        return self.conv2(F.relu(self.conv1(activated))) + activated
+        activated = F.relu(hidden_states, inplace=True)
+        return self.conv2(F.relu(self.conv1(activated), inplace=True)).add_(activated)
 
 
 class FeatureFusionBlock(nn.Module):
@@ -110,7 +145,7 @@ class DPTScratch(nn.Module):
         if not settings.feature_only:
             self.output_conv2 = nn.Sequential(
                 nn.Conv2d(head_features, 32, kernel_size=3, padding=1),
-                nn.ReLU(),
+                nn.ReLU(inplace=True),
                 nn.Conv2d(32, settings.output_dim, kernel_size=1),
             )
 
@@ -150,6 +185,8 @@ class DPTHead(nn.Module):
             ]
         )
         self.scratch = DPTScratch(settings)
+        # The UV embedding tables of each (map size, image size): 5 per image size, reused by every frame.
+        self.position_tables = ConstantTableCache()
 
     @property
     def layers_read(self) -> tuple[int, ...]:
@@ -183,13 +220,13 @@ class DPTHead(nn.Module):
             feature_map = tokens.permute(0, 2, 1).reshape(batch * num_frames, -1, grid_h, grid_w)
             feature_map = self.projects[stage](feature_map)
             if self.settings.pos_embed:
-                feature_map = add_uv_position_embedding(feature_map, height, width)
+                feature_map = self._add_position_embedding(feature_map, image_size)
             stages.append(self.resize_layers[stage](feature_map))
         fused = self.scratch.fuse(stages)
         out_size = (grid_h * patch // self.settings.down_ratio, grid_w * patch // self.settings.down_ratio)
         fused = F.interpolate(fused, size=out_size, mode="bilinear", align_corners=True)
         if self.settings.pos_embed:
-            fused = add_uv_position_embedding(fused, height, width)
+            fused = self._add_position_embedding(fused, image_size)
         if self.settings.feature_only:
             return fused.view(batch, num_frames, *fused.shape[1:])
         values, conf = activate_dense_head(
@@ -197,5 +234,20 @@ class DPTHead(nn.Module):
         )
         return values.view(batch, num_frames, *values.shape[1:]), conf.view(batch, num_frames, *conf.shape[1:])
 
+    def _add_position_embedding(self, features: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+        """Add the cached UV tables in place to ``features``, a fresh convolution / interpolation output."""
+        _, channels, height, width = features.shape
+        key = (channels, height, width, *image_size, features.dtype, features.device)
+        tables = self.position_tables.get(
+            key, lambda: uv_position_tables(channels, height, width, *image_size, features.dtype, features.device)
+        )
+        return add_uv_position_tables_(features, tables)
 
-__all__ = ["DPTHead", "FeatureFusionBlock", "ResidualConvUnit", "add_uv_position_embedding"]
+
+__all__ = [
+    "DPTHead",
+    "FeatureFusionBlock",
+    "ResidualConvUnit",
+    "add_uv_position_embedding",
+    "uv_position_tables",
+]

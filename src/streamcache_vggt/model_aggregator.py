@@ -15,11 +15,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .configuration_streamvggt import AggregatorSettings
 from .model_backbone_dinov2 import DinoV2Backbone
 from .model_blocks import Block, frame_causal_mask
-from .configuration_streamvggt import AggregatorSettings
+from .model_rope import RotaryPositionEmbedding2D
 from .outputs import StreamVGGTAggregatorOutput
-from .model_rope import RotaryPositionEmbedding2D, patch_positions
 
 # ImageNet statistics: the model takes images in [0, 1] and normalises them itself, like the reference.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -87,8 +87,10 @@ class Aggregator(nn.Module):
         tokens = torch.cat([self.special_tokens(frame_indices, batch).to(patch_tokens.dtype), patch_tokens], dim=1)
         tokens_per_frame = tokens.shape[1]
 
-        positions = patch_positions(grid_h, grid_w, self.patch_start_idx, device=pixel_values.device)
-        cos, sin = self.rope.cos_sin(positions, self.head_dim, tokens.dtype)  # [P, head_dim], shared by all blocks
+        # [P, head_dim], shared by all blocks and cached across frames
+        cos, sin = self.rope.frame_tables(
+            grid_h, grid_w, self.patch_start_idx, self.head_dim, tokens.dtype, tokens.device
+        )
         global_rope = (cos.repeat(frames, 1), sin.repeat(frames, 1))
         # Streaming builds a mask per layer (its cache length differs); the batch causal mask is built once.
         batch_mask = frame_causal_mask(frames, tokens_per_frame, device=tokens.device) if causal else None

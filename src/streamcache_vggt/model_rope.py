@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .model_table_cache import ConstantTableCache
+
 
 def patch_positions(
     grid_height: int, grid_width: int, num_special_tokens: int, device: torch.device | None = None
@@ -27,13 +29,26 @@ def patch_positions(
 class RotaryPositionEmbedding2D(nn.Module):
     """Computes the cos/sin tables for token positions and rotates queries/keys with them.
 
-    The tables are computed once per forward (for one frame's positions) and shared by every block, so the
-    blocks do no trigonometry and no host synchronisation (unlike the reference's ``int(positions.max())``).
+    The tables of one frame's positions are shared by every block, so the blocks do no trigonometry and no host
+    synchronisation (unlike the reference's ``int(positions.max())``); `frame_tables` also keeps them across
+    forwards, so a stream computes them once per image size.
     """
 
     def __init__(self, base: float = 100.0):
         super().__init__()
         self.base = float(base)
+        self.tables = ConstantTableCache()
+
+    def frame_tables(
+        self, grid_height: int, grid_width: int, num_special_tokens: int, head_dim: int, dtype: torch.dtype, device
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``cos, sin [P, head_dim]`` of one frame's `patch_positions`, cached per size, dtype and device."""
+
+        def build() -> tuple[torch.Tensor, torch.Tensor]:
+            positions = patch_positions(grid_height, grid_width, num_special_tokens, device=device)
+            return self.cos_sin(positions, head_dim, dtype)
+
+        return self.tables.get((grid_height, grid_width, num_special_tokens, head_dim, dtype, device), build)
 
     def cos_sin(
         self, positions: torch.LongTensor, head_dim: int, dtype: torch.dtype
