@@ -1,37 +1,98 @@
 """StreamCacheVGGT: streaming 3D reconstruction with VGGT / StreamVGGT under a constant-memory KV cache.
 
-Importing the package registers the config, model and image processor with transformers' Auto classes and the
-``"streaming-3d-reconstruction"`` pipeline task with the pipeline registry.
+Importing the package registers the config and the model with transformers' Auto classes, and arranges for the
+image processor (`AutoImageProcessor`) and the ``"streaming-3d-reconstruction"`` pipeline task (`pipeline(...)`) to
+be registered as soon as transformers' image-processing / pipeline modules are imported (see `import_hooks`): the
+import stays as cheap as transformers' modeling code, and ``pipeline("streaming-3d-reconstruction", ...)`` works
+after ``import streamcache_vggt``. Every other public name is imported on first use, from the module listed in
+`_LAZY_EXPORTS`.
 """
 
-from transformers import AutoConfig, AutoImageProcessor, AutoModel
-from transformers.pipelines import PIPELINE_REGISTRY
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
+
+from transformers import AutoConfig, AutoModel
 
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
-from .conversion import convert_official_checkpoint, load_state_dict_file
-from .frame_sources import open_frame_source
-from .geometry import (
-    depth_to_world_points,
-    extrinsics_intrinsics_to_pose_encoding,
-    pose_encoding_to_extrinsics_intrinsics,
-)
-from .image_processing_streamvggt import StreamVGGTImageProcessor
-from .modeling_streamvggt import StreamVGGTModel, StreamVGGTPreTrainedModel
-from .outputs import StreamVGGTOutput
-from .pipeline_streamvggt import STREAMING_RECONSTRUCTION_TASK, StreamingReconstructionPipeline
-from .stream_session import StreamVGGTSession
+from .import_hooks import POST_IMPORT_HOOKS
+from .modeling_streamvggt import StreamVGGTModel
 
 __version__ = "0.1.0"
+
+# Public name -> module of this package that defines it, imported on first access (PEP 562 `__getattr__`).
+_LAZY_EXPORTS = {
+    "STREAMING_RECONSTRUCTION_TASK": "pipeline_streamvggt",
+    "StreamVGGTImageProcessor": "image_processing_streamvggt",
+    "StreamVGGTOutput": "outputs",
+    "StreamVGGTPreTrainedModel": "modeling_streamvggt",
+    "StreamVGGTSession": "stream_session",
+    "StreamingReconstructionPipeline": "pipeline_streamvggt",
+    "convert_official_checkpoint": "conversion",
+    "depth_to_world_points": "geometry",
+    "extrinsics_intrinsics_to_pose_encoding": "geometry",
+    "load_state_dict_file": "conversion",
+    "open_frame_source": "frame_sources",
+    "pose_encoding_to_extrinsics_intrinsics": "geometry",
+}
+
+if TYPE_CHECKING:
+    from .conversion import convert_official_checkpoint, load_state_dict_file
+    from .frame_sources import open_frame_source
+    from .geometry import (
+        depth_to_world_points,
+        extrinsics_intrinsics_to_pose_encoding,
+        pose_encoding_to_extrinsics_intrinsics,
+    )
+    from .image_processing_streamvggt import StreamVGGTImageProcessor
+    from .modeling_streamvggt import StreamVGGTPreTrainedModel
+    from .outputs import StreamVGGTOutput
+    from .pipeline_streamvggt import STREAMING_RECONSTRUCTION_TASK, StreamingReconstructionPipeline
+    from .stream_session import StreamVGGTSession
+
+
+def __getattr__(name: str) -> Any:
+    module_name = _LAZY_EXPORTS.get(name)
+    if module_name is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module_name}", __name__), name)
+    globals()[name] = value  # later lookups skip `__getattr__`
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY_EXPORTS))
+
+
+def _register_image_processor(module: ModuleType) -> None:
+    from transformers import AutoImageProcessor
+
+    AutoImageProcessor.register(
+        StreamVGGTConfig, image_processor_classes={"pil": module.StreamVGGTImageProcessor}, exist_ok=True
+    )
+
+
+def _register_pipeline(module: ModuleType) -> None:
+    # Import-time registration needs the package imported; `hub_export.export_for_hub` also writes
+    # `custom_pipelines` into the saved config so that `pipeline(..., trust_remote_code=True)` works without it.
+    from transformers.pipelines import PIPELINE_REGISTRY
+
+    PIPELINE_REGISTRY.register_pipeline(
+        module.STREAMING_RECONSTRUCTION_TASK, pipeline_class=module.StreamingReconstructionPipeline, pt_model=AutoModel
+    )
+
 
 AutoConfig.register(StreamVGGTConfig.model_type, StreamVGGTConfig, exist_ok=True)
 AutoConfig.register(StreamCacheConfig.model_type, StreamCacheConfig, exist_ok=True)
 AutoModel.register(StreamVGGTConfig, StreamVGGTModel, exist_ok=True)
-AutoImageProcessor.register(StreamVGGTConfig, image_processor_classes={"pil": StreamVGGTImageProcessor}, exist_ok=True)
-# Import-time registration needs the package imported; `hub_export.export_for_hub` also writes `custom_pipelines`
-# into the saved config so that `pipeline(..., trust_remote_code=True)` works without it.
-PIPELINE_REGISTRY.register_pipeline(
-    STREAMING_RECONSTRUCTION_TASK, pipeline_class=StreamingReconstructionPipeline, pt_model=AutoModel
+POST_IMPORT_HOOKS.when_imported(
+    "transformers.models.auto.image_processing_auto",
+    f"{__name__}.image_processing_streamvggt",
+    _register_image_processor,
 )
+POST_IMPORT_HOOKS.when_imported("transformers.pipelines", f"{__name__}.pipeline_streamvggt", _register_pipeline)
 
 __all__ = [
     "STREAMING_RECONSTRUCTION_TASK",
