@@ -29,6 +29,7 @@ from transformers.image_utils import ChannelDimension, PILImageResampling, infer
 from transformers.processing_utils import ImagesKwargs, Unpack
 from transformers.utils import TensorType, logging
 
+from .input_checks import check_unit_range, integer_full_scale
 
 logger = logging.get_logger(__name__)
 
@@ -62,8 +63,9 @@ class StreamVGGTImageProcessor(PilBackend):
 
     Inputs may be PIL images (any mode), local file paths (opened with PIL without EXIF rotation, as the reference
     does), or NumPy arrays / torch tensors of shape `[H, W]`, `[H, W, C]` or `[C, H, W]` with `C` in `{1, 3, 4}`
-    (`uint8`, or floats in `[0, 1]`, which are quantised to `uint8` first because the reference resizes 8-bit PIL
-    images). A 4-D array or a (nested) list is a batch.
+    (`uint8`, `uint16`, or floats in `[0, 1]`; the rule of `input_checks`, other integer types are rejected). 16-bit
+    and float images (`uint16` arrays, PIL modes `I;16*`, `I` and `F`) are scaled by their real range and then
+    quantised to `uint8`, because the reference resizes 8-bit PIL images. A 4-D array or a (nested) list is a batch.
 
     Args:
         mode (`str`, *optional*, defaults to `"crop"`):
@@ -252,6 +254,10 @@ class StreamVGGTImageProcessor(PilBackend):
         """
         if not isinstance(image, Image.Image):
             image = _array_to_pil(image, input_data_format)
+        elif image.mode in _HIGH_DEPTH_MODES:
+            # PIL's convert("RGB") clips 16-bit / 32-bit values at 255 (a 16-bit PNG would become almost white):
+            # read the values at their real depth and scale them like arrays of that type instead.
+            image = _array_to_pil(_high_depth_array(image), ChannelDimension.LAST)
         if image.mode == "RGBA":
             # Reference: only RGBA is composited onto white; LA/PA/P-with-transparency are converted directly.
             background = Image.new("RGBA", image.size, (_WHITE, _WHITE, _WHITE, 255))
@@ -363,25 +369,48 @@ def _array_to_pil(image: Any, input_data_format: str | ChannelDimension | None) 
     if array.ndim == 3 and array.shape[-1] not in (3, 4):
         raise ValueError(f"Array images need 1, 3 or 4 channels, got shape {array.shape}.")
 
-    if np.issubdtype(array.dtype, np.floating):
-        if not np.isfinite(array).all() or array.min() < 0.0 or array.max() > 1.0:
-            raise ValueError(
-                f"Floating-point images must lie in [0, 1], got values in [{np.nanmin(array)}, {np.nanmax(array)}]; "
-                "pass uint8 arrays for 0..255 data."
-            )
-        array = np.round(array * 255.0).astype(np.uint8)
-    elif array.dtype == np.bool_:
-        array = array.astype(np.uint8) * 255
-    elif array.dtype != np.uint8:
-        if array.min() < 0 or array.max() > 255:
-            raise ValueError(
-                f"Integer images must lie in [0, 255], got dtype {array.dtype} with values in "
-                f"[{array.min()}, {array.max()}]."
-            )
-        array = array.astype(np.uint8)
+    array = _to_uint8(array)
 
     # uint8 [H, W] -> "L", [H, W, 3] -> "RGB", [H, W, 4] -> "RGBA"
     return Image.fromarray(np.ascontiguousarray(array))
+
+
+# PIL modes holding more than 8 bits per value: 16-bit integers (PNG / TIFF), 32-bit integers and 32-bit floats.
+_HIGH_DEPTH_MODES = ("I;16", "I;16L", "I;16B", "I;16N", "I", "F")
+
+
+def _high_depth_array(image: Image.Image) -> np.ndarray:
+    """The values of a high-depth grayscale PIL image as a `uint16` or float array ([H, W]).
+
+    Mode ``I`` (32-bit integers, which older Pillows also use for 16-bit PNGs) is read as 16-bit data and must hold
+    values in 0..65535; mode ``F`` holds floats, which must lie in [0, 1] like float arrays.
+    """
+    array = np.asarray(image)
+    if image.mode == "F":
+        return array.astype(np.float32)
+    if image.mode == "I":
+        low, high = int(array.min(initial=0)), int(array.max(initial=0))
+        if low < 0 or high > 65535:
+            raise ValueError(
+                f"A 32-bit integer (PIL mode 'I') image is read as 16-bit data and must hold values in 0..65535, got "
+                f"[{low}, {high}]; convert it to 8 or 16 bits per channel."
+            )
+    return array.astype(np.uint16)
+
+
+def _to_uint8(array: np.ndarray) -> np.ndarray:
+    """Scale an image array to `uint8` by the shared rule of `input_checks` (8-bit, 16-bit or [0, 1] floats)."""
+    if np.issubdtype(array.dtype, np.floating):
+        if array.size:
+            with np.errstate(invalid="ignore"):
+                low, high = float(np.min(array)), float(np.max(array))
+            check_unit_range(low, high, "image")
+        return np.round(np.clip(array, 0.0, 1.0) * 255.0).astype(np.uint8)
+    if array.dtype == np.uint8:
+        return array
+    scale = integer_full_scale(array.dtype.name, "image")
+    # Through floats in [0, 1], like float images: 65535 -> 255, 257 * k -> k.
+    return np.round(array.astype(np.float32) / np.float32(scale) * 255.0).astype(np.uint8)
 
 
 __all__ = ["StreamVGGTImageProcessor", "StreamVGGTImageProcessorKwargs"]

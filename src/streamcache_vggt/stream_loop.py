@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .configuration_streamvggt import StreamCacheConfig
+from .input_checks import scale_integer_pixels
 from .outputs import StreamVGGTOutput
 from .stream_session import StreamVGGTSession
 
@@ -36,8 +37,9 @@ def resolve_cache_config(base: StreamCacheConfig, cache_config=None, **overrides
 class FrameConverter:
     """Turns one user frame into ``[B, 3, H, W]`` float pixels in [0, 1].
 
-    Tensors (``[3, H, W]`` or ``[B, 3, H, W]``, already preprocessed) pass through; PIL images and numpy arrays go
-    through the model's `StreamVGGTImageProcessor` (official VGGT preprocessing).
+    Tensors (``[3, H, W]`` or ``[B, 3, H, W]``, already preprocessed) pass through, ``uint8`` / ``uint16`` ones scaled
+    to [0, 1] first (`input_checks`); PIL images and numpy arrays go through the model's `StreamVGGTImageProcessor`
+    (official VGGT preprocessing).
     """
 
     def __init__(self, config, processor=None):
@@ -53,7 +55,8 @@ class FrameConverter:
 
     def __call__(self, frame: Any) -> torch.Tensor:
         if isinstance(frame, torch.Tensor):
-            pixels = frame
+            # Scale integer frames before the cast to the model dtype (which would keep 0..255 values raw).
+            pixels = scale_integer_pixels(frame, "a streamed frame")
         elif isinstance(frame, np.ndarray) or hasattr(frame, "convert"):  # numpy array or PIL image
             pixels = self._processor()(images=[frame], return_tensors="pt")["pixel_values"]
         else:
