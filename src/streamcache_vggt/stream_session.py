@@ -3,12 +3,18 @@
 A session holds the cache, the frame counter and the per-stream state that the streaming loop keeps beside the
 cache (dynamic anchors, streaming tracks). It can be saved to a single safetensors file (tensors plus JSON
 metadata in the header) and resumed later: a resumed stream continues bit-identically to an uninterrupted one.
+
+A saved session carries the signature of the model that filled its cache (`model_signature`: the config fields
+that shape cached keys and values, and their dtype) and a checksum of its tensors. Loading it for a model with
+another signature, or loading a truncated, garbled or corrupt file, raises a `ValueError` naming the file (and the
+differing fields), instead of streaming on with a cache that does not fit.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import zlib
 from typing import Any
 
 import torch
@@ -18,6 +24,60 @@ from .cache_streamvggt import StreamVGGTCache
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 
 SESSION_FORMAT_VERSION = 1
+
+#: Config fields (and derived numbers) that shape a session's cached keys and values, checked when loading.
+SIGNATURE_FIELDS = (
+    "depth",
+    "num_heads",
+    "head_dim",
+    "patch_size",
+    "patch_start_idx",
+    "tokens_per_frame",
+    "camera_trunk_depth",
+    "camera_iterations",
+    "camera_num_heads",
+    "camera_cache_mode",
+    "dtype",
+)
+
+
+def model_signature(
+    config: StreamVGGTConfig,
+    camera_cache_mode: str,
+    frame_size: tuple[int, int] | None = None,
+    dtype: torch.dtype | str | None = None,
+) -> dict[str, Any]:
+    """What a session's cache depends on: global layers, heads, head dim, tokens per frame, camera caches, dtype.
+
+    ``tokens_per_frame`` needs the stream's frame size ``(H, W)`` and ``dtype`` is the dtype of the cached keys; both
+    are ``None`` for a session that has seen no frame.
+    """
+    tokens_per_frame = None
+    if frame_size is not None:
+        height, width = frame_size
+        tokens_per_frame = config.patch_start_idx + (height // config.patch_size) * (width // config.patch_size)
+    return {
+        "depth": config.depth,
+        "num_heads": config.num_heads,
+        "head_dim": config.head_dim,
+        "patch_size": config.patch_size,
+        "patch_start_idx": config.patch_start_idx,
+        "tokens_per_frame": tokens_per_frame,
+        "camera_trunk_depth": config.camera_trunk_depth,
+        "camera_iterations": config.camera_iterations,
+        "camera_num_heads": config.camera_num_heads,
+        "camera_cache_mode": camera_cache_mode,
+        "dtype": None if dtype is None else str(dtype).removeprefix("torch."),
+    }
+
+
+def _tensors_checksum(tensors: dict[str, torch.Tensor]) -> int:
+    """CRC-32 of the tensor names and bytes, in name order (any dtype, bf16 included)."""
+    checksum = 0
+    for key in sorted(tensors):
+        data = tensors[key].detach().contiguous().cpu().reshape(-1).view(torch.uint8).numpy()
+        checksum = zlib.crc32(data.data, zlib.crc32(key.encode("utf-8"), checksum))
+    return checksum
 
 
 class StreamVGGTSession:
@@ -77,8 +137,22 @@ class StreamVGGTSession:
 
     # -- persistence ------------------------------------------------------------------------------------------------
 
+    def cache_dtype(self) -> torch.dtype | None:
+        """The dtype of the cached keys and values (``None`` before the first frame)."""
+        layer: Any = self.cache.layers[0] if len(self.cache.layers) else None
+        return layer.keys.dtype if layer is not None and layer.is_initialized else None
+
+    def signature(self) -> dict[str, Any]:
+        """`model_signature` of this session's cache (saved with it, checked by `load`)."""
+        return model_signature(
+            self.config, self.cache_config.camera_cache_mode, self.cache.frame_size, self.cache_dtype()
+        )
+
     def save(self, path: str | os.PathLike) -> None:
-        """Write the session to one ``.safetensors`` file (tensors + JSON metadata in its header)."""
+        """Write the session to one ``.safetensors`` file (tensors + JSON metadata in its header).
+
+        The metadata holds the session's `signature` and a CRC-32 of the tensors, both checked by `load`.
+        """
         from safetensors.torch import save_file
 
         tensors, cache_meta = self.cache.export_state()
@@ -101,23 +175,58 @@ class StreamVGGTSession:
             "stream_state": state_meta,
             "tracker": tracker_meta,
             "model_type": self.config.model_type,
+            "model_signature": self.signature(),
+            "checksum": {"crc32": _tensors_checksum(tensors)},
         }
         save_file(tensors, os.fspath(path), metadata={"streamvggt_session": json.dumps(metadata)})
 
     @classmethod
-    def load(cls, path: str | os.PathLike, model, device: torch.device | str | None = None) -> "StreamVGGTSession":
-        """Resume a session saved with `save` for ``model`` (a `StreamVGGTModel`)."""
-        from safetensors import safe_open
+    def load(
+        cls,
+        path: str | os.PathLike,
+        model,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> "StreamVGGTSession":
+        """Resume a session saved with `save` for ``model`` (a `StreamVGGTModel`).
 
+        Args:
+            path: the session file.
+            model: the model that continues the stream; its config must give the saved `model_signature`.
+            device: where to put the cache (default: the model's device).
+            dtype: the dtype the stream runs in, which the cached keys must have (default ``model.dtype``; pass the
+                autocast dtype when streaming a float32 model under bf16 / fp16 autocast).
+
+        Raises:
+            FileNotFoundError: the file does not exist.
+            ValueError: the file is not a readable session (truncated, garbled, corrupt: the message names it), or
+                it was saved for a model with another signature (the message names the differing fields).
+        """
         path = os.fspath(path)
-        with safe_open(path, framework="pt") as handle:
-            header = handle.metadata() or {}
-            if "streamvggt_session" not in header:
-                raise ValueError(f"{path} is not a StreamVGGT session file (no 'streamvggt_session' metadata)")
-            metadata = json.loads(header["streamvggt_session"])
-            tensors = {key: handle.get_tensor(key) for key in handle.keys()}
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"Session file {path!r} does not exist.")
+        metadata, tensors = _read_session_file(path)
         if metadata.get("format_version") != SESSION_FORMAT_VERSION:
             raise ValueError(f"{path}: unsupported session format {metadata.get('format_version')}")
+        expected_dtype = dtype if dtype is not None else getattr(model, "dtype", None)
+        _check_signature(path, metadata, model.config, expected_dtype)
+        try:
+            return cls._from_saved(path, metadata, tensors, model, device)
+        except (KeyError, IndexError, TypeError, RuntimeError, ValueError) as error:
+            raise ValueError(
+                f"{path}: the session file is inconsistent ({type(error).__name__}: {error}); expected a file written "
+                "by StreamVGGTSession.save for this model"
+            ) from error
+
+    @staticmethod
+    def saved_signature(path: str | os.PathLike) -> dict[str, Any] | None:
+        """The `model_signature` stored in a session file (``None`` for files saved before signatures existed);
+        reads the header only. Raises a `ValueError` naming the file when it is not a readable session."""
+        metadata, _ = _read_session_file(os.fspath(path), with_tensors=False)
+        return metadata.get("model_signature")
+
+    @classmethod
+    def _from_saved(cls, path: str, metadata: dict, tensors: dict, model, device) -> "StreamVGGTSession":
         cache_config = StreamCacheConfig.from_options(metadata["cache_config"])
         device = torch.device(device) if device is not None else next(model.parameters()).device
         cache = StreamVGGTCache.from_state(model.config, cache_config, tensors, metadata["cache"], device)
@@ -140,4 +249,59 @@ class StreamVGGTSession:
         return session
 
 
-__all__ = ["StreamVGGTSession"]
+def _read_session_file(path: str, with_tensors: bool = True) -> tuple[dict, dict[str, torch.Tensor]]:
+    """The session metadata and tensors of ``path``; any unreadable file is a `ValueError` naming it."""
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(path, framework="pt") as handle:
+            header = handle.metadata() or {}
+            if "streamvggt_session" not in header:
+                raise ValueError(f"{path} is not a StreamVGGT session file (no 'streamvggt_session' metadata)")
+            metadata = json.loads(header["streamvggt_session"])
+            tensors = {key: handle.get_tensor(key) for key in handle.keys()} if with_tensors else {}
+    except (SafetensorError, OSError, UnicodeDecodeError, json.JSONDecodeError, RuntimeError) as error:
+        raise ValueError(
+            f"{path} is not a readable StreamVGGT session file: it is truncated, garbled or not a safetensors file "
+            f"({type(error).__name__}: {error}); expected a file written by StreamVGGTSession.save"
+        ) from error
+    if not isinstance(metadata, dict):
+        raise ValueError(f"{path}: the session metadata is not a JSON object; the file is garbled")
+    checksum = metadata.get("checksum")
+    if with_tensors and isinstance(checksum, dict) and checksum.get("crc32") != _tensors_checksum(tensors):
+        raise ValueError(
+            f"{path}: the tensor data does not match the checksum saved with it; the file is corrupt (re-save the "
+            "session)"
+        )
+    return metadata, tensors
+
+
+def _check_signature(path: str, metadata: dict, config: StreamVGGTConfig, dtype: torch.dtype | None) -> None:
+    """Refuse a session saved for another model, naming every differing field (session value vs model value)."""
+    saved = metadata.get("model_signature")
+    if saved is None:  # written before signatures existed: the cache import still checks the layer count
+        return
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: the session's model signature is garbled (not a JSON object)")
+    cache_meta = metadata.get("cache") or {}
+    frame_size = cache_meta.get("frame_size")
+    camera_mode = str((metadata.get("cache_config") or {}).get("camera_cache_mode", saved.get("camera_cache_mode")))
+    expected = model_signature(
+        config, camera_mode, tuple(frame_size) if frame_size else None, dtype if saved.get("dtype") else None
+    )
+    differing = [
+        f"{name} {saved.get(name)!r} (session) vs {expected[name]!r} (model)"
+        for name in SIGNATURE_FIELDS
+        if saved.get(name) is not None and expected[name] is not None and saved.get(name) != expected[name]
+    ]
+    if differing:
+        hint = ""
+        if any(item.startswith("dtype ") for item in differing):
+            hint = " (a session recorded under autocast needs load(..., dtype=<the autocast dtype>))"
+        raise ValueError(
+            f"{path} was saved for a different model: {'; '.join(differing)}; expected a session saved with a model "
+            f"of this configuration{hint}"
+        )
+
+
+__all__ = ["SIGNATURE_FIELDS", "StreamVGGTSession", "model_signature"]

@@ -1,0 +1,154 @@
+"""Saved sessions carry the model signature and a checksum; mismatched or damaged files are clear errors."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import pytest
+import torch
+from conftest import config_from_fixture
+
+from streamcache_vggt import StreamVGGTModel
+from streamcache_vggt.stream_session import SIGNATURE_FIELDS, StreamVGGTSession, model_signature
+
+OUTPUTS = ("pose_enc", "depth", "world_points")
+
+
+@pytest.fixture(scope="module")
+def images(fixture_inputs):
+    return fixture_inputs["images"]
+
+
+@pytest.fixture(scope="module")
+def saved(tiny_model, images, tmp_path_factory):
+    """A session of two streamed frames, saved: ``(path, the next frame's output of the uninterrupted stream)``."""
+    path = tmp_path_factory.mktemp("session") / "session.safetensors"
+    session = tiny_model.new_session(compressor="none")
+    uninterrupted = list(tiny_model.stream([images[:, i] for i in range(3)], compressor="none"))
+    list(tiny_model.stream([images[:, 0], images[:, 1]], session=session))
+    session.save(path)
+    return path, uninterrupted[2]
+
+
+def random_model(fixture_config, **overrides) -> StreamVGGTModel:
+    torch.manual_seed(0)
+    return StreamVGGTModel(config_from_fixture(fixture_config, **overrides)).eval()
+
+
+def test_signature_is_saved_and_a_matching_model_resumes_bit_identically(tiny_model, images, saved):
+    path, expected = saved
+    signature = StreamVGGTSession.saved_signature(path)
+    assert set(signature) == set(SIGNATURE_FIELDS)
+    config = tiny_model.config
+    assert signature["tokens_per_frame"] == config.patch_start_idx + (42 // 14) * (56 // 14)
+    assert signature["dtype"] == "float32" and signature["camera_cache_mode"] == "exact"
+    assert signature == model_signature(config, "exact", (42, 56), torch.float32)
+    resumed = StreamVGGTSession.load(path, tiny_model)
+    output = next(tiny_model.stream([images[:, 2]], session=resumed))
+    for name in OUTPUTS:
+        assert torch.equal(getattr(output, name), getattr(expected, name)), name
+
+
+@pytest.mark.parametrize(
+    "overrides, fields",
+    [
+        ({"num_register_tokens": 2}, ["patch_start_idx 5 (session) vs 3", "tokens_per_frame 17 (session) vs 15"]),
+        ({"depth": 2, "dpt_intermediate_layer_idx": [0, 1, 1, 1]}, ["depth 4 (session) vs 2 (model)"]),
+        ({"num_heads": 4}, ["num_heads 2 (session) vs 4 (model)", "head_dim 32 (session) vs 16 (model)"]),
+        ({"camera_iterations": 2}, ["camera_iterations 4 (session) vs 2 (model)"]),
+    ],
+)
+def test_a_session_of_another_model_is_refused_naming_the_fields(fixture_config, saved, overrides, fields):
+    path, _ = saved
+    other = random_model(fixture_config, **overrides)
+    with pytest.raises(ValueError) as error:
+        StreamVGGTSession.load(path, other)
+    message = str(error.value)
+    assert str(path) in message and "was saved for a different model" in message
+    for field in fields:
+        assert field in message
+
+
+def test_a_session_of_another_dtype_is_refused(tiny_model, saved):
+    path, _ = saved
+    with pytest.raises(ValueError, match=r"dtype 'float32' \(session\) vs 'bfloat16' \(model\)") as error:
+        StreamVGGTSession.load(path, tiny_model, dtype=torch.bfloat16)
+    assert "autocast" in str(error.value)
+
+
+def _header(path) -> tuple[int, dict]:
+    data = path.read_bytes()
+    (length,) = struct.unpack("<Q", data[:8])
+    return length, json.loads(data[8 : 8 + length])
+
+
+def _write_with_header(source, target, header: dict) -> None:
+    """A copy of a safetensors file with another JSON header (same tensor data)."""
+    data = source.read_bytes()
+    length, _ = _header(source)
+    encoded = json.dumps(header).encode()
+    encoded += b" " * (-len(encoded) % 8)
+    target.write_bytes(struct.pack("<Q", len(encoded)) + encoded + data[8 + length :])
+
+
+@pytest.mark.parametrize("case", ["truncated", "zero bytes", "not safetensors", "garbled metadata", "flipped byte"])
+def test_damaged_session_files_raise_a_value_error_naming_the_file(tiny_model, saved, tmp_path, case):
+    path, _ = saved
+    broken = tmp_path / f"{case.replace(' ', '_')}.safetensors"
+    data = path.read_bytes()
+    if case == "truncated":
+        broken.write_bytes(data[: len(data) // 2])
+    elif case == "zero bytes":
+        broken.write_bytes(b"")
+    elif case == "not safetensors":
+        broken.write_text("this is a text file, not a session")
+    elif case == "garbled metadata":
+        _, header = _header(path)
+        header["__metadata__"]["streamvggt_session"] = header["__metadata__"]["streamvggt_session"][:-7] + "{]"
+        _write_with_header(path, broken, header)
+    else:
+        flipped = bytearray(data)
+        flipped[-5] ^= 0xFF  # inside the tensor data, which safetensors itself does not check
+        broken.write_bytes(bytes(flipped))
+    with pytest.raises(ValueError) as error:
+        StreamVGGTSession.load(broken, tiny_model)
+    assert str(broken) in str(error.value)
+    if case == "flipped byte":
+        assert "does not match the checksum" in str(error.value)
+    else:
+        assert "truncated, garbled" in str(error.value)
+
+
+def test_a_missing_session_file_is_a_file_not_found_error(tiny_model, tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.safetensors"):
+        StreamVGGTSession.load(tmp_path / "missing.safetensors", tiny_model)
+
+
+def test_an_inconsistent_file_is_a_value_error_not_a_key_error(tiny_model, saved, tmp_path):
+    """Valid header and checksum, but a cache layer's tensors are missing: named, never a raw KeyError."""
+    path, _ = saved
+    _, header = _header(path)
+    metadata = json.loads(header["__metadata__"]["streamvggt_session"])
+    metadata.pop("checksum")  # as a file from before checksums
+    metadata["cache"]["layers"] = metadata["cache"]["layers"][:-1] + [{"length": 3}]  # no cumulative_length
+    header["__metadata__"]["streamvggt_session"] = json.dumps(metadata)
+    broken = tmp_path / "inconsistent.safetensors"
+    _write_with_header(path, broken, header)
+    with pytest.raises(ValueError, match="the session file is inconsistent") as error:
+        StreamVGGTSession.load(broken, tiny_model)
+    assert str(broken) in str(error.value) and isinstance(error.value.__cause__, KeyError)
+
+
+def test_a_file_without_signature_still_loads(tiny_model, images, saved, tmp_path):
+    path, expected = saved
+    _, header = _header(path)
+    metadata = json.loads(header["__metadata__"]["streamvggt_session"])
+    metadata.pop("model_signature")
+    header["__metadata__"]["streamvggt_session"] = json.dumps(metadata)
+    older = tmp_path / "older.safetensors"
+    _write_with_header(path, older, header)
+    assert StreamVGGTSession.saved_signature(older) is None
+    resumed = StreamVGGTSession.load(older, tiny_model)
+    output = next(tiny_model.stream([images[:, 2]], session=resumed))
+    assert torch.equal(output.depth, expected.depth)
