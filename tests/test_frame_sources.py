@@ -18,7 +18,6 @@ from streamcache_vggt.frame_sources import (
     open_frame_source,
 )
 
-
 NUM_VIDEO_FRAMES = 12
 FPS = 10
 
@@ -204,3 +203,53 @@ def test_missing_pyav_gives_install_hint(video_path: Path, monkeypatch: pytest.M
     monkeypatch.setattr(builtins, "__import__", fake_import)
     with pytest.raises(ImportError, match="pip install av"):
         VideoFrameSource(video_path)
+
+
+def _write_noise_video(path: Path, num_frames: int) -> None:
+    """Frames of random noise (large packets), so that cutting the file drops most of them."""
+    import av
+
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream("mpeg4", rate=FPS)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
+        for index in range(num_frames):
+            noise = np.random.default_rng(index).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(noise, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def test_truncated_video_warns_with_both_frame_counts(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    pytest.importorskip("av")
+    path = tmp_path / "clip.avi"  # AVI stores its frame count in the header, which survives the cut
+    _write_noise_video(path, 30)
+    path.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.4)])
+    source = VideoFrameSource(path)
+    assert source.num_frames == 30  # what the container announces
+    with caplog.at_level(logging.WARNING):
+        frames = list(source.iter_frames())
+    assert 0 < len(frames) < 30
+    assert f"announces 30 frames but only {len(frames)} could be decoded" in caplog.text
+    assert "clip.avi" in caplog.text
+
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        assert len(list(VideoFrameSource(path, max_frames=1).iter_frames())) == 1
+    assert caplog.text == ""  # stopping early on purpose is not a truncation
+
+
+def test_after_continues_the_selection(video_path: Path, image_folder: Path) -> None:
+    # Image lists: the next positions of the same arithmetic selection, without decoding the earlier images.
+    source = ImageFolderFrameSource(image_folder, stride=2, max_frames=3)  # positions 0, 2, 4
+    first = next(source.iter_frames())
+    rest = source.after(first.index, done=1)
+    assert [frame.name for frame in rest.iter_frames()] == ["img_3.png", "img_11.png"]
+    assert rest.num_frames == 2
+    assert source.after(4, done=3) is None and ImageFolderFrameSource(image_folder).after(4, done=5) is None
+    # Videos: the frames after the given decoded index, within the original selection.
+    video = VideoFrameSource(video_path, start=1, stride=3)  # frames 1, 4, 7, 10
+    rest = video.after(4, done=2)
+    assert [frame.index for frame in rest.iter_frames()] == [7, 10]
+    assert rest.num_frames == 2
+    assert VideoFrameSource(video_path, max_frames=2).after(1, done=2) is None

@@ -202,3 +202,34 @@ def test_streaming_options_are_validated(pipe, frames):
 def test_session_and_cache_are_not_moved_by_accelerate(tiny_model):
     # accelerate's hooks call .to() on every forward kwarg except these (hf_conventions.md trap #11).
     assert {"cache", "session"} <= set(tiny_model._skip_keys_device_placement)
+
+
+def test_an_odd_sized_image_in_a_folder_is_named_or_skipped(pipe, frames, tiny_model, tmp_path, caplog):
+    images = [to_pil(frame) for frame in frames]  # 56 x 42: 42 x 56 frames after preprocessing
+    for index, image in enumerate(images):
+        image.save(tmp_path / f"frame{2 * index + 1}.png")  # frame1, frame3, frame5
+    Image.new("RGB", (56, 56), (90, 90, 90)).save(tmp_path / "frame2.png")  # square: 56 x 56 frames
+
+    results = iter(pipe(str(tmp_path), **UNBOUNDED))
+    first = next(results)
+    with pytest.raises(ValueError) as error:
+        next(results)
+    message = str(error.value)
+    assert "'frame2.png' (index 1 in the source)" in message and "56x56" in message and "42x56" in message
+    assert "on_error='skip'" in message
+    assert first["name"] == "frame1.png" and pipe.session.frames_seen == 1  # the earlier frame was streamed
+
+    with caplog.at_level("WARNING"):
+        skipped = list(pipe(str(tmp_path), on_error="skip", **UNBOUNDED))
+    assert [r["name"] for r in skipped] == ["frame1.png", "frame3.png", "frame5.png"]
+    assert [r["source_index"] for r in skipped] == [0, 2, 3]
+    assert "frame2.png" in caplog.text and "skipping it" in caplog.text
+    assert_matches_stream(skipped, list(tiny_model.stream(images, **UNBOUNDED)))
+
+
+def test_a_continued_session_keeps_its_frame_size(pipe, frames):
+    pipe(frames[:1], **UNBOUNDED)
+    square = Image.new("RGB", (56, 56))
+    with pytest.raises(ValueError, match="set by the continued session's frames"):
+        pipe([square], session=pipe.session)
+    assert pipe.session.frames_seen == 1

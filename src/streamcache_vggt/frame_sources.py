@@ -1,7 +1,8 @@
 """Lazy frame sources: video files, image folders, glob patterns and lists of image paths.
 
 Every source yields PIL images one at a time, so a long video never sits in memory. Images keep their PIL mode
-(RGBA, L, P, ...): the image processor converts them the way the official VGGT preprocessing does.
+(RGBA, L, P, and ``I;16`` for 16-bit files, ...): the image processor converts them the way the official VGGT
+preprocessing does, and reads 16-bit images at their real depth (scaled by 65535, not clipped at 255).
 
 Frame selection is the same everywhere: the frames with source index ``start, start + stride, start + 2 * stride,
 ...``, at most ``max_frames`` of them. For image lists the index is the position in the (naturally sorted) file list;
@@ -26,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 from PIL import Image, UnidentifiedImageError
-
 
 logger = logging.getLogger(__name__)
 
@@ -104,6 +104,43 @@ class FrameSource:
         count = max(0, -(-(total - self.start) // self.stride))  # ceil((total - start) / stride), >= 0
         return count if self.max_frames is None else min(count, self.max_frames)
 
+    def after(self, index: int, done: int) -> FrameSource | None:
+        """The rest of this selection once ``done`` frames were taken, the last at source index ``index``.
+
+        Used to resume an interrupted run: the result yields the frames this source would have yielded next
+        (``None`` when there are none). The base version decodes and drops the frames up to ``index``.
+        """
+        remaining = None if self.max_frames is None else self.max_frames - done
+        if remaining is not None and remaining <= 0:
+            return None
+        return _FramesAfter(self, index, done, remaining)
+
+
+class _FramesAfter(FrameSource):
+    """The frames of ``source`` whose index is above ``index``, at most ``max_frames`` (see `FrameSource.after`)."""
+
+    def __init__(self, source: FrameSource, index: int, done: int, max_frames: int | None) -> None:
+        super().__init__(max_frames=max_frames)
+        self.source = source
+        self.index = index
+        self.done = done
+        self.on_error = getattr(source, "on_error", "raise")
+
+    @property
+    def num_frames(self) -> int | None:
+        total = self.source.num_frames
+        return None if total is None else max(0, total - self.done)
+
+    def iter_frames(self) -> Iterator[Frame]:
+        yielded = 0
+        for frame in self.source.iter_frames():
+            if frame.index <= self.index:
+                continue
+            if self.max_frames is not None and yielded >= self.max_frames:
+                return
+            yielded += 1
+            yield frame
+
 
 class ImageFilesFrameSource(FrameSource):
     """Frames from an explicit, ordered list of image files (decoded one by one, when iterated).
@@ -147,6 +184,14 @@ class ImageFilesFrameSource(FrameSource):
     def num_frames(self) -> int:
         """Number of selected files (skipped corrupt files included)."""
         return self._selected_count(len(self.paths))
+
+    def after(self, index: int, done: int) -> FrameSource | None:
+        """The rest of the selection after position ``index`` (no image before it is decoded again)."""
+        remaining = None if self.max_frames is None else self.max_frames - done
+        start = index + self.stride
+        if (remaining is not None and remaining <= 0) or start >= len(self.paths):
+            return None
+        return ImageFilesFrameSource(self.paths, self.stride, start, remaining, self.on_error, self.description)
 
     def iter_frames(self) -> Iterator[Frame]:
         selected = range(self.start, len(self.paths), self.stride)
@@ -268,7 +313,8 @@ class VideoFrameSource(FrameSource):
     Notes
     -----
     Frames before `start` are decoded and dropped rather than reached by seeking: container seeks land on key
-    frames, so decoding from the beginning is the only frame-exact way.
+    frames, so decoding from the beginning is the only frame-exact way. When fewer frames decode than the container
+    announces (a truncated file), a warning gives both numbers.
     """
 
     def __init__(
@@ -323,6 +369,12 @@ class VideoFrameSource(FrameSource):
         except av.error.FFmpegError as error:
             message = f"Error while decoding video {str(self.path)!r} after {decoded} frames: {error}"
             raise ValueError(message) from error
+        if 0 < decoded < self._stream_frames:
+            # A truncated or damaged file: the decoder stops early without an error, so say it.
+            logger.warning(
+                f"Video {str(self.path)!r}: its container announces {self._stream_frames} frames but only {decoded} "
+                f"could be decoded (the file may be truncated or damaged); the stream ends after frame {decoded - 1}."
+            )
         if yielded == 0:
             raise ValueError(
                 f"No frame selected from video {str(self.path)!r}: decoded {decoded} frames, start={self.start}, "

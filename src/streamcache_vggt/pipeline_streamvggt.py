@@ -39,6 +39,7 @@ from transformers import Pipeline
 from .configuration_streamvggt import StreamCacheConfig
 from .frame_sources import Frame, FrameSource, open_frame_source
 from .image_processing_streamvggt import StreamVGGTImageProcessor
+from .input_checks import scale_integer_pixels
 from .stream_session import StreamVGGTSession
 
 logger = logging.getLogger(__name__)
@@ -132,7 +133,8 @@ class StreamingReconstructionPipeline(Pipeline):
     Returns
     -------
     dict per frame
-        ``frame_index`` (int, index in the stream), ``name`` and ``timestamp`` (from a `Frame`, else ``None``),
+        ``frame_index`` (int, index in the stream), ``name``, ``timestamp`` and ``source_index`` (from a `Frame`: its
+        file or video frame name, time and index in the source; else ``None``),
         ``image`` (``[H, W, 3]`` ``uint8``, the frame as the model saw it), ``depth [H, W]``, ``depth_conf [H, W]``,
         ``world_points [H, W, 3]``, ``world_points_conf [H, W]``, ``extrinsics [3, 4]`` (camera-from-world, OpenCV
         axes, world = first camera), ``intrinsics [3, 3]`` (pixels of the preprocessed frame), ``pose_enc [9]``;
@@ -210,8 +212,10 @@ class StreamingReconstructionPipeline(Pipeline):
         postprocess_params = {**self._postprocess_params, **postprocess_params}
 
         source_options = {name: preprocess_params.pop(name) for name in SOURCE_OPTIONS if name in preprocess_params}
-        frames, kind = self._as_frames(inputs, source_options)
-        forward_params = {"stream": self._start_stream(**forward_params)}
+        frames, kind, on_error = self._as_frames(inputs, source_options)
+        stream = self._start_stream(**forward_params)
+        forward_params = {"stream": stream}
+        frames = self._frames_of_one_size(frames, kind, on_error, stream.session)
         self.call_count += 1
 
         # batch_size=1 and num_workers=0: frames are decoded, preprocessed and streamed in order, in this thread.
@@ -222,12 +226,13 @@ class StreamingReconstructionPipeline(Pipeline):
             return list(iterator)
         return iterator
 
-    def _as_frames(self, inputs: Any, source_options: dict) -> tuple[Any, str]:
-        """Turn the call's input into frames: ``(list or generator, "single" | "list" | "stream")``."""
+    def _as_frames(self, inputs: Any, source_options: dict) -> tuple[Any, str, str]:
+        """Turn the call's input into frames: ``(list or generator, "single" | "list" | "stream", on_error)``."""
         max_frames = source_options.get("max_frames")
         if isinstance(inputs, (str, os.PathLike, FrameSource)):
             source = open_frame_source(inputs, **source_options)
-            return (frame for frame in source.iter_frames()), "stream"
+            on_error = source_options.get("on_error", getattr(source, "on_error", "raise"))
+            return (frame for frame in source.iter_frames()), "stream", on_error
         extra = sorted(set(source_options) - {"max_frames"})
         if extra:
             raise ValueError(
@@ -238,15 +243,35 @@ class StreamingReconstructionPipeline(Pipeline):
         if isinstance(inputs, (list, tuple)):
             if not inputs:
                 raise ValueError("No frames were given to the pipeline (empty list).")
-            return list(inputs[:max_frames]), "list"
+            return list(inputs[:max_frames]), "list", "raise"
         if _is_single_frame(inputs):
-            return [inputs], "single"
+            return [inputs], "single", "raise"
         if isinstance(inputs, Iterable):
-            return _take(inputs, max_frames), "stream"
+            return _take(inputs, max_frames), "stream", "raise"
         raise ValueError(
             f"Unsupported input of type {type(inputs).__name__}; expected a video / folder / glob path, an iterable "
             "of frames (PIL images, NumPy arrays, [3, H, W] tensors in [0, 1], Frame objects) or one frame."
         )
+
+    def _frames_of_one_size(self, frames: Any, kind: str, on_error: str, session: StreamVGGTSession) -> Any:
+        """Check, before the model sees them, that all frames preprocess to the stream's frame size.
+
+        A frame of another size (e.g. an odd-sized image in a folder) is named in a `ValueError`, or skipped with a
+        warning naming it when ``on_error="skip"`` (path inputs). The expected size is the continued session's, else
+        the first frame's. Lists are checked eagerly (before any frame is streamed), streams lazily.
+        """
+        checker = _FrameSizeChecker(self._frame_processor(), on_error, session.cache.frame_size)
+        if kind == "stream":
+            return (frame for position, frame in enumerate(frames) if checker.accepts(frame, position))
+        return [frame for position, frame in enumerate(frames) if checker.accepts(frame, position)]
+
+    def _frame_processor(self) -> Any:
+        """The image processor, which must tell output sizes (a `StreamVGGTImageProcessor`, possibly remote code)."""
+        if not hasattr(self.image_processor, "get_output_size"):
+            raise ValueError(
+                f"the streaming pipeline needs a StreamVGGTImageProcessor, got {type(self.image_processor).__name__}"
+            )
+        return self.image_processor
 
     def _start_stream(
         self,
@@ -265,17 +290,17 @@ class StreamingReconstructionPipeline(Pipeline):
     # -- preprocess -> forward -> postprocess -----------------------------------------------------------------------
 
     def preprocess(self, frame: Any) -> dict[str, Any]:
-        name = timestamp = None
+        name = timestamp = source_index = None
         if isinstance(frame, Frame):
-            name, timestamp, frame = frame.name, frame.timestamp, frame.image
+            name, timestamp, source_index, frame = frame.name, frame.timestamp, frame.index, frame.image
         if isinstance(frame, torch.Tensor):
-            # Tensors are already preprocessed frames in [0, 1] (as in `model.stream`).
+            # Tensors are already preprocessed frames in [0, 1] (as in `model.stream`); uint8 / uint16 are scaled.
             if frame.dim() != 3 or frame.shape[0] != 3:
                 raise ValueError(f"a tensor frame must be [3, H, W] in [0, 1], got shape {tuple(frame.shape)}")
-            pixel_values = frame.unsqueeze(0)
+            pixel_values = scale_integer_pixels(frame, "a tensor frame").unsqueeze(0)
         else:
             pixel_values = self.image_processor(images=[frame], return_tensors="pt")["pixel_values"]
-        return {"pixel_values": pixel_values, "name": name, "timestamp": timestamp}
+        return {"pixel_values": pixel_values, "name": name, "timestamp": timestamp, "source_index": source_index}
 
     def _forward(self, model_inputs: dict[str, Any], stream: _StreamDriver) -> dict[str, Any]:
         output = stream.step(model_inputs["pixel_values"])
@@ -288,7 +313,8 @@ class StreamingReconstructionPipeline(Pipeline):
             predictions["depth"] = predictions["depth"][..., 0]
         predictions["frame_index"] = int(output.frame_indices[0])
         predictions["pixel_values"] = model_inputs["pixel_values"][0]
-        predictions["name"], predictions["timestamp"] = model_inputs["name"], model_inputs["timestamp"]
+        for name in ("name", "timestamp", "source_index"):
+            predictions[name] = model_inputs[name]
         return predictions
 
     def postprocess(self, model_outputs: dict[str, Any], return_tensors: str = "np") -> dict[str, Any]:
@@ -297,6 +323,7 @@ class StreamingReconstructionPipeline(Pipeline):
             "frame_index": model_outputs.pop("frame_index"),
             "name": model_outputs.pop("name"),
             "timestamp": model_outputs.pop("timestamp"),
+            "source_index": model_outputs.pop("source_index"),
             "image": image.permute(1, 2, 0).contiguous(),
         }
         for name, value in model_outputs.items():
@@ -306,6 +333,50 @@ class StreamingReconstructionPipeline(Pipeline):
         if return_tensors == "np":
             result = {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in result.items()}
         return result
+
+
+class _FrameSizeChecker:
+    """Accepts frames whose preprocessed size is the stream's (see `_frames_of_one_size`)."""
+
+    def __init__(self, processor: Any, on_error: str, expected: tuple[int, int] | None) -> None:
+        self.processor = processor
+        self.on_error = on_error
+        self.expected = None if expected is None else tuple(expected)
+        self.first: str | None = None if expected is None else "the continued session's frames"
+
+    def output_size(self, frame: Any) -> tuple[int, int] | None:
+        """``(H, W)`` the model will see for ``frame``; ``None`` when it cannot be told without preprocessing."""
+        image = frame.image if isinstance(frame, Frame) else frame
+        if isinstance(image, torch.Tensor):
+            return (int(image.shape[-2]), int(image.shape[-1])) if image.dim() == 3 else None
+        if hasattr(image, "size") and hasattr(image, "convert"):  # a PIL image: its size is (width, height)
+            width, height = image.size
+            return self.processor.get_output_size(height, width)
+        return None  # NumPy arrays: the channel layout is inferred by the processor; the model checks the size
+
+    def accepts(self, frame: Any, position: int) -> bool:
+        size = self.output_size(frame)
+        label = (
+            f"{frame.name!r} (index {frame.index} in the source)"
+            if isinstance(frame, Frame)
+            else f"frame {position} of the input"
+        )
+        if size is None:
+            return True
+        if self.expected is None:
+            self.expected, self.first = size, label
+            return True
+        if size == self.expected:
+            return True
+        message = (
+            f"{label} has frame size {size[0]}x{size[1]} (H x W) after preprocessing, but the stream's frame size is "
+            f"{self.expected[0]}x{self.expected[1]} (set by {self.first}); expected every frame of a stream to have "
+            "the same size (same aspect ratio)"
+        )
+        if self.on_error == "skip":
+            logger.warning(f"{message}; skipping it.")
+            return False
+        raise ValueError(f"{message} (pass on_error='skip' to skip such frames)")
 
 
 def _is_single_frame(value: Any) -> bool:
