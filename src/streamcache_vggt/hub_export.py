@@ -10,6 +10,9 @@ transformers copies the files defining the registered classes and, recursively, 
 ``from .module import Name`` (``transformers.dynamic_module_utils.get_relative_import_files``). That is why the hub
 core is one flat folder (``docs/api.md``, style guide). `check_hub_code` verifies a saved folder against that rule.
 
+`write_space_app` writes a Hugging Face Space (``app.py`` + ``requirements.txt`` + ``README.md``) serving the web
+demo (`streamcache_vggt.app.build_app`) for an exported model.
+
 This module is not part of the hub core: it imports the package, and nothing in the core imports it.
 """
 
@@ -247,4 +250,21 @@ Apache-2.0.
 """
 
 
-__all__ = ["check_hub_code", "default_model_card", "export_for_hub", "hub_code_files", "third_party_requirements"]
+def write_space_app(out_dir: str | os.PathLike[str], model_id: str, **options) -> list[Path]:
+    """Write a Hugging Face Space (``app.py``, ``requirements.txt``, ``README.md``) serving the web demo for
+    ``model_id`` (a model exported with `export_for_hub`); see `streamcache_vggt.app.space.write_space_app` for the
+    options (``title``, ``requirement``, ``sdk_version``, ``license``).
+    """
+    from .app.space import write_space_app as write
+
+    return write(out_dir, model_id, **options)
+
+
+__all__ = [
+    "check_hub_code",
+    "default_model_card",
+    "export_for_hub",
+    "hub_code_files",
+    "third_party_requirements",
+    "write_space_app",
+]

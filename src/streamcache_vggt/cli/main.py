@@ -12,6 +12,7 @@ SUBCOMMANDS = {
     "convert": "convert",
     "reconstruct": "reconstruct",
     "eval": "evaluate",
+    "app": "app",
 }
 
 

@@ -1,0 +1,78 @@
+"""Serve the web demo: a Gradio page that streams an uploaded video into a live 3D view beside the cache's state.
+
+Example: ``streamcache-vggt app --model demo --port 7860`` then open http://127.0.0.1:7860. ``--model`` takes anything
+``reconstruct`` takes (a converted folder, a Hub repo, an official checkpoint); the default is the bundled demo model.
+Needs the ``app`` extra: ``pip install 'streamcache-vggt[app]'``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+HELP = "serve the Gradio web demo (upload a video, watch the point cloud and the cache grow, download the exports)"
+DEFAULT_MODEL = "demo"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--model",
+        default=DEFAULT_MODEL,
+        help="a converted folder, a Hub repo or an official checkpoint, as for `reconstruct` (default: the bundled "
+        "demo model, 'demo')",
+    )
+    parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0: all)")
+    parser.add_argument("--port", type=int, default=7860, help="port (default 7860)")
+    parser.add_argument("--share", action="store_true", help="also open a public gradio.live link (needs internet)")
+    parser.add_argument(
+        "--device", default="auto", help="auto (default: the available accelerator, else cpu), cpu, cuda:0, npu:0, mps"
+    )
+    parser.add_argument(
+        "--dtype",
+        default="float32",
+        choices=("float32", "bfloat16", "float16"),
+        help="float32 (default), or bfloat16 / float16: the aggregator runs under autocast, the heads stay fp32",
+    )
+    parser.add_argument("--max-frames", type=int, default=300, help="largest 'max frames' a user can choose (300)")
+    parser.add_argument(
+        "--max-concurrent-runs", type=int, default=1, help="runs using the model at once (default 1; others wait)"
+    )
+    parser.add_argument("--config", help="official checkpoint's architecture: JSON file or object (default VGGT-1B)")
+    parser.add_argument("--revision", help="Hub revision of --model")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except ImportError as error:  # Gradio (or PyAV, trimesh) is missing
+        print(f"streamcache-vggt app: error: {error}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    if not 1 <= args.port <= 65535:
+        raise ValueError(f"--port must be in 1..65535, got {args.port}")
+    if args.max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if args.max_concurrent_runs < 1:
+        raise ValueError(f"--max-concurrent-runs must be >= 1, got {args.max_concurrent_runs}")
+    # Gradio's usage statistics and update check would call out to the internet; the demo works offline.
+    os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
+    from ..app.blocks import _import_gradio, build_app
+    from .convert import load_config_argument
+    from .model_loading import load_model, parse_dtype, resolve_device
+
+    _import_gradio()  # fail before the (possibly long) model load
+    device = resolve_device(args.device)
+    parse_dtype(args.dtype)
+    model = load_model(args.model, device=device, config=load_config_argument(args.config), revision=args.revision)
+    blocks = build_app(
+        model,
+        dtype=args.dtype,
+        max_frames_limit=args.max_frames,
+        max_concurrent_runs=args.max_concurrent_runs,
+    )
+    print(f"serving {args.model} on {device.type}, {args.dtype} (Ctrl+C to stop)")
+    blocks.queue().launch(server_name=args.host, server_port=args.port, share=args.share)
+    return 0
