@@ -14,6 +14,7 @@ SUBCOMMANDS = {
     "eval": "evaluate",
     "train": "train",
     "demo": "demo",
+    "app": "app",
 }
 
 
