@@ -1,0 +1,827 @@
+"""Cache fidelity against ground truth: the seed paper's ablations on long leave-and-revisit sequences.
+
+:func:`run_fidelity` streams every long sequence (:mod:`.long_sequences`) through a model once per cache setting —
+``none``, ``evict`` / ``hybrid`` with the FFN and CLCES scorers, ``merge``, the OVGGT configuration, at several
+budgets, plus the paper's sweeps (``merge_ratio``, ``clces_lambda``, ``clces_window``, DAP on / off, budget
+allocation) and a camera-cache budget study — and scores each run against the ground truth:
+
+* video depth: Abs Rel and δ < 1.25 after one median-free L1 scale per video (the evaluation protocol's ``scale``);
+* camera pose: ATE (Sim(3)-aligned RMSE), RPE translation and rotation (consecutive frames);
+* 3D reconstruction: Acc / Comp / NC of the point-head cloud after a Umeyama Sim(3) and ICP (every
+  ``recon_stride``-th frame, every ``pixel_stride``-th pixel, to keep the KD-trees small);
+
+each over all frames and over the **revisit frames** (the same alignment, fitted on the whole sequence, restricted
+to them), plus the relative change against ``none`` and the drift of the raw outputs from ``none``'s. With
+``attention_recall`` the full-cache run also replays every bounded setting (:mod:`.attention_recall`).
+
+Budgets are given in **frames per layer**: a budget of ``f`` frames gives every global layer
+``ceil(f * P) + anchor_max * anchor_share`` tokens (``P`` tokens per frame; the second term is the room the
+history anchors' protected tokens need, so ``f`` counts frame 0 plus ``f - 1`` frames of free room), and the total
+``budget`` is ``L`` times that. Camera caches get ``camera_frames`` entries each when a study row says so, else the
+model's ``camera_budget``.
+
+Sequences are sharded over the processes of an ``accelerate`` launch exactly as the evaluation runner shards
+datasets (``pending[round * world_size + rank]``, gathered after every round); the main process writes
+``sequences/<name>.json``, ``results.json``, ``results.md`` and the PNG plots into ``out_dir``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+import torch
+
+from ..cache_budget import anchor_share
+from ..configuration_streamvggt import StreamCacheConfig
+from .attention_recall import AttentionRecall
+from .long_sequences import REVISIT_PATHS, LongSequence, make_long_sequence
+from .metrics import align_trajectory, depth_metrics, evaluate_reconstruction, evaluate_trajectory, evaluate_video_depth
+from .run import _gather, _jsonable, _process_state, _write_json
+
+__all__ = [
+    "CAMERA_GROUP",
+    "MAIN_METHODS",
+    "SWEEPS",
+    "FidelityConfig",
+    "FidelityResult",
+    "Variant",
+    "budget_tokens",
+    "build_variants",
+    "format_tables",
+    "run_fidelity",
+    "write_plots",
+]
+
+logger = logging.getLogger(__name__)
+
+#: The compared settings (cache overrides on top of the model's cache config).
+MAIN_METHODS: dict[str, dict[str, Any]] = {
+    "evict (ffn)": {"compressor": "evict", "scorer": "ffn"},
+    "evict (clces)": {"compressor": "evict", "scorer": "clces"},
+    "merge": {"compressor": "merge", "scorer": "clces"},
+    "hybrid (ffn)": {"compressor": "hybrid", "scorer": "ffn"},
+    "hybrid (clces)": {"compressor": "hybrid", "scorer": "clces"},
+    # OVGGT: FFN-residual scores, key diversity for old tokens, eviction, the dynamic per-layer split and anchor
+    # protection. OVGGT's own DAP constants are not recorded in the specification; the package's (= the seed
+    # paper's) are used, so with a default cache config this is the same setting as "evict (ffn)".
+    "OVGGT": {
+        "compressor": "evict",
+        "scorer": "ffn",
+        "budget_allocation": "dynamic",
+        "anchor_tau": 0.2,
+        "anchor_eta": 0.05,
+        "anchor_max": 3,
+        "anchor_min_interval": 100,
+    },
+}
+
+#: The paper's sweeps, each on top of ``hybrid (clces)`` at the sweep budget: (group, option, values).
+SWEEPS: tuple[tuple[str, str, tuple[Any, ...]], ...] = (
+    ("merge_ratio", "merge_ratio", (0.0, 0.05, 0.15, 0.3, 0.5, 1.0)),
+    ("clces_lambda", "clces_lambda", (0.0, 0.25, 0.5, 1.0)),
+    ("clces_window", "clces_window", (1, 3, 5, 8)),
+    ("dap", "anchor_max", (3, 0)),
+    ("budget_allocation", "budget_allocation", ("dynamic", "uniform")),
+)
+CAMERA_GROUP = "camera_budget"
+_SWEEP_BASE = "hybrid (clces)"
+_METRICS = ("Abs Rel", "δ < 1.25", "ATE", "RPE_trans", "RPE_rot_deg", "acc", "comp", "nc")
+_HEADERS = {
+    "Abs Rel": "Abs Rel ↓",
+    "δ < 1.25": "δ<1.25 ↑",
+    "ATE": "ATE ↓",
+    "RPE_trans": "RPE-t ↓",
+    "RPE_rot_deg": "RPE-r (°) ↓",
+    "acc": "Acc ↓",
+    "comp": "Comp ↓",
+    "nc": "NC ↑",
+}
+_DRIFT_FIELDS = ("depth", "world_points", "pose_enc")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of a table: a cache setting at a budget.
+
+    Attributes
+    ----------
+    label : str
+        Row label (``"hybrid (clces)"``, ``"r_m = 0.15"``, ...).
+    group : str
+        ``"main"``, a sweep group of :data:`SWEEPS` or :data:`CAMERA_GROUP`.
+    budget_frames : float, optional
+        Budget in frames per layer (``None`` for ``none``).
+    options : tuple
+        Sorted ``(name, value)`` cache overrides (budget and camera budget excluded).
+    camera_frames : int, optional
+        Entries per camera cache (``None``: the model's ``camera_budget``).
+    """
+
+    label: str
+    group: str
+    budget_frames: float | None
+    options: tuple[tuple[str, Any], ...]
+    camera_frames: int | None = None
+
+    @property
+    def run_key(self) -> str:
+        """Identity of the streamed setting: rows with equal keys share one run."""
+        options = ",".join(f"{key}={value}" for key, value in self.options)
+        return f"{options}|budget={self.budget_frames}|camera={self.camera_frames}"
+
+    @property
+    def bounded(self) -> bool:
+        return dict(self.options).get("compressor") != "none"
+
+
+def build_variants(
+    budgets: Sequence[float],
+    sweep_budget: float,
+    sweeps: bool | Sequence[str] = True,
+    camera_frames: Sequence[int] = (),
+) -> list[Variant]:
+    """Every row: ``none``, :data:`MAIN_METHODS` x ``budgets``, the :data:`SWEEPS` (all, none, or the named
+    groups) and the camera study."""
+
+    def variant(label: str, group: str, budget: float | None, options: Mapping[str, Any], camera=None) -> Variant:
+        return Variant(label, group, budget, tuple(sorted(options.items())), camera)
+
+    rows = [variant("none", "main", None, {"compressor": "none"})]
+    rows += [variant(label, "main", budget, options) for budget in budgets for label, options in MAIN_METHODS.items()]
+    base = MAIN_METHODS[_SWEEP_BASE]
+    groups = {group for group, _, _ in SWEEPS} if sweeps is True else set(sweeps or ())
+    unknown = sorted(groups - {group for group, _, _ in SWEEPS})
+    if unknown:
+        raise ValueError(f"Unknown sweeps {unknown}; known: {', '.join(group for group, _, _ in SWEEPS)}.")
+    for group, option, values in SWEEPS:
+        if group in groups:
+            for value in values:
+                label = {"dap": "DAP " + ("on" if value else "off")}.get(group, f"{option} = {value}")
+                rows.append(variant(label, group, sweep_budget, base | {option: value}))
+    rows += [variant(str(frames), CAMERA_GROUP, sweep_budget, base, frames) for frames in camera_frames]
+    return rows
+
+
+def budget_tokens(cache_config: StreamCacheConfig, num_layers: int, frames: float, grid: tuple[int, int],
+                  patch_start_idx: int) -> int:
+    """Total ``budget`` for ``frames`` frames per layer (see the module docstring)."""
+    tokens_per_frame = patch_start_idx + grid[0] * grid[1]
+    per_layer = math.ceil(frames * tokens_per_frame) + cache_config.anchor_max * anchor_share(cache_config, grid)
+    return num_layers * per_layer
+
+
+def _camera_caches(model_config, cache_config: StreamCacheConfig) -> tuple[int, int]:
+    """``(number of camera caches, entries per frame)`` of the camera-cache mode."""
+    if cache_config.camera_cache_mode == "exact":
+        return model_config.camera_trunk_depth * model_config.camera_iterations, 1
+    return model_config.camera_trunk_depth, model_config.camera_iterations
+
+
+@dataclass
+class FidelityConfig:
+    """One fidelity benchmark run (the flags of ``benchmarks/fidelity.py``).
+
+    Attributes
+    ----------
+    paths, seeds : sequence
+        One long sequence per ``(path, seed)`` pair of the cartesian product.
+    num_frames : int
+        Frames per sequence.
+    image_size : tuple[int, int], optional
+        Rendered ``(W, H)``; default ``W = img_size``, ``H`` = 3/4 of it rounded to the patch size.
+    yaw_rate_deg : float
+        Camera motion per frame.
+    revisit_min_gap : int
+        Fewest frames between a view and its revisit (see :func:`.long_sequences.revisit_frames`).
+    budgets : sequence of float
+        Budgets in frames per layer for the main table.
+    sweep_budget : float
+        Budget of the sweeps and of the camera study.
+    sweeps : bool or sequence of str
+        Run the paper's sweeps (``True``: all; or the group names of :data:`SWEEPS`).
+    camera_frames : sequence of int
+        Entries per camera cache for the camera-budget study (empty: no study).
+    attention_recall : bool
+        Replay every bounded setting on the full-cache run and measure attention recall.
+    recon_stride, pixel_stride : int
+        Frame and pixel subsampling of the reconstruction metrics.
+    recon_backend : {"open3d", "numpy"}
+        ICP / normals implementation.
+    out_dir : str, optional
+        Results folder (nothing is written when ``None``).
+    device : str, optional
+        Overrides the accelerate device.
+    plots : bool
+        Write the PNG plots (needs matplotlib).
+    """
+
+    paths: Sequence[str] = REVISIT_PATHS
+    seeds: Sequence[int] = (0,)
+    num_frames: int = 300
+    image_size: tuple[int, int] | None = None
+    yaw_rate_deg: float = 2.0
+    revisit_min_gap: int = 10
+    budgets: Sequence[float] = (2, 4, 8, 16)
+    sweep_budget: float = 4
+    sweeps: bool | Sequence[str] = True
+    camera_frames: Sequence[int] = ()
+    attention_recall: bool = True
+    recon_stride: int = 5
+    pixel_stride: int = 2
+    recon_backend: str = "open3d"
+    out_dir: str | None = None
+    device: str | None = None
+    plots: bool = True
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.paths) - set(REVISIT_PATHS))
+        if unknown or not self.paths:
+            raise ValueError(f"Unknown camera paths {unknown or '(none given)'}; known: {', '.join(REVISIT_PATHS)}.")
+        if not self.seeds:
+            raise ValueError("Give at least one seed.")
+        if self.num_frames < 3:
+            raise ValueError(f"`num_frames` must be >= 3 (pose metrics), got {self.num_frames}.")
+        if not self.budgets or min(self.budgets) < 1:
+            raise ValueError(f"`budgets` must be >= 1 frame per layer, got {list(self.budgets)}.")
+        if self.sweep_budget < 1:
+            raise ValueError(f"`sweep_budget` must be >= 1 frame per layer, got {self.sweep_budget}.")
+        if self.camera_frames and min(self.camera_frames) < 1:
+            raise ValueError(f"`camera_frames` must be positive, got {list(self.camera_frames)}.")
+        if self.recon_stride < 1 or self.pixel_stride < 1:
+            raise ValueError("`recon_stride` and `pixel_stride` must be >= 1.")
+
+    def sequence_specs(self) -> list[tuple[str, int]]:
+        return [(path, int(seed)) for seed in self.seeds for path in self.paths]
+
+
+@dataclass
+class FidelityResult:
+    """What :func:`run_fidelity` returns (complete on the main process).
+
+    Attributes
+    ----------
+    variants : list[Variant]
+        Every table row.
+    records : list[dict]
+        Per-sequence records (``runs``: run key -> metrics; ``recall``: run key -> attention recall).
+    mean : dict
+        Run key -> metrics averaged over sequences.
+    tables : str
+        The Markdown tables.
+    settings : dict
+        What was run (model, sizes, budgets in tokens).
+    plots : list[str]
+        PNG files written.
+    """
+
+    variants: list[Variant]
+    records: list[dict[str, Any]]
+    mean: dict[str, Any]
+    tables: str
+    settings: dict[str, Any] = field(default_factory=dict)
+    plots: list[str] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# One sequence
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _frames(images: np.ndarray, device: torch.device, dtype: torch.dtype) -> Iterator[torch.Tensor]:
+    for image in images:
+        yield torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).to(device=device, dtype=dtype) / 255.0
+
+
+def _stream(model, sequence: LongSequence, options: Mapping[str, Any], recall: AttentionRecall | None = None):
+    """Stream a sequence with the given cache options; host arrays of the predictions."""
+    depth, points, extrinsics, pose_enc = [], [], [], []
+    peak_bytes = 0
+    start = time.perf_counter()
+    for output in model.stream(_frames(sequence.images, model.device, model.dtype), **options):
+        if recall is not None:
+            recall.after_frame(output)
+        depth.append(output.depth[0, 0, ..., 0].float().cpu().numpy())
+        points.append(output.world_points[0, 0].float().cpu().numpy())
+        extrinsics.append(output.extrinsics[0, 0].float().cpu().numpy())
+        pose_enc.append(output.pose_enc[0, 0].float().cpu().numpy())
+        peak_bytes = max(peak_bytes, int(output.cache.memory_bytes()))
+    return {
+        "depth": np.stack(depth),
+        "world_points": np.stack(points),
+        "extrinsics": np.stack(extrinsics).astype(np.float64),
+        "pose_enc": np.stack(pose_enc),
+        "seconds": time.perf_counter() - start,
+        "peak_cache_bytes": peak_bytes,
+    }
+
+
+def _cam2world(extrinsics: np.ndarray) -> np.ndarray:
+    matrices = np.tile(np.eye(4), (extrinsics.shape[0], 1, 1))
+    matrices[:, :3, :4] = extrinsics
+    return np.linalg.inv(matrices)
+
+
+def _subsampled_recon(prediction, sequence: LongSequence, frames: np.ndarray, pixel_stride: int, backend: str):
+    if frames.size < 2:
+        return {key: None for key in ("acc", "comp", "nc")}
+    stride = pixel_stride
+    scale = np.diag([1.0 / stride, 1.0 / stride, 1.0])
+    result = evaluate_reconstruction(
+        prediction["world_points"][frames, ::stride, ::stride],
+        sequence.depths[frames, ::stride, ::stride],
+        scale @ sequence.intrinsics[frames],
+        sequence.cam2world[frames],
+        alignment="umeyama",
+        crop_size=None,
+        backend=cast(Any, backend),
+    )
+    return {key: float(result[key]) for key in ("acc", "comp", "nc")}
+
+
+def score_run(prediction: Mapping[str, Any], sequence: LongSequence, config: FidelityConfig) -> dict[str, Any]:
+    """Metrics of one run against the ground truth: ``overall``, ``revisit`` and ``per_frame`` curves."""
+    gt_depth = sequence.depths.astype(np.float64)
+    valid = gt_depth > 0
+    video = evaluate_video_depth(prediction["depth"], gt_depth, mode="scale", max_depth=None)
+    scale = video["alignment"]["s"]
+    aligned_depth = scale * prediction["depth"].astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        relative = np.where(valid, np.abs(aligned_depth - gt_depth) / np.where(valid, gt_depth, 1.0), 0.0)
+    valid_per_frame = np.maximum(valid.reshape(len(sequence), -1).sum(1), 1)
+    per_frame_abs_rel = relative.reshape(len(sequence), -1).sum(1) / valid_per_frame
+
+    pred_c2w = _cam2world(prediction["extrinsics"])
+    pose = evaluate_trajectory(pred_c2w, sequence.cam2world)
+    aligned, _ = align_trajectory(pred_c2w, sequence.cam2world)
+    position_error = np.linalg.norm(aligned[:, :3, 3] - sequence.cam2world[:, :3, 3], axis=1)
+    gt_relative = np.linalg.inv(sequence.cam2world[:-1]) @ sequence.cam2world[1:]
+    pred_relative = np.linalg.inv(aligned[:-1]) @ aligned[1:]
+    step_error = np.linalg.inv(gt_relative) @ pred_relative
+    from scipy.spatial.transform import Rotation
+
+    step_trans = np.linalg.norm(step_error[:, :3, 3], axis=1)
+    step_rot = np.degrees(np.linalg.norm(Rotation.from_matrix(step_error[:, :3, :3]).as_rotvec(), axis=1))
+
+    all_frames = np.arange(0, len(sequence), config.recon_stride)
+    overall = {
+        "Abs Rel": video["Abs Rel"],
+        "δ < 1.25": video["δ < 1.25"],
+        "ATE": pose["ATE"],
+        "RPE_trans": pose["RPE_trans"],
+        "RPE_rot_deg": pose["RPE_rot_deg"],
+    }
+    overall |= _subsampled_recon(prediction, sequence, all_frames, config.pixel_stride, config.recon_backend)
+
+    revisit_frames = np.flatnonzero(sequence.revisit)
+    revisit: dict[str, float | None] = {key: None for key in _METRICS}
+    if revisit_frames.size:
+        mask = np.zeros_like(valid)
+        mask[revisit_frames] = valid[revisit_frames]
+        if mask.any():
+            depth_revisit = depth_metrics(aligned_depth[mask], gt_depth[mask])
+            revisit["Abs Rel"], revisit["δ < 1.25"] = depth_revisit["Abs Rel"], depth_revisit["δ < 1.25"]
+        revisit["ATE"] = float(np.sqrt(np.mean(position_error[revisit_frames] ** 2)))
+        pairs = revisit_frames[revisit_frames >= 1] - 1  # the step into each revisit frame
+        if pairs.size:
+            revisit["RPE_trans"] = float(np.sqrt(np.mean(step_trans[pairs] ** 2)))
+            revisit["RPE_rot_deg"] = float(np.sqrt(np.mean(step_rot[pairs] ** 2)))
+        recon_frames = revisit_frames[:: config.recon_stride]
+        revisit |= _subsampled_recon(prediction, sequence, recon_frames, config.pixel_stride, config.recon_backend)
+    return {
+        "overall": overall,
+        "revisit": revisit,
+        "per_frame": {"abs_rel": per_frame_abs_rel.tolist(), "position_error": position_error.tolist()},
+        "seconds": prediction["seconds"],
+        "fps": len(sequence) / prediction["seconds"] if prediction["seconds"] > 0 else None,
+        "peak_cache_bytes": prediction["peak_cache_bytes"],
+    }
+
+
+def _relative_drift(mine: Mapping[str, np.ndarray], reference: Mapping[str, np.ndarray]) -> dict[str, float]:
+    drift = {}
+    for name in _DRIFT_FIELDS:
+        denominator = float(np.linalg.norm(reference[name]))
+        drift[name] = float(np.linalg.norm(mine[name] - reference[name]) / max(denominator, 1e-30))
+    return drift
+
+
+def _resolved_options(model, variant: Variant, grid: tuple[int, int], num_frames: int) -> dict[str, Any]:
+    """Cache overrides of a variant for ``model``: its options plus ``budget`` / ``camera_budget`` in tokens."""
+    from ..stream_loop import resolve_cache_config
+
+    options = dict(variant.options)
+    resolved = resolve_cache_config(model.config.cache_config, None, **options)
+    if variant.budget_frames is not None:
+        options["budget"] = budget_tokens(
+            resolved, model.config.depth, variant.budget_frames, grid, model.config.patch_start_idx
+        )
+    if variant.camera_frames is not None:
+        caches, entries = _camera_caches(model.config, resolved)
+        options["camera_budget"] = caches * entries * variant.camera_frames
+    return options
+
+
+def _signature(model, options: Mapping[str, Any]) -> str:
+    """The full resolved cache setting of ``options``: rows that resolve alike are streamed once."""
+    from ..stream_loop import resolve_cache_config
+
+    resolved = resolve_cache_config(model.config.cache_config, None, **options).to_dict()
+    names = StreamCacheConfig.option_names()
+    settings = {key: value for key, value in resolved.items() if key in names}
+    if settings["compressor"] == "none":  # an unbounded cache ignores every budget and ranking option
+        settings = {"compressor": "none", "camera_cache_mode": settings["camera_cache_mode"]}
+    return json.dumps(settings, sort_keys=True, default=str)
+
+
+def evaluate_sequence(
+    model, sequence: LongSequence, variants: Sequence[Variant], config: FidelityConfig
+) -> dict[str, Any]:
+    """Stream ``sequence`` once per distinct resolved setting of ``variants``; metrics, drift, attention recall.
+
+    Returns a record whose ``runs`` and ``recall`` map every variant's ``run_key`` to its results (variants that
+    resolve to the same setting, e.g. ``OVGGT`` and ``evict (ffn)`` on a default config, share one run).
+    """
+    from ..stream_loop import resolve_cache_config
+
+    patch = model.config.patch_size
+    grid = (sequence.images.shape[1] // patch, sequence.images.shape[2] // patch)
+    options_by_key: dict[str, dict[str, Any]] = {}
+    for variant in variants:
+        options_by_key.setdefault(variant.run_key, _resolved_options(model, variant, grid, len(sequence)))
+    signature_of = {key: _signature(model, options) for key, options in options_by_key.items()}
+    options_by_signature = {signature_of[key]: options for key, options in options_by_key.items()}
+    none_signature = next(signature_of[variant.run_key] for variant in variants if not variant.bounded)
+
+    recall = None
+    if config.attention_recall:
+        # Camera-study rows change nothing in the global caches: replay only the distinct global settings.
+        camera_free = {signature_of[v.run_key] for v in variants if v.camera_frames is None}
+        replay = {
+            signature: resolve_cache_config(model.config.cache_config, None, **options)
+            for signature, options in options_by_signature.items()
+            if signature != none_signature and signature in camera_free
+        }
+        recall = AttentionRecall(model, replay)
+
+    logger.info("%s: none (full cache)%s", sequence.name, " + attention-recall replay" if recall else "")
+    runs: dict[str, dict[str, Any]] = {}
+    if recall is not None:
+        with recall:
+            reference = _stream(model, sequence, options_by_signature[none_signature], recall)
+    else:
+        reference = _stream(model, sequence, options_by_signature[none_signature])
+    runs[none_signature] = score_run(reference, sequence, config)
+    runs[none_signature]["drift"] = {name: 0.0 for name in _DRIFT_FIELDS}
+    for signature, options in options_by_signature.items():
+        if signature in runs:
+            continue
+        logger.info("%s: %s", sequence.name, ", ".join(f"{key}={value}" for key, value in options.items()))
+        prediction = _stream(model, sequence, options)
+        runs[signature] = score_run(prediction, sequence, config)
+        runs[signature]["drift"] = _relative_drift(prediction, reference)
+    recalls = recall.results() if recall is not None else {}
+    return {
+        "sequence": sequence.name,
+        "path": sequence.path,
+        "seed": sequence.seed,
+        "num_frames": len(sequence),
+        "revisit_frames": int(sequence.revisit.sum()),
+        "revisit": sequence.revisit.tolist(),
+        "image_size": [int(sequence.images.shape[2]), int(sequence.images.shape[1])],
+        "options": options_by_key,
+        "distinct_runs": len(runs),
+        "runs": {key: runs[signature] for key, signature in signature_of.items()},
+        "recall": {key: recalls[signature] for key, signature in signature_of.items() if signature in recalls},
+    }
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Aggregation, tables, plots
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _mean(values: Sequence[float | None]) -> float | None:
+    finite = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    return float(np.mean(finite)) if finite else None
+
+
+def aggregate(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Run key -> metrics averaged over sequences (unweighted; all sequences have the same size)."""
+    mean: dict[str, Any] = {}
+    keys = list(records[0]["runs"]) if records else []
+    for key in keys:
+        runs = [record["runs"][key] for record in records]
+        entry: dict[str, Any] = {}
+        for part in ("overall", "revisit"):
+            entry[part] = {metric: _mean([run[part][metric] for run in runs]) for metric in _METRICS}
+        entry["drift"] = {name: _mean([run["drift"][name] for run in runs]) for name in _DRIFT_FIELDS}
+        for curve in ("abs_rel", "position_error"):
+            entry.setdefault("per_frame", {})[curve] = np.mean(
+                [run["per_frame"][curve] for run in runs], axis=0
+            ).tolist()
+        entry["fps"] = _mean([run["fps"] for run in runs])
+        entry["peak_cache_bytes"] = max(int(run["peak_cache_bytes"]) for run in runs)
+        recalls = [record["recall"][key] for record in records if key in record.get("recall", {})]
+        if recalls:
+            entry["recall"] = {
+                name: _mean([item[name] for item in recalls]) for name in ("recall", "cache_recall", "retained_recall")
+            }
+            for name in ("per_layer", "per_layer_cache", "per_layer_retained"):
+                entry["recall"][name] = np.mean([item[name] for item in recalls], axis=0).tolist()
+        mean[key] = entry
+    return mean
+
+
+def _cell(value: float | None, digits: int = 4) -> str:
+    return "–" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def _percent(value: float | None, reference: float | None) -> str:
+    if value is None or reference is None or reference == 0:
+        return "–"
+    return f"{100.0 * (value - reference) / abs(reference):+.1f} %"
+
+
+def _budget_cell(variant: Variant) -> str:
+    return "∞" if variant.budget_frames is None else f"{variant.budget_frames:g}"
+
+
+def _metric_table(rows: Sequence[Variant], mean: Mapping[str, Any], part: str, first: str) -> list[str]:
+    headers = [first, "Budget", "Method"] if first else ["Budget", "Method"]
+    headers += [_HEADERS[metric] for metric in _METRICS]
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join([":--"] * (len(headers) - 8) + ["--:"] * 8) + "|"]
+    for variant in rows:
+        metrics = mean[variant.run_key][part]
+        cells = [_budget_cell(variant), variant.label] + [_cell(metrics[metric]) for metric in _METRICS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def format_tables(variants: Sequence[Variant], mean: Mapping[str, Any], settings: Mapping[str, Any]) -> str:
+    """The Markdown report: settings, the compressor tables (all frames, revisits, vs ``none``), attention recall,
+    the sweeps and the camera study, laid out like the paper's ablations (one row per setting)."""
+    main = [variant for variant in variants if variant.group == "main"]
+    none = next(variant for variant in main if not variant.bounded)
+    reference = mean[none.run_key]
+    lines = ["# Cache fidelity against ground truth", ""]
+    lines += [f"- {key}: {value}" for key, value in settings.items()]
+    lines += [""]
+
+    def section(title: str, body: list[str], note: str | None = None) -> None:
+        lines.extend([f"## {title}", ""] + ([note, ""] if note else []) + body + [""])
+
+    section("Compression strategy, all frames", _metric_table(main, mean, "overall", ""),
+            "Budget in frames per layer (∞ = `none`, the full cache). Mean over the sequences.")
+    section("Compression strategy, revisit frames", _metric_table(main, mean, "revisit", ""),
+            "The same runs scored on the revisit frames only (alignment fitted on the whole sequence).")
+
+    body = ["| Budget | Method | Abs Rel | ATE | Acc | Abs Rel (revisit) | ATE (revisit) | depth drift | points drift "
+            "| pose drift |", "|:--|:--|--:|--:|--:|--:|--:|--:|--:|--:|"]
+    for variant in main:
+        if not variant.bounded:
+            continue
+        entry = mean[variant.run_key]
+        cells = [_budget_cell(variant), variant.label]
+        cells += [_percent(entry["overall"][m], reference["overall"][m]) for m in ("Abs Rel", "ATE", "acc")]
+        cells += [_percent(entry["revisit"][m], reference["revisit"][m]) for m in ("Abs Rel", "ATE")]
+        cells += [_cell(entry["drift"][name]) for name in _DRIFT_FIELDS]
+        body.append("| " + " | ".join(cells) + " |")
+    section("Relative to `none`", body, "Change of the error metrics against the full cache (positive = worse), and "
+            "the relative L2 drift ‖x − x_none‖ / ‖x_none‖ of the raw outputs over the whole stream.")
+
+    recall_rows = [variant for variant in variants if variant.bounded and "recall" in mean[variant.run_key]]
+    if recall_rows:
+        budgets = sorted({float(v.budget_frames) for v in main if v.bounded and v.budget_frames is not None})
+        body = ["| Method | " + " | ".join(f"{b:g} frames" for b in budgets) + " |",
+                "|:--|" + "--:|" * len(budgets)]
+        for label in MAIN_METHODS:
+            cells = [label]
+            for budget in budgets:
+                match = [v for v in main if v.label == label and v.budget_frames == budget]
+                entry = mean[match[0].run_key].get("recall") if match else None
+                cells.append(
+                    "–" if entry is None else
+                    f"{entry['recall']:.3f} / {entry['cache_recall']:.3f} / {entry['retained_recall']:.3f}"
+                )
+            body.append("| " + " | ".join(cells) + " |")
+        section("Attention recall", body, "recall / cache recall / retained recall (see docs/cache.md): share of the "
+                "full-cache attention mass on kept tokens, over all keys / over the cached keys only / over the cached "
+                "keys, counting merged tokens as lost. 1 = nothing the model attends to was dropped.")
+        sweep_budget = settings.get("sweep budget (frames per layer)")
+        per_layer = [v for v in main if v.bounded and v.budget_frames == sweep_budget and "recall" in mean[v.run_key]]
+        if per_layer:
+            layers = len(mean[per_layer[0].run_key]["recall"]["per_layer_cache"])
+            body = ["| Method | " + " | ".join(f"L{index}" for index in range(layers)) + " |",
+                    "|:--|" + "--:|" * layers]
+            for variant in per_layer:
+                values = mean[variant.run_key]["recall"]["per_layer_cache"]
+                body.append("| " + variant.label + " | " + " | ".join(f"{value:.3f}" for value in values) + " |")
+            section(f"Cache recall per global layer ({sweep_budget:g} frames per layer)", body)
+
+    titles = {
+        "merge_ratio": "Merge ratio r_m (hybrid, CLCES)",
+        "clces_lambda": "CLCES strength λ (hybrid)",
+        "clces_window": "CLCES window W (hybrid)",
+        "dap": "Dynamic anchor protection (hybrid, CLCES)",
+        "budget_allocation": "Per-layer budget allocation (hybrid, CLCES)",
+        CAMERA_GROUP: "Camera-cache budget: entries per camera cache (hybrid, CLCES)",
+    }
+    for group, title in titles.items():
+        rows = [variant for variant in variants if variant.group == group]
+        if not rows:
+            continue
+        headers = ["Setting", "Abs Rel ↓", "δ<1.25 ↑", "ATE ↓", "RPE-r (°) ↓", "Acc ↓", "Abs Rel (rev) ↓",
+                   "ATE (rev) ↓", "cache recall ↑"]
+        body = ["| " + " | ".join(headers) + " |", "|:--|" + "--:|" * (len(headers) - 1)]
+        for variant in rows:
+            entry = mean[variant.run_key]
+            recall = entry.get("recall", {}).get("cache_recall")
+            cells = [variant.label] + [_cell(entry["overall"][m]) for m in ("Abs Rel", "δ < 1.25", "ATE",
+                                                                             "RPE_rot_deg", "acc")]
+            cells += [_cell(entry["revisit"]["Abs Rel"]), _cell(entry["revisit"]["ATE"]), _cell(recall, 3)]
+            body.append("| " + " | ".join(cells) + " |")
+        note = f"At {rows[0].budget_frames:g} frames per layer; the other settings as `{_SWEEP_BASE}`."
+        section(title, body, note)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def write_plots(variants: Sequence[Variant], mean: Mapping[str, Any], out_dir: Path,
+                revisit: Sequence[bool] | None, sweep_budget: float) -> list[str]:
+    """``error_vs_budget.png`` (per compressor) and ``error_over_frames.png`` (at the sweep budget)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    main = [variant for variant in variants if variant.group == "main"]
+    none = next(variant for variant in main if not variant.bounded)
+    budgets = sorted({float(v.budget_frames) for v in main if v.bounded and v.budget_frames is not None})
+    panels = [("overall", "Abs Rel", "depth Abs Rel"), ("overall", "ATE", "ATE"), ("revisit", "ATE", "ATE, revisits"),
+              ("overall", "acc", "Acc")]
+    figure, axes = plt.subplots(1, len(panels), figsize=(13, 3.2), dpi=80)
+    for axis, (part, metric, title) in zip(axes, panels):
+        for label in MAIN_METHODS:
+            values = []
+            for budget in budgets:
+                match = [v for v in main if v.label == label and v.budget_frames == budget]
+                value = mean[match[0].run_key][part][metric] if match else None
+                values.append(np.nan if value is None else value)
+            axis.plot(budgets, values, marker="o", label=label, linestyle="--" if label == "OVGGT" else "-")
+        reference = mean[none.run_key][part][metric]
+        if reference is not None:
+            axis.axhline(reference, color="black", linestyle=":", label="none (full cache)")
+        axis.set_xscale("log", base=2)
+        axis.set_xticks(budgets, [f"{b:g}" for b in budgets])
+        axis.set_xlabel("budget (frames per layer)")
+        axis.set_title(title)
+    axes[0].legend(fontsize=7)
+    figure.tight_layout()
+    paths = [out_dir / "error_vs_budget.png"]
+    figure.savefig(paths[0])
+    plt.close(figure)
+
+    figure, axes = plt.subplots(2, 1, figsize=(10, 5), dpi=80, sharex=True)
+    rows = [none] + [v for v in main if v.bounded and v.budget_frames == sweep_budget]
+    for variant in rows:
+        curves = mean[variant.run_key]["per_frame"]
+        style = {"color": "black", "linestyle": ":"} if not variant.bounded else {}
+        axes[0].plot(curves["abs_rel"], label=variant.label, linewidth=0.9, **style)
+        axes[1].plot(curves["position_error"], label=variant.label, linewidth=0.9, **style)
+    if revisit is not None:
+        flags = np.asarray(revisit, dtype=bool)
+        for axis in axes:
+            low, high = axis.get_ylim()
+            axis.fill_between(np.arange(flags.size), low, high, where=flags, color="grey", alpha=0.15, step="mid")
+            axis.set_ylim(low, high)
+    axes[0].set_ylabel("Abs Rel")
+    axes[1].set_ylabel("position error")
+    axes[1].set_xlabel("frame (grey: revisit frames of the first sequence)")
+    axes[0].set_title(f"per-frame error, mean over sequences, {sweep_budget:g} frames per layer")
+    axes[0].legend(fontsize=7, ncol=4)
+    figure.tight_layout()
+    paths.append(out_dir / "error_over_frames.png")
+    figure.savefig(paths[1])
+    plt.close(figure)
+    return [str(path) for path in paths]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The benchmark
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def default_image_size(model_config) -> tuple[int, int]:
+    """``(W, H)``: the model's ``img_size`` wide, 3/4 of it high, both multiples of the patch size."""
+    patch = model_config.patch_size
+    width = model_config.img_size // patch * patch
+    return width, max(patch, int(round(width * 0.75 / patch)) * patch)
+
+
+def _check_settings(model, variants: Sequence[Variant], size: tuple[int, int], num_frames: int) -> None:
+    """Raise the cache's configuration errors (budget or camera budget too small) before any frame is streamed."""
+    from ..cache_streamvggt import StreamVGGTCache
+    from ..stream_loop import resolve_cache_config
+
+    patch = model.config.patch_size
+    grid = (size[0] // patch, size[1] // patch)
+    pixels = torch.zeros(1, 1, 3, size[0], size[1])
+    for variant in variants:
+        options = _resolved_options(model, variant, grid, num_frames)
+        cache_config = resolve_cache_config(model.config.cache_config, None, **options)
+        try:
+            StreamVGGTCache(model.config, cache_config).check_step(pixels)
+        except ValueError as error:
+            raise ValueError(f"row {variant.label!r} ({variant.group}): {error}") from None
+
+
+def run_fidelity(config: FidelityConfig, model, state=None) -> FidelityResult:
+    """Run the benchmark for ``model`` (a `StreamVGGTModel`); sequences sharded over the accelerate processes.
+
+    Every process must call this with the same ``config``; the main process aggregates and writes ``out_dir``.
+    """
+    state = _process_state(cast(Any, config)) if state is None else state
+    device = torch.device(config.device) if config.device is not None else state.device
+    if device.type == "cpu":
+        device = torch.device("cpu")  # as the evaluation runner: "cpu:0" and "cpu" must give the same numbers
+    model = model.to(device).eval()
+    width, height = config.image_size or default_image_size(model.config)
+    variants = build_variants(config.budgets, config.sweep_budget, config.sweeps, config.camera_frames)
+    specs = config.sequence_specs()
+    out_dir = Path(config.out_dir) if config.out_dir is not None else None
+    _check_settings(model, variants, (height, width), config.num_frames)
+
+    records: list[dict[str, Any]] = []
+    started = time.perf_counter()
+    for round_start in range(0, len(specs), state.num_processes):
+        index = round_start + state.process_index
+        outcome: dict[str, Any] | None = None
+        if index < len(specs):
+            path, seed = specs[index]
+            sequence = make_long_sequence(path, config.num_frames, height, width, seed=seed,
+                                          yaw_rate_deg=config.yaw_rate_deg, min_gap=config.revisit_min_gap)
+            logger.info("[process %d] %s (%d/%d)", state.process_index, sequence.name, index + 1, len(specs))
+            outcome = evaluate_sequence(model, sequence, variants, config)
+        for item in _gather(outcome, state):
+            if item is None:
+                continue
+            records.append(item)
+            if state.is_main_process and out_dir is not None:
+                _write_json(out_dir / "sequences" / f"{item['sequence']}.json", item)
+    if not state.is_main_process:
+        state.wait_for_everyone()
+        return FidelityResult(variants, records, {}, "")
+
+    order = {f"{path}-{seed}": position for position, (path, seed) in enumerate(specs)}
+    records.sort(key=lambda record: order[record["sequence"]])
+    mean = aggregate(records)
+    patch = model.config.patch_size
+    grid = (height // patch, width // patch)
+    resolved = _resolved_options(model, next(v for v in variants if v.label == _SWEEP_BASE), grid, config.num_frames)
+    caches, entries = _camera_caches(model.config, model.config.cache_config)
+    settings = {
+        "model": getattr(model, "name_or_path", "") or type(model).__name__,
+        "sequences": ", ".join(record["sequence"] for record in records)
+        + f" ({config.num_frames} frames, {width}x{height}, yaw {config.yaw_rate_deg:g}°/frame; revisit frames: "
+        + ", ".join(str(record["revisit_frames"]) for record in records) + ")",
+        "tokens per frame P": model.config.patch_start_idx + grid[0] * grid[1],
+        "global layers L": model.config.depth,
+        "budgets (frames per layer)": ", ".join(f"{b:g}" for b in config.budgets),
+        "sweep budget (frames per layer)": config.sweep_budget,
+        f"budget of {config.sweep_budget:g} frames (tokens)": resolved.get("budget"),
+        "camera caches": f"{caches} x {entries} entries per frame, camera_budget "
+        f"{model.config.cache_config.camera_budget} (= {model.config.cache_config.camera_budget // (caches * entries)} "
+        "frames each) unless a camera-study row says otherwise",
+        "reconstruction": f"every {config.recon_stride}th frame, every {config.pixel_stride}th pixel, Umeyama Sim(3) "
+        f"+ ICP 0.1, {config.recon_backend}",
+        "device / processes": f"{device} / {state.num_processes}",
+        "wall time (s)": round(time.perf_counter() - started, 1),
+    }
+    tables = format_tables(variants, mean, settings)
+    plots: list[str] = []
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "results.md").write_text(tables)
+        _write_json(out_dir / "results.json", {
+            "config": asdict(config),
+            "settings": settings,
+            "variants": [asdict(variant) | {"run_key": variant.run_key} for variant in variants],
+            "mean": mean,
+        })
+        if config.plots:
+            plots = write_plots(variants, mean, out_dir, records[0]["revisit"] if records else None,
+                                config.sweep_budget)
+    state.wait_for_everyone()
+    return FidelityResult(variants, records, _jsonable(mean), tables, settings, plots)
+
+
+def load_results(out_dir: str | Path) -> dict[str, Any]:
+    """The ``results.json`` of a finished run."""
+    return json.loads((Path(out_dir) / "results.json").read_text())
