@@ -42,9 +42,12 @@ import torch
 from ..cache_budget import anchor_share
 from ..configuration_streamvggt import StreamCacheConfig
 from .attention_recall import AttentionRecall
+from .distributed import gather as _gather
+from .distributed import process_state as _process_state
 from .long_sequences import REVISIT_PATHS, LongSequence, make_long_sequence
 from .metrics import align_trajectory, depth_metrics, evaluate_reconstruction, evaluate_trajectory, evaluate_video_depth
-from .run import _gather, _jsonable, _process_state, _write_json
+from .results import jsonable as _jsonable
+from .results import write_json as _write_json
 
 __all__ = [
     "CAMERA_GROUP",
@@ -747,7 +750,7 @@ def run_fidelity(config: FidelityConfig, model, state=None) -> FidelityResult:
 
     Every process must call this with the same ``config``; the main process aggregates and writes ``out_dir``.
     """
-    state = _process_state(cast(Any, config)) if state is None else state
+    state = _process_state(config.device) if state is None else state
     device = torch.device(config.device) if config.device is not None else state.device
     if device.type == "cpu":
         device = torch.device("cpu")  # as the evaluation runner: "cpu:0" and "cpu" must give the same numbers
