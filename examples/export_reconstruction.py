@@ -13,8 +13,8 @@ import argparse
 import numpy as np
 
 from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel
-from streamcache_vggt.loading import resolve_device
 from streamcache_vggt.exports import Reconstruction, export_reconstruction
+from streamcache_vggt.loading import resolve_device
 
 FIELDS = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics")
 

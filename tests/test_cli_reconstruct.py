@@ -15,8 +15,7 @@ import torch
 import trimesh
 from safetensors.torch import save_file
 
-from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel
-from streamcache_vggt import loading
+from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel, loading
 from streamcache_vggt.cli.main import main
 from streamcache_vggt.exports import confidence_mask, invert_extrinsics, quaternion_to_rotation_matrix
 

@@ -241,7 +241,7 @@ class StreamVGGTImageProcessor(PilBackend):
             raise ValueError("No images were given to the image processor.")
         return flat
 
-    def process_image(
+    def process_image(  # type: ignore[override]  # a single image in, as the backend calls it
         self,
         image: Any,
         input_data_format: str | ChannelDimension | None = None,
@@ -267,7 +267,7 @@ class StreamVGGTImageProcessor(PilBackend):
 
     # ------------------------------------------------------------------ processing
 
-    def _preprocess(
+    def _preprocess(  # type: ignore[override]  # this processor's own options (valid_kwargs), not the resize ones
         self,
         images: list[np.ndarray],
         mode: str,

@@ -17,7 +17,7 @@ from .model_table_cache import ConstantTableCache
 
 def patch_positions(
     grid_height: int, grid_width: int, num_special_tokens: int, device: torch.device | None = None
-) -> torch.LongTensor:
+) -> torch.Tensor:
     """Positions of one frame's tokens: ``[P, 2]`` (row, col), specials at (0, 0), patches row-major from (1, 1)."""
     rows = torch.arange(1, grid_height + 1, device=device)
     cols = torch.arange(1, grid_width + 1, device=device)
@@ -51,7 +51,7 @@ class RotaryPositionEmbedding2D(nn.Module):
         return self.tables.get((grid_height, grid_width, num_special_tokens, head_dim, dtype, device), build)
 
     def cos_sin(
-        self, positions: torch.LongTensor, head_dim: int, dtype: torch.dtype
+        self, positions: torch.Tensor, head_dim: int, dtype: torch.dtype
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Tables for ``positions [..., N, 2]``: ``cos, sin`` of shape ``[..., N, head_dim]``.
 

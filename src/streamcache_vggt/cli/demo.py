@@ -46,6 +46,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from ..exports import Reconstruction, export_reconstruction, parse_formats
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
+    from ..loading import load_model, resolve_device
     from ..pipeline_streamvggt import StreamingReconstructionPipeline
     from ..training.demo_sheet import write_demo_sheet
     from ..training.evaluation import (
@@ -55,7 +56,6 @@ def _run(args: argparse.Namespace) -> int:
         evaluate_predictions,
         held_out_sequences,
     )
-    from ..loading import load_model, resolve_device
 
     if args.frames < 2:
         raise ValueError(f"--frames must be >= 2 (poses need two frames), got {args.frames}")
