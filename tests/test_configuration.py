@@ -63,6 +63,7 @@ def test_round_trip_through_save_pretrained(tmp_path):
         (dict(depth=4), "dpt_intermediate_layer_idx"),  # default indices 4..23 are outside 4 layers
         (dict(dpt_out_channels=[1, 2, 3]), "dpt_out_channels"),
         (dict(patch_embed_img_size=100), "patch_embed_img_size"),
+        (dict(img_size=520), "img_size"),  # not a multiple of the 14-pixel patch
         (dict(depth=0), "depth"),
     ],
 )

@@ -65,7 +65,7 @@ def test_pickles_load_with_weights_only(tmp_path, fixture_weights, tiny_config):
 
     # An arbitrary object in a pickle must be refused by the weights_only unpickler, never executed or loaded.
     torch.save({"weights": argparse.Namespace(payload=1)}, tmp_path / "evil.pt")
-    with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
+    with pytest.raises(pickle.UnpicklingError, match="Refused to load .* for safety"):
         convert_official_checkpoint(tmp_path / "evil.pt", config=tiny_config)
 
 

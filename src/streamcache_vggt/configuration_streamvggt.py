@@ -329,6 +329,11 @@ class StreamVGGTConfig(PreTrainedConfig):
             f"camera head width 2*embed_dim = {2 * self.embed_dim} is not divisible by {self.camera_num_heads}",
         )
         _require(
+            self.img_size % self.patch_size == 0,
+            "img_size",
+            f"{self.img_size} is not a multiple of patch_size {self.patch_size} (frames must tile into patches)",
+        )
+        _require(
             self.patch_embed_img_size % self.patch_size == 0,
             "patch_embed_img_size",
             f"{self.patch_embed_img_size} is not a multiple of patch_size {self.patch_size}",

@@ -12,14 +12,17 @@ core: nothing the registered classes import imports it.
 
 from __future__ import annotations
 
+import difflib
 import logging
 import os
 from collections.abc import Mapping
+from typing import Any
 
 import torch
+from transformers.configuration_utils import PreTrainedConfig
 
 from .checkpoints import load_state_dict_file, resolve_checkpoint_file, unwrap_state_dict
-from .configuration_streamvggt import StreamVGGTConfig
+from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 from .modeling_streamvggt import StreamVGGTModel
 
 logger = logging.getLogger(__name__)
@@ -52,10 +55,79 @@ def save_converted(
     StreamVGGTImageProcessor.from_model_config(model.config).save_pretrained(directory)
 
 
-def _looks_causal(source: str) -> bool:
-    """StreamVGGT checkpoints were trained frame-causal; VGGT-1B is bidirectional."""
-    lowered = source.lower()
-    return "streamvggt" in lowered or os.path.basename(lowered) == "checkpoints.pth"
+def default_causal(source: str) -> tuple[bool, str]:
+    """The default attention mode of a checkpoint, by its name, and why.
+
+    StreamVGGT checkpoints were trained frame-causal (its file is ``checkpoints.pth``, its repo ``lch01/StreamVGGT``);
+    VGGT-1B is bidirectional. Nothing else in a checkpoint tells them apart: both have the same keys.
+
+    Returns
+    -------
+    tuple[bool, str]
+        ``(causal, reason)``, the reason a short phrase naming what decided.
+    """
+    name = os.path.basename(source)
+    if name.lower() == "checkpoints.pth":
+        return True, f"the file is {name}, StreamVGGT's checkpoint"
+    if "streamvggt" in source.lower():
+        return True, f"'streamvggt' is in {source!r}"
+    return False, f"nothing in {source!r} says StreamVGGT ('streamvggt' in the name, or checkpoints.pth)"
+
+
+#: Keys a saved ``config.json`` carries that are not `StreamVGGTConfig` fields.
+_CONFIG_BOOKKEEPING = frozenset(StreamVGGTConfig().to_dict()) | {"auto_map", "custom_pipelines", "torch_dtype"}
+
+
+def check_config_fields(values: Mapping[str, Any], origin: str = "config") -> dict[str, Any]:
+    """The `StreamVGGTConfig` fields of ``values`` (a JSON object), checked: no unknown field, every value valid.
+
+    Bookkeeping keys of a saved ``config.json`` (``model_type``, ``transformers_version``, ``architectures``, ...)
+    are dropped, so a ``config.json`` can be passed as it is.
+
+    Parameters
+    ----------
+    values : dict
+        Field values; ``cache_config`` may be a dict of `StreamCacheConfig` fields.
+    origin : str
+        What ``values`` came from, for the messages (e.g. ``"--config model.json"``).
+
+    Raises
+    ------
+    ValueError
+        Naming ``origin`` and the offending field (with the closest field name for a typo).
+    """
+    fields = set(StreamVGGTConfig.__dataclass_fields__) - set(PreTrainedConfig.__dataclass_fields__)
+    _reject_unknown(values, fields | {"cache_config"}, _CONFIG_BOOKKEEPING, "StreamVGGTConfig", origin)
+    cache = values.get("cache_config")
+    if isinstance(cache, Mapping):
+        cache_fields = StreamCacheConfig.option_names()
+        _reject_unknown(cache, cache_fields, _CONFIG_BOOKKEEPING, "StreamCacheConfig", f"{origin} (cache_config)")
+    elif cache is not None:
+        raise ValueError(f"{origin}: `cache_config` must be a JSON object of StreamCacheConfig fields, got {cache!r}.")
+    options = {key: value for key, value in values.items() if key in fields or key == "cache_config"}
+    try:
+        StreamVGGTConfig(**options)
+    except ValueError as error:  # an invalid value, named by the config
+        raise ValueError(f"{origin}: {error}") from None
+    except TypeError as error:  # a value of the wrong type (a string for a number, ...)
+        raise ValueError(f"{origin}: a field has a value of the wrong type ({error}).") from None
+    return options
+
+
+def _reject_unknown(
+    values: Mapping[str, Any], fields: set[str] | frozenset[str], ignored: frozenset[str], kind: str, origin: str
+) -> None:
+    unknown = sorted(set(values) - set(fields) - ignored)
+    if not unknown:
+        return
+    hints = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, sorted(fields), n=1)
+        hints.append(f"{name!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    plural = "s" if len(unknown) > 1 else ""
+    raise ValueError(
+        f"{origin}: unknown {kind} field{plural} {', '.join(hints)}; the fields are listed in docs/api.md."
+    )
 
 
 def _format_keys(keys: list[str]) -> str:
@@ -111,11 +183,14 @@ def convert_official_checkpoint(
     state_dict, source = _resolve_checkpoint(checkpoint, filename, revision)
     if config is None:
         config = StreamVGGTConfig()
-    elif isinstance(config, dict):
-        config = StreamVGGTConfig(**config)
+    elif isinstance(config, Mapping):
+        config = StreamVGGTConfig(**check_config_fields(config))
     else:
         config = StreamVGGTConfig(**config.to_dict())
-    config.causal = _looks_causal(source) if causal is None else causal
+    if causal is None:
+        causal, reason = default_causal(source)
+        logger.info("Converting %s as %s: %s", source, "frame-causal" if causal else "bidirectional", reason)
+    config.causal = causal
 
     has_track_keys = any(k.startswith(TRACK_HEAD_PREFIX) for k in state_dict)
     if has_track_keys and not config.enable_track:
@@ -174,4 +249,4 @@ def _materialize_buffers(model: StreamVGGTModel) -> None:
             raise RuntimeError(f"buffer {name} was not materialised after loading")
 
 
-__all__ = ["convert_official_checkpoint", "save_converted"]
+__all__ = ["check_config_fields", "convert_official_checkpoint", "default_causal", "save_converted"]

@@ -37,6 +37,7 @@ from .checkpoints import (
     CHECKPOINT_SUFFIXES,
     OFFICIAL_CHECKPOINT_FILES,
     OFFICIAL_FOLDER_FILES,
+    CheckpointError,
     HubFileNotFoundError,
     ModelNotFoundError,
     hub_download,
@@ -85,16 +86,43 @@ def cache_root() -> Path:
 
 
 def resolve_device(device: str | torch.device | None = None) -> torch.device:
-    """``None`` / ``"auto"``: the current accelerator (CUDA, NPU, XPU, MPS, ...) when there is one, else the CPU."""
+    """The device to run on, checked to exist on this machine.
+
+    ``None`` / ``"auto"``: the current accelerator (CUDA, NPU, XPU, MPS, ...) when there is one, else the CPU. An
+    explicit device must be the CPU or this machine's accelerator, with an index below its device count.
+
+    Raises
+    ------
+    ValueError
+        For a malformed name, or a device this machine does not have (naming the ones it has).
+    """
+    accelerator = torch.accelerator.current_accelerator() if torch.accelerator.is_available() else None
     if device is None or (isinstance(device, str) and device.strip().lower() == "auto"):
-        accelerator = torch.accelerator.current_accelerator() if torch.accelerator.is_available() else None
         return torch.device(accelerator.type) if accelerator is not None else torch.device("cpu")
     try:
-        return torch.device(device)
+        resolved = torch.device(device)
     except (RuntimeError, TypeError) as error:
         raise ValueError(
             f"Invalid device {device!r}; expected 'auto', 'cpu', 'cuda', 'cuda:1', 'npu:0', 'mps', ..."
         ) from error
+    if resolved.type in ("cpu", "meta"):
+        return resolved
+    if accelerator is None:
+        raise ValueError(
+            f"Device {str(resolved)!r} is not available: this machine has no accelerator; use 'auto' or 'cpu'."
+        )
+    if resolved.type != accelerator.type:
+        raise ValueError(
+            f"Device {str(resolved)!r} is not available: this machine's accelerator is {accelerator.type}; use "
+            f"'auto', '{accelerator.type}' or 'cpu'."
+        )
+    count = torch.accelerator.device_count()
+    if resolved.index is not None and resolved.index >= count:
+        raise ValueError(
+            f"Device {str(resolved)!r} is not available: this machine has {count} {resolved.type} device(s) "
+            f"({resolved.type}:0 to {resolved.type}:{count - 1})."
+        )
+    return resolved
 
 
 def parse_dtype(dtype: str | torch.dtype | None) -> torch.dtype:
@@ -261,16 +289,18 @@ def load_model(
     ModelNotFoundError
         (a ``FileNotFoundError``) when the model is neither local nor reachable on the Hub, e.g. offline.
     ValueError
-        When the files exist but do not describe a StreamVGGT model (with the reason).
+        When the files exist but do not describe a StreamVGGT model, are damaged (`CheckpointError`), or the device
+        is not there (with the reason).
     """
+    from safetensors import SafetensorError
+
     from .modeling_streamvggt import StreamVGGTModel
 
     target_device = resolve_device(device)
     weights_dtype = parse_dtype(dtype)
+    if config is not None:  # checked before anything is downloaded; a saved config.json's bookkeeping keys drop out
+        config = conversion.check_config_fields(config, "`config`")
     source = resolve_model_source(spec, revision)
-    if config is not None:
-        # A saved config.json carries bookkeeping keys that are not constructor arguments.
-        config = {k: v for k, v in config.items() if k not in ("model_type", "transformers_version")}
     if source.kind == "official":
         location, revision = str(_convert_and_cache(source, config, causal, filename, revision)), None
     else:
@@ -281,6 +311,12 @@ def load_model(
         model = StreamVGGTModel.from_pretrained(location, revision=revision or "main", dtype=weights_dtype)
     except OSError as error:
         raise ModelNotFoundError(f"Cannot load model {os.fspath(spec)!r} from {location}: {error}") from None
+    except SafetensorError as error:
+        again = "remove it to convert again" if source.kind == "official" else "fetch or convert it again"
+        raise CheckpointError(
+            f"Cannot load model {os.fspath(spec)!r}: the weights in {location} are not a complete .safetensors file "
+            f"({error}); the folder is probably truncated or damaged: {again}."
+        ) from None
     model.to(target_device)  # type: ignore[arg-type]  # transformers wraps `to` in an untyped decorator
     return model.eval()
 

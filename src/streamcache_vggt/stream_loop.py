@@ -7,6 +7,7 @@ run one forward per step, hand every output to an optional streamer (``put`` / `
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Iterable, Iterator
 from typing import Any
@@ -19,6 +20,16 @@ from .outputs import StreamVGGTOutput
 from .stream_session import StreamVGGTSession
 
 logger = logging.getLogger(__name__)
+
+NON_CAUSAL_STREAM_WARNING = (
+    "model.stream on a non-causal (VGGT) config: streaming uses the frame-causal attention pattern, which these "
+    "weights were not trained for; use a StreamVGGT checkpoint (or convert with --causal if this is one)."
+)
+
+
+@functools.cache
+def _warn_once(message: str) -> None:
+    logger.warning(message)
 
 
 def resolve_cache_config(base: StreamCacheConfig, cache_config=None, **overrides) -> StreamCacheConfig:
@@ -106,6 +117,8 @@ class StreamVGGTStreamingMixin:
             processor: the image processor for PIL/numpy frames (default: built from the config).
         """
         # 1. prepare: resolve the per-stream cache config and the session holding the cache
+        if not self.config.causal:
+            _warn_once(NON_CAUSAL_STREAM_WARNING)
         if session is None:
             if cache is not None:
                 if cache_config is not None or options:

@@ -1,8 +1,16 @@
-"""Argument types shared by the subcommands (argparse ``type=`` callables: a bad value is a usage error, exit 2)."""
+"""Argument handling shared by the subcommands: argparse types, the ``--config`` JSON, output folders.
+
+Every problem is a ``ValueError`` (or an argparse usage error) whose message names the flag or path and what was
+expected; `cli.main` prints it as one ``error:`` line and exits with status 2.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
 
 
 def positive_int(value: str) -> int:
@@ -16,4 +24,71 @@ def positive_int(value: str) -> int:
     return number
 
 
-__all__ = ["positive_int"]
+def load_config_argument(value: str | None, flag: str = "--config") -> dict[str, Any] | None:
+    """The `StreamVGGTConfig` fields given as a JSON file or an inline JSON object, checked.
+
+    Parameters
+    ----------
+    value : str, optional
+        A path to a JSON file (a saved ``config.json`` works as is) or a JSON object such as ``'{"depth": 4}'``.
+    flag : str
+        The option's name, for the messages.
+
+    Raises
+    ------
+    ValueError
+        For an unreadable file, malformed JSON (naming the file and the position), a JSON value that is not an
+        object, unknown fields or invalid values (`conversion.check_config_fields`).
+    """
+    from ..conversion import check_config_fields
+
+    if value is None:
+        return None
+    if os.path.isfile(value):
+        origin = f"{flag} {value}"
+        try:
+            text = Path(value).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as error:
+            raise ValueError(f"Cannot read the {flag} file {value}: {error}") from None
+        try:
+            values = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise ValueError(
+                f"The {flag} file {value} is not valid JSON: {error.msg} at line {error.lineno}, column {error.colno}."
+            ) from None
+    else:
+        origin = flag
+        try:
+            values = json.loads(value)
+        except json.JSONDecodeError as error:
+            raise ValueError(
+                f"{flag} must be a JSON file or a JSON object; {value!r} is neither (no such file; as JSON: "
+                f"{error.msg} at column {error.colno})."
+            ) from None
+    if not isinstance(values, dict):
+        raise ValueError(f"{origin} must hold a JSON object of StreamVGGTConfig fields, got {type(values).__name__}.")
+    return check_config_fields(values, origin)
+
+
+def check_output_folder(path: str | os.PathLike[str], flag: str) -> Path:
+    """``path`` as a folder this process can create or write into, checked before any work is done.
+
+    Raises
+    ------
+    ValueError
+        When ``path`` is an existing file, lies under a file, or its nearest existing folder is not writable.
+    """
+    folder = Path(path).expanduser()
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{flag} {folder} is an existing file; expected a folder (a new one, or one to write into).")
+    existing = folder
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(f"Cannot create {flag} {folder}: {existing} is a file, not a folder.")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"Cannot write {flag} {folder}: the folder {existing} is not writable.")
+    return folder
+
+
+__all__ = ["check_output_folder", "load_config_argument", "positive_int"]

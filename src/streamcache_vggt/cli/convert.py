@@ -1,10 +1,15 @@
-"""Convert an official VGGT-1B / StreamVGGT checkpoint into a `save_pretrained` directory (safetensors)."""
+"""Convert an official VGGT-1B / StreamVGGT checkpoint into a `save_pretrained` folder (safetensors).
+
+The folder holds the weights, ``config.json`` and ``preprocessor_config.json``: ``AutoModel`` and
+``AutoImageProcessor`` load it. The attention mode is ``--causal`` / ``--no-causal``, or decided by the checkpoint's
+name (StreamVGGT: causal); the summary line says which, and why.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
+
+from .arguments import check_output_folder, load_config_argument
 
 HELP = "convert an official checkpoint (.pt/.pth/.safetensors or Hub repo id) to a transformers directory"
 
@@ -12,7 +17,7 @@ HELP = "convert an official checkpoint (.pt/.pth/.safetensors or Hub repo id) to
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", help="official checkpoint file, a folder holding one, or a Hub repo id")
     parser.add_argument(
-        "out_dir", help="output directory: safetensors weights, config.json and preprocessor_config.json"
+        "out_dir", help="output folder (new or existing, not a file): weights, config.json, preprocessor_config.json"
     )
     parser.add_argument(
         "--config",
@@ -20,40 +25,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--filename", help="file inside the Hub repo (default: the repo's official file)")
     parser.add_argument("--revision", help="Hub revision")
-    mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--causal", dest="causal", action="store_true", default=None, help="default to frame-causal")
-    mode.add_argument("--bidirectional", dest="causal", action="store_false", help="default to offline VGGT")
+    parser.add_argument(
+        "--causal",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="default attention of the converted model: --causal (StreamVGGT, frame-causal) or --no-causal (VGGT, "
+        "bidirectional); default: causal when the checkpoint's name says StreamVGGT (checkpoints.pth, 'streamvggt')",
+    )
     parser.add_argument("--max-shard-size", default="5GB", help="shard size for save_pretrained")
 
 
-def load_config_argument(value: str | None) -> dict | None:
-    if value is None:
-        return None
-    if os.path.isfile(value):
-        with open(value) as handle:
-            return json.load(handle)
-    try:
-        return json.loads(value)
-    except json.JSONDecodeError as error:
-        raise ValueError(f"--config must be a JSON file or a JSON object, got {value!r} ({error})") from None
+def causal_choice(flag: bool | None, source: str) -> tuple[bool, str]:
+    """The attention mode and the sentence explaining it: the flag when given, else the checkpoint's name."""
+    from ..conversion import default_causal
+
+    if flag is not None:
+        return flag, "as --causal asked" if flag else "as --no-causal asked"
+    causal, reason = default_causal(source)
+    override = "--no-causal if it is a VGGT checkpoint" if causal else "--causal if it is a StreamVGGT checkpoint"
+    return causal, f"{reason}; pass {override}"
 
 
 def run(args: argparse.Namespace) -> int:
-    from streamcache_vggt import convert_official_checkpoint
+    from ..checkpoints import resolve_checkpoint_file
+    from ..conversion import convert_official_checkpoint
 
+    # Everything that can be checked without the weights is checked first, so nothing is written on a bad input.
+    out_dir = check_output_folder(args.out_dir, "OUT_DIR")
     config = load_config_argument(args.config)
-    if config is not None:
-        config.pop("model_type", None)
-        config.pop("transformers_version", None)
+    source = resolve_checkpoint_file(args.checkpoint, args.filename, args.revision)
+    causal, reason = causal_choice(args.causal, source)
     model = convert_official_checkpoint(
-        args.checkpoint,
-        config=config,
-        filename=args.filename,
-        revision=args.revision,
-        causal=args.causal,
-        save_directory=args.out_dir,
-        max_shard_size=args.max_shard_size,
+        source, config=config, causal=causal, save_directory=out_dir, max_shard_size=args.max_shard_size
     )
     num_parameters = sum(p.numel() for p in model.parameters())
-    print(f"wrote {args.out_dir} ({num_parameters:,} parameters, causal={model.config.causal})")
+    mode = "frame-causal (StreamVGGT)" if causal else "bidirectional (VGGT)"
+    print(f"wrote {out_dir} ({num_parameters:,} parameters)")
+    print(f"attention: {mode}, causal={causal}: {reason}")
     return 0

@@ -128,7 +128,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
     from ..loading import autocast_context, load_model, parse_dtype, resolve_device
     from ..pipeline_streamvggt import StreamingReconstructionPipeline
-    from .convert import load_config_argument
+    from .arguments import load_config_argument
 
     # Validate everything cheap before loading the model.
     formats = parse_formats(args.export)
