@@ -311,6 +311,17 @@ def test_unreachable_hub_uses_the_cached_file_with_one_warning(fixture_weights, 
     assert (out / "model.safetensors").is_file() and f"wrote {out}" in completed.stdout
 
 
+def test_hub_warnings_are_printed_once():
+    # huggingface_hub has its own stderr handler; the CLI's root handler must not print its records a second time.
+    script = (
+        "import logging; from streamcache_vggt.cli.main import _configure_logging; _configure_logging(False); "
+        "logging.getLogger('huggingface_hub.file_download').warning('hub-warning-probe')"
+    )
+    completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=240)
+    assert completed.returncode == 0, completed.stderr
+    assert completed.stderr.count("hub-warning-probe") == 1, completed.stderr
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # --debug
 # ----------------------------------------------------------------------------------------------------------------
