@@ -15,7 +15,8 @@ allocated device memory during each variant's steps (`torch.accelerator.max_memo
 float32 weights, the aggregator under autocast, the heads in float32.
 
 "compiled" uses ``model.stream(..., compile=True)`` where `stream` has that option, and otherwise wraps the model's
-``forward`` in `torch.compile` here (said in the output); graphs, graph breaks and recompilations are counted.
+``forward`` in `torch.compile` here (said in the output); frame compilations, graphs, graph breaks and hits of
+Dynamo's recompile limit are counted.
 
 Writes ``throughput_<size>.md`` (the table), ``throughput_<size>.png`` (latency over the stream) and
 ``throughput_<size>.json`` (every per-frame number) to ``--out-dir``. ``--compare-src DIR`` adds, in the same
@@ -328,7 +329,10 @@ def run(args) -> dict:
         compile_stats = {
             "graphs": int(counters["stats"]["unique_graphs"]),
             "graph_breaks": int(sum(counters["graph_break"].values())),
-            "recompilations": max(0, int(counters["stats"]["unique_graphs"]) - int(counters["frames"]["ok"])),
+            "frames_compiled": int(counters["frames"]["ok"]),  # every (re)compilation of a Python frame
+            "recompile_limit_hits": int(
+                sum(count for reason, count in counters["unimplemented"].items() if "recompile limit" in reason)
+            ),
             "how": "stream(compile=True)" if native_compile else "torch.compile(model.forward) in this benchmark",
         }
     return {
@@ -399,8 +403,9 @@ def markdown(result: dict) -> str:
     if result["compile"]:
         stats = result["compile"]
         lines.append(
-            f"compiled: {stats['how']}; {stats['graphs']} graph(s), {stats['graph_breaks']} graph break(s), "
-            f"{stats['recompilations']} recompilation(s)."
+            f"compiled: {stats['how']}; {stats['frames_compiled']} frame compilation(s), {stats['graphs']} graph(s), "
+            f"{stats['graph_breaks']} graph break(s), {stats['recompile_limit_hits']} recompile-limit hit(s) (the "
+            "frame then runs eagerly)."
         )
     lines += [
         "",
@@ -410,7 +415,7 @@ def markdown(result: dict) -> str:
     ]
     for row in result["summary"]:
         lines.append(
-            f"| {row['variant']} | {row['frames_per_s']:.2f} | {_ms(row['p50_ms'])} | {_ms(row['p90_ms'])} "
+            f"| {row['variant']} | {row['frames_per_s']:.3g} | {_ms(row['p50_ms'])} | {_ms(row['p90_ms'])} "
             f"| {_ms(row['p99_ms'])} | {_ms(row['max_ms'])} | {_ms(row['first_frame_ms'])} "
             f"| {_ms(row['frame_10_ms'])} | {_ms(row['cpu_p50_ms'])} | {_mb(row['cache_bytes'])} "
             f"| {row['stored_tokens']:,} "
