@@ -65,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=_size, default=None, help="rendered WxH (default: the model's img_size, 4:3)")
     parser.add_argument("--yaw-rate", type=float, default=2.0, help="camera yaw per frame in degrees")
     parser.add_argument("--budgets", type=_numbers, default=[2, 4, 8, 16], help="budgets in frames per layer")
+    parser.add_argument("--methods", default=None,
+                        help="main-table rows, ';'-separated labels (default all: evict (ffn); evict (clces); merge; "
+                        "hybrid (ffn); hybrid (clces); OVGGT)")
     parser.add_argument("--sweep-budget", type=float, default=4, help="budget of the sweeps and camera study")
     parser.add_argument("--sweeps", default="all",
                         help="sweeps to run: all, none, or a comma list of merge_ratio, clces_lambda, clces_window, "
@@ -72,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--camera-frames", type=lambda text: _numbers(text, int), default=[],
                         help="camera-cache study: entries per camera cache, e.g. 8,24,96,1000")
     parser.add_argument("--no-recall", action="store_true", help="skip the attention-recall replay")
+    parser.add_argument("--recall-groups", default="main,merge_ratio",
+                        help="row groups replayed for attention recall (main and sweep names)")
     parser.add_argument("--recon-stride", type=int, default=5, help="frame stride of the reconstruction metrics")
     parser.add_argument("--pixel-stride", type=int, default=2, help="pixel stride of the reconstruction metrics")
     parser.add_argument("--recon-backend", choices=("open3d", "numpy"), default="open3d")
@@ -94,10 +99,12 @@ def main(argv: list[str] | None = None) -> int:
             yaw_rate_deg=args.yaw_rate,
             budgets=args.budgets,
             sweep_budget=args.sweep_budget,
+            methods=None if args.methods is None else [label.strip() for label in args.methods.split(";")],
             sweeps={"all": True, "none": False}.get(args.sweeps) if args.sweeps in ("all", "none")
             else [group.strip() for group in args.sweeps.split(",") if group.strip()],
             camera_frames=args.camera_frames,
             attention_recall=not args.no_recall,
+            recall_groups=[group.strip() for group in args.recall_groups.split(",") if group.strip()],
             recon_stride=args.recon_stride,
             pixel_stride=args.pixel_stride,
             recon_backend=args.recon_backend,

@@ -39,9 +39,18 @@ from ..compress_base import MERGED, PROTECTED, RETAINED, Compressor
 from ..configuration_streamvggt import StreamCacheConfig
 from ..model_rope import RotaryPositionEmbedding2D
 
-__all__ = ["AttentionRecall", "ShadowCache"]
+__all__ = ["AttentionRecall", "ShadowCache", "attention_weights"]
 
 _DROPPED = -1
+
+
+def attention_weights(query: torch.Tensor, rope, keys: torch.Tensor) -> torch.Tensor:
+    """Softmax attention weights ``[B, H, N, T]`` of a global block from its normalised (pre-RoPE) queries
+    ``[B, H, N, D]``, its ``(cos, sin)`` RoPE tables and every key it attends to ``[B, H, T, D]`` (SDPA's scale)."""
+    if rope is not None:
+        query = RotaryPositionEmbedding2D.rotate(query, *rope)
+    logits = query.float() @ keys.float().transpose(-1, -2) / math.sqrt(query.shape[-1])
+    return torch.softmax(logits, dim=-1)
 
 
 class _RecordingCompressor:
@@ -220,28 +229,28 @@ class AttentionRecall:
         def hook(module, args, output):
             rope = args[1] if len(args) > 1 else None
             query = self._queries.pop(index)
-            if rope is not None:
-                query = RotaryPositionEmbedding2D.rotate(query, *rope)
             layer = self._full_cache.layers[index]
             keys = layer.stored_keys()  # [1, H, T, D]: every earlier frame plus this one
-            new_tokens = query.shape[2]
-            past = keys.shape[2] - new_tokens
+            past = keys.shape[2] - query.shape[2]
             if past <= 0:
                 return
-            weights = torch.softmax(
-                (query.float() @ keys.float().transpose(-1, -2)) / math.sqrt(query.shape[-1]), dim=-1
-            )  # [1, H, N, T]
+            weights = attention_weights(query, rope, keys)  # [1, H, N, T]
             past_weights = weights[..., :past]
-            past_mass = past_weights.sum(-1).clamp_min(1e-30)  # [1, H, N]
+            past_mass = past_weights.sum(-1, keepdim=True).clamp_min(1e-30)  # [1, H, N, 1]
             meta = layer.meta
-            for shadow in self.shadows:
-                ids = shadow.token_ids(meta.frame[0, :past], meta.token[0, :past])
-                kept, retained = shadow.kept_mask(index, ids)
-                kept_mass = past_weights @ kept.to(past_weights.dtype)  # [1, H, N]
-                retained_mass = past_weights @ retained.to(past_weights.dtype)
-                shadow.recall_sum[index] += float(1.0 - (past_mass - kept_mass).mean())
-                shadow.cache_recall_sum[index] += float((kept_mass / past_mass).mean())
-                shadow.retained_recall_sum[index] += float((retained_mass / past_mass).mean())
+            ids = self.shadows[0].token_ids(meta.frame[0, :past], meta.token[0, :past]) if self.shadows else None
+            # One matmul for every shadow: columns (kept, retained) per shadow.
+            masks = [mask for shadow in self.shadows for mask in shadow.kept_mask(index, ids)]
+            if not masks:
+                return
+            mass = past_weights @ torch.stack(masks, dim=1).to(past_weights.dtype)  # [1, H, N, 2 * shadows]
+            recall = (1.0 - (past_mass - mass[..., 0::2])).mean(dim=(0, 1, 2))
+            cache_recall = (mass[..., 0::2] / past_mass).mean(dim=(0, 1, 2))
+            retained_recall = (mass[..., 1::2] / past_mass).mean(dim=(0, 1, 2))
+            for position, shadow in enumerate(self.shadows):
+                shadow.recall_sum[index] += float(recall[position])
+                shadow.cache_recall_sum[index] += float(cache_recall[position])
+                shadow.retained_recall_sum[index] += float(retained_recall[position])
                 shadow.frames_measured[index] += 1
 
         return hook

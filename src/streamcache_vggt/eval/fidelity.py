@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from ..cache_budget import anchor_share
-from ..configuration_streamvggt import StreamCacheConfig
+from ..configuration_streamvggt import DEFAULT_CAMERA_FRAMES, StreamCacheConfig
 from .attention_recall import AttentionRecall
 from .long_sequences import REVISIT_PATHS, LongSequence, make_long_sequence
 from .metrics import align_trajectory, depth_metrics, evaluate_reconstruction, evaluate_trajectory, evaluate_video_depth
@@ -147,15 +147,20 @@ def build_variants(
     sweep_budget: float,
     sweeps: bool | Sequence[str] = True,
     camera_frames: Sequence[int] = (),
+    methods: Sequence[str] | None = None,
 ) -> list[Variant]:
     """Every row: ``none``, :data:`MAIN_METHODS` x ``budgets``, the :data:`SWEEPS` (all, none, or the named
-    groups) and the camera study."""
+    groups) and the camera study. ``methods`` restricts the main rows to some labels of :data:`MAIN_METHODS`."""
+    methods = list(MAIN_METHODS) if methods is None else list(methods)
+    unknown_methods = sorted(set(methods) - set(MAIN_METHODS))
+    if unknown_methods:
+        raise ValueError(f"Unknown methods {unknown_methods}; known: {', '.join(MAIN_METHODS)}.")
 
     def variant(label: str, group: str, budget: float | None, options: Mapping[str, Any], camera=None) -> Variant:
         return Variant(label, group, budget, tuple(sorted(options.items())), camera)
 
     rows = [variant("none", "main", None, {"compressor": "none"})]
-    rows += [variant(label, "main", budget, options) for budget in budgets for label, options in MAIN_METHODS.items()]
+    rows += [variant(label, "main", budget, MAIN_METHODS[label]) for budget in budgets for label in methods]
     base = MAIN_METHODS[_SWEEP_BASE]
     groups = {group for group, _, _ in SWEEPS} if sweeps is True else set(sweeps or ())
     unknown = sorted(groups - {group for group, _, _ in SWEEPS})
@@ -205,12 +210,17 @@ class FidelityConfig:
         Budgets in frames per layer for the main table.
     sweep_budget : float
         Budget of the sweeps and of the camera study.
+    methods : sequence of str, optional
+        Main-table rows (labels of :data:`MAIN_METHODS`; default all).
     sweeps : bool or sequence of str
         Run the paper's sweeps (``True``: all; or the group names of :data:`SWEEPS`).
     camera_frames : sequence of int
         Entries per camera cache for the camera-budget study (empty: no study).
     attention_recall : bool
-        Replay every bounded setting on the full-cache run and measure attention recall.
+        Replay bounded settings on the full-cache run and measure attention recall.
+    recall_groups : sequence of str
+        The row groups replayed for attention recall (``"main"``, sweep groups); each replayed setting costs about
+        a quarter of a streamed run's time.
     recon_stride, pixel_stride : int
         Frame and pixel subsampling of the reconstruction metrics.
     recon_backend : {"open3d", "numpy"}
@@ -231,9 +241,11 @@ class FidelityConfig:
     revisit_min_gap: int = 10
     budgets: Sequence[float] = (2, 4, 8, 16)
     sweep_budget: float = 4
+    methods: Sequence[str] | None = None
     sweeps: bool | Sequence[str] = True
     camera_frames: Sequence[int] = ()
     attention_recall: bool = True
+    recall_groups: Sequence[str] = ("main", "merge_ratio")
     recon_stride: int = 5
     pixel_stride: int = 2
     recon_backend: str = "open3d"
@@ -463,11 +475,12 @@ def evaluate_sequence(
     recall = None
     if config.attention_recall:
         # Camera-study rows change nothing in the global caches: replay only the distinct global settings.
-        camera_free = {signature_of[v.run_key] for v in variants if v.camera_frames is None}
+        wanted = {signature_of[v.run_key] for v in variants if v.camera_frames is None and v.group in
+                  config.recall_groups}
         replay = {
             signature: resolve_cache_config(model.config.cache_config, None, **options)
             for signature, options in options_by_signature.items()
-            if signature != none_signature and signature in camera_free
+            if signature != none_signature and signature in wanted
         }
         recall = AttentionRecall(model, replay)
 
@@ -753,7 +766,7 @@ def run_fidelity(config: FidelityConfig, model, state=None) -> FidelityResult:
         device = torch.device("cpu")  # as the evaluation runner: "cpu:0" and "cpu" must give the same numbers
     model = model.to(device).eval()
     width, height = config.image_size or default_image_size(model.config)
-    variants = build_variants(config.budgets, config.sweep_budget, config.sweeps, config.camera_frames)
+    variants = build_variants(config.budgets, config.sweep_budget, config.sweeps, config.camera_frames, config.methods)
     specs = config.sequence_specs()
     out_dir = Path(config.out_dir) if config.out_dir is not None else None
     _check_settings(model, variants, (height, width), config.num_frames)
@@ -769,6 +782,7 @@ def run_fidelity(config: FidelityConfig, model, state=None) -> FidelityResult:
                                           yaw_rate_deg=config.yaw_rate_deg, min_gap=config.revisit_min_gap)
             logger.info("[process %d] %s (%d/%d)", state.process_index, sequence.name, index + 1, len(specs))
             outcome = evaluate_sequence(model, sequence, variants, config)
+            outcome["process_index"] = state.process_index
         for item in _gather(outcome, state):
             if item is None:
                 continue
@@ -786,6 +800,8 @@ def run_fidelity(config: FidelityConfig, model, state=None) -> FidelityResult:
     grid = (height // patch, width // patch)
     resolved = _resolved_options(model, next(v for v in variants if v.label == _SWEEP_BASE), grid, config.num_frames)
     caches, entries = _camera_caches(model.config, model.config.cache_config)
+    camera_budget = model.config.cache_config.camera_budget
+    camera_frames = DEFAULT_CAMERA_FRAMES if camera_budget is None else camera_budget // (caches * entries)
     settings = {
         "model": getattr(model, "name_or_path", "") or type(model).__name__,
         "sequences": ", ".join(record["sequence"] for record in records)
@@ -796,9 +812,8 @@ def run_fidelity(config: FidelityConfig, model, state=None) -> FidelityResult:
         "budgets (frames per layer)": ", ".join(f"{b:g}" for b in config.budgets),
         "sweep budget (frames per layer)": config.sweep_budget,
         f"budget of {config.sweep_budget:g} frames (tokens)": resolved.get("budget"),
-        "camera caches": f"{caches} x {entries} entries per frame, camera_budget "
-        f"{model.config.cache_config.camera_budget} (= {model.config.cache_config.camera_budget // (caches * entries)} "
-        "frames each) unless a camera-study row says otherwise",
+        "camera caches": f"{caches} caches x {entries} entries per frame, camera_budget {camera_budget} "
+        f"(= {camera_frames} frames each) unless a camera-study row says otherwise",
         "reconstruction": f"every {config.recon_stride}th frame, every {config.pixel_stride}th pixel, Umeyama Sim(3) "
         f"+ ICP 0.1, {config.recon_backend}",
         "device / processes": f"{device} / {state.num_processes}",
