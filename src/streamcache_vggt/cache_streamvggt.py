@@ -22,7 +22,7 @@ from .compress_base import COMPRESSORS, PROTECTED, RETAINED, Compressor
 from .compress_evict import EvictCompressor
 from .compress_hybrid import HybridCompressor
 from .compress_merge import MergeCompressor
-from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
+from .configuration_streamvggt import DEFAULT_CAMERA_FRAMES, StreamCacheConfig, StreamVGGTConfig
 from .score_base import MIN_MASS, SCORERS, ScoringContext, hybrid_ranking, key_diversity, smooth_patch_scores
 from .score_clces import CLCESScorer
 from .score_ffn_norm import FFNNormScorer  # noqa: F401  (registers scorer "ffn"; also ships the file to the Hub)
@@ -217,6 +217,8 @@ class StreamVGGTCache(Cache):
 
     @property
     def camera_layer_budget(self) -> int:
+        if self.cache_config.camera_budget is None:  # scales with the model: a fixed number of frames per cache
+            return DEFAULT_CAMERA_FRAMES * self.camera.entries_per_frame
         return self.cache_config.camera_budget // self.camera.num_caches
 
     def _check_camera_budget(self, grid: tuple[int, int]) -> None:

@@ -19,6 +19,10 @@ KNOWN_COMPRESSORS = ("none", "evict", "merge", "hybrid")
 KNOWN_SCORERS = ("ffn", "clces")
 KNOWN_BUDGET_ALLOCATIONS = ("uniform", "dynamic")
 KNOWN_CAMERA_CACHE_MODES = ("exact", "reference")
+# Frames every camera-head cache keeps when `camera_budget` is None: the total then scales with the model's camera
+# head (iterations x trunk blocks caches). One camera entry per frame is tiny next to a frame of global tokens
+# (VGGT-1B: 256 frames x 16 caches = 33 MB in bf16, 4 % of the default global budget); see docs/cache.md.
+DEFAULT_CAMERA_FRAMES = 256
 
 
 def _require(condition: bool, field: str, message: str) -> None:
@@ -47,7 +51,8 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_eta (`float`, defaults to 0.05): fraction of an anchor's tokens protected (by depth confidence).
     anchor_max (`int`, defaults to 3): maximum number of history anchors (0 disables dynamic anchors).
     anchor_min_interval (`int`, defaults to 100): minimum number of frames between two anchors.
-    camera_budget (`int`, defaults to 384): tokens over all camera-head caches.
+    camera_budget (`int`, *optional*): tokens over all camera-head caches (`camera_budget // num_caches` each). The
+        default `None` scales with the model: every camera cache keeps `DEFAULT_CAMERA_FRAMES` (256) frames.
     track_window (`int`, defaults to 16): frames the streaming tracker sees per step (query frame included); the
         window bounds tracking memory.
     camera_cache_mode (`str`, defaults to `"exact"`): `"exact"` (one camera cache per refinement iteration,
@@ -73,7 +78,7 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_eta: float = 0.05
     anchor_max: int = 3
     anchor_min_interval: int = 100
-    camera_budget: int = 384
+    camera_budget: int | None = None
     track_window: int = 16
     camera_cache_mode: str = "exact"
 
@@ -91,7 +96,11 @@ class StreamCacheConfig(PreTrainedConfig):
             f"{self.camera_cache_mode!r}; known: {KNOWN_CAMERA_CACHE_MODES}",
         )
         _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
-        _require(self.camera_budget > 0, "camera_budget", f"{self.camera_budget}; expected a positive number")
+        _require(
+            self.camera_budget is None or self.camera_budget > 0,
+            "camera_budget",
+            f"{self.camera_budget}; expected a positive number or None (scale with the model)",
+        )
         _require(self.track_window >= 2, "track_window", f"{self.track_window}; expected >= 2 (query frame + one)")
         _require(self.budget_temperature > 0, "budget_temperature", f"{self.budget_temperature}; expected > 0")
         _require(self.clces_window >= 1, "clces_window", f"{self.clces_window}; expected >= 1")
