@@ -24,7 +24,7 @@ from .cache_policies import COMPRESSORS
 from .cache_token_meta import TokenMeta
 from .compress_base import PROTECTED, RETAINED, Compressor, TriageResult
 from .compress_evict import EvictCompressor
-from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
+from .configuration_streamvggt import DEFAULT_CAMERA_FRAMES, StreamCacheConfig, StreamVGGTConfig
 from .score_base import MIN_MASS
 from .score_ranking import TokenRanker
 
@@ -126,6 +126,8 @@ class StreamVGGTCache(Cache):
 
     @property
     def camera_layer_budget(self) -> int:
+        if self.cache_config.camera_budget is None:  # scales with the model: a fixed number of frames per cache
+            return DEFAULT_CAMERA_FRAMES * self.camera.entries_per_frame
         return self.cache_config.camera_budget // self.camera.num_caches
 
     def _check_camera_budget(self) -> None:

@@ -21,6 +21,11 @@ from .registry import Registry
 if TYPE_CHECKING:
     from .loss_vggt import LossSettings
 
+# Frames every camera-head cache keeps when `camera_budget` is None: the total then scales with the model's camera
+# head (iterations x trunk blocks caches). One camera entry per frame is tiny next to a frame of global tokens
+# (VGGT-1B: 256 frames x 16 caches = 33 MB in bf16, 4 % of the default global budget); see docs/cache.md.
+DEFAULT_CAMERA_FRAMES = 256
+
 
 def _require(condition: bool, field: str, message: str) -> None:
     """Raise a `ValueError` that names the offending field (configs never use `assert`)."""
@@ -56,7 +61,8 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_eta (`float`, defaults to 0.05): fraction of an anchor's tokens protected (by depth confidence).
     anchor_max (`int`, defaults to 3): maximum number of history anchors (0 disables dynamic anchors).
     anchor_min_interval (`int`, defaults to 100): minimum number of frames between two anchors.
-    camera_budget (`int`, defaults to 384): tokens over all camera-head caches.
+    camera_budget (`int`, *optional*): tokens over all camera-head caches (`camera_budget // num_caches` each). The
+        default `None` scales with the model: every camera cache keeps `DEFAULT_CAMERA_FRAMES` (256) frames.
     track_window (`int`, defaults to 16): frames the streaming tracker sees per step (query frame included); the
         window bounds tracking memory.
     camera_cache_mode (`str`, defaults to `"exact"`): `"exact"` (one camera cache per refinement iteration,
@@ -82,7 +88,7 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_eta: float = 0.05
     anchor_max: int = 3
     anchor_min_interval: int = 100
-    camera_budget: int = 384
+    camera_budget: int | None = None
     track_window: int = 16
     camera_cache_mode: str = "exact"
 
@@ -96,7 +102,11 @@ class StreamCacheConfig(PreTrainedConfig):
             f"{self.camera_cache_mode!r}; known: {list(CAMERA_CACHE_MODES)}",
         )
         _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
-        _require(self.camera_budget > 0, "camera_budget", f"{self.camera_budget}; expected a positive number")
+        _require(
+            self.camera_budget is None or self.camera_budget > 0,
+            "camera_budget",
+            f"{self.camera_budget}; expected a positive number or None (scale with the model)",
+        )
         _require(self.track_window >= 2, "track_window", f"{self.track_window}; expected >= 2 (query frame + one)")
         _require(self.budget_temperature > 0, "budget_temperature", f"{self.budget_temperature}; expected > 0")
         _require(self.clces_window >= 1, "clces_window", f"{self.clces_window}; expected >= 1")
@@ -371,6 +381,11 @@ class StreamVGGTConfig(PreTrainedConfig):
             (2 * self.embed_dim) % self.camera_num_heads == 0,
             "camera_num_heads",
             f"camera head width 2*embed_dim = {2 * self.embed_dim} is not divisible by {self.camera_num_heads}",
+        )
+        _require(
+            self.img_size % self.patch_size == 0,
+            "img_size",
+            f"{self.img_size} is not a multiple of patch_size {self.patch_size} (frames must tile into patches)",
         )
         _require(
             self.patch_embed_img_size % self.patch_size == 0,

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from ..configuration_streamvggt import KNOWN_COMPRESSORS
+from ..cache_policies import COMPRESSORS
 from .inputs import DEMO_SEQUENCE_FRAMES, InputError, open_demo_sequence, open_uploads, user_message
 from .runner import EXPORT_FILES, LAYER_TABLE_HEADERS, RunOptions, check_input_size, stream_reconstruction
 
@@ -201,7 +201,7 @@ def build_app(
                 )
                 with gr.Group():
                     compressor = gr.Dropdown(
-                        [MODEL_DEFAULT, *KNOWN_COMPRESSORS],
+                        [MODEL_DEFAULT, *COMPRESSORS.names()],
                         value=config.cache_config.compressor,
                         label="Compressor",
                         info="none keeps every token; evict, merge and hybrid keep the cache within the budget",

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ..configuration_streamvggt import KNOWN_COMPRESSORS
+from ..cache_policies import COMPRESSORS
 from ..visualization import render_triage_map
 from .figures import cache_chart, depth_image, enlarge, write_preview_glb
 from .inputs import InputError
@@ -89,8 +89,8 @@ class RunOptions:
     dtype: torch.dtype = torch.float32
 
     def __post_init__(self) -> None:
-        if self.compressor is not None and self.compressor not in KNOWN_COMPRESSORS:
-            raise InputError(f"Unknown compressor {self.compressor!r}; choose one of {', '.join(KNOWN_COMPRESSORS)}.")
+        if self.compressor is not None and self.compressor not in COMPRESSORS:
+            raise InputError(f"Unknown compressor {self.compressor!r}; choose one of {', '.join(COMPRESSORS.names())}.")
         if self.budget is not None and self.budget < 1:
             raise InputError(f"The cache budget must be a positive number of tokens, got {self.budget}.")
         if self.refresh_every < 1:
