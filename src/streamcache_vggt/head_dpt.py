@@ -151,10 +151,10 @@ class DPTScratch(nn.Module):
 
     def fuse(self, stages: list[torch.Tensor]) -> torch.Tensor:
         layer1, layer2, layer3, layer4 = (
-            self.layer1_rn(stages[0]),
-            self.layer2_rn(stages[1]),
-            self.layer3_rn(stages[2]),
-            self.layer4_rn(stages[3]),
+            self.layer1_rn(stages[0]),  # type: ignore[operator]  # registered by name
+            self.layer2_rn(stages[1]),  # type: ignore[operator]  # registered by name
+            self.layer3_rn(stages[2]),  # type: ignore[operator]  # registered by name
+            self.layer4_rn(stages[3]),  # type: ignore[operator]  # registered by name
         )
         fused = self.refinenet4(layer4, size=layer3.shape[2:])
         fused = self.refinenet3(fused, layer3, size=layer2.shape[2:])
@@ -195,7 +195,10 @@ class DPTHead(nn.Module):
     def forward(
         self, aggregated_tokens: tuple[torch.Tensor | None, ...], image_size: tuple[int, int], patch_start_idx: int
     ):
-        batch, frames = aggregated_tokens[self.layers_read[0]].shape[:2]
+        first = aggregated_tokens[self.layers_read[0]]
+        if first is None:
+            raise ValueError(f"the DPT head reads aggregator layer {self.layers_read[0]}, which was not kept")
+        batch, frames = first.shape[:2]
         chunk = self.settings.frames_chunk_size
         if frames <= chunk:
             return self._forward_frames(aggregated_tokens, image_size, patch_start_idx, slice(None))

@@ -224,7 +224,7 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
             if cache is not None:
                 raise ValueError("labels cannot be combined with a streaming cache; train on whole clips")
             losses = vggt_loss(output, labels, self.config.loss_settings)
-            output.loss = losses.pop("loss")  # type: ignore[assignment]
+            output.loss = losses.pop("loss")
             output.loss_dict = {key: value.detach() for key, value in losses.items()}
         if cache is not None:
             cache.end_step(frames)

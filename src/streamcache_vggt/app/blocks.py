@@ -271,7 +271,7 @@ def build_app(
             max_frames_value: float,
             input_size_value: float,
             conf_value: str,
-            request: gr.Request,
+            request: gr.Request,  # type: ignore[name-defined]  # gradio is imported lazily in build_app
             progress=gr.Progress(),
         ) -> Iterator[tuple]:
             session = getattr(request, "session_hash", None) or "no-session"

@@ -261,14 +261,17 @@ def stream_reconstruction(
     if isinstance(frames, (list, tuple)):
         frames = iter(frames)  # a list would make the pipeline eager; an iterator streams
     results = pipe(frames, **options.cache_options())
-    cache = pipe.session.cache
+    session = pipe.session
+    if session is None:  # the pipeline opens its session when the first frame arrives
+        raise InputError("The upload held no readable frame.")
+    cache = session.cache
     num_layers = len(cache.layers)
     triage_layer = num_layers // 2 if options.triage_layer is None else options.triage_layer
     if not 0 <= triage_layer < num_layers:
         raise InputError(f"The triage layer must be in [0, {num_layers - 1}], got {triage_layer}.")
     cache.triage_layer = triage_layer
-    compressor = pipe.session.cache_config.compressor
-    budget = pipe.session.cache_config.budget
+    compressor = session.cache_config.compressor
+    budget = session.cache_config.budget
 
     collected: dict[str, list] = {name: [] for name in (*PREDICTION_FIELDS, "image", "name", "timestamp")}
     # The preview keeps every `step`-th pixel so that a refresh reads about 4x the cap of points at most.

@@ -172,7 +172,7 @@ def _run(args: argparse.Namespace) -> int:
                     )
                 for name in collected:
                     collected[name].append(result[name])
-                cache_bytes = pipe.session.cache.memory_bytes()
+                cache_bytes = pipe.session.cache.memory_bytes()  # type: ignore[union-attr]  # open after a frame
                 peak_cache_bytes = max(peak_cache_bytes, cache_bytes)
                 if recorder is not None:
                     recorder.log_frame(result)
@@ -196,7 +196,7 @@ def _run(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     files = export_reconstruction(recon, out_dir, formats=formats, conf_threshold=conf_threshold)
 
-    compressor = pipe.session.cache_config.compressor
+    compressor = pipe.session.cache_config.compressor  # type: ignore[union-attr]  # open after a frame
     print(
         f"reconstructed {frames} frames in {elapsed:.2f} s ({frames / max(elapsed, 1e-9):.2f} frames/s mean) on "
         f"{device.type}, {args.dtype}, compressor {compressor}"

@@ -182,7 +182,8 @@ def budget_tokens(cache_config: StreamCacheConfig, num_layers: int, frames: floa
                   patch_start_idx: int) -> int:
     """Total ``budget`` for ``frames`` frames per layer (see the module docstring)."""
     tokens_per_frame = patch_start_idx + grid[0] * grid[1]
-    per_layer = math.ceil(frames * tokens_per_frame) + cache_config.anchor_max * anchor_share(cache_config, grid)
+    anchors = cache_config.anchor_max * anchor_share(cache_config.anchor_eta, grid)
+    per_layer = math.ceil(frames * tokens_per_frame) + anchors
     return num_layers * per_layer
 
 

@@ -110,8 +110,8 @@ def align_depth(
         scale = scale.clamp(min=_MIN_SCALE)
         return scale * pred, {"s_init": scale_init, "s": float(scale)}
 
-    scale_init = _lower_median(gt) / _lower_median(pred)
-    scale = torch.tensor(float(scale_init), dtype=torch.float32, requires_grad=True)
+    median_ratio = _lower_median(gt) / _lower_median(pred)
+    scale = torch.tensor(float(median_ratio), dtype=torch.float32, requires_grad=True)
     shift = torch.tensor(0.0, dtype=torch.float32, requires_grad=True)
     optimizer = torch.optim.Adam([scale, shift], lr=_ADAM_LR, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0)
     previous_loss: float | None = None
@@ -127,7 +127,7 @@ def align_depth(
                 break
             previous_loss = current
     scale, shift = scale.detach(), shift.detach()
-    info = {"s_init": float(scale_init), "s": float(scale), "t": float(shift), "adam_iterations_run": iterations}
+    info = {"s_init": float(median_ratio), "s": float(scale), "t": float(shift), "adam_iterations_run": iterations}
     return scale * pred + shift, info
 
 
