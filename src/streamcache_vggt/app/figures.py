@@ -139,7 +139,9 @@ def cache_chart(
 def enlarge(image: Image.Image, width: int = DISPLAY_WIDTH) -> Image.Image:
     """Enlarge a small picture by a whole factor (nearest neighbour, so patches stay crisp) to about ``width``."""
     factor = max(1, round(width / image.width))
-    return image if factor == 1 else image.resize((image.width * factor, image.height * factor), Image.Resampling.NEAREST)
+    if factor == 1:
+        return image
+    return image.resize((image.width * factor, image.height * factor), Image.Resampling.NEAREST)
 
 
 def write_preview_glb(
