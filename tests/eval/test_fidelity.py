@@ -101,8 +101,9 @@ def test_budget_holding_the_stream_gives_exactly_none(result):
         assert entry["revisit"] == none["revisit"], label
         assert entry["per_frame"] == none["per_frame"], label
         assert entry["drift"] == {"depth": 0.0, "world_points": 0.0, "pose_enc": 0.0}, label
-        assert entry["recall"]["recall"] == entry["recall"]["cache_recall"] == 1.0, label
-        assert entry["recall"]["retained_recall"] == 1.0, label
+        # Nothing is dropped: every share is 1 up to the float64 rounding of the per-layer ratios' mean.
+        for share in ("recall", "cache_recall", "retained_recall"):
+            assert entry["recall"][share] == pytest.approx(1.0, abs=1e-8), (label, share)
     # A real budget changes the outputs and drops attention mass.
     small = _entry(outcome, "evict (ffn)", 2)
     assert small["drift"]["depth"] > 0 and small["overall"] != none["overall"]
