@@ -236,17 +236,22 @@ class AttentionRecall:
                 return
             weights = attention_weights(query, rope, keys)  # [1, H, N, T]
             past_weights = weights[..., :past]
-            past_mass = past_weights.sum(-1, keepdim=True).clamp_min(1e-30)  # [1, H, N, 1]
             meta = layer.meta
             ids = self.shadows[0].token_ids(meta.frame[0, :past], meta.token[0, :past]) if self.shadows else None
-            # One matmul for every shadow: columns (kept, retained) per shadow.
-            masks = [mask for shadow in self.shadows for mask in shadow.kept_mask(index, ids)]
-            if not masks:
+            # One matmul for every shadow, columns (kept, retained, dropped) per shadow. The past mass is kept +
+            # dropped (not a separate sum), so nothing dropped gives exactly 1 whatever the float rounding.
+            columns = []
+            for shadow in self.shadows:
+                kept, retained = shadow.kept_mask(index, ids)
+                columns += [kept, retained, ~kept]
+            if not columns:
                 return
-            mass = past_weights @ torch.stack(masks, dim=1).to(past_weights.dtype)  # [1, H, N, 2 * shadows]
-            recall = (1.0 - (past_mass - mass[..., 0::2])).mean(dim=(0, 1, 2))
-            cache_recall = (mass[..., 0::2] / past_mass).mean(dim=(0, 1, 2))
-            retained_recall = (mass[..., 1::2] / past_mass).mean(dim=(0, 1, 2))
+            mass = past_weights @ torch.stack(columns, dim=1).to(past_weights.dtype)  # [1, H, N, 3 * shadows]
+            kept_mass, retained_mass, dropped_mass = mass[..., 0::3], mass[..., 1::3], mass[..., 2::3]
+            past_mass = (kept_mass + dropped_mass).clamp_min(1e-30)
+            recall = 1.0 - dropped_mass.mean(dim=(0, 1, 2))
+            cache_recall = (kept_mass / past_mass).mean(dim=(0, 1, 2))
+            retained_recall = (retained_mass / past_mass).mean(dim=(0, 1, 2))
             for position, shadow in enumerate(self.shadows):
                 shadow.recall_sum[index] += float(recall[position])
                 shadow.cache_recall_sum[index] += float(cache_recall[position])
