@@ -18,8 +18,8 @@ import torch
 from streamcache_vggt.eval.fidelity import (
     MAIN_METHODS,
     FidelityConfig,
-    build_variants,
     budget_tokens,
+    build_variants,
     run_fidelity,
 )
 
