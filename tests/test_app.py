@@ -529,7 +529,7 @@ def test_depth_image_colours_inverse_depth_with_turbo():
 def test_cli_defaults_to_the_demo_model_through_the_clis_model_loading(model, monkeypatch, capsys):
     import gradio as gr
 
-    from streamcache_vggt.cli import model_loading
+    from streamcache_vggt import loading as model_loading
 
     args = build_parser().parse_args(["app"])
     assert (args.model, args.host, args.port, args.share, args.device) == ("demo", "127.0.0.1", 7860, False, "auto")

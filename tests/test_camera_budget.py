@@ -1,4 +1,4 @@
-"""The camera-cache budget: the default scales with the model's camera head (a fixed number of frames per cache)."""
+"""The camera-cache budget: 384 tokens by default (cache spec); `None` scales with the camera head (frames per cache)."""
 
 from __future__ import annotations
 
@@ -9,13 +9,13 @@ from streamcache_vggt.cache_streamvggt import StreamVGGTCache
 from streamcache_vggt.configuration_streamvggt import DEFAULT_CAMERA_FRAMES
 
 
-def test_default_keeps_the_same_frames_in_every_camera_cache(tiny_config):
+def test_none_keeps_the_same_frames_in_every_camera_cache(tiny_config):
     caches = tiny_config.camera_trunk_depth * tiny_config.camera_iterations
-    assert StreamCacheConfig().camera_budget is None
-    exact = StreamVGGTCache(tiny_config, StreamCacheConfig(compressor="evict"))
+    assert StreamCacheConfig().camera_budget == 384  # the spec's default
+    exact = StreamVGGTCache(tiny_config, StreamCacheConfig(compressor="evict", camera_budget=None))
     assert exact.camera.num_caches == caches and exact.camera_layer_budget == DEFAULT_CAMERA_FRAMES == 256
     # "reference" mode: one cache per trunk block holding every iteration's entry of a frame.
-    reference = StreamVGGTCache(tiny_config, StreamCacheConfig(compressor="evict", camera_cache_mode="reference"))
+    reference = StreamVGGTCache(tiny_config, StreamCacheConfig(compressor="evict", camera_cache_mode="reference", camera_budget=None))
     assert reference.camera_layer_budget == DEFAULT_CAMERA_FRAMES * tiny_config.camera_iterations
     # An explicit total is still split over the caches, as before.
     explicit = StreamVGGTCache(tiny_config, StreamCacheConfig(compressor="evict", camera_budget=96))
@@ -30,5 +30,5 @@ def test_camera_budget_must_be_positive_or_none():
 def test_saved_configs_keep_their_camera_budget(tmp_path):
     StreamCacheConfig(camera_budget=384).save_pretrained(tmp_path)
     assert StreamCacheConfig.from_pretrained(tmp_path).camera_budget == 384
-    StreamCacheConfig().save_pretrained(tmp_path)
+    StreamCacheConfig(camera_budget=None).save_pretrained(tmp_path)
     assert StreamCacheConfig.from_pretrained(tmp_path).camera_budget is None

@@ -61,8 +61,9 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_eta (`float`, defaults to 0.05): fraction of an anchor's tokens protected (by depth confidence).
     anchor_max (`int`, defaults to 3): maximum number of history anchors (0 disables dynamic anchors).
     anchor_min_interval (`int`, defaults to 100): minimum number of frames between two anchors.
-    camera_budget (`int`, *optional*): tokens over all camera-head caches (`camera_budget // num_caches` each). The
-        default `None` scales with the model: every camera cache keeps `DEFAULT_CAMERA_FRAMES` (256) frames.
+    camera_budget (`int`, *optional*, defaults to 384): tokens over all camera-head caches (`camera_budget //
+        num_caches` each; 384 is the default fixed by the cache spec). `None` scales with the model instead: every
+        camera cache keeps `DEFAULT_CAMERA_FRAMES` (256) frames (see docs/cache.md, camera-cache study).
     track_window (`int`, defaults to 16): frames the streaming tracker sees per step (query frame included); the
         window bounds tracking memory.
     camera_cache_mode (`str`, defaults to `"exact"`): `"exact"` (one camera cache per refinement iteration,
@@ -88,7 +89,7 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_eta: float = 0.05
     anchor_max: int = 3
     anchor_min_interval: int = 100
-    camera_budget: int | None = None
+    camera_budget: int | None = 384
     track_window: int = 16
     camera_cache_mode: str = "exact"
 

@@ -61,7 +61,7 @@ def _run(args: argparse.Namespace) -> int:
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     from ..app.blocks import _import_gradio, build_app
     from .convert import load_config_argument
-    from .model_loading import load_model, parse_dtype, resolve_device
+    from ..loading import load_model, parse_dtype, resolve_device
 
     _import_gradio()  # fail before the (possibly long) model load
     device = resolve_device(args.device)
