@@ -1,4 +1,4 @@
-"""The camera-cache budget: 384 tokens by default (cache spec); `None` scales with the camera head (frames per cache)."""
+"""The camera-cache budget: 384 tokens by default (cache spec); `None` scales with the camera head."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ def test_none_keeps_the_same_frames_in_every_camera_cache(tiny_config):
     exact = StreamVGGTCache(tiny_config, StreamCacheConfig(compressor="evict", camera_budget=None))
     assert exact.camera.num_caches == caches and exact.camera_layer_budget == DEFAULT_CAMERA_FRAMES == 256
     # "reference" mode: one cache per trunk block holding every iteration's entry of a frame.
-    reference = StreamVGGTCache(tiny_config, StreamCacheConfig(compressor="evict", camera_cache_mode="reference", camera_budget=None))
+    reference_config = StreamCacheConfig(compressor="evict", camera_cache_mode="reference", camera_budget=None)
+    reference = StreamVGGTCache(tiny_config, reference_config)
     assert reference.camera_layer_budget == DEFAULT_CAMERA_FRAMES * tiny_config.camera_iterations
     # An explicit total is still split over the caches, as before.
     explicit = StreamVGGTCache(tiny_config, StreamCacheConfig(compressor="evict", camera_budget=96))
