@@ -59,14 +59,14 @@ def write_demo_sheet(sequence, prediction: dict, path: str | Path, num_frames: i
     # Trajectory from above (x right, z up in the panel), prediction Sim(3)-aligned to GT.
     aligned, _ = align_trajectory(np.asarray(prediction["cam2world"]), sequence.cam2world)
     gt_xz, pred_xz = sequence.cam2world[:, [0, 2], 3], aligned[:, [0, 2], 3]
-    points = np.concatenate([gt_xz, pred_xz])
-    centre, extent = points.mean(0), max(np.ptp(points, axis=0).max(), 1e-6) * 1.2
+    # Frame the GT path (a degenerate prediction must not shrink it to a dot); the prediction is clipped to the box.
+    centre, extent = gt_xz.mean(0), max(np.ptp(gt_xz, axis=0).max(), 1e-6) * 1.4
     box_x, box_y, box_size = panel + 10, label_h + 10, panel // 2
     draw.rectangle([box_x, box_y, box_x + box_size, box_y + box_size], outline="black")
     draw.text((box_x, 2), "camera path from above", fill="black")
 
     def to_pixel(xz: np.ndarray) -> list[tuple[float, float]]:
-        normalised = (xz - centre) / extent + 0.5
+        normalised = np.clip((xz - centre) / extent + 0.5, 0.0, 1.0)  # a runaway prediction stays in the box
         return [(box_x + u * box_size, box_y + (1 - v) * box_size) for u, v in normalised]
 
     for trajectory, colour in ((gt_xz, (30, 30, 30)), (pred_xz, (220, 40, 40))):
