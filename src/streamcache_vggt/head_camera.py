@@ -24,7 +24,9 @@ class CameraHead(nn.Module):
         self.iterations = settings.iterations
         self.trunk_depth = settings.trunk_depth
         self.token_norm = nn.LayerNorm(dim, eps=settings.block.layer_norm_eps)
-        self.trunk = nn.ModuleList([Block(settings.block, settings.layer_scale_init) for _ in range(settings.trunk_depth)])
+        self.trunk = nn.ModuleList(
+            [Block(settings.block, settings.layer_scale_init) for _ in range(settings.trunk_depth)]
+        )
         self.trunk_norm = nn.LayerNorm(dim, eps=settings.block.layer_norm_eps)
         self.empty_pose_tokens = nn.Parameter(torch.zeros(1, 1, settings.pose_encoding_dim))
         self.embed_pose = nn.Linear(settings.pose_encoding_dim, dim)
