@@ -448,6 +448,44 @@ def test_one_run_per_session_and_other_sessions_wait(server, video, monkeypatch,
     assert named(again.outputs()[-1])["status"].startswith("Done: 1 frames")
 
 
+def test_stop_frees_the_session_and_the_run_folder(server, video, monkeypatch, tmp_path):
+    """Cancelling a run (the Stop button) ends its generator: the session may run again, its folder is gone."""
+    from streamcache_vggt.app import runner
+
+    entered, release = threading.Event(), threading.Event()
+    original = runner.depth_image
+
+    calls = []
+
+    def held_depth_image(*args, **kwargs):
+        calls.append(1)
+        entered.set()
+        release.wait(timeout=120)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "depth_image", held_depth_image)
+    session_client = server["client"](tmp_path)
+    job = submit(session_client, [video], max_frames=NUM_FRAMES)
+    assert entered.wait(timeout=120), "the run never started"
+    assert len(list(server["work_dir"].iterdir())) == 1  # the run's folder
+    # Gradio cancels a run between two steps: the cancel request returns once the current step (held here) ends.
+    stopper = threading.Thread(target=job.cancel)
+    stopper.start()
+    time.sleep(0.5)
+    release.set()
+    stopper.join(timeout=120)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and list(server["work_dir"].iterdir()):
+        time.sleep(0.1)
+    assert list(server["work_dir"].iterdir()) == []
+    assert len(calls) < NUM_FRAMES  # the stream stopped, it did not run to its end
+    assert not any(str(outputs[0]).startswith("Done:") for outputs in job.outputs())
+    monkeypatch.setattr(runner, "depth_image", original)
+    again = submit(session_client, [video], max_frames=1)
+    again.result(timeout=120)
+    assert named(again.outputs()[-1])["status"].startswith("Done: 1 frames")
+
+
 def test_run_guard():
     guard = RunGuard(max_concurrent_runs=2)
     assert guard.claim("a") and not guard.claim("a") and guard.claim("b")

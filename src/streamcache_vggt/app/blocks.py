@@ -256,7 +256,8 @@ def build_app(
                     format="png",
                     interactive=False,
                 )
-                with gr.Accordion("Per-layer numbers", open=False):
+                # Open: Gradio 6 does not render updates of a Dataframe inside a closed accordion when it is opened.
+                with gr.Accordion("Per-layer numbers", open=True):
                     table = gr.Dataframe(headers=LAYER_TABLE_HEADERS, datatype="number", interactive=False)
 
         outputs = [status, scene, depth, triage, chart, table, cache_summary, *downloads.values()]
@@ -317,6 +318,8 @@ def build_app(
 
         def _stream(files, demo, options: RunOptions, run_dir: Path, progress) -> Iterator[tuple]:
             notes: list[str] = []
+            if demo and not demo_sequence:
+                raise InputError("This page does not offer the demo sequence; upload a video or images.")
             if demo:
                 yield (
                     "Preparing the demo sequence (rendered once per input size)...",
