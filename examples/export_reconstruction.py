@@ -2,21 +2,20 @@
 
     python examples/export_reconstruction.py video.mp4 --model converted/streamvggt --out out/ --formats ply,glb,colmap
 
-The library calls behind ``streamcache-vggt reconstruct``, spelled out: stream with the pipeline, collect the
-per-frame results into a `Reconstruction`, export. Works with any local model folder; no network.
+The library calls behind ``streamcache-vggt reconstruct``, spelled out: stream with the pipeline and hand every
+per-frame result to a `StreamingExport`, which writes the per-frame files at once and builds the whole-scene files
+(point cloud, GLB, COLMAP model, ...) from them at the end, so memory does not grow with the video. Works with any
+local model folder; no network. (For predictions already in memory, `Reconstruction` + `export_reconstruction`
+write the same files.)
 """
 
 from __future__ import annotations
 
 import argparse
 
-import numpy as np
-
 from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel
 from streamcache_vggt.cli.model_loading import resolve_device
-from streamcache_vggt.exports import Reconstruction, export_reconstruction
-
-FIELDS = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics")
+from streamcache_vggt.exports import StreamingExport
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -27,6 +26,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--formats", default="ply,glb,colmap,depth,poses")
     parser.add_argument("--conf-threshold", default="50%", help="percentile ('50%%') or absolute value ('3.0')")
     parser.add_argument("--voxel-size", type=float, help="PLY voxel downsampling (model units)")
+    parser.add_argument("--max-points", type=int, default=1_000_000, help="cap of the PLY / GLB point clouds")
     parser.add_argument("--compressor", help="none, evict, merge or hybrid (default: the model's)")
     parser.add_argument("--budget", type=int)
     parser.add_argument("--max-frames", type=int)
@@ -38,24 +38,27 @@ def main(argv: list[str] | None = None) -> None:
     pipe = StreamingReconstructionPipeline(model=model, device=device)
     options = {name: value for name, value in (("compressor", args.compressor), ("budget", args.budget)) if value}
 
-    results = list(pipe(args.input, max_frames=args.max_frames, **options))
-    # Stack the per-frame dicts into one [B=1, S, ...] output, the layout `Reconstruction.from_outputs` reads.
-    outputs = {name: np.stack([result[name] for result in results])[None] for name in FIELDS}
-    timestamps = [result["timestamp"] for result in results]
-    recon = Reconstruction.from_outputs(
-        outputs,
-        np.stack([result["image"] for result in results]),
-        frame_names=[result["name"] for result in results],
-        timestamps=None if None in timestamps else timestamps,
-    )
     threshold = args.conf_threshold if args.conf_threshold.endswith("%") else float(args.conf_threshold)
-    per_format = {"ply": {"voxel_size": args.voxel_size}} if args.voxel_size and "ply" in args.formats else None
-    files = export_reconstruction(recon, args.out, formats=args.formats, conf_threshold=threshold, options=per_format)
-    print(f"{recon.num_frames} frames ({recon.width}x{recon.height}) -> {len(files)} files in {args.out}")
-    for path in files[:20]:
+    formats = args.formats.split(",")
+    per_format = {}
+    if "ply" in formats:
+        per_format["ply"] = {"voxel_size": args.voxel_size, "max_points": args.max_points}
+    if "glb" in formats:
+        per_format["glb"] = {"max_points": args.max_points}
+    export = StreamingExport(args.out, formats=formats, conf_threshold=threshold, options=per_format)
+    export.start()
+    height = width = 0
+    for result in pipe(args.input, max_frames=args.max_frames, **options):
+        export.add_frame(result)  # depth maps, trajectory line, point chunk: written now
+        height, width = result["image"].shape[:2]
+    outcome = export.finish()  # point cloud, GLB, COLMAP, depth PNGs, poses.json: built from the files
+    print(f"{outcome.frames} frames ({width}x{height}) -> {len(outcome.files)} files in {args.out}")
+    for name, message in outcome.failures.items():
+        print(f"  the {name} export failed: {message}")
+    for path in outcome.files[:20]:
         print(f"  {path}")
-    if len(files) > 20:
-        print(f"  ... and {len(files) - 20} more")
+    if len(outcome.files) > 20:
+        print(f"  ... and {len(outcome.files) - 20} more")
 
 
 if __name__ == "__main__":

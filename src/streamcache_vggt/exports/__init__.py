@@ -3,6 +3,8 @@
 >>> recon = Reconstruction.from_outputs(frame_outputs, pixel_values)
 >>> export_reconstruction(recon, "out", formats="ply,glb,colmap,depth,poses", conf_threshold="50%")
 
+A stream too long to hold in memory is exported while it runs with `StreamingExport` (per-frame products as frames
+arrive, whole-scene products from the files at the end); both paths write the same files.
 Conventions, units and file layouts are described in ``docs/exports.md``.
 """
 
@@ -17,10 +19,12 @@ from typing import Any
 
 from .colmap import write_colmap
 from .depth import write_depth
+from .frame_store import FrameStore, StoredReconstruction
 from .glb import write_glb
 from .ply import voxel_downsample, write_ply, write_ply_points
 from .poses import write_poses, write_tum_trajectory
 from .reconstruction import (
+    BaseReconstruction,
     Reconstruction,
     confidence_mask,
     images_to_uint8,
@@ -28,7 +32,8 @@ from .reconstruction import (
     quaternion_to_rotation_matrix,
     rotation_matrix_to_quaternion,
 )
-
+from .selection import PointReservoir, resolve_conf_threshold
+from .streaming import ExportResult, StreamingExport, check_output_dir
 
 logger = logging.getLogger(__name__)
 
@@ -81,8 +86,26 @@ def parse_formats(formats: str | Iterable[str]) -> list[str]:
     return list(dict.fromkeys(names))
 
 
+class ExportError(ValueError):
+    """Some formats failed; the others were written.
+
+    Attributes
+    ----------
+    failures : dict
+        Format name -> the exception it raised.
+    files : list of Path
+        The files of the formats that succeeded.
+    """
+
+    def __init__(self, failures: Mapping[str, BaseException], files: list[Path]) -> None:
+        self.failures = dict(failures)
+        self.files = files
+        details = "; ".join(f"{name}: {error}" for name, error in self.failures.items())
+        super().__init__(f"export of {sorted(self.failures)} failed ({details}); the other formats were written")
+
+
 def export_reconstruction(
-    recon: Reconstruction,
+    recon: BaseReconstruction,
     out_dir: str | os.PathLike[str],
     formats: str | Iterable[str] = "all",
     conf_threshold: float | str | None = None,
@@ -108,6 +131,11 @@ def export_reconstruction(
     -------
     list of Path
         Every file written, in format order.
+
+    Raises
+    ------
+    ExportError
+        When some formats failed: after every other format was written (`ExportError.failures` holds the errors).
     """
     names = parse_formats(formats)
     options = dict(options or {})
@@ -115,27 +143,44 @@ def export_reconstruction(
     if unknown:
         raise ValueError(f"Options given for format(s) {unknown} that are not exported (exporting {names}).")
     written: list[Path] = []
+    failures: dict[str, BaseException] = {}
     for name in names:
         exporter = EXPORTERS[name]
         kwargs = dict(options.get(name, {}))
         if exporter.uses_conf_threshold:
             kwargs.setdefault("conf_threshold", conf_threshold)
-        files = exporter.write(recon, out_dir, **kwargs)
+        try:
+            files = exporter.write(recon, out_dir, **kwargs)
+        except (ValueError, OSError, ImportError, RuntimeError) as error:  # the other formats are still written
+            logger.warning(f"The {name} export failed: {error}")
+            failures[name] = error
+            continue
         logger.info(f"Exported {name}: {len(files)} file(s) under {out_dir}.")
         written.extend(files)
+    if failures:
+        raise ExportError(failures, written)
     return written
 
 
 __all__ = [
     "EXPORTERS",
+    "BaseReconstruction",
+    "ExportError",
+    "ExportResult",
     "Exporter",
+    "FrameStore",
+    "PointReservoir",
     "Reconstruction",
+    "StoredReconstruction",
+    "StreamingExport",
+    "check_output_dir",
     "confidence_mask",
     "export_reconstruction",
     "images_to_uint8",
     "invert_extrinsics",
     "parse_formats",
     "quaternion_to_rotation_matrix",
+    "resolve_conf_threshold",
     "rotation_matrix_to_quaternion",
     "voxel_downsample",
     "write_colmap",

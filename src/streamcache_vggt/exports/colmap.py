@@ -23,12 +23,22 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .reconstruction import Reconstruction, rotation_matrix_to_quaternion
-
+from .reconstruction import BaseReconstruction, rotation_matrix_to_quaternion
 
 logger = logging.getLogger(__name__)
 
 COLMAP_DIRNAME = "colmap"
+COLMAP_IMAGES_DIRNAME = "images"
+COLMAP_SPARSE_DIR = Path("sparse") / "0"
+COLMAP_MODEL_FILES = ("cameras.txt", "images.txt", "points3D.txt")
+
+
+def write_colmap_image(out_dir: str | os.PathLike[str], stem: str, image: np.ndarray) -> Path:
+    """Save one frame (``[H, W, 3]`` uint8) as ``out_dir/colmap/images/<stem>.png`` (a streamed run, per frame)."""
+    path = Path(out_dir) / COLMAP_DIRNAME / COLMAP_IMAGES_DIRNAME / f"{stem}.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(path)
+    return path
 
 
 def _savetxt(handle: io.TextIOBase, rows: np.ndarray, fmt: str, newline: str = "\n") -> None:
@@ -37,7 +47,7 @@ def _savetxt(handle: io.TextIOBase, rows: np.ndarray, fmt: str, newline: str = "
 
 
 def write_colmap(
-    recon: Reconstruction,
+    recon: BaseReconstruction,
     out_dir: str | os.PathLike[str],
     conf_threshold: float | str | None = None,
     source: str = "world_points",
@@ -50,8 +60,8 @@ def write_colmap(
 
     Parameters
     ----------
-    recon : Reconstruction
-        The reconstruction.
+    recon : BaseReconstruction
+        The reconstruction (in memory, or the frames of a streamed run on disk).
     out_dir : str or Path
         Output folder (``colmap/`` is created inside).
     conf_threshold : float, str or None
@@ -74,9 +84,10 @@ def write_colmap(
         The written files.
     """
     root = Path(out_dir) / COLMAP_DIRNAME
-    sparse = root / "sparse" / "0"
+    sparse = root / COLMAP_SPARSE_DIR
     sparse.mkdir(parents=True, exist_ok=True)
-    names = [f"{stem}.png" for stem in recon.file_stems()]
+    stems = recon.file_stems()
+    names = [f"{stem}.png" for stem in stems]
     num_frames = recon.num_frames
     written: list[Path] = []
 
@@ -161,13 +172,9 @@ def write_colmap(
     written.append(path)
 
     if write_images:
-        image_dir = root / "images"
-        image_dir.mkdir(parents=True, exist_ok=True)
-        for index, name in enumerate(names):
-            image_path = image_dir / name
-            Image.fromarray(recon.images[index]).save(image_path)
-            written.append(image_path)
+        for stem, maps in zip(stems, recon.iter_frames(("images",))):
+            written.append(write_colmap_image(out_dir, stem, maps["images"]))
     return written
 
 
-__all__ = ["COLMAP_DIRNAME", "write_colmap"]
+__all__ = ["COLMAP_DIRNAME", "COLMAP_MODEL_FILES", "write_colmap", "write_colmap_image"]

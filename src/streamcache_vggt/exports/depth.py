@@ -13,17 +13,17 @@ Depth is camera z-depth in the reconstruction's unit (VGGT is up to scale: no me
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
-from .reconstruction import Reconstruction, confidence_mask
-
+from .json_lists import write_json_with_frames
+from .reconstruction import BaseReconstruction
 
 logger = logging.getLogger(__name__)
 
@@ -33,28 +33,68 @@ FLOAT_FORMATS = ("npy", "npz")
 _UINT16_MAX = 65535
 
 
+def png_scale_for(max_depth: float | None) -> float:
+    """Largest power of ten with ``max_depth * scale <= 65535`` (1 when there is no valid depth)."""
+    if max_depth is None or not max_depth > 0:
+        return 1.0
+    return float(10.0 ** math.floor(math.log10(_UINT16_MAX / float(max_depth))))
+
+
 def automatic_png_scale(depth: np.ndarray) -> float:
     """Largest power of ten with ``max(depth) * scale <= 65535`` (a round number, so the files are easy to read)."""
     valid = depth[np.isfinite(depth) & (depth > 0)]
-    if valid.size == 0:
-        return 1.0
-    return float(10.0 ** math.floor(math.log10(_UINT16_MAX / float(valid.max()))))
+    return png_scale_for(float(valid.max()) if valid.size else None)
+
+
+def depth_float_files(stem: str, float_format: str) -> list[str]:
+    """File names of one frame's float depth: ``<stem>.npy`` + ``<stem>_conf.npy``, or ``<stem>.npz``."""
+    return [f"{stem}.npy", f"{stem}_conf.npy"] if float_format == "npy" else [f"{stem}.npz"]
+
+
+def write_depth_floats(
+    depth_dir: str | os.PathLike[str], stem: str, depth: np.ndarray, confidence: np.ndarray, float_format: str = "npy"
+) -> list[Path]:
+    """Write one frame's float depth and confidence under ``depth_dir`` (what a streamed run writes per frame)."""
+    if float_format not in FLOAT_FORMATS:
+        raise ValueError(f"`float_format` must be one of {FLOAT_FORMATS}, got {float_format!r}.")
+    depth_dir = Path(depth_dir)
+    names = depth_float_files(stem, float_format)
+    depth, confidence = np.asarray(depth, dtype=np.float32), np.asarray(confidence, dtype=np.float32)
+    if float_format == "npy":
+        np.save(depth_dir / names[0], depth)
+        np.save(depth_dir / names[1], confidence)
+    else:
+        np.savez(depth_dir / names[0], depth=depth, confidence=confidence)
+    return [depth_dir / name for name in names]
+
+
+def read_depth_floats(depth_dir: str | os.PathLike[str], stem: str, float_format: str = "npy") -> dict[str, np.ndarray]:
+    """Read back `write_depth_floats`: ``{"depth": [H, W], "depth_conf": [H, W]}``."""
+    depth_dir = Path(depth_dir)
+    names = depth_float_files(stem, float_format)
+    if float_format == "npy":
+        return {"depth": np.load(depth_dir / names[0]), "depth_conf": np.load(depth_dir / names[1])}
+    with np.load(depth_dir / names[0]) as archive:
+        return {"depth": archive["depth"], "depth_conf": archive["confidence"]}
 
 
 def write_depth(
-    recon: Reconstruction,
+    recon: BaseReconstruction,
     out_dir: str | os.PathLike[str],
     png_scale: float | None = None,
     float_format: str = "npy",
     conf_threshold: float | str | None = None,
     write_png: bool = True,
+    write_floats: bool = True,
 ) -> list[Path]:
     """Export the depth maps of every frame under ``out_dir/depth`` (see the module docstring).
 
+    Frames are read one at a time, so memory does not grow with the number of frames.
+
     Parameters
     ----------
-    recon : Reconstruction
-        The reconstruction.
+    recon : BaseReconstruction
+        The reconstruction (in memory, or the frames of a streamed run on disk).
     out_dir : str or Path
         Output folder (``depth/`` is created inside).
     png_scale : float, optional
@@ -67,6 +107,8 @@ def write_depth(
         files always hold every pixel, with the confidence beside it.
     write_png : bool, default True
         Whether to write the 16-bit PNGs.
+    write_floats : bool, default True
+        Whether to write the float files (a streamed run has written them frame by frame already).
 
     Returns
     -------
@@ -78,37 +120,36 @@ def write_depth(
     depth_dir = Path(out_dir) / DEPTH_DIRNAME
     depth_dir.mkdir(parents=True, exist_ok=True)
     stems = recon.file_stems()
-    scale = automatic_png_scale(recon.depth) if png_scale is None else float(png_scale)
+    scale = png_scale_for(recon.max_valid_depth()) if png_scale is None else float(png_scale)
     if not scale > 0:
         raise ValueError(f"`png_scale` must be > 0, got {png_scale}.")
-
-    valid = np.isfinite(recon.depth) & (recon.depth > 0) & confidence_mask(recon.depth_conf, conf_threshold)
-    scaled = np.round(np.where(valid, recon.depth, 0.0).astype(np.float64) * scale)
-    clipped = int((scaled > _UINT16_MAX).sum())
-    if clipped:
-        logger.warning(f"{clipped} depth values exceed 65535 / {scale:g} and are clipped in the 16-bit PNGs.")
-    png_values = np.clip(scaled, 0, _UINT16_MAX).astype(np.uint16)
+    conf_value = recon.conf_threshold_value(conf_threshold, source="depth") if write_png else None
 
     written: list[Path] = []
-    frames = []
-    for index, stem in enumerate(stems):  # one file per frame; the per-pixel work above is vectorised
-        entry = {"name": recon.frame_names[index], "index": index}
-        if float_format == "npy":
-            np.save(depth_dir / f"{stem}.npy", recon.depth[index])
-            np.save(depth_dir / f"{stem}_conf.npy", recon.depth_conf[index])
-            written += [depth_dir / f"{stem}.npy", depth_dir / f"{stem}_conf.npy"]
-            entry.update(depth=f"{stem}.npy", confidence=f"{stem}_conf.npy")
-        else:
-            np.savez(depth_dir / f"{stem}.npz", depth=recon.depth[index], confidence=recon.depth_conf[index])
-            written.append(depth_dir / f"{stem}.npz")
-            entry.update(depth=f"{stem}.npz", confidence=f"{stem}.npz")
-        if write_png:
-            Image.fromarray(png_values[index]).save(depth_dir / f"{stem}.png")
-            written.append(depth_dir / f"{stem}.png")
-            entry["png"] = f"{stem}.png"
-        frames.append(entry)
+    clipped = 0
 
-    metadata = {
+    def frames() -> Iterator[dict]:
+        """Write each frame's files and yield its entry of depth.json (one frame in memory at a time)."""
+        nonlocal clipped
+        for index, (stem, maps) in enumerate(zip(stems, recon.iter_frames(("depth", "depth_conf")))):
+            entry = {"name": recon.frame_names[index], "index": index}
+            float_names = depth_float_files(stem, float_format)
+            if write_floats:
+                written.extend(write_depth_floats(depth_dir, stem, maps["depth"], maps["depth_conf"], float_format))
+            entry.update(depth=float_names[0], confidence=float_names[-1])
+            if write_png:
+                depth, confidence = maps["depth"], maps["depth_conf"]
+                valid = np.isfinite(depth) & (depth > 0) & np.isfinite(confidence)
+                if conf_value is not None:
+                    valid &= confidence >= np.float64(conf_value)
+                scaled = np.round(np.where(valid, depth, 0.0).astype(np.float64) * scale)
+                clipped += int((scaled > _UINT16_MAX).sum())
+                Image.fromarray(np.clip(scaled, 0, _UINT16_MAX).astype(np.uint16)).save(depth_dir / f"{stem}.png")
+                written.append(depth_dir / f"{stem}.png")
+                entry["png"] = f"{stem}.png"
+            yield entry
+
+    head = {
         "description": "Camera z-depth per frame from streamcache-vggt.",
         "units": "reconstruction units (up to scale; the world frame is the first camera)",
         "png_encoding": "uint16 grayscale, depth = value / scale",
@@ -119,12 +160,22 @@ def write_depth(
         "dtype": "float32",
         "height": recon.height,
         "width": recon.width,
-        "frames": frames,
     }
-    metadata_path = depth_dir / DEPTH_METADATA_FILENAME
-    metadata_path.write_text(json.dumps(metadata, indent=2))
+    metadata_path = write_json_with_frames(depth_dir / DEPTH_METADATA_FILENAME, head, frames())
+    if clipped:
+        logger.warning(f"{clipped} depth values exceed 65535 / {scale:g} and are clipped in the 16-bit PNGs.")
     written.append(metadata_path)
     return written
 
 
-__all__ = ["DEPTH_DIRNAME", "DEPTH_METADATA_FILENAME", "FLOAT_FORMATS", "automatic_png_scale", "write_depth"]
+__all__ = [
+    "DEPTH_DIRNAME",
+    "DEPTH_METADATA_FILENAME",
+    "FLOAT_FORMATS",
+    "automatic_png_scale",
+    "depth_float_files",
+    "png_scale_for",
+    "read_depth_floats",
+    "write_depth",
+    "write_depth_floats",
+]

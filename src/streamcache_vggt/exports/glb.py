@@ -13,8 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .reconstruction import Reconstruction
-
+from .reconstruction import BaseReconstruction
 
 logger = logging.getLogger(__name__)
 
@@ -37,12 +36,12 @@ def _import_trimesh():
     return trimesh
 
 
-def camera_frustums(recon: Reconstruction, depth: float) -> tuple[np.ndarray, np.ndarray]:
+def camera_frustums(recon: BaseReconstruction, depth: float) -> tuple[np.ndarray, np.ndarray]:
     """Frustum meshes of all cameras, in world coordinates.
 
     Parameters
     ----------
-    recon : Reconstruction
+    recon : BaseReconstruction
         Provides ``intrinsics [S, 3, 3]``, the camera poses and the frame size.
     depth : float
         Distance of the frustum's image plane from the camera centre.
@@ -65,7 +64,7 @@ def camera_frustums(recon: Reconstruction, depth: float) -> tuple[np.ndarray, np
 
 
 def write_glb(
-    recon: Reconstruction,
+    recon: BaseReconstruction,
     out_dir: str | os.PathLike[str],
     conf_threshold: float | str | None = None,
     source: str = "world_points",
@@ -78,7 +77,7 @@ def write_glb(
 
     Parameters
     ----------
-    recon : Reconstruction
+    recon : BaseReconstruction
         The reconstruction.
     out_dir : str or Path
         Output folder (created).

@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .reconstruction import Reconstruction
-
+from .reconstruction import BaseReconstruction
 
 logger = logging.getLogger(__name__)
 
@@ -85,7 +84,7 @@ def write_ply_points(path: str | os.PathLike[str], points: np.ndarray, colors: n
 
 
 def write_ply(
-    recon: Reconstruction,
+    recon: BaseReconstruction,
     out_dir: str | os.PathLike[str],
     conf_threshold: float | str | None = None,
     source: str = "world_points",
@@ -97,7 +96,7 @@ def write_ply(
 
     Parameters
     ----------
-    recon : Reconstruction
+    recon : BaseReconstruction
         The reconstruction.
     out_dir : str or Path
         Output folder (created).

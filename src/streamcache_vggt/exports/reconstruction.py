@@ -1,5 +1,10 @@
 """`Reconstruction`: a stream's per-frame predictions as NumPy arrays, plus the geometry the exporters share.
 
+Exporters read a reconstruction through `BaseReconstruction`: the cameras and frame names as ``[S, ...]`` arrays
+(a few hundred bytes per frame) and the per-frame maps one frame at a time (`BaseReconstruction.iter_frames`).
+`Reconstruction` holds everything in memory; `frame_store.StoredReconstruction` reads the frames of a streamed run
+from disk, so that whole-scene exports of a long stream need host memory independent of its length.
+
 Conventions (those of VGGT): ``extrinsics`` are camera-from-world ``[R | t]`` with OpenCV camera axes (x right,
 y down, z forward); the world frame is the camera frame of the stream's first frame; lengths are in the model's
 arbitrary (up-to-scale) unit. Pixel ``(u, v)`` = (column, row) index, the ray of pixel ``(u, v)`` being
@@ -11,17 +16,26 @@ Shape symbols: ``S`` frames, ``H, W`` the model's input size, ``N`` points.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .selection import (
+    PointReservoir,
+    interpolate_percentile,
+    parse_conf_threshold,
+    percentile_position,
+    resolve_conf_threshold,
+)
 
 logger = logging.getLogger(__name__)
 
 POINT_SOURCES = ("world_points", "depth")
+#: Per-frame maps a reconstruction provides through `BaseReconstruction.iter_frames`.
+FRAME_FIELDS = ("images", "depth", "depth_conf", "world_points", "world_points_conf")
 
 
 def _to_numpy(value: Any) -> np.ndarray:
@@ -113,33 +127,190 @@ def confidence_mask(confidence: np.ndarray, threshold: float | str | None = None
     """
     confidence = np.asarray(confidence)
     finite = np.isfinite(confidence)
-    if threshold is None:
+    parsed = parse_conf_threshold(threshold)
+    if parsed is None:
         return finite
-    if isinstance(threshold, str):
-        text = threshold.strip()
-        if not text.endswith("%"):
-            raise ValueError(
-                f"A string confidence threshold must be a percentile such as '50%', got {threshold!r}; pass a "
-                "number for an absolute threshold."
-            )
-        try:
-            percentile = float(text[:-1])
-        except ValueError as error:
-            raise ValueError(f"Cannot parse the percentile in confidence threshold {threshold!r}.") from error
-        if not 0.0 <= percentile <= 100.0:
-            raise ValueError(f"The confidence percentile must lie in [0, 100], got {percentile}.")
-        if not finite.any():
+    if isinstance(parsed, tuple):
+        values = confidence[finite]
+        if values.size == 0:
             return finite
-        value = np.percentile(confidence[finite], percentile)
-    elif isinstance(threshold, (int, float, np.number)) and not isinstance(threshold, bool):
-        value = float(threshold)
+        # The same percentile as `selection.resolve_conf_threshold` over frames: linear interpolation between the
+        # two nearest order statistics (exact; they are found here with a partition, there with a radix select).
+        rank, fraction = percentile_position(values.size, parsed[1])
+        ranks = [rank] if fraction == 0.0 else [rank, rank + 1]
+        partitioned = np.partition(values, ranks)
+        value = interpolate_percentile(partitioned[ranks[0]], partitioned[ranks[-1]], fraction)
     else:
-        raise ValueError(f"`threshold` must be None, a number or a percentile string like '50%', got {threshold!r}.")
-    return finite & (confidence >= value)
+        value = parsed
+    return finite & (confidence >= np.float64(value))
+
+
+def unproject_depth(depth: np.ndarray, intrinsics: np.ndarray, camera_to_world: np.ndarray) -> np.ndarray:
+    """World points ``[H, W, 3]`` (float32) of one ``[H, W]`` depth map, ``[3, 3]`` intrinsics, ``[4, 4]`` pose."""
+    height, width = depth.shape
+    rows, columns = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    pixels = np.stack([columns, rows, np.ones_like(rows)], axis=-1).astype(np.float64)  # [H, W, 3]
+    rays = np.einsum("ij,hwj->hwi", np.linalg.inv(intrinsics), pixels)  # z = 1
+    camera_points = rays * depth[..., None].astype(np.float64)
+    world = np.einsum("ij,hwj->hwi", camera_to_world[:3, :3], camera_points) + camera_to_world[:3, 3]
+    return world.astype(np.float32)
+
+
+class BaseReconstruction:
+    """What the exporters read, whether the frames are in memory (`Reconstruction`) or on disk.
+
+    Subclasses provide ``num_frames``, ``height``, ``width``, ``frame_names`` (``S`` strings), ``timestamps``
+    (``[S]`` or ``None``), ``extrinsics [S, 3, 4]`` and ``intrinsics [S, 3, 3]`` (float64), and `iter_frames`.
+    Everything else (camera poses, file names, confident points, depth range) is computed here frame by frame,
+    so that memory stays bounded by one frame plus the selected points.
+    """
+
+    frame_names: list[str]
+    timestamps: np.ndarray | None
+    extrinsics: np.ndarray
+    intrinsics: np.ndarray
+
+    @property
+    def num_frames(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def height(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def width(self) -> int:
+        raise NotImplementedError
+
+    def iter_frames(self, fields: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
+        """Yield, for each frame in order, a dict of the requested `FRAME_FIELDS` (``images [H, W, 3]`` uint8,
+        ``depth`` / ``depth_conf`` / ``world_points_conf [H, W]`` and ``world_points [H, W, 3]`` float32)."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ geometry
+
+    @property
+    def camera_to_world(self) -> np.ndarray:
+        """``[S, 4, 4]`` world-from-camera matrices (the camera poses)."""
+        return invert_extrinsics(self.extrinsics)
+
+    def iter_point_maps(self, source: str = "world_points", with_images: bool = False) -> Iterator[dict[str, Any]]:
+        """Per frame ``{"points": [H, W, 3], "confidence": [H, W]}`` of a point source (see `confident_points`),
+        plus ``"images"`` (``[H, W, 3]`` uint8) when ``with_images``; one read of each frame."""
+        if source not in POINT_SOURCES:
+            raise ValueError(f"`source` must be one of {POINT_SOURCES}, got {source!r}.")
+        extra = ("images",) if with_images else ()
+        if source == "world_points":
+            for frame in self.iter_frames(("world_points", "world_points_conf", *extra)):
+                frame["points"], frame["confidence"] = frame.pop("world_points"), frame.pop("world_points_conf")
+                yield frame
+        else:
+            camera_to_world = self.camera_to_world
+            for index, frame in enumerate(self.iter_frames(("depth", "depth_conf", *extra))):
+                frame["points"] = unproject_depth(frame.pop("depth"), self.intrinsics[index], camera_to_world[index])
+                frame["confidence"] = frame.pop("depth_conf")
+                yield frame
+
+    def conf_threshold_value(self, conf_threshold: float | str | None, source: str = "world_points") -> float | None:
+        """The absolute confidence a threshold stands for over the whole sequence (see `confidence_mask`)."""
+        if source not in POINT_SOURCES:
+            raise ValueError(f"`source` must be one of {POINT_SOURCES}, got {source!r}.")
+        field = "world_points_conf" if source == "world_points" else "depth_conf"
+        return resolve_conf_threshold(
+            conf_threshold, lambda: (frame[field] for frame in self.iter_frames((field,)))
+        )
+
+    def points_from_depth(self) -> np.ndarray:
+        """Unproject the depth maps with the predicted cameras: ``[S, H, W, 3]`` world points (float32).
+
+        VGGT's "depth + camera" branch, often more accurate than the point head.
+        """
+        return np.stack([frame["points"] for frame in self.iter_point_maps("depth")])
+
+    def confident_points(
+        self,
+        conf_threshold: float | str | None = None,
+        source: str = "world_points",
+        max_points: int | None = None,
+        seed: int = 0,
+    ) -> dict[str, np.ndarray]:
+        """Confident, finite points with their colours and where they come from.
+
+        Memory: one frame plus the selected points (at most ``max_points``), whatever the number of frames.
+
+        Parameters
+        ----------
+        conf_threshold : float, str or None
+            See `confidence_mask` (absolute value, or ``"P%"`` percentile over the whole sequence).
+        source : {"world_points", "depth"}
+            The point head's map (with ``world_points_conf``) or unprojected depth (with ``depth_conf``).
+        max_points : int, optional
+            Keep a uniform random subset of at most this many points (`selection.PointReservoir`, seeded, so
+            exports are reproducible); below the cap every point is kept.
+        seed : int, default 0
+            Seed of the subset.
+
+        Returns
+        -------
+        dict
+            ``points [N, 3] float32``, ``colors [N, 3] uint8``, ``frame [N] int64``, ``pixel [N, 2] int64``
+            (``u, v``) and ``confidence [N] float32``, ordered by frame, then row, then column.
+        """
+        value = self.conf_threshold_value(conf_threshold, source)
+        reservoir = PointReservoir(max_points, seed)
+        for index, frame in enumerate(self.iter_point_maps(source, with_images=True)):
+            points, confidence = frame["points"], frame["confidence"]
+            mask = np.isfinite(confidence) & np.isfinite(points).all(axis=-1)
+            if value is not None:
+                mask &= confidence >= np.float64(value)
+            flat = np.flatnonzero(mask)
+            reservoir.add(
+                points=points.reshape(-1, 3)[flat].astype(np.float32),
+                colors=frame["images"].reshape(-1, 3)[flat],
+                frame=np.full(flat.size, index, dtype=np.int32),
+                pixel=flat.astype(np.int64),
+                confidence=confidence.reshape(-1)[flat].astype(np.float32),
+            )
+        kept = reservoir.result(
+            empty={
+                "points": ((3,), np.dtype(np.float32)),
+                "colors": ((3,), np.dtype(np.uint8)),
+                "frame": ((), np.dtype(np.int32)),
+                "pixel": ((), np.dtype(np.int64)),
+                "confidence": ((), np.dtype(np.float32)),
+            }
+        )
+        if len(kept["points"]) == 0:
+            logger.warning(f"No point passes the confidence threshold {conf_threshold!r} ({source}).")
+        rows, columns = np.divmod(kept["pixel"], self.width)
+        return {
+            "points": kept["points"],
+            "colors": kept["colors"],
+            "frame": kept["frame"].astype(np.int64),
+            "pixel": np.stack([columns, rows], axis=-1).astype(np.int64),
+            "confidence": kept["confidence"],
+        }
+
+    def max_valid_depth(self) -> float | None:
+        """Largest finite positive depth of the sequence (``None`` when there is none)."""
+        largest = None
+        for frame in self.iter_frames(("depth",)):
+            depth = frame["depth"]
+            valid = depth[np.isfinite(depth) & (depth > 0)]
+            if valid.size:
+                largest = float(valid.max()) if largest is None else max(largest, float(valid.max()))
+        return largest
+
+    def file_stems(self) -> list[str]:
+        """Frame names without a directory or image extension, safe to use as file names."""
+        stems = [frame_file_stem(name) for name in self.frame_names]
+        if len(set(stems)) != len(stems):
+            raise ValueError("Frame names collide once their extensions are removed; pass unique `frame_names`.")
+        return stems
 
 
 @dataclass
-class Reconstruction:
+class Reconstruction(BaseReconstruction):
     """Per-frame predictions of one stream, as NumPy arrays (see the module docstring for conventions).
 
     Attributes
@@ -171,7 +342,7 @@ class Reconstruction:
     world_points_conf: np.ndarray
     extrinsics: np.ndarray
     intrinsics: np.ndarray
-    frame_names: list[str] | None = None
+    frame_names: list[str] = None  # type: ignore[assignment]  # None: filled with frame_000000, ... below
     timestamps: np.ndarray | None = None
 
     def __post_init__(self) -> None:
@@ -261,14 +432,15 @@ class Reconstruction:
         if stacked["depth"].ndim == 4 and stacked["depth"].shape[-1] == 1:
             stacked["depth"] = stacked["depth"][..., 0]
 
+        names: Any = None if frame_names is None else list(frame_names)  # None: default names
         return cls(
             images=images_to_uint8(images, batch_index=batch_index),
-            frame_names=None if frame_names is None else list(frame_names),
+            frame_names=names,
             timestamps=None if timestamps is None else np.asarray(timestamps, dtype=np.float64),
             **stacked,
         )
 
-    # ------------------------------------------------------------------ geometry
+    # ------------------------------------------------------------------ frames
 
     @property
     def num_frames(self) -> int:
@@ -282,86 +454,20 @@ class Reconstruction:
     def width(self) -> int:
         return self.images.shape[2]
 
-    @property
-    def camera_to_world(self) -> np.ndarray:
-        """``[S, 4, 4]`` world-from-camera matrices (the camera poses)."""
-        return invert_extrinsics(self.extrinsics)
-
-    def points_from_depth(self) -> np.ndarray:
-        """Unproject the depth maps with the predicted cameras: ``[S, H, W, 3]`` world points (float32).
-
-        VGGT's "depth + camera" branch, often more accurate than the point head.
-        """
-        rows, columns = np.meshgrid(np.arange(self.height), np.arange(self.width), indexing="ij")
-        pixels = np.stack([columns, rows, np.ones_like(rows)], axis=-1).astype(np.float64)  # [H, W, 3]
-        rays = np.einsum("sij,hwj->shwi", np.linalg.inv(self.intrinsics), pixels)  # [S, H, W, 3], z = 1
-        camera_points = rays * self.depth[..., None]
-        camera_to_world = self.camera_to_world
-        world = np.einsum("sij,shwj->shwi", camera_to_world[:, :3, :3], camera_points)
-        return (world + camera_to_world[:, None, None, :3, 3]).astype(np.float32)
-
-    def confident_points(
-        self,
-        conf_threshold: float | str | None = None,
-        source: str = "world_points",
-        max_points: int | None = None,
-        seed: int = 0,
-    ) -> dict[str, np.ndarray]:
-        """Confident, finite points with their colours and where they come from.
-
-        Parameters
-        ----------
-        conf_threshold : float, str or None
-            See `confidence_mask` (absolute value, or ``"P%"`` percentile over the whole sequence).
-        source : {"world_points", "depth"}
-            The point head's map (with ``world_points_conf``) or unprojected depth (with ``depth_conf``).
-        max_points : int, optional
-            Keep a uniform random subset of at most this many points (seeded, so exports are reproducible).
-        seed : int, default 0
-            Seed of the subset.
-
-        Returns
-        -------
-        dict
-            ``points [N, 3] float32``, ``colors [N, 3] uint8``, ``frame [N] int64``, ``pixel [N, 2] int64``
-            (``u, v``) and ``confidence [N] float32``, ordered by frame, then row, then column.
-        """
-        if source == "world_points":
-            points, confidence = self.world_points, self.world_points_conf
-        elif source == "depth":
-            points, confidence = self.points_from_depth(), self.depth_conf
-        else:
-            raise ValueError(f"`source` must be one of {POINT_SOURCES}, got {source!r}.")
-        mask = confidence_mask(confidence, conf_threshold) & np.isfinite(points).all(axis=-1)
-        frame, row, column = np.nonzero(mask)
-        if max_points is not None:
-            if max_points < 1:
-                raise ValueError(f"`max_points` must be >= 1, got {max_points}.")
-            if frame.size > max_points:
-                keep = np.sort(np.random.default_rng(seed).choice(frame.size, size=max_points, replace=False))
-                frame, row, column = frame[keep], row[keep], column[keep]
-        if frame.size == 0:
-            logger.warning(f"No point passes the confidence threshold {conf_threshold!r} ({source}).")
-        return {
-            "points": points[frame, row, column].astype(np.float32),
-            "colors": self.images[frame, row, column],
-            "frame": frame.astype(np.int64),
-            "pixel": np.stack([column, row], axis=-1).astype(np.int64),
-            "confidence": confidence[frame, row, column].astype(np.float32),
-        }
-
-    def file_stems(self) -> list[str]:
-        """Frame names without a directory or image extension, safe to use as file names."""
-        stems = [
-            Path(name).stem if Path(name).suffix.lower() in _IMAGE_SUFFIXES else Path(name).name
-            for name in self.frame_names
-        ]
-        if len(set(stems)) != len(stems):
-            raise ValueError("Frame names collide once their extensions are removed; pass unique `frame_names`.")
-        return stems
+    def iter_frames(self, fields: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
+        unknown = sorted(set(fields) - set(FRAME_FIELDS))
+        if unknown:
+            raise ValueError(f"Unknown frame field(s) {unknown}; known: {FRAME_FIELDS}.")
+        for index in range(self.num_frames):
+            yield {name: getattr(self, name)[index] for name in fields}
 
 
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
+
+
+def frame_file_stem(name: str) -> str:
+    """A frame name without its directory or image extension (``"dir/img_0.jpg"`` -> ``"img_0"``)."""
+    return Path(name).stem if Path(name).suffix.lower() in _IMAGE_SUFFIXES else Path(name).name
 
 
 def images_to_uint8(images: Any, batch_index: int = 0) -> np.ndarray:
@@ -399,11 +505,15 @@ def images_to_uint8(images: Any, batch_index: int = 0) -> np.ndarray:
 
 
 __all__ = [
+    "FRAME_FIELDS",
     "POINT_SOURCES",
+    "BaseReconstruction",
     "Reconstruction",
     "confidence_mask",
+    "frame_file_stem",
     "images_to_uint8",
     "invert_extrinsics",
     "quaternion_to_rotation_matrix",
     "rotation_matrix_to_quaternion",
+    "unproject_depth",
 ]

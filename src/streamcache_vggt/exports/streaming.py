@@ -1,0 +1,333 @@
+"""`StreamingExport`: export a stream while it runs, with host memory independent of its length.
+
+>>> export = StreamingExport("out", formats="ply,poses,depth", conf_threshold="50%")
+>>> export.start()
+>>> for result in pipe("video.mp4"):
+...     export.add_frame(result)          # per-frame products, written now
+>>> outcome = export.finish()             # whole-scene products, built from what is on disk
+
+Per frame, as it arrives: the frame's chunk and record in the `frame_store.FrameStore` (``frames/``), the depth
+export's float maps (``depth/<frame>.npy``), the COLMAP export's image (``colmap/images/<frame>.png``) and one line
+appended to ``trajectory_tum.txt``. At the end, from the files: ``points.ply``, ``scene.glb``, the COLMAP model,
+the depth PNGs and ``depth.json`` (their scale and percentile need the whole sequence), ``poses.json`` (and the TUM
+file, rewritten from the records). Only the selected points (a capped `selection.PointReservoir`) and the cameras
+are held in memory at the end.
+
+A failing format does not stop the others: its error is recorded in the `ExportResult`, the other formats are
+written. Output folders are checked (creatable, writable, not a file) by `check_output_dir` before any frame.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import os
+import tempfile
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .colmap import COLMAP_DIRNAME, COLMAP_IMAGES_DIRNAME, COLMAP_MODEL_FILES, COLMAP_SPARSE_DIR, write_colmap_image
+from .depth import DEPTH_DIRNAME, DEPTH_METADATA_FILENAME, FLOAT_FORMATS, depth_float_files, write_depth_floats
+from .frame_store import FRAMES_DIRNAME, FrameStore
+from .glb import GLB_FILENAME, _import_trimesh
+from .ply import PLY_FILENAME
+from .poses import POSES_FILENAME, TUM_FILENAME, TumTrajectoryWriter
+from .reconstruction import frame_file_stem
+
+logger = logging.getLogger(__name__)
+
+#: Formats whose whole-scene product is a point selection, and so read point chunks.
+POINT_FORMATS = ("ply", "glb", "colmap")
+_FRAME_PATTERNS = {
+    DEPTH_DIRNAME: ("*.npy", "*.npz", "*.png", DEPTH_METADATA_FILENAME),
+    f"{COLMAP_DIRNAME}/{COLMAP_IMAGES_DIRNAME}": ("*.png",),
+    f"{COLMAP_DIRNAME}/{COLMAP_SPARSE_DIR.as_posix()}": COLMAP_MODEL_FILES,
+    FRAMES_DIRNAME: ("*.npz", "*.jsonl", "*.json", "*.safetensors", "*.tmp"),
+}
+
+
+def check_output_dir(path: str | os.PathLike[str]) -> Path:
+    """Check that ``path`` is (or can become) a writable folder, without leaving anything behind.
+
+    Raises a `ValueError` naming the folder when it is an existing file, cannot be created, or is not writable.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"output folder {str(path)!r} is an existing file; expected a folder (existing, or to create)")
+    missing = [parent for parent in (path, *path.parents) if not parent.exists()]
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ValueError(
+            f"cannot create output folder {str(path)!r}: {error.strerror or error}; expected a folder that can be "
+            "created"
+        ) from error
+    try:
+        handle, probe = tempfile.mkstemp(prefix=".write-check-", dir=path)
+        os.close(handle)
+        os.remove(probe)
+    except OSError as error:
+        raise ValueError(
+            f"output folder {str(path)!r} is not writable: {error.strerror or error}; expected a folder this user can "
+            "write to"
+        ) from error
+    finally:
+        for created in missing:  # validation only: the folders are made when the run starts
+            try:
+                created.rmdir()
+            except OSError:
+                break
+    return path
+
+
+@dataclass
+class ExportResult:
+    """What a streamed export wrote.
+
+    Attributes
+    ----------
+    frames : int
+        Frames in the exports.
+    files : list of Path
+        Every output file of the run (per-frame and whole-scene), sorted.
+    failures : dict
+        Format name -> error message, for each format that failed (its other files may be incomplete).
+    """
+
+    frames: int
+    files: list[Path] = field(default_factory=list)
+    failures: dict[str, str] = field(default_factory=dict)
+
+
+class StreamingExport:
+    """Export a stream frame by frame (see the module docstring).
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Output folder (checked with `check_output_dir`).
+    formats : str or iterable of str
+        Names from `EXPORTERS` (``"ply,glb,colmap,depth,poses"`` or ``"all"``).
+    conf_threshold : float, str or None
+        Shared confidence threshold (see `confidence_mask`; percentiles are over the whole stream).
+    options : mapping, optional
+        Per-format keyword arguments of the ``write_*`` functions, e.g. ``{"ply": {"max_points": 10**6}}``;
+        checked now, so a typo fails before the first frame.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | os.PathLike[str],
+        formats: str | Iterable[str] = "ply,poses",
+        conf_threshold: float | str | None = None,
+        options: Mapping[str, Mapping[str, Any]] | None = None,
+    ) -> None:
+        from . import EXPORTERS, parse_formats
+
+        self.out_dir = Path(out_dir)
+        self.formats = parse_formats(formats)
+        self.conf_threshold = conf_threshold
+        self.options = {name: dict((options or {}).get(name, {})) for name in self.formats}
+        unknown = sorted(set(options or {}) - set(self.formats))
+        if unknown:
+            raise ValueError(f"Options given for format(s) {unknown} that are not exported (exporting {self.formats}).")
+        for name, kwargs in self.options.items():
+            accepted = set(inspect.signature(EXPORTERS[name].write).parameters) - {"recon", "out_dir"}
+            bad = sorted(set(kwargs) - accepted)
+            if bad:
+                raise ValueError(f"Unknown option(s) {bad} for the {name} export; accepted: {sorted(accepted)}.")
+        if "glb" in self.formats:
+            _import_trimesh()  # fail before streaming, not after
+        depth_options = self.options.get("depth", {})
+        self.depth_format = depth_options.get("float_format", "npy") if "depth" in self.formats else None
+        if self.depth_format is not None and self.depth_format not in FLOAT_FORMATS:
+            raise ValueError(f"`float_format` must be one of {FLOAT_FORMATS}, got {self.depth_format!r}.")
+        sources = {self.options[name].get("source", "world_points") for name in self.formats if name in POINT_FORMATS}
+        chunk_fields: list[str] = ["images"] if sources else []
+        if "world_points" in sources:
+            chunk_fields += ["world_points", "world_points_conf"]
+        if "depth" in sources:
+            chunk_fields += ["depth", "depth_conf"]
+        self.store = FrameStore(self.out_dir, chunk_fields, self.depth_format)
+        self.failures: dict[str, str] = {}
+        self.frames = 0
+        self._stems: set[str] = set()
+        self._tum: TumTrajectoryWriter | None = None
+
+    # ------------------------------------------------------------------ the output folder
+
+    def output_names(self) -> list[str]:
+        """Top-level files and folders a streamed export may write (any format), relative to the output folder."""
+        names = {PLY_FILENAME, GLB_FILENAME, POSES_FILENAME, TUM_FILENAME, *_FRAME_PATTERNS}
+        names.update(str(self.options.get(name, {}).get("filename", "")) for name in ("ply", "glb"))
+        return sorted({name.split("/")[0] for name in names if name})
+
+    def _our_files(self) -> list[Path]:
+        """Existing files in the output folder that a streamed export writes (of any format)."""
+        files = [self.out_dir / name for name in self.output_names() if (self.out_dir / name).is_file()]
+        for folder, patterns in _FRAME_PATTERNS.items():
+            directory = self.out_dir / folder
+            if directory.is_dir():
+                files += sorted({path for pattern in patterns for path in directory.glob(pattern) if path.is_file()})
+        return sorted(files)
+
+    def existing_outputs(self) -> list[str]:
+        """Names (top-level, relative) of the outputs of a previous run found in the output folder."""
+        return sorted({path.relative_to(self.out_dir).parts[0] for path in self._our_files()})
+
+    def clean(self) -> list[Path]:
+        """Delete the files a streamed export writes (of any format; other files stay) and the folders this leaves
+        empty. Returns the deleted files."""
+        files = self._our_files()
+        for path in files:
+            path.unlink()
+        for folder in sorted(_FRAME_PATTERNS, key=lambda name: -name.count("/")):  # deepest first
+            parts = folder.split("/")
+            for depth in range(len(parts), 0, -1):  # the folder, then its parents inside the output folder
+                directory = self.out_dir.joinpath(*parts[:depth])
+                if directory.is_dir() and not any(directory.iterdir()):
+                    directory.rmdir()
+        return files
+
+    # ------------------------------------------------------------------ streaming
+
+    def start(self, resume_frames: int | None = None) -> dict | None:
+        """Create the output folders and open the per-frame files.
+
+        ``resume_frames=None`` starts a new export; ``resume_frames=n`` continues the export already in the folder
+        after its first ``n`` frames (those of the session being resumed): later frames' files are deleted and the
+        trajectory is rewritten from the kept records. Returns the last kept record (``None``: no frame kept).
+        """
+        check_output_dir(self.out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        last, dropped = self.store.start(resume_frames)
+        for record in dropped:
+            for path in self._frame_files(record["stem"]):
+                path.unlink(missing_ok=True)
+        if "depth" in self.formats:
+            (self.out_dir / DEPTH_DIRNAME).mkdir(exist_ok=True)
+        if "colmap" in self.formats:
+            (self.out_dir / COLMAP_DIRNAME).mkdir(exist_ok=True)
+        if "poses" in self.formats:
+            self._tum = TumTrajectoryWriter(self.out_dir / TUM_FILENAME)
+        self.frames = 0
+        self._stems = set()
+        for record in self.store.iter_records():  # the kept frames: trajectory lines and file names
+            if self._tum is not None:
+                self._tum.append(self._pose_time(record), np.asarray(record["extrinsics"]))
+            self._stems.add(record["stem"])
+            self.frames += 1
+        return last
+
+    def _frame_files(self, stem: str) -> list[Path]:
+        files = []
+        if self.depth_format is not None:
+            files += [self.out_dir / DEPTH_DIRNAME / name for name in depth_float_files(stem, self.depth_format)]
+            files.append(self.out_dir / DEPTH_DIRNAME / f"{stem}.png")
+        files.append(self.out_dir / COLMAP_DIRNAME / COLMAP_IMAGES_DIRNAME / f"{stem}.png")
+        return files
+
+    @staticmethod
+    def _pose_time(record: Mapping[str, Any]) -> float:
+        return float(record["index"] if record["timestamp"] is None else record["timestamp"])
+
+    def add_frame(self, result: Mapping[str, Any]) -> None:
+        """Write one frame's per-frame products, then commit its record.
+
+        ``result`` is a pipeline result: ``frame_index``, ``name``, ``timestamp``, ``source_index``, ``image``,
+        ``depth``, ``depth_conf``, ``world_points``, ``world_points_conf``, ``extrinsics``, ``intrinsics``.
+        """
+        index = self.frames
+        if result.get("frame_index", index) != index:
+            raise ValueError(f"expected stream frame {index} next, got frame {result.get('frame_index')}")
+        needed = ["image", "depth", "depth_conf", "extrinsics", "intrinsics"]
+        if "world_points" in self.store.chunk_fields:
+            needed += ["world_points", "world_points_conf"]
+        missing = [name for name in needed if result.get(name) is None]
+        if missing:
+            raise ValueError(
+                f"the model gives no {missing} output; streamed exports need the camera, depth and point heads"
+            )
+        name = result.get("name") or f"frame_{index:06d}"
+        stem = frame_file_stem(str(name))
+        if stem in self._stems:
+            raise ValueError(f"frame name {name!r} collides with an earlier frame's file name {stem!r}")
+        image = np.asarray(result["image"])
+        arrays = {
+            "images": image,
+            "depth": np.asarray(result["depth"], dtype=np.float32),
+            "depth_conf": np.asarray(result["depth_conf"], dtype=np.float32),
+        }
+        if result.get("world_points") is not None:
+            arrays["world_points"] = np.asarray(result["world_points"], dtype=np.float32)
+            arrays["world_points_conf"] = np.asarray(result["world_points_conf"], dtype=np.float32)
+        self.store.write_chunk(index, arrays)
+
+        extrinsics = np.asarray(result["extrinsics"], dtype=np.float64)
+        record = {
+            "index": index,
+            "source_index": result.get("source_index"),
+            "name": str(name),
+            "stem": stem,
+            "timestamp": None if result.get("timestamp") is None else float(result["timestamp"]),
+            "extrinsics": extrinsics.tolist(),
+            "intrinsics": np.asarray(result["intrinsics"], dtype=np.float64).tolist(),
+            "height": int(image.shape[0]),
+            "width": int(image.shape[1]),
+        }
+        for format_name in self.formats:
+            if format_name in self.failures:
+                continue
+            try:
+                if format_name == "depth":
+                    depth_dir, float_format = self.out_dir / DEPTH_DIRNAME, str(self.depth_format)
+                    write_depth_floats(depth_dir, stem, arrays["depth"], arrays["depth_conf"], float_format)
+                elif format_name == "colmap" and self.options["colmap"].get("write_images", True):
+                    write_colmap_image(self.out_dir, stem, image)
+                elif format_name == "poses" and self._tum is not None:
+                    self._tum.append(self._pose_time(record), extrinsics)
+            except Exception as error:  # one format failing must not stop the others
+                self._fail(format_name, error, f"at frame {index}")
+        self.store.commit(record)
+        self._stems.add(stem)
+        self.frames += 1
+
+    def _fail(self, name: str, error: BaseException, where: str) -> None:
+        message = f"{type(error).__name__}: {error}" if not isinstance(error, (ValueError, OSError)) else str(error)
+        self.failures[name] = message
+        logger.warning(f"The {name} export failed {where}: {message}; the other formats continue.")
+
+    def finish(self) -> ExportResult:
+        """Close the per-frame files and build the whole-scene products from the frames on disk."""
+        from . import EXPORTERS
+
+        self.store.close()
+        if self._tum is not None:
+            self._tum.close()
+            self._tum = None
+        frames = self.store.count_records()
+        if frames:
+            recon = self.store.reconstruction()
+            for name in self.formats:
+                if name in self.failures:
+                    continue
+                exporter = EXPORTERS[name]
+                kwargs = dict(self.options[name])
+                if exporter.uses_conf_threshold:
+                    kwargs.setdefault("conf_threshold", self.conf_threshold)
+                if name == "depth":
+                    kwargs["write_floats"] = False  # written frame by frame
+                elif name == "colmap":
+                    kwargs["write_images"] = False
+                try:
+                    exporter.write(recon, self.out_dir, **kwargs)
+                except Exception as error:  # report it and build the other formats
+                    self._fail(name, error, f"building it from {frames} frames")
+        return ExportResult(frames=frames, files=self._our_files(), failures=dict(self.failures))
+
+
+__all__ = ["POINT_FORMATS", "ExportResult", "StreamingExport", "check_output_dir"]
