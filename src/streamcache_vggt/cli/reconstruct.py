@@ -2,19 +2,51 @@
 
 Example: ``streamcache-vggt reconstruct video.mp4 --model lch01/StreamVGGT --out out/ --export ply,poses``.
 Frames are decoded lazily and streamed through the ``streaming-3d-reconstruction`` pipeline with a bounded KV cache
-(``--compressor`` / ``--budget``); the predictions are exported at the end (``--export``).
+(``--compressor`` / ``--budget``). Per-frame outputs (depth maps, trajectory lines, point chunks) are written as the
+frames arrive; whole-scene outputs (PLY, GLB, COLMAP, depth PNGs, poses.json) are built from them at the end, so
+host memory does not grow with the video. Ctrl-C (or SIGTERM) stops after the current frame, writes the outputs of
+the frames done and exits with status 130; ``--resume`` continues such a run from its last saved session.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import signal
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 HELP = "stream a video / image folder through a (Stream)VGGT model and export point clouds, cameras and depth"
 DEFAULT_EXPORTS = "ply,poses"
+DEFAULT_MAX_POINTS = 1_000_000
+DEFAULT_SAVE_EVERY = 100
+RUN_STATE_FILENAME = "run.json"
+SESSION_FILENAME = "session.safetensors"
+RUN_STATE_VERSION = 1
+EXIT_INTERRUPTED = 130
+#: Options that shape the outputs: a resumed run must be started with the same values.
+RESUME_SETTINGS = (
+    "input",
+    "model",
+    "revision",
+    "config",
+    "compressor",
+    "budget",
+    "stride",
+    "start",
+    "max_frames",
+    "dtype",
+    "mode",
+    "export",
+    "conf_threshold",
+    "max_points",
+    "voxel_size",
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -51,8 +83,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_EXPORTS,
         help=f"comma-separated formats among ply, glb, colmap, depth, poses, or 'all' (default {DEFAULT_EXPORTS})",
     )
+    parser.add_argument(
+        "--max-points",
+        type=int,
+        default=DEFAULT_MAX_POINTS,
+        help=f"at most this many points in points.ply and scene.glb: a seeded uniform subset that bounds the memory "
+        f"of the whole-scene exports (default {DEFAULT_MAX_POINTS:,})",
+    )
+    parser.add_argument("--voxel-size", type=float, help="average the PLY points per voxel of this size (model units)")
     parser.add_argument("--mode", default="crop", choices=("crop", "pad"), help="preprocessing mode (default crop)")
-    parser.add_argument("--on-error", default="raise", choices=("raise", "skip"), help="unreadable image in a folder")
+    parser.add_argument(
+        "--on-error",
+        default="raise",
+        choices=("raise", "skip"),
+        help="an unreadable or odd-sized image in a folder: stop with an error (raise, default) or skip it (skip)",
+    )
+    parser.add_argument(
+        "--save-every",
+        type=int,
+        default=DEFAULT_SAVE_EVERY,
+        help=f"save the streaming session every N frames, for --resume after a crash (default {DEFAULT_SAVE_EVERY}; "
+        "0: only when the run stops early)",
+    )
+    reuse = parser.add_mutually_exclusive_group()
+    reuse.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
+    reuse.add_argument(
+        "--overwrite", action="store_true", help="replace the outputs of a previous run in --out (other files stay)"
+    )
     parser.add_argument("--rerun", metavar="FILE.rrd", help="log every frame to a Rerun recording (needs rerun-sdk)")
     parser.add_argument("--config", help="official checkpoint's architecture: JSON file or object (default VGGT-1B)")
     parser.add_argument("--revision", help="Hub revision of --model")
@@ -91,27 +148,158 @@ def _summarise_files(files: list[Path], out_dir: Path) -> list[str]:
     return [f"{name} ({count} files)" if name.endswith("/") else name for name, count in counts.items()]
 
 
+class StopSignals:
+    """While active: the first SIGINT / SIGTERM asks the run to stop after the current frame; a second one aborts.
+
+    The run checks `received` after every frame, so no file is left half-written by the first signal.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.received: str | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
+            for number in self.SIGNALS:
+                self._previous[number] = signal.signal(number, self._handle)
+        return self
+
+    def _handle(self, number: int, frame: Any) -> None:
+        if self.received is not None:
+            raise KeyboardInterrupt
+        self.received = signal.Signals(number).name
+        print(
+            f"\nstreamcache-vggt reconstruct: {self.received} received: stopping after the current frame and writing "
+            "the outputs of the frames done (send it again to abort)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def __exit__(self, *exc_info: Any) -> None:
+        for number, handler in self._previous.items():
+            signal.signal(number, handler)
+        self._previous.clear()
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         return _run(args)
     except ImportError as error:  # an optional dependency (PyAV, trimesh, pycolmap, rerun-sdk) is missing
         print(f"streamcache-vggt reconstruct: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # before streaming (model loading), or a second Ctrl-C
+        print("streamcache-vggt reconstruct: aborted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The run state in OUT/frames: the settings of the run (checked by --resume) and whether it completed.
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _identity(spec: str | None) -> str | None:
+    """An input or model path as an absolute path (so that resuming from another folder compares equal)."""
+    if spec is None or not os.path.exists(spec):
+        return spec
+    return str(Path(spec).resolve())
+
+
+def run_settings(args: argparse.Namespace, formats: list[str]) -> dict[str, Any]:
+    """The options of this command that shape its outputs (`RESUME_SETTINGS`)."""
+    values = {name: getattr(args, name, None) for name in RESUME_SETTINGS}
+    values.update(input=_identity(args.input), model=_identity(args.model), export=list(formats))
+    return values
+
+
+def _write_run_state(path: Path, settings: dict[str, Any], complete: bool) -> None:
+    temporary = path.with_suffix(".json.tmp")
+    state = {"format_version": RUN_STATE_VERSION, "settings": settings, "complete": complete}
+    temporary.write_text(json.dumps(state, indent=2))
+    os.replace(temporary, path)
+
+
+def _read_run_state(path: Path, out_dir: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ValueError(
+            f"--resume: {str(out_dir)!r} holds no run to resume (no {path.relative_to(out_dir)}); start the run "
+            "without --resume"
+        )
+    try:
+        state = json.loads(path.read_text())
+        settings, complete = state["settings"], bool(state["complete"])
+    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        raise ValueError(
+            f"--resume: {path} is not a readable run state ({error}); start over with --overwrite"
+        ) from None
+    if state.get("format_version") != RUN_STATE_VERSION:
+        raise ValueError(f"--resume: {path} has an unsupported format {state.get('format_version')!r}")
+    return {"settings": settings, "complete": complete}
+
+
+def _check_same_settings(saved: dict[str, Any], current: dict[str, Any], out_dir: Path) -> None:
+    differing = [
+        f"{name} {saved.get(name)!r} (run) vs {current[name]!r} (now)"
+        for name in RESUME_SETTINGS
+        if saved.get(name) != current[name]
+    ]
+    if differing:
+        raise ValueError(
+            f"--resume: the run in {str(out_dir)!r} was started with other options: {'; '.join(differing)}; resume "
+            "with the same options, or start over with --overwrite"
+        )
+
+
+def _save_session(session: Any, path: Path) -> None:
+    temporary = path.with_suffix(".safetensors.tmp")
+    session.save(temporary)
+    os.replace(temporary, path)
+
+
+def result_session(pipe: Any) -> Any:
+    """The session the pipeline is streaming (set by its call)."""
+    if pipe.session is None:
+        raise ValueError("the pipeline has no session: it was not called")
+    return pipe.session
+
+
+def _check_numbers(args: argparse.Namespace) -> None:
+    if args.max_points < 1:
+        raise ValueError(f"--max-points must be >= 1, got {args.max_points}")
+    if args.save_every < 0:
+        raise ValueError(f"--save-every must be >= 0 (0: only when stopped early), got {args.save_every}")
+    if args.voxel_size is not None and not args.voxel_size > 0:
+        raise ValueError(f"--voxel-size must be > 0, got {args.voxel_size}")
+
+
+def _format_options(args: argparse.Namespace, formats: list[str]) -> dict[str, dict[str, Any]]:
+    options: dict[str, dict[str, Any]] = {}
+    if "ply" in formats:
+        options["ply"] = {"max_points": args.max_points, "voxel_size": args.voxel_size}
+    if "glb" in formats:
+        options["glb"] = {"max_points": args.max_points}
+    return options
+
+
+# ---------------------------------------------------------------------------------------------------------------
 
 
 def _run(args: argparse.Namespace) -> int:
-    import numpy as np
+    import torch
 
-    from ..exports import Reconstruction, export_reconstruction, parse_formats
+    from ..exports import StreamingExport, check_output_dir, parse_formats
     from ..frame_sources import open_frame_source
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
     from ..pipeline_streamvggt import StreamingReconstructionPipeline
+    from ..stream_session import StreamVGGTSession
     from .convert import load_config_argument
     from .model_loading import autocast_context, load_model, parse_dtype, resolve_device
 
-    # Validate everything cheap before loading the model.
+    # Validate everything cheap (options, input, output folder) before loading the model.
     formats = parse_formats(args.export)
     conf_threshold = parse_conf_threshold(args.conf_threshold)
+    _check_numbers(args)
     device, dtype = resolve_device(args.device), parse_dtype(args.dtype)
     source = open_frame_source(
         args.input, stride=args.stride, start=args.start, max_frames=args.max_frames, on_error=args.on_error
@@ -121,68 +309,129 @@ def _run(args: argparse.Namespace) -> int:
         from .live_view import require_rerun
 
         require_rerun()  # fail before the (possibly long) model load
+        check_output_dir(Path(os.path.abspath(args.rerun)).parent)
+    out_dir = check_output_dir(args.out)
+    export = StreamingExport(out_dir, formats, conf_threshold, options=_format_options(args, formats))
+    settings = run_settings(args, formats)
+    state_path = export.store.directory / RUN_STATE_FILENAME
+    session_path = export.store.directory / SESSION_FILENAME
+    state = None
+    if args.resume:
+        state = _read_run_state(state_path, out_dir)
+        _check_same_settings(state["settings"], settings, out_dir)
+    else:
+        existing = export.existing_outputs()
+        if existing and not args.overwrite:
+            raise ValueError(
+                f"--out {str(out_dir)!r} already holds the outputs of a previous run ({', '.join(existing)}); pass "
+                "--resume to continue it, --overwrite to replace them (other files stay), or choose another folder"
+            )
 
     model = load_model(args.model, device=device, config=load_config_argument(args.config), revision=args.revision)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=args.mode)
     pipe = StreamingReconstructionPipeline(model=model, image_processor=processor, device=device)
+
+    # A new run, or where the interrupted one stopped: its last saved session and the frames it had recorded.
+    session = None
+    keep: int | None = None
+    if state is not None:
+        if state["complete"]:
+            keep = export.store.count_records()
+        elif session_path.is_file():
+            signature = StreamVGGTSession.saved_signature(session_path) or {}
+            saved_dtype = getattr(torch, signature["dtype"]) if signature.get("dtype") else None
+            session = StreamVGGTSession.load(session_path, model, device=device, dtype=saved_dtype)
+            keep = session.frames_seen
+        else:
+            keep = 0
+            print("no saved session in the run folder: starting again from the first frame", file=sys.stderr)
+    elif args.overwrite:
+        export.clean()
+    last = export.start(resume_frames=keep)
+    kept = export.frames
+    complete = bool(state and state["complete"])
+    _write_run_state(state_path, settings, complete)
+    remaining = None if complete else source
+    if last is not None and not complete:
+        remaining = source.after(last["source_index"], kept)
+        if remaining is None:
+            complete = True
+
     recorder = None
     if args.rerun:
         from .live_view import RerunRecorder
 
         recorder = RerunRecorder(args.rerun, conf_threshold=conf_threshold)
 
-    fields = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics")
-    collected: dict[str, list] = {name: [] for name in (*fields, "image", "name", "timestamp")}
+    streamed = 0
     peak_cache_bytes = 0
-    bar = None
-    if not args.no_progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=source.num_frames, unit="frame", desc="reconstruct", dynamic_ncols=True)
+    stream_error: BaseException | None = None
     started = time.perf_counter()
-    try:
-        with autocast_context(device, dtype):
-            for result in pipe(source, **cache_options):
-                missing = [name for name in fields if result[name] is None]
-                if missing:
-                    raise ValueError(
-                        f"the model has no {missing} output; reconstruct needs the camera, depth and point heads"
-                    )
-                for name in collected:
-                    collected[name].append(result[name])
-                cache_bytes = pipe.session.cache.memory_bytes()
-                peak_cache_bytes = max(peak_cache_bytes, cache_bytes)
-                if recorder is not None:
-                    recorder.log_frame(result)
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(cache=format_bytes(cache_bytes), refresh=False)
-    finally:
-        if bar is not None:
-            bar.close()
-        if recorder is not None:
-            recorder.close()
-    elapsed = time.perf_counter() - started
-    frames = len(collected["depth"])
+    with StopSignals() as stop:
+        bar = None
+        if remaining is not None and not args.no_progress:
+            from tqdm.auto import tqdm
 
-    timestamps = None if any(t is None for t in collected["timestamp"]) else collected["timestamp"]
-    # One "output" holding the whole stream as [B=1, S, ...], the layout `Reconstruction.from_outputs` reads.
-    stacked = {name: np.stack(collected[name])[None] for name in fields}
-    recon = Reconstruction.from_outputs(
-        stacked, np.stack(collected["image"]), frame_names=collected["name"], timestamps=timestamps
-    )
-    out_dir = Path(args.out)
-    files = export_reconstruction(recon, out_dir, formats=formats, conf_threshold=conf_threshold)
+            bar = tqdm(total=remaining.num_frames, unit="frame", desc="reconstruct", dynamic_ncols=True)
+        try:
+            if remaining is not None:
+                stream_options = {"session": session} if session is not None else cache_options
+                with autocast_context(device, dtype):
+                    for result in pipe(remaining, on_error=args.on_error, **stream_options):
+                        export.add_frame(result)
+                        streamed += 1
+                        cache_bytes = result_session(pipe).cache.memory_bytes()
+                        peak_cache_bytes = max(peak_cache_bytes, cache_bytes)
+                        if recorder is not None:
+                            recorder.log_frame(result)
+                        if bar is not None:
+                            bar.update(1)
+                            bar.set_postfix(cache=format_bytes(cache_bytes), refresh=False)
+                        if args.save_every and export.frames % args.save_every == 0:
+                            _save_session(result_session(pipe), session_path)
+                        if stop.received:
+                            break
+                    else:
+                        complete = True
+        except (ValueError, OSError) as error:  # a bad frame mid-stream: keep and export the frames done
+            stream_error = error
+        finally:
+            if bar is not None:
+                bar.close()
+            if recorder is not None:
+                recorder.close()
+        elapsed = time.perf_counter() - started
+        if complete:
+            _write_run_state(state_path, settings, complete=True)
+            session_path.unlink(missing_ok=True)  # nothing left to resume
+        elif pipe.session is not None and pipe.session.frames_seen == export.frames and streamed:
+            _save_session(pipe.session, session_path)  # --resume continues exactly here
+        outcome = export.finish()
 
-    compressor = pipe.session.cache_config.compressor
+    final_session = pipe.session or session
+    compressor = final_session.cache_config.compressor if final_session is not None else "-"
+    resumed = f" (resumed after {kept} frames)" if kept else ""
     print(
-        f"reconstructed {frames} frames in {elapsed:.2f} s ({frames / max(elapsed, 1e-9):.2f} frames/s mean) on "
-        f"{device.type}, {args.dtype}, compressor {compressor}"
+        f"reconstructed {streamed} frames{resumed} in {elapsed:.2f} s ({streamed / max(elapsed, 1e-9):.2f} frames/s "
+        f"mean) on {device.type}, {args.dtype}, compressor {compressor}"
     )
+    if stop.received:
+        print(
+            f"interrupted ({stop.received}) after {outcome.frames} frames: the outputs hold them; continue with "
+            "--resume"
+        )
+    elif stream_error is not None:
+        print(f"stopped by an error after {outcome.frames} frames: the outputs hold them (see the error below)")
     print(f"peak cache memory: {format_bytes(peak_cache_bytes)}")
-    print(f"wrote {len(files)} files under {out_dir}:")
-    for line in _summarise_files(files, out_dir):
+    print(f"wrote {len(outcome.files)} files under {out_dir}:")
+    for line in _summarise_files(outcome.files, out_dir):
         print(f"  {line}")
     if recorder is not None:
         print(f"  Rerun recording: {args.rerun}")
-    return 0
+    for name, message in outcome.failures.items():
+        print(f"streamcache-vggt reconstruct: error: the {name} export failed: {message}", file=sys.stderr)
+    if stream_error is not None:
+        print(f"streamcache-vggt reconstruct: error: {stream_error}", file=sys.stderr)
+    if stop.received:
+        return EXIT_INTERRUPTED
+    return 2 if outcome.failures or stream_error is not None else 0
