@@ -90,7 +90,7 @@ def _parse_options(
     refresh_every: int,
     preview_max_points: int,
 ) -> RunOptions:
-    from ..cli.reconstruct import parse_conf_threshold  # the CLI's parser and message
+    from ..exports.selection import conf_threshold_from_text as parse_conf_threshold  # the CLI's rule and message
 
     def as_int(value: float | None, what: str) -> int | None:
         if value is None or value == "":

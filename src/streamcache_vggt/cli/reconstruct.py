@@ -124,21 +124,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
-def parse_conf_threshold(value: str | None) -> float | str | None:
-    """``"50%"`` stays a percentile string, ``"3"`` becomes ``3.0``, ``"none"`` keeps every point."""
-    if value is None or value.strip().lower() == "none":
-        return None
-    text = value.strip()
-    if text.endswith("%"):
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise ValueError(
-            f"--conf-threshold must be a percentile like '50%' or a number like 3.0, got {value!r}"
-        ) from None
-
-
 def input_size(size: int | None, config) -> int:
     """``--size`` checked against the model (default: its ``img_size``)."""
     if size is None:
@@ -310,6 +295,7 @@ def _run(args: argparse.Namespace) -> int:
     import torch
 
     from ..exports import StreamingExport, check_output_dir, parse_formats
+    from ..exports.selection import conf_threshold_from_text
     from ..frame_sources import open_frame_source
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
     from ..loading import autocast_context, load_model, parse_dtype, resolve_device
@@ -319,7 +305,7 @@ def _run(args: argparse.Namespace) -> int:
 
     # Validate everything cheap (options, input, output folder) before loading the model.
     formats = parse_formats(args.export)
-    conf_threshold = parse_conf_threshold(args.conf_threshold)
+    conf_threshold = conf_threshold_from_text(args.conf_threshold)
     _check_numbers(args)
     device, dtype = resolve_device(args.device), parse_dtype(args.dtype)
     source = open_frame_source(

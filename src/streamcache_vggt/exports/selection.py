@@ -26,6 +26,24 @@ _SIGN = np.uint32(0x80000000)
 KEY_BATCH = 1 << 20
 
 
+def conf_threshold_from_text(value: str | None) -> float | str | None:
+    """A user's ``--conf-threshold`` text (CLI, web demo).
+
+    ``"50%"`` stays a percentile string, ``"3"`` becomes ``3.0``, ``"none"`` keeps every point.
+    """
+    if value is None or value.strip().lower() == "none":
+        return None
+    text = value.strip()
+    if text.endswith("%"):
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(
+            f"--conf-threshold must be a percentile like '50%' or a number like 3.0, got {value!r}"
+        ) from None
+
+
 def parse_conf_threshold(threshold: float | str | None) -> float | None | tuple[str, float]:
     """Validate a confidence threshold: ``None``, an absolute number, or ``("percentile", P)`` for ``"P%"``."""
     if threshold is None:
@@ -254,6 +272,7 @@ __all__ = [
     "PointReservoir",
     "interpolate_percentile",
     "order_statistics",
+    "conf_threshold_from_text",
     "parse_conf_threshold",
     "percentile_position",
     "resolve_conf_threshold",
