@@ -98,11 +98,11 @@ def rgbd_source(spec: str):
 
     layout, _, root = spec.partition(":")
     classes: dict[str, tuple[type, dict]] = {
-        "7scenes": (loaders.SevenScenesDataset, {"kf_every": 1, "split": "all"}),
-        "nrgbd": (loaders.NRGBDDataset, {"kf_every": 1}),
+        "7scenes": (loaders.SevenScenesDataset, {"stride": 1, "split": "all"}),
+        "nrgbd": (loaders.NRGBDDataset, {"stride": 1}),
         "tum": (loaders.TUMRGBDDataset, {"stride": 1, "max_frames": None}),
         "bonn": (loaders.BonnDataset, {"with_poses": True}),
-        "eth3d": (loaders.ETH3DDataset, {"kf_every": 1}),
+        "eth3d": (loaders.ETH3DDataset, {"stride": 1}),
         "kitti": (loaders.KITTIDepthDataset, {}),
     }
     if layout not in classes or not root:

@@ -144,7 +144,7 @@ def stream_sequence(
     }
 
 
-def _cam2world_from_extrinsics(extrinsics: np.ndarray) -> np.ndarray:
+def cam2world_from_extrinsics(extrinsics: np.ndarray) -> np.ndarray:
     """``[N, 3, 4]`` camera-from-world -> ``[N, 4, 4]`` camera-to-world."""
     matrices = np.tile(np.eye(4), (extrinsics.shape[0], 1, 1))
     matrices[:, :3, :4] = extrinsics
@@ -207,7 +207,7 @@ def _pose_inputs(data: SequenceData, prediction: Mapping[str, Any], protocol: Ma
         raise ValueError(f"Sequence {data.name!r} has no GT poses: the pose metrics need them.")
     if len(data) < 3:
         raise ValueError(f"Sequence {data.name!r} has {len(data)} frames; ATE / RPE need at least 3.")
-    return MetricInputs((_cam2world_from_extrinsics(prediction["extrinsics"]), data.cam2world))
+    return MetricInputs((cam2world_from_extrinsics(prediction["extrinsics"]), data.cam2world))
 
 
 #: Metric group -> how its inputs are prepared from the GT and the predictions (the function: ``get_metric(group)``).
