@@ -232,7 +232,7 @@ def test_rgbd_clip_dataset_reads_an_evaluation_layout(tmp_path) -> None:
 
     sequence = make_sequence(6, 28, 42, seed=4)
     write_7scenes_layout(sequence, tmp_path, scene="chess", sequence_name="seq-01")
-    source = SevenScenesDataset(tmp_path, kf_every=1, split="all")
+    source = SevenScenesDataset(tmp_path, stride=1, split="all")
     dataset = RGBDClipDataset(source, clip_frames=3, stride_min=1, stride_max=2, window_step=1)
     assert len(dataset) == (6 - 3 + 1) + (6 - 5 + 1)
     item = dataset[0]
