@@ -105,13 +105,13 @@ def test_a_signal_stops_cleanly_and_resume_gives_the_uninterrupted_outputs(
     assert len((out / "trajectory_tum.txt").read_text().splitlines()) == 1 + 5
     assert len(trimesh.load(out / "points.ply").vertices) > 0
     assert len(list((out / "colmap" / "images").glob("*.png"))) == 5
-    assert session_frames(out / "frames" / "session.safetensors") == 5
+    assert session_frames(out / "frame_store" / "session.safetensors") == 5
 
     monkeypatch.undo()
     assert main(reconstruct(video, model_dir, out, "--export", "all", "--resume")) == 0
     assert f"reconstructed {NUM_FRAMES - 5} frames (resumed after 5 frames)" in capsys.readouterr().out
     assert_same_outputs(uninterrupted, out)  # byte for byte, chunks and run state included
-    assert not (out / "frames" / "session.safetensors").exists()  # nothing left to resume
+    assert not (out / "frame_store" / "session.safetensors").exists()  # nothing left to resume
 
 
 def test_a_crash_resumes_from_the_last_saved_session(model_dir, video, uninterrupted, tmp_path, monkeypatch):
@@ -124,8 +124,8 @@ def test_a_crash_resumes_from_the_last_saved_session(model_dir, video, uninterru
     with pytest.raises(RuntimeError, match="simulated crash"):
         main(reconstruct(video, model_dir, out, "--export", "all", "--save-every", "3"))
     # Frames 0..6 were recorded, but the last session was saved after frame 5 (every 3 frames).
-    assert len((out / "frames" / "frames.jsonl").read_text().splitlines()) == 7
-    assert session_frames(out / "frames" / "session.safetensors") == 6
+    assert len((out / "frame_store" / "frames.jsonl").read_text().splitlines()) == 7
+    assert session_frames(out / "frame_store" / "session.safetensors") == 6
 
     monkeypatch.undo()
     assert main(reconstruct(video, model_dir, out, "--export", "all", "--save-every", "3", "--resume")) == 0
@@ -163,7 +163,7 @@ def test_sigint_to_a_running_process_flushes_every_output(model_dir, tmp_path):
         text=True,
         env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
-    records = out / "frames" / "frames.jsonl"
+    records = out / "frame_store" / "frames.jsonl"
     deadline = time.monotonic() + 300
     while not records.is_file() or records.read_text().count("\n") < 3:
         if process.poll() is not None or time.monotonic() > deadline:
@@ -181,7 +181,7 @@ def test_sigint_to_a_running_process_flushes_every_output(model_dir, tmp_path):
     assert len(list((out / "depth").glob("long_*.png"))) == done == len(list((out / "depth").glob("*_conf.npy")))
     assert len(json.loads((out / "depth" / "depth.json").read_text())["frames"]) == done
     assert len(trimesh.load(out / "points.ply").vertices) > 0
-    assert session_frames(out / "frames" / "session.safetensors") == done
+    assert session_frames(out / "frame_store" / "session.safetensors") == done
 
 
 # ---------------------------------------------------------------------------------------------- output folders
@@ -208,7 +208,8 @@ def test_a_reused_out_is_refused_unless_overwritten(model_dir, video, tmp_path, 
     before = files_of(out)
     assert main(reconstruct(video, model_dir, out, "--export", "ply")) == 2
     error = capsys.readouterr().err
-    assert "already holds the outputs of a previous run (frames, poses.json, scene.glb, trajectory_tum.txt)" in error
+    listed = "(frame_store, poses.json, scene.glb, trajectory_tum.txt)"
+    assert f"already holds the outputs of a previous run {listed}" in error
     assert "--resume" in error and "--overwrite" in error
     assert files_of(out) == before
 
@@ -216,7 +217,7 @@ def test_a_reused_out_is_refused_unless_overwritten(model_dir, video, tmp_path, 
     names = {path.relative_to(out).as_posix() for path in out.rglob("*") if path.is_file()}
     assert {"points.ply", "mine.txt"} <= names
     assert not {"scene.glb", "poses.json", "trajectory_tum.txt"} & names  # the previous run's files are gone
-    assert len((out / "frames" / "frames.jsonl").read_text().splitlines()) == 2
+    assert len((out / "frame_store" / "frames.jsonl").read_text().splitlines()) == 2
 
 
 # ---------------------------------------------------------------------------------------------- failures

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 from test_exports import _synthetic_reconstruction
 
 from streamcache_vggt.exports import (
@@ -132,14 +133,15 @@ def test_streamed_export_writes_the_files_of_the_in_memory_export(recon, tmp_pat
     export_reconstruction(recon, tmp_path / "memory", formats=ALL_FORMATS, conf_threshold="35%", options=options)
     _, outcome = stream_export(recon, tmp_path / "stream", formats=ALL_FORMATS, conf_threshold="35%", options=options)
     assert outcome.failures == {} and outcome.frames == recon.num_frames
-    memory, streamed = relative_files(tmp_path / "memory"), relative_files(tmp_path / "stream", exclude="frames/")
+    memory, streamed = relative_files(tmp_path / "memory"), relative_files(tmp_path / "stream", exclude="frame_store/")
     assert sorted(streamed) == sorted(memory)
     for name, content in memory.items():
         assert streamed[name] == content, name
     assert {path.relative_to(tmp_path / "stream").as_posix() for path in outcome.files} >= set(memory)
-    records = [json.loads(line) for line in (tmp_path / "stream" / "frames" / "frames.jsonl").read_text().splitlines()]
+    records_file = tmp_path / "stream" / "frame_store" / "frames.jsonl"
+    records = [json.loads(line) for line in records_file.read_text().splitlines()]
     assert [record["source_index"] for record in records] == [10, 11, 12]
-    with np.load(tmp_path / "stream" / "frames" / "000001.npz") as chunk:
+    with np.load(tmp_path / "stream" / "frame_store" / "000001.npz") as chunk:
         assert sorted(chunk.files) == ["images", "world_points", "world_points_conf"]  # depth lives in depth/
         np.testing.assert_array_equal(chunk["world_points"], recon.world_points[1])
 
@@ -164,7 +166,7 @@ def test_per_frame_products_are_on_disk_before_the_end(recon, tmp_path):
         "img_0.npy", "img_0_conf.npy", "img_1.npy", "img_1_conf.npy"
     ]
     assert sorted(path.name for path in (tmp_path / "colmap" / "images").iterdir()) == ["img_0.png", "img_1.png"]
-    assert len((tmp_path / "frames" / "frames.jsonl").read_text().splitlines()) == 2
+    assert len((tmp_path / "frame_store" / "frames.jsonl").read_text().splitlines()) == 2
     assert not (tmp_path / "points.ply").exists()  # whole-scene: built at the end
     outcome = export.finish()
     assert outcome.frames == 2 and (tmp_path / "points.ply").is_file()
@@ -172,8 +174,9 @@ def test_per_frame_products_are_on_disk_before_the_end(recon, tmp_path):
 
 
 def test_memory_of_the_whole_scene_exports_does_not_grow_with_the_stream(tmp_path, monkeypatch):
-    """Peak traced allocations for 10 and 60 frames: the point caps are reached early, so only the cameras and
-    names (a few hundred bytes per frame) may add up, never the frames' maps (32 KB per frame here)."""
+    """Peak traced allocations for 10 and 60 frames. The point caps are reached early; what may add up per frame is
+    the cameras, the names and the returned list of files (about 2 KB per frame), never the frames' maps (32 KB per
+    frame here, 4 MB at 518 x 392)."""
     import streamcache_vggt.exports.selection as selection
 
     monkeypatch.setattr(selection, "KEY_BATCH", 4096)  # percentile passes batch 4096 values, not a million
@@ -197,7 +200,7 @@ def test_memory_of_the_whole_scene_exports_does_not_grow_with_the_stream(tmp_pat
 
     small, large = peak(10), peak(60)
     per_frame = (large - small) / 50
-    assert per_frame < 1500, (small, large, per_frame)
+    assert per_frame < 3000, (small, large, per_frame)
 
 
 # ---------------------------------------------------------------------------------------------- failures, folders
@@ -254,16 +257,43 @@ def test_output_folders_are_checked_without_leaving_anything(tmp_path):
     assert not (tmp_path / "new").exists()  # only checked: created when the run starts
 
 
-def test_clean_removes_only_the_files_a_run_writes(recon, tmp_path):
-    stream_export(recon, tmp_path, formats=ALL_FORMATS, conf_threshold="50%")
+@pytest.mark.parametrize("writer", ["streamed", "in memory"])
+def test_clean_removes_only_the_files_a_run_writes(recon, tmp_path, writer):
+    if writer == "streamed":
+        stream_export(recon, tmp_path, formats=ALL_FORMATS, conf_threshold="50%")
+    else:
+        export_reconstruction(recon, tmp_path, formats=ALL_FORMATS, conf_threshold="50%")
+    # Files of someone else, also where the exports write and with the names they use.
     (tmp_path / "notes.txt").write_text("mine")
-    (tmp_path / "depth" / "README").write_text("mine too")
+    np.save(tmp_path / "depth" / "ground_truth_0.npy", np.zeros(3))
+    Image.new("L", (4, 4)).save(tmp_path / "depth" / "ground_truth_0.png")
+    Image.new("L", (4, 4)).save(tmp_path / "colmap" / "images" / "extra.png")
     export = StreamingExport(tmp_path, formats="poses")
-    assert export.existing_outputs() == [
-        "colmap", "depth", "frames", "points.ply", "poses.json", "scene.glb", "trajectory_tum.txt"
-    ]
-    export.clean()
+    expected = ["colmap", "depth", "points.ply", "poses.json", "scene.glb", "trajectory_tum.txt"]
+    assert export.existing_outputs() == sorted(expected + (["frame_store"] if writer == "streamed" else []))
+    deleted = export.clean()
+    assert len(deleted) == len(set(deleted)) > 5 * recon.num_frames
     assert sorted(path.relative_to(tmp_path).as_posix() for path in tmp_path.rglob("*")) == [
-        "depth", "depth/README", "notes.txt"
+        "colmap", "colmap/images", "colmap/images/extra.png",
+        "depth", "depth/ground_truth_0.npy", "depth/ground_truth_0.png", "notes.txt",
     ]
     assert export.existing_outputs() == []
+
+
+def test_json_documents_are_written_frame_by_frame_as_json_dumps_would(tmp_path):
+    from streamcache_vggt.exports.json_lists import write_json_with_frames
+
+    head = {"width": 56, "nested": {"a": [1, 2.5, None]}, "text": "é"}
+    one = [{"index": 0, "matrix": [[1.0, 0.0], [0.0, 1.0]]}]
+    cases = [[], one, [{"index": i, "x": [i, {"y": "z"}]} for i in (0, 1)]]
+    for frames in cases:
+        path = write_json_with_frames(tmp_path / "doc.json", head, iter(frames))
+        assert path.read_text() == json.dumps({**head, "frames": frames}, indent=2)
+
+    def failing():
+        yield {"index": 0}
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        write_json_with_frames(tmp_path / "doc.json", head, failing())
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["doc.json"]  # the previous document, no leftovers

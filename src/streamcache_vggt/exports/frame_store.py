@@ -1,6 +1,6 @@
 """The per-frame store of a streamed run: what whole-scene exports are built from, and what ``--resume`` continues.
 
-Layout, under ``out_dir/frames``:
+Layout, under ``out_dir/frame_store``:
 
 - ``<index:06d>.npz``: one uncompressed chunk per frame holding the maps the whole-scene exports need (the frame's
   colours ``images``, and ``world_points`` / ``world_points_conf`` or ``depth`` / ``depth_conf``, depending on the
@@ -28,7 +28,7 @@ from .depth import DEPTH_DIRNAME, read_depth_floats
 from .reconstruction import FRAME_FIELDS, POINT_SOURCES, BaseReconstruction
 from .selection import resolve_conf_threshold
 
-FRAMES_DIRNAME = "frames"
+FRAMES_DIRNAME = "frame_store"
 RECORDS_FILENAME = "frames.jsonl"
 
 
@@ -37,7 +37,7 @@ def chunk_name(index: int) -> str:
 
 
 class FrameStore:
-    """Writes (and reads back) the per-frame store of a streamed run under ``out_dir/frames``.
+    """Writes (and reads back) the per-frame store of a streamed run under ``out_dir/frame_store``.
 
     Parameters
     ----------

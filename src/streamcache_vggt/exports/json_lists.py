@@ -23,14 +23,18 @@ def write_json_with_frames(
     text = json.dumps({**head, key: _PLACEHOLDER}, indent=2)
     before, after = text.split(json.dumps(_PLACEHOLDER), 1)
     temporary = path.with_name(path.name + ".tmp")
-    with open(temporary, "w") as handle:
-        handle.write(before)
-        empty = True
-        for frame in frames:
-            handle.write(("[\n" if empty else ",\n") + textwrap.indent(json.dumps(frame, indent=2), "    "))
-            empty = False
-        handle.write("[]" if empty else "\n  ]")
-        handle.write(after)
+    try:
+        with open(temporary, "w") as handle:
+            handle.write(before)
+            empty = True
+            for frame in frames:
+                handle.write(("[\n" if empty else ",\n") + textwrap.indent(json.dumps(frame, indent=2), "    "))
+                empty = False
+            handle.write("[]" if empty else "\n  ]")
+            handle.write(after)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
     os.replace(temporary, path)  # never a half-written document
     return path
 

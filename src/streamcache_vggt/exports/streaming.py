@@ -20,6 +20,7 @@ written. Output folders are checked (creatable, writable, not a file) by `check_
 from __future__ import annotations
 
 import inspect
+import json
 import logging
 import os
 import tempfile
@@ -32,7 +33,7 @@ import numpy as np
 
 from .colmap import COLMAP_DIRNAME, COLMAP_IMAGES_DIRNAME, COLMAP_MODEL_FILES, COLMAP_SPARSE_DIR, write_colmap_image
 from .depth import DEPTH_DIRNAME, DEPTH_METADATA_FILENAME, FLOAT_FORMATS, depth_float_files, write_depth_floats
-from .frame_store import FRAMES_DIRNAME, FrameStore
+from .frame_store import FrameStore
 from .glb import GLB_FILENAME, _import_trimesh
 from .ply import PLY_FILENAME
 from .poses import POSES_FILENAME, TUM_FILENAME, TumTrajectoryWriter
@@ -42,12 +43,14 @@ logger = logging.getLogger(__name__)
 
 #: Formats whose whole-scene product is a point selection, and so read point chunks.
 POINT_FORMATS = ("ply", "glb", "colmap")
-_FRAME_PATTERNS = {
-    DEPTH_DIRNAME: ("*.npy", "*.npz", "*.png", DEPTH_METADATA_FILENAME),
-    f"{COLMAP_DIRNAME}/{COLMAP_IMAGES_DIRNAME}": ("*.png",),
-    f"{COLMAP_DIRNAME}/{COLMAP_SPARSE_DIR.as_posix()}": COLMAP_MODEL_FILES,
-    FRAMES_DIRNAME: ("*.npz", "*.jsonl", "*.json", "*.safetensors", "*.tmp"),
-}
+#: Files of the frame store folder (all the run's own: chunks, records, run state, session, unfinished writes).
+_STORE_SUFFIXES = (".npz", ".jsonl", ".json", ".safetensors", ".tmp")
+
+
+def _COLMAP_FOLDERS(out_dir: Path) -> list[Path]:
+    """COLMAP folders, deepest first (removed when a clean leaves them empty)."""
+    root = out_dir / COLMAP_DIRNAME
+    return [root / COLMAP_SPARSE_DIR, root / COLMAP_SPARSE_DIR.parent, root / COLMAP_IMAGES_DIRNAME, root]
 
 
 def check_output_dir(path: str | os.PathLike[str]) -> Path:
@@ -160,37 +163,60 @@ class StreamingExport:
 
     # ------------------------------------------------------------------ the output folder
 
-    def output_names(self) -> list[str]:
-        """Top-level files and folders a streamed export may write (any format), relative to the output folder."""
-        names = {PLY_FILENAME, GLB_FILENAME, POSES_FILENAME, TUM_FILENAME, *_FRAME_PATTERNS}
-        names.update(str(self.options.get(name, {}).get("filename", "")) for name in ("ply", "glb"))
-        return sorted({name.split("/")[0] for name in names if name})
-
     def _our_files(self) -> list[Path]:
-        """Existing files in the output folder that a streamed export writes (of any format)."""
-        files = [self.out_dir / name for name in self.output_names() if (self.out_dir / name).is_file()]
-        for folder, patterns in _FRAME_PATTERNS.items():
-            directory = self.out_dir / folder
-            if directory.is_dir():
-                files += sorted({path for pattern in patterns for path in directory.glob(pattern) if path.is_file()})
-        return sorted(files)
+        """Existing files of the output folder written by a streamed export or `export_reconstruction` (any format).
+
+        Only files known to be outputs: the top-level files, the frame store, and the per-frame files named by a
+        run's manifests (the frame store's records, ``depth/depth.json``, the COLMAP ``images.txt``); a file of
+        someone else in ``depth/`` or ``colmap/images/`` is never listed, whatever its name.
+        """
+        out = self.out_dir
+        names = {PLY_FILENAME, GLB_FILENAME, POSES_FILENAME, TUM_FILENAME}
+        names.update(str(self.options.get(name, {}).get("filename", "")) for name in ("ply", "glb"))
+        files = {out / name for name in names if name}
+        stems: set[str] = set()
+        depth_dir, colmap_dir = out / DEPTH_DIRNAME, out / COLMAP_DIRNAME
+        if self.store.directory.is_dir():
+            files.update(path for path in self.store.directory.iterdir() if path.suffix in _STORE_SUFFIXES)
+            try:
+                stems.update(str(record["stem"]) for record in self.store.iter_records())
+            except (ValueError, KeyError):
+                pass  # garbled records: the other manifests still name the files
+        image_names: set[str] = {f"{stem}.png" for stem in stems}
+        depth_names: set[str] = {f"{stem}.png" for stem in stems}
+        for layout in FLOAT_FORMATS:
+            depth_names.update(name for stem in stems for name in depth_float_files(stem, layout))
+        metadata = depth_dir / DEPTH_METADATA_FILENAME
+        if metadata.is_file():
+            files.add(metadata)
+            try:
+                for entry in json.loads(metadata.read_text()).get("frames", []):
+                    depth_names.update(str(entry[key]) for key in ("depth", "confidence", "png") if key in entry)
+            except (json.JSONDecodeError, AttributeError, TypeError):
+                pass
+        sparse = colmap_dir / COLMAP_SPARSE_DIR
+        files.update(sparse / name for name in COLMAP_MODEL_FILES)
+        if (sparse / "images.txt").is_file():
+            lines = [line.split() for line in (sparse / "images.txt").read_text().splitlines() if line[:1] != "#"]
+            image_names.update(fields[-1] for fields in lines[::2] if len(fields) >= 10)
+        files.update(path.with_name(path.name + ".tmp") for path in list(files))  # an unfinished write
+        files.update(depth_dir / Path(name).name for name in depth_names)
+        files.update(colmap_dir / COLMAP_IMAGES_DIRNAME / Path(name).name for name in image_names)
+        return sorted(path for path in files if path.is_file())
 
     def existing_outputs(self) -> list[str]:
         """Names (top-level, relative) of the outputs of a previous run found in the output folder."""
         return sorted({path.relative_to(self.out_dir).parts[0] for path in self._our_files()})
 
     def clean(self) -> list[Path]:
-        """Delete the files a streamed export writes (of any format; other files stay) and the folders this leaves
-        empty. Returns the deleted files."""
+        """Delete the outputs of a previous run (`_our_files`: of any format; other files stay) and the folders this
+        leaves empty. Returns the deleted files."""
         files = self._our_files()
         for path in files:
             path.unlink()
-        for folder in sorted(_FRAME_PATTERNS, key=lambda name: -name.count("/")):  # deepest first
-            parts = folder.split("/")
-            for depth in range(len(parts), 0, -1):  # the folder, then its parents inside the output folder
-                directory = self.out_dir.joinpath(*parts[:depth])
-                if directory.is_dir() and not any(directory.iterdir()):
-                    directory.rmdir()
+        for folder in (self.store.directory, self.out_dir / DEPTH_DIRNAME, *_COLMAP_FOLDERS(self.out_dir)):
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
         return files
 
     # ------------------------------------------------------------------ streaming
