@@ -276,6 +276,23 @@ def stream_reconstruction(
     collected: dict[str, list] = {name: [] for name in (*PREDICTION_FIELDS, "image", "name", "timestamp")}
     # The preview keeps every `step`-th pixel so that a refresh reads about 4x the cap of points at most.
     pixel_step = 1
+
+    def write_scene(frames_done: int) -> Path:
+        """The point cloud and cameras so far, as a GLB preview named after the frame count."""
+        scene = preview_dir / f"scene_{frames_done:06d}.glb"
+        write_preview_glb(
+            collected["image"],
+            collected["world_points"],
+            collected["world_points_conf"],
+            collected["extrinsics"],
+            collected["intrinsics"],
+            scene,
+            options.conf_threshold,
+            options.preview_max_points,
+            pixel_step,
+        )
+        return scene
+
     peak_cache_bytes = 0
     last_scene: Path | None = None
     started = time.perf_counter()
@@ -304,18 +321,7 @@ def stream_reconstruction(
         triage = None if labels is None else enlarge(render_triage_map(result["image"], labels[0, -1]))
         scene = None
         if done % options.refresh_every == 0:
-            scene = preview_dir / f"scene_{done:06d}.glb"
-            write_preview_glb(
-                collected["image"],
-                collected["world_points"],
-                collected["world_points_conf"],
-                collected["extrinsics"],
-                collected["intrinsics"],
-                scene,
-                options.conf_threshold,
-                options.preview_max_points,
-                pixel_step,
-            )
+            scene = write_scene(done)
             if last_scene is not None:
                 last_scene.unlink(missing_ok=True)  # the page has its own copy of every file it was sent
             last_scene = scene
@@ -339,18 +345,7 @@ def stream_reconstruction(
     elapsed = time.perf_counter() - started
 
     if frames_done % options.refresh_every:
-        scene = preview_dir / f"scene_{frames_done:06d}.glb"
-        write_preview_glb(
-            collected["image"],
-            collected["world_points"],
-            collected["world_points_conf"],
-            collected["extrinsics"],
-            collected["intrinsics"],
-            scene,
-            options.conf_threshold,
-            options.preview_max_points,
-            pixel_step,
-        )
+        scene = write_scene(frames_done)
     else:
         scene = None
     timestamps = None if any(t is None for t in collected["timestamp"]) else collected["timestamp"]
