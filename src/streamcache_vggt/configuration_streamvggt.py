@@ -9,6 +9,7 @@ objects they need (see the ``*_settings`` properties), never the whole config.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 from huggingface_hub.dataclasses import strict
 from transformers.configuration_utils import PreTrainedConfig, SubConfigSpec
@@ -16,6 +17,14 @@ from transformers.configuration_utils import PreTrainedConfig, SubConfigSpec
 from .cache_camera import CAMERA_CACHE_MODES
 from .cache_policies import BUDGET_ALLOCATORS, COMPRESSORS, SCORERS
 from .registry import Registry
+
+if TYPE_CHECKING:
+    from .loss_vggt import LossSettings
+
+# Frames every camera-head cache keeps when `camera_budget` is None: the total then scales with the model's camera
+# head (iterations x trunk blocks caches). One camera entry per frame is tiny next to a frame of global tokens
+# (VGGT-1B: 256 frames x 16 caches = 33 MB in bf16, 4 % of the default global budget); see docs/cache.md.
+DEFAULT_CAMERA_FRAMES = 256
 
 
 def _require(condition: bool, field: str, message: str) -> None:
@@ -52,7 +61,9 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_eta (`float`, defaults to 0.05): fraction of an anchor's tokens protected (by depth confidence).
     anchor_max (`int`, defaults to 3): maximum number of history anchors (0 disables dynamic anchors).
     anchor_min_interval (`int`, defaults to 100): minimum number of frames between two anchors.
-    camera_budget (`int`, defaults to 384): tokens over all camera-head caches.
+    camera_budget (`int`, *optional*, defaults to 384): tokens over all camera-head caches (`camera_budget //
+        num_caches` each; 384 is the default fixed by the cache spec). `None` scales with the model instead: every
+        camera cache keeps `DEFAULT_CAMERA_FRAMES` (256) frames (see docs/cache.md, camera-cache study).
     track_window (`int`, defaults to 16): frames the streaming tracker sees per step (query frame included); the
         window bounds tracking memory.
     camera_cache_mode (`str`, defaults to `"exact"`): `"exact"` (one camera cache per refinement iteration,
@@ -78,7 +89,7 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_eta: float = 0.05
     anchor_max: int = 3
     anchor_min_interval: int = 100
-    camera_budget: int = 384
+    camera_budget: int | None = 384
     track_window: int = 16
     camera_cache_mode: str = "exact"
 
@@ -92,7 +103,11 @@ class StreamCacheConfig(PreTrainedConfig):
             f"{self.camera_cache_mode!r}; known: {list(CAMERA_CACHE_MODES)}",
         )
         _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
-        _require(self.camera_budget > 0, "camera_budget", f"{self.camera_budget}; expected a positive number")
+        _require(
+            self.camera_budget is None or self.camera_budget > 0,
+            "camera_budget",
+            f"{self.camera_budget}; expected a positive number or None (scale with the model)",
+        )
         _require(self.track_window >= 2, "track_window", f"{self.track_window}; expected >= 2 (query frame + one)")
         _require(self.budget_temperature > 0, "budget_temperature", f"{self.budget_temperature}; expected > 0")
         _require(self.clces_window >= 1, "clces_window", f"{self.clces_window}; expected >= 1")
@@ -174,6 +189,7 @@ class AggregatorSettings:
     rope_freq: float
     block: TransformerBlockSettings
     backbone: BackboneSettings
+    layer_scale_init: float = 0.01
 
     @property
     def patch_start_idx(self) -> int:
@@ -191,6 +207,7 @@ class CameraHeadSettings:
     block: TransformerBlockSettings
     pose_encoding_dim: int = 9
     adaln_eps: float = 1e-6
+    layer_scale_init: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -243,6 +260,25 @@ class StreamVGGTConfig(PreTrainedConfig):
     enable_camera / enable_depth / enable_point / enable_track (`bool`): which heads exist.
     causal (`bool`, defaults to `False`): default attention mode of `forward` — `False` is offline VGGT
         (bidirectional global attention), `True` the StreamVGGT frame-causal batch forward.
+    initializer_range (`float`, defaults to 0.02): std of the truncated-normal init of linear layers (training from
+        scratch; loading a checkpoint overwrites every initialised weight). Convolutions get PyTorch's default init.
+    layer_scale_init (`float`, defaults to 0.01): initial LayerScale of the aggregator and camera-trunk blocks (the
+        reference's 0.01; DINOv2 blocks start at 1.0). Only affects a fresh initialisation.
+    special_token_init_std (`float`, defaults to 1e-6): std of the normal init of the camera and register tokens.
+    dpt_frames_chunk_size (`int`, defaults to 8): frames the DPT heads decode at a time; their full-resolution
+        feature maps dominate activation memory, so a smaller chunk fits longer clips (training and inference).
+    loss_camera_weight (`float`, defaults to 5.0), loss_depth_weight (`float`, defaults to 1.0),
+    loss_point_weight (`float`, defaults to 0.0): weights of the camera, depth and point terms of
+        `forward(labels=...)` (VGGT's training defaults; 0 switches a term off).
+    loss_camera_gamma (`float`, defaults to 0.6): iteration ``k`` of ``K`` of the camera head is weighted
+        ``gamma^(K-1-k)``.
+    loss_camera_fov_weight (`float`, defaults to 0.5): weight of the field-of-view part of the camera loss.
+    loss_conf_gamma (`float`, defaults to 1.0) and loss_conf_alpha (`float`, defaults to 0.2): the dense
+        regression ``gamma * ||pred - gt|| * conf - alpha * log(conf)``.
+    loss_gradient_weight (`float`, defaults to 1.0), loss_gradient_scales (`int`, defaults to 3): the multi-scale
+        gradient term of the dense losses.
+    loss_quantile (`float`, defaults to 0.98): per-pixel dense losses above this quantile are dropped (0 keeps all).
+    loss_min_valid_pixels (`int`, defaults to 100): frames with fewer valid GT pixels get no camera loss.
     cache_config (`StreamCacheConfig`): how the streaming cache is bounded.
     """
 
@@ -287,6 +323,20 @@ class StreamVGGTConfig(PreTrainedConfig):
     enable_track: bool = True
     causal: bool = False
     initializer_range: float = 0.02
+    layer_scale_init: float = 0.01
+    special_token_init_std: float = 1e-6
+    dpt_frames_chunk_size: int = 8
+    loss_camera_weight: float = 5.0
+    loss_depth_weight: float = 1.0
+    loss_point_weight: float = 0.0
+    loss_camera_gamma: float = 0.6
+    loss_camera_fov_weight: float = 0.5
+    loss_conf_gamma: float = 1.0
+    loss_conf_alpha: float = 0.2
+    loss_gradient_weight: float = 1.0
+    loss_gradient_scales: int = 3
+    loss_quantile: float = 0.98
+    loss_min_valid_pixels: int = 100
     cache_config: dict | StreamCacheConfig | None = None
 
     def __post_init__(self, **kwargs):
@@ -334,6 +384,11 @@ class StreamVGGTConfig(PreTrainedConfig):
             f"camera head width 2*embed_dim = {2 * self.embed_dim} is not divisible by {self.camera_num_heads}",
         )
         _require(
+            self.img_size % self.patch_size == 0,
+            "img_size",
+            f"{self.img_size} is not a multiple of patch_size {self.patch_size} (frames must tile into patches)",
+        )
+        _require(
             self.patch_embed_img_size % self.patch_size == 0,
             "patch_embed_img_size",
             f"{self.patch_embed_img_size} is not a multiple of patch_size {self.patch_size}",
@@ -355,6 +410,19 @@ class StreamVGGTConfig(PreTrainedConfig):
                 f"index {index} is outside the aggregator's {self.depth} layers (valid: 0..{self.depth - 1})",
             )
         _require(self.dpt_features % 2 == 0, "dpt_features", f"{self.dpt_features}; expected an even number")
+        for name in ("loss_camera_weight", "loss_depth_weight", "loss_point_weight", "loss_camera_fov_weight",
+                     "loss_gradient_weight", "loss_conf_gamma", "loss_conf_alpha", "layer_scale_init",
+                     "special_token_init_std", "initializer_range"):
+            _require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected >= 0")
+        _require(
+            self.dpt_frames_chunk_size >= 1, "dpt_frames_chunk_size", f"{self.dpt_frames_chunk_size}; expected >= 1"
+        )
+        _require(0 < self.loss_camera_gamma <= 1, "loss_camera_gamma", f"{self.loss_camera_gamma}; expected in (0, 1]")
+        _require(0 <= self.loss_quantile <= 1, "loss_quantile", f"{self.loss_quantile}; expected in [0, 1]")
+        _require(self.loss_gradient_scales >= 1, "loss_gradient_scales", f"{self.loss_gradient_scales}; expected >= 1")
+        _require(
+            self.loss_min_valid_pixels >= 0, "loss_min_valid_pixels", f"{self.loss_min_valid_pixels}; expected >= 0"
+        )
 
     # ------------------------------------------------------------------------------------------------------------
     # Derived numbers, named (never literals in the modules).
@@ -401,6 +469,7 @@ class StreamVGGTConfig(PreTrainedConfig):
             rope_freq=self.rope_freq,
             block=block,
             backbone=backbone,
+            layer_scale_init=self.layer_scale_init,
         )
 
     @property
@@ -412,6 +481,26 @@ class StreamVGGTConfig(PreTrainedConfig):
             block=TransformerBlockSettings.plain(
                 self.aggregated_dim, self.camera_num_heads, self.camera_mlp_ratio, self.layer_norm_eps
             ),
+            layer_scale_init=self.layer_scale_init,
+        )
+
+    @property
+    def loss_settings(self) -> "LossSettings":
+        """The constants of the training objective (`loss_vggt.py`)."""
+        from .loss_vggt import LossSettings
+
+        return LossSettings(
+            camera_weight=self.loss_camera_weight,
+            depth_weight=self.loss_depth_weight,
+            point_weight=self.loss_point_weight,
+            camera_gamma=self.loss_camera_gamma,
+            camera_fov_weight=self.loss_camera_fov_weight,
+            conf_gamma=self.loss_conf_gamma,
+            conf_alpha=self.loss_conf_alpha,
+            gradient_weight=self.loss_gradient_weight,
+            gradient_scales=self.loss_gradient_scales,
+            quantile=self.loss_quantile,
+            min_valid_pixels=self.loss_min_valid_pixels,
         )
 
     def dpt_head_settings(self, kind: str) -> DPTHeadSettings:
@@ -422,6 +511,7 @@ class StreamVGGTConfig(PreTrainedConfig):
             features=self.dpt_features,
             out_channels=tuple(self._dpt_channels),
             intermediate_layer_idx=tuple(self._dpt_layers),
+            frames_chunk_size=self.dpt_frames_chunk_size,
         )
         if kind == "depth":
             return replace(common, output_dim=2, activation="exp")

@@ -1,89 +1,133 @@
-"""Loading the official VGGT-1B / StreamVGGT checkpoints.
+"""Official VGGT-1B / StreamVGGT checkpoints: where they are, reading them, converting them.
 
 The port's parameter names equal the official ones (Appendix A of the architecture spec), so conversion is a
 strict, checked load: no renaming table is needed and a converted model re-saves under the official names. All
 official checkpoints (VGGT-1B ``model.pt`` / ``model.safetensors``, VGGT-1B-Commercial, StreamVGGT
 ``checkpoints.pth``) share one layout; they differ only in whether the network was trained frame-causal.
+
+Where a checkpoint is and reading it live in `checkpoints` (`resolve_checkpoint_file`, the one resolution that
+`convert_official_checkpoint` and `streamcache_vggt.loading.load_model` share). This module is not part of the hub
+core: nothing the registered classes import imports it.
 """
 
 from __future__ import annotations
 
+import difflib
 import logging
 import os
 from collections.abc import Mapping
+from typing import Any
 
 import torch
+from transformers.configuration_utils import PreTrainedConfig
 
-from .configuration_streamvggt import StreamVGGTConfig
+from .checkpoints import load_state_dict_file, resolve_checkpoint_file, unwrap_state_dict
+from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 from .modeling_streamvggt import StreamVGGTModel
 
 logger = logging.getLogger(__name__)
 
-# Default file of each official Hub repository.
-OFFICIAL_CHECKPOINT_FILES = {
-    "facebook/VGGT-1B": "model.pt",
-    "facebook/VGGT-1B-Commercial": "model.pt",
-    "lch01/StreamVGGT": "checkpoints.pth",
-}
 TRACK_HEAD_PREFIX = "track_head."
 _MAX_LISTED_KEYS = 20
-
-
-def load_state_dict_file(path: str | os.PathLike) -> dict[str, torch.Tensor]:
-    """Read a ``.safetensors`` file or a ``.pt``/``.pth`` pickle (with ``weights_only=True``) into a state dict."""
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"Checkpoint file not found: {path}")
-    if path.endswith(".safetensors"):
-        from safetensors.torch import load_file
-
-        return load_file(path)
-    state_dict = torch.load(path, map_location="cpu", weights_only=True)
-    return _unwrap_state_dict(state_dict, path)
-
-
-def _unwrap_state_dict(state_dict, source: str) -> dict[str, torch.Tensor]:
-    # Training checkpoints sometimes nest the weights; DDP adds a "module." prefix.
-    if isinstance(state_dict, Mapping):
-        for key in ("model", "state_dict", "model_state_dict"):
-            if key in state_dict and isinstance(state_dict[key], Mapping):
-                state_dict = state_dict[key]
-                break
-    if not isinstance(state_dict, Mapping) or not all(isinstance(v, torch.Tensor) for v in state_dict.values()):
-        raise ValueError(f"{source} does not contain a state dict of tensors")
-    if state_dict and all(k.startswith("module.") for k in state_dict):
-        state_dict = {k[len("module.") :]: v for k, v in state_dict.items()}
-    return dict(state_dict)
 
 
 def _resolve_checkpoint(
     checkpoint, filename: str | None, revision: str | None
 ) -> tuple[dict[str, torch.Tensor], str]:
     if isinstance(checkpoint, Mapping):
-        return _unwrap_state_dict(checkpoint, "the given state dict"), "state dict"
-    checkpoint = os.fspath(checkpoint)
-    if os.path.isdir(checkpoint):
-        for candidate in ("model.safetensors", "model.pt", "checkpoints.pth"):
-            if os.path.isfile(os.path.join(checkpoint, filename or candidate)):
-                path = os.path.join(checkpoint, filename or candidate)
-                return load_state_dict_file(path), path
-        raise FileNotFoundError(
-            f"No official checkpoint file (model.safetensors, model.pt, checkpoints.pth) in {checkpoint}"
-        )
-    if os.path.exists(checkpoint) or checkpoint.endswith((".pt", ".pth", ".safetensors", ".bin")):
-        return load_state_dict_file(checkpoint), checkpoint
-    # Otherwise a Hub repository id.
-    from huggingface_hub import hf_hub_download
-
-    filename = filename or OFFICIAL_CHECKPOINT_FILES.get(checkpoint, "model.safetensors")
-    path = hf_hub_download(repo_id=checkpoint, filename=filename, revision=revision)
-    return load_state_dict_file(path), f"{checkpoint}/{filename}"
+        return unwrap_state_dict(checkpoint, "the given state dict"), "state dict"
+    path = resolve_checkpoint_file(checkpoint, filename, revision)
+    return load_state_dict_file(path), path
 
 
-def _looks_causal(source: str) -> bool:
-    """StreamVGGT checkpoints were trained frame-causal; VGGT-1B is bidirectional."""
-    lowered = source.lower()
-    return "streamvggt" in lowered or os.path.basename(lowered) == "checkpoints.pth"
+def save_converted(
+    model: StreamVGGTModel, directory: str | os.PathLike[str], max_shard_size: str | int = "5GB"
+) -> None:
+    """Write a converted model as a folder the Auto classes load as is.
+
+    ``save_pretrained`` writes the weights (safetensors) and ``config.json``; the image processor matching the
+    model config (`StreamVGGTImageProcessor.from_model_config`) writes ``preprocessor_config.json``, so that
+    ``AutoImageProcessor.from_pretrained(directory)`` works too.
+    """
+    from .image_processing_streamvggt import StreamVGGTImageProcessor
+
+    model.save_pretrained(directory, max_shard_size=max_shard_size)
+    StreamVGGTImageProcessor.from_model_config(model.config).save_pretrained(directory)
+
+
+def default_causal(source: str) -> tuple[bool, str]:
+    """The default attention mode of a checkpoint, by its name, and why.
+
+    StreamVGGT checkpoints were trained frame-causal (its file is ``checkpoints.pth``, its repo ``lch01/StreamVGGT``);
+    VGGT-1B is bidirectional. Nothing else in a checkpoint tells them apart: both have the same keys.
+
+    Returns
+    -------
+    tuple[bool, str]
+        ``(causal, reason)``, the reason a short phrase naming what decided.
+    """
+    name = os.path.basename(source)
+    if name.lower() == "checkpoints.pth":
+        return True, f"the file is {name}, StreamVGGT's checkpoint"
+    if "streamvggt" in source.lower():
+        return True, f"'streamvggt' is in {source!r}"
+    return False, f"nothing in {source!r} says StreamVGGT ('streamvggt' in the name, or checkpoints.pth)"
+
+
+#: Keys a saved ``config.json`` carries that are not `StreamVGGTConfig` fields.
+_CONFIG_BOOKKEEPING = frozenset(StreamVGGTConfig().to_dict()) | {"auto_map", "custom_pipelines", "torch_dtype"}
+
+
+def check_config_fields(values: Mapping[str, Any], origin: str = "config") -> dict[str, Any]:
+    """The `StreamVGGTConfig` fields of ``values`` (a JSON object), checked: no unknown field, every value valid.
+
+    Bookkeeping keys of a saved ``config.json`` (``model_type``, ``transformers_version``, ``architectures``, ...)
+    are dropped, so a ``config.json`` can be passed as it is.
+
+    Parameters
+    ----------
+    values : dict
+        Field values; ``cache_config`` may be a dict of `StreamCacheConfig` fields.
+    origin : str
+        What ``values`` came from, for the messages (e.g. ``"--config model.json"``).
+
+    Raises
+    ------
+    ValueError
+        Naming ``origin`` and the offending field (with the closest field name for a typo).
+    """
+    fields = set(StreamVGGTConfig.__dataclass_fields__) - set(PreTrainedConfig.__dataclass_fields__)
+    _reject_unknown(values, fields | {"cache_config"}, _CONFIG_BOOKKEEPING, "StreamVGGTConfig", origin)
+    cache = values.get("cache_config")
+    if isinstance(cache, Mapping):
+        cache_fields = StreamCacheConfig.option_names()
+        _reject_unknown(cache, cache_fields, _CONFIG_BOOKKEEPING, "StreamCacheConfig", f"{origin} (cache_config)")
+    elif cache is not None:
+        raise ValueError(f"{origin}: `cache_config` must be a JSON object of StreamCacheConfig fields, got {cache!r}.")
+    options = {key: value for key, value in values.items() if key in fields or key == "cache_config"}
+    try:
+        StreamVGGTConfig(**options)
+    except ValueError as error:  # an invalid value, named by the config
+        raise ValueError(f"{origin}: {error}") from None
+    except TypeError as error:  # a value of the wrong type (a string for a number, ...)
+        raise ValueError(f"{origin}: a field has a value of the wrong type ({error}).") from None
+    return options
+
+
+def _reject_unknown(
+    values: Mapping[str, Any], fields: set[str] | frozenset[str], ignored: frozenset[str], kind: str, origin: str
+) -> None:
+    unknown = sorted(set(values) - set(fields) - ignored)
+    if not unknown:
+        return
+    hints = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, sorted(fields), n=1)
+        hints.append(f"{name!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    plural = "s" if len(unknown) > 1 else ""
+    raise ValueError(
+        f"{origin}: unknown {kind} field{plural} {', '.join(hints)}; the fields are listed in docs/api.md."
+    )
 
 
 def _format_keys(keys: list[str]) -> str:
@@ -100,30 +144,53 @@ def convert_official_checkpoint(
     revision: str | None = None,
     causal: bool | None = None,
     dtype: torch.dtype | None = None,
+    save_directory: str | os.PathLike[str] | None = None,
+    max_shard_size: str | int = "5GB",
 ) -> StreamVGGTModel:
     """Build a `StreamVGGTModel` from an official VGGT / StreamVGGT checkpoint.
 
-    Args:
-        checkpoint: a path to an official ``.pt`` / ``.pth`` / ``.safetensors`` state dict (or a folder holding
-            one), a state dict, or a Hub repo id (``facebook/VGGT-1B``, ``lch01/StreamVGGT``, ...) whose ``filename``
-            (default: the repo's official file) is downloaded with `huggingface_hub`.
-        config: the architecture (default: VGGT-1B). A tiny or custom model needs its own config.
-        causal: the model's default attention mode; default: `True` for StreamVGGT checkpoints (recognised by
-            name), `False` otherwise.
-        dtype: cast the weights (e.g. ``torch.bfloat16``); the heads stay fp32.
+    Parameters
+    ----------
+    checkpoint : str, Path or dict
+        An official ``.pt`` / ``.pth`` / ``.safetensors`` state dict file (or a folder holding one), a state dict, or
+        a Hub repo id (``facebook/VGGT-1B``, ``lch01/StreamVGGT``, ...); see `resolve_checkpoint_file`.
+    config : StreamVGGTConfig or dict, optional
+        The architecture (default: VGGT-1B). A tiny or custom model needs its own config.
+    filename, revision : str, optional
+        File inside the folder / Hub repo (default: the repo's official file) and Hub revision.
+    causal : bool, optional
+        The model's default attention mode; default: ``True`` for StreamVGGT checkpoints (recognised by name),
+        ``False`` otherwise.
+    dtype : torch.dtype, optional
+        Cast the weights (e.g. ``torch.bfloat16``); the heads stay fp32.
+    save_directory : str or Path, optional
+        Also write the converted model there (`save_converted`: weights, ``config.json`` and
+        ``preprocessor_config.json``), sharded at ``max_shard_size``.
 
-    Raises:
-        ValueError: if keys are missing or unexpected, or shapes differ — listing them. The usual cause is a
-            config that does not match the checkpoint.
+    Returns
+    -------
+    StreamVGGTModel
+        In eval mode, on the CPU.
+
+    Raises
+    ------
+    ValueError
+        If keys are missing or unexpected, or shapes differ (listing them; the usual cause is a config that does not
+        match the checkpoint).
+    ModelNotFoundError
+        If ``checkpoint`` names no local file and no reachable Hub file.
     """
     state_dict, source = _resolve_checkpoint(checkpoint, filename, revision)
     if config is None:
         config = StreamVGGTConfig()
-    elif isinstance(config, dict):
-        config = StreamVGGTConfig(**config)
+    elif isinstance(config, Mapping):
+        config = StreamVGGTConfig(**check_config_fields(config))
     else:
         config = StreamVGGTConfig(**config.to_dict())
-    config.causal = _looks_causal(source) if causal is None else causal
+    if causal is None:
+        causal, reason = default_causal(source)
+        logger.info("Converting %s as %s: %s", source, "frame-causal" if causal else "bidirectional", reason)
+    config.causal = causal
 
     has_track_keys = any(k.startswith(TRACK_HEAD_PREFIX) for k in state_dict)
     if has_track_keys and not config.enable_track:
@@ -165,7 +232,10 @@ def convert_official_checkpoint(
     # `assign=True` keeps the checkpoint tensors' requires_grad=False; restore trainable parameters.
     for name, parameter in model.named_parameters():
         parameter.requires_grad_(not name.endswith("mask_token"))
-    return model.eval()
+    model.eval()
+    if save_directory is not None:
+        save_converted(model, save_directory, max_shard_size)
+    return model
 
 
 def _materialize_buffers(model: StreamVGGTModel) -> None:
@@ -179,4 +249,4 @@ def _materialize_buffers(model: StreamVGGTModel) -> None:
             raise RuntimeError(f"buffer {name} was not materialised after loading")
 
 
-__all__ = ["OFFICIAL_CHECKPOINT_FILES", "convert_official_checkpoint", "load_state_dict_file"]
+__all__ = ["check_config_fields", "convert_official_checkpoint", "default_causal", "save_converted"]

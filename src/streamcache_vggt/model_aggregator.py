@@ -12,6 +12,7 @@ frame-causal batch mode because a frame's tokens only ever attend to themselves 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import torch
@@ -21,7 +22,7 @@ from .configuration_streamvggt import AggregatorSettings
 from .model_backbone_dinov2 import DinoV2Backbone
 from .model_blocks import Block
 from .model_masks import frame_causal_mask
-from .model_rope import RotaryPositionEmbedding2D, patch_positions
+from .model_rope import RotaryPositionEmbedding2D
 from .outputs import StreamVGGTAggregatorOutput
 
 if TYPE_CHECKING:
@@ -59,8 +60,13 @@ class Aggregator(nn.Module):
         self.head_dim = settings.block.head_dim
         self.patch_embed = DinoV2Backbone(settings.backbone)
         self.rope = RotaryPositionEmbedding2D(settings.rope_freq)
-        self.frame_blocks = nn.ModuleList([Block(settings.block, layer_scale_init=0.01) for _ in range(self.depth)])
-        self.global_blocks = nn.ModuleList([Block(settings.block, layer_scale_init=0.01) for _ in range(self.depth)])
+        self.frame_blocks = nn.ModuleList([Block(settings.block, settings.layer_scale_init) for _ in range(self.depth)])
+        self.global_blocks = nn.ModuleList(
+            [Block(settings.block, settings.layer_scale_init) for _ in range(self.depth)]
+        )
+        # Set by `PreTrainedModel.gradient_checkpointing_enable` (training only; never with a streaming cache).
+        self.gradient_checkpointing = False
+        self._gradient_checkpointing_func: Callable | None = None
         # Row 0 is used for the first frame of a stream, row 1 for every later frame.
         self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, dim))
         self.register_token = nn.Parameter(torch.zeros(1, 2, settings.num_register_tokens, dim))
@@ -108,8 +114,10 @@ class Aggregator(nn.Module):
         tokens = torch.cat([self.special_tokens(frame_indices, batch).to(patch_tokens.dtype), patch_tokens], dim=1)
         tokens_per_frame = tokens.shape[1]
 
-        positions = patch_positions(grid_h, grid_w, self.patch_start_idx, device=pixel_values.device)
-        cos, sin = self.rope.cos_sin(positions, self.head_dim, tokens.dtype)  # [P, head_dim], shared by all blocks
+        # [P, head_dim], shared by all blocks and cached across frames
+        cos, sin = self.rope.frame_tables(
+            grid_h, grid_w, self.patch_start_idx, self.head_dim, tokens.dtype, tokens.device
+        )
         global_rope = (cos.repeat(frames, 1), sin.repeat(frames, 1))
         # The batch causal mask is built once; in streaming the cache gives each layer's mask (its layout differs).
         batch_mask = None
@@ -122,18 +130,23 @@ class Aggregator(nn.Module):
         ffn_scores = []
         for layer in range(self.depth):
             # Frame attention: [B*S, P, C]
-            tokens, _ = self.frame_blocks[layer](tokens, rope=(cos, sin))
+            tokens, _ = self._run_block(self.frame_blocks[layer], tokens, (cos, sin), None, cache is None)
             frame_out = tokens.view(batch, frames, tokens_per_frame, -1)
             # Global attention: [B, S*P, C]
             global_tokens = tokens.view(batch, frames * tokens_per_frame, -1)
-            global_tokens, score = self.global_blocks[layer](
-                global_tokens,
-                rope=global_rope,
-                attention_mask=batch_mask,
-                cache=cache,
-                cache_layer_idx=layer,
-                return_ffn_score=score_layers,
-            )
+            if cache is None:
+                global_tokens, score = self._run_block(
+                    self.global_blocks[layer], global_tokens, global_rope, batch_mask, True, return_ffn_scores
+                )
+            else:
+                # The cache gives the layer's mask (filled slots, causal order of a multi-frame step).
+                global_tokens, score = self.global_blocks[layer](
+                    global_tokens,
+                    rope=global_rope,
+                    cache=cache,
+                    cache_layer_idx=layer,
+                    return_ffn_score=score_layers,
+                )
             if cache is not None:
                 # Attend, then compress: the layer's own FFN score ranks old + new tokens (cache.md §3).
                 cache.compress(layer, score)
@@ -149,6 +162,15 @@ class Aggregator(nn.Module):
             patch_start_idx=self.patch_start_idx,
             ffn_scores=torch.stack(ffn_scores) if return_ffn_scores else None,
         )
+
+
+    def _run_block(self, block, tokens, rope, mask, checkpointable: bool, return_ffn_score: bool = False):
+        """One block, recomputed in the backward pass when gradient checkpointing is on (training, no cache)."""
+        checkpoint = self._gradient_checkpointing_func
+        if checkpointable and self.gradient_checkpointing and checkpoint is not None and self.training and \
+                torch.is_grad_enabled():
+            return checkpoint(block.__call__, tokens, rope, mask, None, None, return_ffn_score)
+        return block(tokens, rope=rope, attention_mask=mask, return_ffn_score=return_ffn_score)
 
 
 __all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD", "imagenet_normalisation"]

@@ -38,6 +38,7 @@ class StreamVGGTOutput(ModelOutput):
     """Output of [`StreamVGGTModel`].
 
     Args:
+        loss (`torch.FloatTensor`, *optional*): the training objective (only when ``labels`` are given).
         pose_enc (`torch.FloatTensor` of shape ``[B, S, 9]``): camera pose encoding of the last refinement
             iteration, ``[t(3), quaternion XYZW(4), fov_h, fov_w]``.
         pose_enc_list (`tuple[torch.FloatTensor]`): the encodings of every refinement iteration, each ``[B, S, 9]``.
@@ -58,8 +59,10 @@ class StreamVGGTOutput(ModelOutput):
             (only with ``output_ffn_scores=True``).
         cache (`StreamVGGTCache`, *optional*): the updated streaming cache (only with ``use_cache=True``).
         frame_indices (`torch.LongTensor` of shape ``[S]``, *optional*): stream frame index of every output frame.
+        loss_dict (`dict[str, torch.Tensor]`, *optional*): the loss components, detached (with ``labels``).
     """
 
+    loss: torch.Tensor | None = None
     pose_enc: torch.Tensor | None = None
     pose_enc_list: tuple[torch.Tensor, ...] | None = None
     depth: torch.Tensor | None = None
@@ -76,6 +79,7 @@ class StreamVGGTOutput(ModelOutput):
     ffn_scores: torch.Tensor | None = None
     cache: StreamVGGTCache | None = None
     frame_indices: torch.Tensor | None = None
+    loss_dict: dict | None = None
 
 
 __all__ = ["StreamVGGTAggregatorOutput", "StreamVGGTOutput"]

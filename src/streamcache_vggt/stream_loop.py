@@ -7,6 +7,7 @@ run one forward per step, hand every output to an optional streamer (``put`` / `
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Iterable, Iterator
 from typing import TYPE_CHECKING, Any, Protocol
@@ -15,6 +16,7 @@ import numpy as np
 import torch
 
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
+from .input_checks import scale_integer_pixels
 from .outputs import StreamVGGTOutput
 from .stream_session import StreamVGGTSession
 
@@ -22,6 +24,16 @@ if TYPE_CHECKING:
     from .cache_streamvggt import StreamVGGTCache
 
 logger = logging.getLogger(__name__)
+
+NON_CAUSAL_STREAM_WARNING = (
+    "model.stream on a non-causal (VGGT) config: streaming uses the frame-causal attention pattern, which these "
+    "weights were not trained for; use a StreamVGGT checkpoint (or convert with --causal if this is one)."
+)
+
+
+@functools.cache
+def _warn_once(message: str) -> None:
+    logger.warning(message)
 
 
 class _StreamingModel(Protocol):
@@ -62,8 +74,9 @@ def resolve_cache_config(
 class FrameConverter:
     """Turns one user frame into ``[B, 3, H, W]`` float pixels in [0, 1].
 
-    Tensors (``[3, H, W]`` or ``[B, 3, H, W]``, already preprocessed) pass through; PIL images and numpy arrays go
-    through the model's `StreamVGGTImageProcessor` (official VGGT preprocessing).
+    Tensors (``[3, H, W]`` or ``[B, 3, H, W]``, already preprocessed) pass through, ``uint8`` / ``uint16`` ones scaled
+    to [0, 1] first (`input_checks`); PIL images and numpy arrays go through the model's `StreamVGGTImageProcessor`
+    (official VGGT preprocessing).
     """
 
     def __init__(self, config: StreamVGGTConfig, processor: Any = None):
@@ -79,7 +92,8 @@ class FrameConverter:
 
     def __call__(self, frame: Any) -> torch.Tensor:
         if isinstance(frame, torch.Tensor):
-            pixels = frame
+            # Scale integer frames before the cast to the model dtype (which would keep 0..255 values raw).
+            pixels = scale_integer_pixels(frame, "a streamed frame")
         elif isinstance(frame, np.ndarray) or hasattr(frame, "convert"):  # numpy array or PIL image
             pixels = self._processor()(images=[frame], return_tensors="pt")["pixel_values"]
         else:
@@ -143,6 +157,8 @@ class StreamVGGTStreamingMixin:
                 the cache keeps static shapes, so the compiled step never recompiles (see `docs/devices.md`).
         """
         # 1. prepare: resolve the per-stream cache config and the session holding the cache
+        if not self.config.causal:
+            _warn_once(NON_CAUSAL_STREAM_WARNING)
         if session is None:
             if cache is not None:
                 if cache_config is not None or options:

@@ -1,7 +1,11 @@
 """Building a `StreamVGGTModel` from whatever a user names: a converted folder, a Hub repo or an official checkpoint.
 
-Shared by the command-line tools (``reconstruct``, ``evaluate``). Resolution order for ``spec``:
+Used by the command-line tools (``reconstruct``, ``eval``), the benchmark runner (`streamcache_vggt.eval`) and
+scripts. It sits on `conversion` (official checkpoint -> model) and `checkpoints` (whose `resolve_checkpoint_file`
+finds official checkpoint files) and, like them, is not part of the hub core. Resolution order for ``spec``:
 
+0. ``"demo"``: the small model trained on synthetic rooms that ships inside the package
+   (`streamcache_vggt.DEMO_MODEL`, offline);
 1. an existing folder with a ``config.json`` of model type ``streamvggt``: ``StreamVGGTModel.from_pretrained``;
 2. an existing folder without one, or a ``.pt`` / ``.pth`` / ``.safetensors`` / ``.bin`` file: an official
    checkpoint, converted with `convert_official_checkpoint`;
@@ -30,14 +34,26 @@ from typing import Any
 
 import torch
 
+from . import conversion
+from .checkpoints import (
+    CHECKPOINT_SUFFIXES,
+    OFFICIAL_CHECKPOINT_FILES,
+    OFFICIAL_FOLDER_FILES,
+    CheckpointError,
+    HubFileNotFoundError,
+    ModelNotFoundError,
+    hub_download,
+    looks_like_path,
+)
+
 logger = logging.getLogger(__name__)
 
 CACHE_ENV_VAR = "STREAMCACHE_VGGT_CACHE"
-CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors", ".bin")
-# The files `convert_official_checkpoint` looks for in a folder.
-OFFICIAL_FOLDER_FILES = ("model.safetensors", "model.pt", "checkpoints.pth")
+# `--model demo`: `streamcache_vggt.DEMO_MODEL`, the package's own small model (offline, synthetic scenes).
+DEMO_MODEL_NAME = "demo"
 # Bump when the converted layout changes, so stale conversions are not reused.
-CONVERSION_FORMAT_VERSION = 1
+# 2: converted folders carry preprocessor_config.json.
+CONVERSION_FORMAT_VERSION = 2
 DTYPES = {
     "float32": torch.float32,
     "fp32": torch.float32,
@@ -46,10 +62,6 @@ DTYPES = {
     "float16": torch.float16,
     "fp16": torch.float16,
 }
-
-
-class ModelNotFoundError(FileNotFoundError):
-    """The model spec names nothing that exists locally and could not be fetched from the Hub."""
 
 
 @dataclass(frozen=True)
@@ -78,16 +90,43 @@ def cache_root() -> Path:
 
 
 def resolve_device(device: str | torch.device | None = None) -> torch.device:
-    """``None`` / ``"auto"``: the current accelerator (CUDA, NPU, XPU, MPS, ...) when there is one, else the CPU."""
+    """The device to run on, checked to exist on this machine.
+
+    ``None`` / ``"auto"``: the current accelerator (CUDA, NPU, XPU, MPS, ...) when there is one, else the CPU. An
+    explicit device must be the CPU or this machine's accelerator, with an index below its device count.
+
+    Raises
+    ------
+    ValueError
+        For a malformed name, or a device this machine does not have (naming the ones it has).
+    """
+    accelerator = torch.accelerator.current_accelerator() if torch.accelerator.is_available() else None
     if device is None or (isinstance(device, str) and device.strip().lower() == "auto"):
-        accelerator = torch.accelerator.current_accelerator() if torch.accelerator.is_available() else None
         return torch.device(accelerator.type) if accelerator is not None else torch.device("cpu")
     try:
-        return torch.device(device)
+        resolved = torch.device(device)
     except (RuntimeError, TypeError) as error:
         raise ValueError(
             f"Invalid device {device!r}; expected 'auto', 'cpu', 'cuda', 'cuda:1', 'npu:0', 'mps', ..."
         ) from error
+    if resolved.type in ("cpu", "meta"):
+        return resolved
+    if accelerator is None:
+        raise ValueError(
+            f"Device {str(resolved)!r} is not available: this machine has no accelerator; use 'auto' or 'cpu'."
+        )
+    if resolved.type != accelerator.type:
+        raise ValueError(
+            f"Device {str(resolved)!r} is not available: this machine's accelerator is {accelerator.type}; use "
+            f"'auto', '{accelerator.type}' or 'cpu'."
+        )
+    count = torch.accelerator.device_count()
+    if resolved.index is not None and resolved.index >= count:
+        raise ValueError(
+            f"Device {str(resolved)!r} is not available: this machine has {count} {resolved.type} device(s) "
+            f"({resolved.type}:0 to {resolved.type}:{count - 1})."
+        )
+    return resolved
 
 
 def parse_dtype(dtype: str | torch.dtype | None) -> torch.dtype:
@@ -111,14 +150,9 @@ def autocast_context(device: torch.device, dtype: torch.dtype) -> contextlib.Abs
     """
     if dtype == torch.float32:
         return contextlib.nullcontext()
-    from streamcache_vggt.modeling_streamvggt import autocast_device_type
+    from .modeling_streamvggt import autocast_device_type
 
     return torch.autocast(device_type=autocast_device_type(device), dtype=dtype)
-
-
-def _looks_like_path(spec: str) -> bool:
-    # Hub repo ids are "name" or "owner/name"; anything else that does not exist locally is a mistyped path.
-    return spec.startswith((".", "/", "~")) or "\\" in spec or spec.count("/") > 1 or spec.endswith(CHECKPOINT_SUFFIXES)
 
 
 def _read_model_type(config_file: Path) -> str | None:
@@ -130,9 +164,11 @@ def _read_model_type(config_file: Path) -> str | None:
 
 def resolve_model_source(spec: str | os.PathLike[str], revision: str | None = None) -> ModelSource:
     """Decide how to load ``spec`` (see the module docstring); touches the Hub only for unknown repo ids."""
-    from ..conversion import OFFICIAL_CHECKPOINT_FILES
-
     text = os.fspath(spec)
+    if text == DEMO_MODEL_NAME:  # the small synthetic-scene model shipped inside the package
+        from . import DEMO_MODEL
+
+        return ModelSource("pretrained", DEMO_MODEL, True)
     path = Path(text).expanduser()
     if path.is_dir():
         config_file = path / "config.json"
@@ -153,41 +189,15 @@ def resolve_model_source(spec: str | os.PathLike[str], revision: str | None = No
         return ModelSource("official", str(path), True)
     if text in OFFICIAL_CHECKPOINT_FILES:
         return ModelSource("official", text, False)
-    if _looks_like_path(text):
+    if looks_like_path(text):
         raise ModelNotFoundError(f"Model {text!r} not found: no such file or folder (and it is not a Hub repo id).")
-    config_file = _hub_download(text, "config.json", revision, required=False)
-    if config_file is not None and _read_model_type(Path(config_file)) == "streamvggt":
+    try:
+        hub_config = hub_download(text, "config.json", revision)
+    except HubFileNotFoundError:  # a repo holding only a checkpoint
+        return ModelSource("official", text, False)
+    if _read_model_type(Path(hub_config)) == "streamvggt":
         return ModelSource("pretrained", text, False)
     return ModelSource("official", text, False)
-
-
-def _hub_download(repo_id: str, filename: str, revision: str | None, required: bool = True) -> str | None:
-    """``hf_hub_download`` with user-facing errors (offline, unknown repo, missing file).
-
-    With ``required=False`` a file that the Hub says does not exist gives ``None`` instead of an error.
-    """
-    from huggingface_hub import constants, hf_hub_download
-    from huggingface_hub.errors import LocalEntryNotFoundError, RemoteEntryNotFoundError
-
-    try:
-        return hf_hub_download(repo_id=repo_id, filename=filename, revision=revision)
-    except RemoteEntryNotFoundError:
-        if not required:
-            return None
-        raise ModelNotFoundError(f"Hub repo {repo_id!r} has no file {filename!r}.") from None
-    except LocalEntryNotFoundError:
-        # Raised when the file is not in the local Hugging Face cache and the Hub cannot be reached (or is disabled).
-        offline = " (offline mode is on: HF_HUB_OFFLINE=1)" if constants.is_offline_mode() else ""
-        raise ModelNotFoundError(
-            f"Model {repo_id!r} is not a local file or folder, and {filename!r} is neither in the Hugging Face cache "
-            f"nor downloadable{offline}. Pass a local converted folder or checkpoint file, or go online once to "
-            "download it."
-        ) from None
-    except (OSError, ValueError) as error:  # unknown repo, bad revision, invalid repo id, network errors
-        raise ModelNotFoundError(
-            f"Model {repo_id!r} is not a local file or folder and could not be fetched from the Hugging Face Hub: "
-            f"{type(error).__name__}: {error}"
-        ) from None
 
 
 def _source_fingerprint(source: ModelSource, filename: str | None, revision: str | None) -> dict[str, Any]:
@@ -223,26 +233,18 @@ def converted_cache_dir(
 def _convert_and_cache(
     source: ModelSource, config: dict | None, causal: bool | None, filename: str | None, revision: str | None
 ) -> Path:
-    from ..conversion import OFFICIAL_CHECKPOINT_FILES, convert_official_checkpoint
-
     target = converted_cache_dir(source, config, causal, filename, revision)
     if (target / "config.json").is_file():
         logger.info(f"Using the cached conversion of {source.location} at {target}")
         return target
-    checkpoint: Any = source.location
-    if not source.is_local:
-        # Download here (not inside the converter) so that an offline or unknown repo gives a clear error.
-        hub_file = filename or OFFICIAL_CHECKPOINT_FILES.get(source.location, "model.safetensors")
-        checkpoint = _hub_download(source.location, hub_file, revision)
     logger.info(f"Converting the official checkpoint {source.location} (once; cached at {target})")
-    model = convert_official_checkpoint(
-        checkpoint, config=config, filename=filename if source.is_local else None, causal=causal
-    )
     target.parent.mkdir(parents=True, exist_ok=True)
     # Write next to the target and rename, so an interrupted conversion never leaves a half-written cache entry.
     staging = Path(tempfile.mkdtemp(prefix=f".{target.name}-", dir=target.parent))
     try:
-        model.save_pretrained(staging)
+        conversion.convert_official_checkpoint(
+            source.location, config=config, filename=filename, revision=revision, causal=causal, save_directory=staging
+        )
         (staging / "conversion.json").write_text(
             json.dumps({"source": source.location, "filename": filename, "revision": revision}, indent=2)
         )
@@ -295,16 +297,18 @@ def load_model(
     ModelNotFoundError
         (a ``FileNotFoundError``) when the model is neither local nor reachable on the Hub, e.g. offline.
     ValueError
-        When the files exist but do not describe a StreamVGGT model (with the reason).
+        When the files exist but do not describe a StreamVGGT model, are damaged (`CheckpointError`), or the device
+        is not there (with the reason).
     """
-    from ..modeling_streamvggt import StreamVGGTModel
+    from safetensors import SafetensorError
+
+    from .modeling_streamvggt import StreamVGGTModel
 
     target_device = resolve_device(device)
     weights_dtype = parse_dtype(dtype)
+    if config is not None:  # checked before anything is downloaded; a saved config.json's bookkeeping keys drop out
+        config = conversion.check_config_fields(config, "`config`")
     source = resolve_model_source(spec, revision)
-    if config is not None:
-        # A saved config.json carries bookkeeping keys that are not constructor arguments.
-        config = {k: v for k, v in config.items() if k not in ("model_type", "transformers_version")}
     if source.kind == "official":
         location, revision = str(_convert_and_cache(source, config, causal, filename, revision)), None
     else:
@@ -312,10 +316,17 @@ def load_model(
             raise ValueError(f"`config` applies to official checkpoints only; {source.location} has its own config.")
         location = source.location
     try:
-        model = StreamVGGTModel.from_pretrained(location, revision=revision, dtype=weights_dtype)
+        model = StreamVGGTModel.from_pretrained(location, revision=revision or "main", dtype=weights_dtype)
     except OSError as error:
         raise ModelNotFoundError(f"Cannot load model {os.fspath(spec)!r} from {location}: {error}") from None
-    return model.to(target_device).eval()
+    except SafetensorError as error:
+        again = "remove it to convert again" if source.kind == "official" else "fetch or convert it again"
+        raise CheckpointError(
+            f"Cannot load model {os.fspath(spec)!r}: the weights in {location} are not a complete .safetensors file "
+            f"({error}); the folder is probably truncated or damaged: {again}."
+        ) from None
+    model.to(target_device)  # type: ignore[arg-type]  # transformers wraps `to` in an untyped decorator
+    return model.eval()
 
 
 __all__ = [
