@@ -150,6 +150,18 @@ def test_resume_refuses_missing_runs_and_other_options(model_dir, video, tmp_pat
     assert files_of(out) == before  # nothing touched
 
 
+def test_resuming_a_complete_run_rebuilds_its_whole_scene_outputs(model_dir, video, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = reconstruct(video, model_dir, out, "--export", "ply,poses", "--max-frames", "3")
+    assert main(argv) == 0
+    complete = files_of(out)
+    (out / "points.ply").unlink()
+    (out / "poses.json").write_text("damaged")
+    assert main([*argv, "--resume"]) == 0
+    assert "reconstructed 0 frames (resumed after 3 frames)" in capsys.readouterr().out
+    assert files_of(out) == complete
+
+
 def test_sigint_to_a_running_process_flushes_every_output(model_dir, tmp_path):
     """A real process, a real Ctrl-C: exit 130, and the outputs hold exactly the frames done."""
     video = tmp_path / "long.mp4"
