@@ -145,7 +145,8 @@ def test_reset_sizes_the_next_stream_for_its_own_frames(tiny_model, stream):
 CONVERSIONS = ("item", "tolist", "cpu", "numpy", "__bool__", "__int__", "__float__", "__index__")
 # Listed exceptions (issue 14): (method, calling function) -> reason.
 ALLOWED = {
-    ("__bool__", "check_pixel_values"): "a frame with NaN/Inf must be rejected before the cache changes",
+    ("tolist", "check_pixel_values"): "a frame with NaN/Inf or values outside [0, 1] must be rejected before the cache "
+    "changes: one read of its (min, max) per step, before the network runs",
 }
 DYNAMIC_ALLOWED = {
     ("tolist", "budgets"): "the dynamic split is read once per step to give the layers Python budgets (eager)",
@@ -186,7 +187,7 @@ def test_streamed_steps_make_no_host_conversions(tiny_model, stream, monkeypatch
     allowed = {**ALLOWED, **(DYNAMIC_ALLOWED if allocation == "dynamic" else {})}
     unexpected = {site: count for site, count in counter.sites.items() if site not in allowed}
     assert unexpected == {}, f"host conversions on the streaming path: {unexpected}"
-    assert counter.sites[("__bool__", "check_pixel_values")] == 7  # one per step, the listed exception
+    assert counter.sites[("tolist", "check_pixel_values")] == 7  # one per step, the listed exception
     if allocation == "dynamic":
         assert 0 < counter.sites[("tolist", "budgets")] <= 7  # at most once per step
 
