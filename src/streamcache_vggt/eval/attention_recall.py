@@ -216,6 +216,8 @@ class AttentionRecall:
             shadow.cache.check_step(pixel_values)
             shadow.cache.begin_step(frames, grid[0], grid[1], module.patch_start_idx, pixel_values.device)
             shadow.tokens_per_frame = module.patch_start_idx + grid[0] * grid[1]
+        # A "none" cache computes no FFN scores; the shadows rank with them, so ask the global blocks for them.
+        return args, {**kwargs, "return_ffn_scores": True}
 
     def _capture_query(self, index: int):
         def hook(module, args, output):
