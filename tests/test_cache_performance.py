@@ -313,6 +313,51 @@ def test_compile_needs_a_session_created_with_it(tiny_model, stream):
         next(tiny_model.stream([stream[:, 0]], session=session, compile=True))
 
 
+def test_compile_refuses_an_unbounded_cache(tiny_model, stream):
+    """An unbounded cache grows every frame: every step would compile again (said, not silently slow)."""
+    with pytest.raises(ValueError, match="compile=True needs a bounded cache.*'none'"):
+        next(tiny_model.stream([stream[:, 0]], compressor="none", compile=True))
+
+
+@pytest.mark.slow
+def test_a_resumed_session_continues_compiled(fresh_model, stream, tmp_path):
+    """``StreamVGGTSession.load(..., compile=...)``: the restored cache switches to static shapes (same tokens, same
+    capacities) and the remaining steps run as one compiled graph, matching the uninterrupted eager stream."""
+    from streamcache_vggt import StreamVGGTSession
+
+    frames = [stream[:, t] for t in range(FRAMES)]
+    reference, _ = _run(fresh_model, stream, **options("hybrid"))
+    session = fresh_model.new_session(**options("hybrid"))
+    for _ in fresh_model.stream(frames[:5], session=session):
+        pass
+    capacities = session.cache.capacity_tokens()
+    session.save(tmp_path / "session.safetensors")
+    counter = _compile_counter("aot_eager")
+    resumed = StreamVGGTSession.load(tmp_path / "session.safetensors", fresh_model, compile={"backend": counter})
+    assert resumed.compile and resumed.cache.static_shapes and resumed.cache.capacity_tokens() == capacities
+    assert resumed.cache.stored_tokens() == session.cache.stored_tokens()
+    continued = []
+    for output in fresh_model.stream(frames[5:], session=resumed):
+        continued.append({name: getattr(output, name).clone() for name in OUTPUTS})
+    assert counter.frame_count == 1
+    _assert_close(continued, reference[5:], 1e-5, "resumed compiled vs uninterrupted eager")
+
+
+@pytest.mark.slow
+def test_pipeline_compile_gives_the_eager_results(fresh_model, stream):
+    from streamcache_vggt import StreamingReconstructionPipeline
+
+    pipe = StreamingReconstructionPipeline(model=fresh_model, device=torch.device("cpu"))
+    frames = [stream[0, t] for t in range(6)]
+    names = ("depth", "depth_conf", "world_points", "extrinsics", "intrinsics")
+    eager = list(pipe(frames, return_tensors="pt", **options("hybrid")))
+    counter = _compile_counter("aot_eager")
+    compiled = list(pipe(frames, return_tensors="pt", compile={"backend": counter}, **options("hybrid")))
+    assert counter.frame_count == 1 and pipe.session.compile and pipe.session.cache.static_shapes
+    _assert_close([{n: r[n] for n in names} for r in compiled], [{n: r[n] for n in names} for r in eager], 1e-5,
+                  "pipeline compiled vs eager")
+
+
 # ------------------------------------------------------------------------------------------------------------------
 # 4. reduced precision that reduces memory
 # ------------------------------------------------------------------------------------------------------------------

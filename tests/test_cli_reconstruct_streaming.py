@@ -289,3 +289,49 @@ def test_a_truncated_video_warns_and_keeps_the_frames_it_has(model_dir, tmp_path
     assert 0 < done < 30
     assert f"announces 30 frames but only {done} could be decoded" in caplog.text
     assert f"reconstructed {done} frames" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------------- --compile
+
+
+def camera_poses(out: Path) -> np.ndarray:
+    return np.array([frame["camera_to_world"] for frame in json.loads((out / "poses.json").read_text())["frames"]])
+
+
+@pytest.mark.slow
+def test_compile_streams_compiled_steps_and_resumes_compiled(model_dir, video, uninterrupted, tmp_path, monkeypatch):
+    """``--compile``: every step after the first is one compiled graph (``fullgraph=True``), in a new run and in a
+    resumed one, and the poses match the eager run's (compiled and eager kernels agree to float rounding)."""
+    import torch
+    from torch._dynamo.testing import CompileCounterWithBackend
+
+    compiled_with: list[dict] = []
+    counters: list[CompileCounterWithBackend] = []
+    original = torch.compile
+
+    def counting_compile(function, **options):
+        compiled_with.append(options)
+        counters.append(CompileCounterWithBackend("aot_eager"))  # the default inductor backend takes minutes here
+        return original(function, **{**options, "backend": counters[-1]})
+
+    monkeypatch.setattr(torch, "compile", counting_compile)
+    torch._dynamo.reset()
+    out = tmp_path / "out"
+    stop_after(monkeypatch, 5, lambda: signal.raise_signal(signal.SIGINT))
+    assert main(reconstruct(video, model_dir, out, "--export", "poses", "--compile")) == 130
+    monkeypatch.undo()  # the stop after frame 5 (and the patched compile, set again below)
+    monkeypatch.setattr(torch, "compile", counting_compile)
+    torch._dynamo.reset()
+    assert main(reconstruct(video, model_dir, out, "--export", "poses", "--compile", "--resume")) == 0
+    assert [options.get("fullgraph") for options in compiled_with] == [True, True]  # one per run (new model)
+    assert [counter.frame_count for counter in counters] == [1, 1]  # one graph each, no recompilation
+    assert pose_frames(out) == NUM_FRAMES
+    np.testing.assert_allclose(camera_poses(out), camera_poses(uninterrupted), rtol=0, atol=1e-5)
+
+
+def test_compile_with_an_unbounded_cache_is_a_usage_error(model_dir, video, tmp_path, capsys):
+    argv = reconstruct(video, model_dir, tmp_path / "out", "--export", "poses", "--compile")
+    argv[argv.index("evict")] = "none"
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert error.count("error:") == 1 and "--compile needs a bounded cache" in error and "Traceback" not in error

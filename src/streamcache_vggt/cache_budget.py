@@ -113,6 +113,18 @@ class BudgetAllocator:
     def layer_budget(self, layer_idx: int) -> int:
         return self.budgets[layer_idx]
 
+    def prepare(self, device: torch.device) -> None:
+        """Keep the observed scores on ``device`` from now on, creating them (none observed) if needed.
+
+        A static-shape cache calls this before every step, outside the compiled part, so that a compiled step always
+        finds the same state (tensors on the model's device), whether the stream is new or resumed.
+        """
+        if self._scores is None or self._observed is None:
+            self._scores = torch.zeros(self.num_layers, dtype=_score_dtype(device), device=device)
+            self._observed = torch.zeros(self.num_layers, dtype=torch.bool, device=device)
+        elif self._scores.device != device:
+            self._scores, self._observed = self._scores.to(device), self._observed.to(device)
+
     def observe(
         self, layer_idx: int, mean_score: float | torch.Tensor, observed: bool | torch.Tensor = True
     ) -> None:

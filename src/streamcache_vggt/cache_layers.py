@@ -88,6 +88,13 @@ class StreamCacheLayer(DynamicLayer):
             raise RuntimeError("StreamCacheLayer.reserve must be called before the layer's first update")
         self.reserve_tokens, self.min_budget, self.static_shapes = capacity, min_budget, static_shapes
 
+    def enable_static_shapes(self) -> None:
+        """Run with static shapes from now on; a bounded layer holding tokens keeps them (its count moves to the
+        device)."""
+        self.static_shapes = True
+        if self.is_initialized and self.bounded and self.count is None:
+            self.count = torch.tensor(self._length, dtype=torch.long, device=self.keys.device)
+
     @property
     def bounded(self) -> bool:
         return self.reserve_tokens > 0

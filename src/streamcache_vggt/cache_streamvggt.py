@@ -142,6 +142,13 @@ class StreamVGGTCache(Cache):
         #: ``[B, S, h, w]`` int8 labels (0 retained, 1 merged, 2 evicted, 3 protected) of the last step.
         self.last_triage_map: torch.Tensor | None = None
 
+    def enable_static_shapes(self) -> None:
+        """Switch to static shapes (`torch.compile`); a cache that already holds frames keeps its tokens and
+        capacities (its stored counts move to the device)."""
+        self.static_shapes = True
+        for layer in [*self.layers, self.camera.storage]:
+            layer.enable_static_shapes()
+
     @property
     def needs_scores(self) -> bool:
         """Whether the global blocks must hand their FFN scores to `compress` (``none`` computes no scores)."""
@@ -201,6 +208,8 @@ class StreamVGGTCache(Cache):
         if self.compressor.bounded:
             if self.frames_seen == 0:
                 self._reserve(num_frames * tokens_per_frame, num_frames)
+            if self.static_shapes:
+                self.budgets.prepare(device)  # the same allocator state at every compiled step, resumed or not
             self.budgets.reallocate()
             # Without static shapes the layers need Python budgets; the dynamic split then reads its budgets from
             # the device once per step (the only host synchronisation of a step; uniform budgets are Python ints).

@@ -121,15 +121,33 @@ class StreamVGGTSession:
         if cache is None:
             cache = StreamVGGTCache(config, cache_config, static_shapes=self.compile)
         elif self.compile and not cache.static_shapes:
-            if cache.frames_seen:
-                raise ValueError("compile=True needs a cache with static shapes from its first frame")
-            cache.static_shapes = True
+            cache.enable_static_shapes()  # also for a cache that holds frames (a resumed session)
+        if self.compile and not cache.compressor.bounded:
+            raise ValueError(
+                f"compile=True needs a bounded cache, got compressor={cache.cache_config.compressor!r}: an unbounded "
+                "cache grows every frame, so every step would be compiled again; use compressor='evict', 'merge' or "
+                "'hybrid' with a budget, or stream without compile"
+            )
         self.cache = cache
         self.device = torch.device(device) if device is not None else None
         self.dtype = dtype
         self.tracker: StreamingTracker | None = None
         self.anchor_policy = AnchorPolicy.from_cache_config(self.cache.cache_config)
         self.anchor_state: AnchorState | None = None
+
+    def enable_compile(self, compile: bool | dict[str, Any] = True) -> None:
+        """Run the remaining steps through `torch.compile` (``True`` or a dict of its options), as if the session had
+        been created with ``compile``; the cache switches to static shapes (keeping its tokens)."""
+        if not compile:
+            return
+        if not self.cache.compressor.bounded:
+            raise ValueError(
+                f"compile=True needs a bounded cache, got compressor={self.cache_config.compressor!r}; stream without "
+                "compile"
+            )
+        self.cache.enable_static_shapes()
+        self.compile = True
+        self.compile_options = dict(compile) if isinstance(compile, dict) else {}
 
     @property
     def cache_config(self) -> StreamCacheConfig:
@@ -206,6 +224,7 @@ class StreamVGGTSession:
         model: StreamVGGTModel,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
+        compile: bool | dict[str, Any] = False,
     ) -> "StreamVGGTSession":
         """Resume a session saved with `save` for ``model`` (a `StreamVGGTModel`).
 
@@ -215,6 +234,8 @@ class StreamVGGTSession:
             device: where to put the cache (default: the model's device).
             dtype: the dtype the stream runs in, which the cached keys must have (default ``model.dtype``; pass the
                 autocast dtype when streaming a float32 model under bf16 / fp16 autocast).
+            compile: continue the stream with compiled steps (as for a new session); the restored cache switches to
+                static shapes, keeping its tokens and capacities.
 
         Raises:
             FileNotFoundError: the file does not exist.
@@ -230,12 +251,15 @@ class StreamVGGTSession:
         expected_dtype = dtype if dtype is not None else getattr(model, "dtype", None)
         _check_signature(path, metadata, model.config, expected_dtype)
         try:
-            return cls._from_saved(path, metadata, tensors, model, device)
+            session = cls._from_saved(path, metadata, tensors, model, device)
         except (KeyError, IndexError, TypeError, RuntimeError, ValueError) as error:
             raise ValueError(
                 f"{path}: the session file is inconsistent ({type(error).__name__}: {error}); expected a file written "
                 "by StreamVGGTSession.save for this model"
             ) from error
+        if compile:
+            session.enable_compile(compile)
+        return session
 
     @staticmethod
     def saved_signature(path: str | os.PathLike) -> dict[str, Any] | None:

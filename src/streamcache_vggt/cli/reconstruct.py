@@ -122,7 +122,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="official checkpoint's architecture: JSON file or object (default VGGT-1B)")
     parser.add_argument("--revision", help="Hub revision of --model")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    parser.add_argument("--compile", action="store_true", help="torch.compile every streaming step after the first")
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile every streaming step after the first (a bounded cache only; static shapes)",
+    )
 
 
 def input_size(size: int | None, config) -> int:
@@ -278,6 +282,11 @@ def _check_numbers(args: argparse.Namespace) -> None:
         raise ValueError(f"--save-every must be >= 0 (0: only when stopped early), got {args.save_every}")
     if args.voxel_size is not None and not args.voxel_size > 0:
         raise ValueError(f"--voxel-size must be > 0, got {args.voxel_size}")
+    if args.compile and args.compressor == "none":
+        raise ValueError(
+            "--compile needs a bounded cache (--compressor evict, merge or hybrid): with --compressor none the cache "
+            "grows every frame and every step would be compiled again"
+        )
 
 
 def _format_options(args: argparse.Namespace, formats: list[str]) -> dict[str, dict[str, Any]]:
@@ -349,7 +358,9 @@ def _run(args: argparse.Namespace) -> int:
         elif session_path.is_file():
             signature = StreamVGGTSession.saved_signature(session_path) or {}
             saved_dtype = getattr(torch, signature["dtype"]) if signature.get("dtype") else None
-            session = StreamVGGTSession.load(session_path, model, device=device, dtype=saved_dtype)
+            session = StreamVGGTSession.load(
+                session_path, model, device=device, dtype=saved_dtype, compile=args.compile
+            )
             keep = session.frames_seen
         else:
             keep = 0
