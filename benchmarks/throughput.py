@@ -274,7 +274,14 @@ def run(args) -> dict:
     budget = args.budget if args.budget is not None else 8 * model.config.depth * tokens_per_frame
     native_compile = stream_has_compile_option(model)
     checkout = "after" if args.compare_src else ""
-    variants = [Variant(mode, compressor, checkout) for mode in args.modes for compressor in args.compressors]
+    variants, skipped = [], []
+    for mode in args.modes:
+        for compressor in args.compressors:
+            if mode == "compiled" and native_compile and compressor == "none":
+                # `stream(compile=True)` refuses an unbounded cache: it grows, so every step would compile again.
+                skipped.append(f"{mode} / {compressor}: not run (compile=True needs a bounded cache)")
+                continue
+            variants.append(Variant(mode, compressor, checkout))
     models = {checkout: model}
     if args.compare_src:
         before = import_package_copy(args.compare_src)
@@ -287,7 +294,7 @@ def run(args) -> dict:
         target = models[variant.checkout]
         if variant.mode == "compiled":
             if native_compile:
-                options["compile"] = True
+                options["compile"] = True if args.compile_mode == "default" else {"mode": args.compile_mode}
             else:
                 target = twins.setdefault("compiled", compiled_twin(model, args.compile_mode))
         frames = moving_texture(args.frames, height, width, seed=args.seed)
@@ -351,6 +358,7 @@ def run(args) -> dict:
         "timing": "device events" if timer.uses_events else "wall clock",
         "process_peak_rss_bytes": process_peak_rss_bytes(),
         "compile": compile_stats,
+        "skipped": skipped,
         "compare_src": args.compare_src,
         "summary": [summarise(variant, args.warmup) for variant in variants],
         "per_frame": {
@@ -407,6 +415,8 @@ def markdown(result: dict) -> str:
             f"{stats['graph_breaks']} graph break(s), {stats['recompile_limit_hits']} recompile-limit hit(s) (the "
             "frame then runs eagerly)."
         )
+    for note in result.get("skipped", []):
+        lines.append(f"{note}.")
     lines += [
         "",
         "| variant | frames/s | p50 ms | p90 ms | p99 ms | max ms | first frame ms | frame 10 ms | CPU p50 ms "

@@ -384,3 +384,21 @@ def test_bf16_autocast_stores_global_keys_and_values_in_half_the_bytes(tiny_mode
     # the camera head runs in fp32 with autocast off: its caches stay fp32
     assert bf16.camera.storage.keys.dtype == torch.float32
     assert bf16.camera.memory_bytes() == fp32.camera.memory_bytes()
+
+
+def test_pipeline_under_autocast_stores_bf16_global_keys_and_fp32_camera_keys(tiny_model, stream):
+    """What the CLI's ``--dtype bfloat16`` does: float32 weights, the pipeline streamed under autocast."""
+    from streamcache_vggt import StreamingReconstructionPipeline
+
+    pipe = StreamingReconstructionPipeline(model=tiny_model, device=torch.device("cpu"))
+    frames = [stream[0, t] for t in range(4)]
+    full = list(pipe(frames, return_tensors="pt", **options("hybrid")))
+    fp32_bytes = pipe.session.cache.memory_bytes()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        half = list(pipe(frames, return_tensors="pt", **options("hybrid")))
+    cache = pipe.session.cache
+    assert {layer.keys.dtype for layer in cache.layers} == {torch.bfloat16}
+    assert cache.camera.storage.keys.dtype == torch.float32
+    assert all(result["depth"].dtype == torch.float32 for result in half) and len(half) == len(full)
+    slots = sum(cache.capacity_tokens())
+    assert fp32_bytes - cache.memory_bytes() == slots * GLOBAL_KV_BYTES // 2  # the global K/V bytes halve
