@@ -2,9 +2,11 @@
 
 A model of a named size with random weights (``tiny``: the parity-fixture layout; ``mid``: width 384, 8 + 8 blocks;
 ``vggt-1b``: the VGGT-1B layout without the track head) is built on the meta device and materialised once on the
-target device, then streams a synthetic moving texture. Every variant (``--modes`` eager / compiled x
+target device, then streams a synthetic moving texture. Every variant (``--modes`` eager / static / compiled x
 ``--compressors``) streams the same frames in lockstep (frame i of every variant in turn), so that machine load hits
-them alike. Percentiles and frames/s are over the frames after ``--warmup``; "frame 10" is the median of frames 6-10.
+them alike; "static" runs the static-shape cache of ``compile=True`` eagerly, which separates what static shapes cost
+from what the compiler gains. Percentiles and frames/s are over the frames after ``--warmup``; "frame 10" is the
+median of frames 6-10.
 
 Timing: the wall clock on the CPU, plus the process CPU time of each step (it leaves out the time spent waiting for a
 core, so it is the steadier number on a shared machine); on an accelerator, device events (CUDA events on CUDA,
@@ -277,9 +279,12 @@ def run(args) -> dict:
     variants, skipped = [], []
     for mode in args.modes:
         for compressor in args.compressors:
-            if mode == "compiled" and native_compile and compressor == "none":
+            if mode in ("compiled", "static") and compressor == "none":
                 # `stream(compile=True)` refuses an unbounded cache: it grows, so every step would compile again.
-                skipped.append(f"{mode} / {compressor}: not run (compile=True needs a bounded cache)")
+                skipped.append(f"{mode} / {compressor}: not run ({mode} needs a bounded cache)")
+                continue
+            if mode == "static" and not native_compile:
+                skipped.append(f"{mode} / {compressor}: not run (this checkout has no static-shape cache)")
                 continue
             variants.append(Variant(mode, compressor, checkout))
     models = {checkout: model}
@@ -291,6 +296,8 @@ def run(args) -> dict:
     streams = {}
     for variant in variants:
         options: dict = {"compressor": variant.compressor, "budget": budget}
+        if args.budget_allocation is not None:
+            options["budget_allocation"] = args.budget_allocation
         target = models[variant.checkout]
         if variant.mode == "compiled":
             if native_compile:
@@ -298,7 +305,12 @@ def run(args) -> dict:
             else:
                 target = twins.setdefault("compiled", compiled_twin(model, args.compile_mode))
         frames = moving_texture(args.frames, height, width, seed=args.seed)
-        streams[variant.name] = target.stream(frames, **options)
+        if variant.mode == "static":  # the compiled step's static-shape cache, run eagerly
+            session = target.new_session(**options)
+            session.cache.enable_static_shapes()
+            streams[variant.name] = target.stream(frames, session=session)
+        else:
+            streams[variant.name] = target.stream(frames, **options)
     if "compiled" in args.modes:
         from torch._dynamo.utils import counters
 
@@ -336,7 +348,8 @@ def run(args) -> dict:
         compile_stats = {
             "graphs": int(counters["stats"]["unique_graphs"]),
             "graph_breaks": int(sum(counters["graph_break"].values())),
-            "frames_compiled": int(counters["frames"]["ok"]),  # every (re)compilation of a Python frame
+            # every (re)compilation of a Python frame; with fullgraph=True Dynamo counts no "frames", AOT its graphs
+            "frames_compiled": int(max(counters["frames"]["ok"], counters["aot_autograd"]["total"])),
             "recompile_limit_hits": int(
                 sum(count for reason, count in counters["unimplemented"].items() if "recompile limit" in reason)
             ),
@@ -352,6 +365,7 @@ def run(args) -> dict:
         "device_name": _device_name(device),
         "threads": torch.get_num_threads(),
         "budget": budget,
+        "budget_allocation": args.budget_allocation or "the model's",
         "frames": args.frames,
         "warmup": args.warmup,
         "torch": torch.__version__,
@@ -405,7 +419,8 @@ def markdown(result: dict) -> str:
         f"**{result['size']}** ({result['parameters'] / 1e6:,.1f} M parameters, random weights), "
         f"{result['resolution']} ({result['tokens_per_frame']} tokens/frame), {result['dtype']}, "
         f"{result['device']} ({result['device_name']}, {result['threads']} thread(s)), budget {result['budget']:,} "
-        f"tokens, {result['frames']} frames ({result['warmup']} warm-up), {result['timing']}, torch {result['torch']}; "
+        f"tokens ({result.get('budget_allocation', 'the model')} allocation), {result['frames']} frames "
+        f"({result['warmup']} warm-up), {result['timing']}, torch {result['torch']}; "
         f"process peak RSS {_mb(result['process_peak_rss_bytes'])} MB (all variants together).",
     ]
     if result["compile"]:
@@ -553,7 +568,16 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--device", default="auto", help="auto (the accelerator if any, else cpu), cpu, cuda, npu, ...")
     parser.add_argument("--compressors", type=_names(("none", "evict", "merge", "hybrid")), default=["none", "hybrid"])
     parser.add_argument("--budget", type=int, help="cache budget in tokens (default: 8 frames per global layer)")
-    parser.add_argument("--modes", type=_names(("eager", "compiled")), default=["eager", "compiled"])
+    parser.add_argument(
+        "--budget-allocation", choices=("uniform", "dynamic"), help="split of the budget over the layers (default: "
+        "the model's, dynamic)"
+    )
+    parser.add_argument(
+        "--modes",
+        type=_names(("eager", "static", "compiled")),
+        default=["eager", "compiled"],
+        help="eager, static (the static-shape cache of compile=True, run eagerly) and / or compiled",
+    )
     parser.add_argument("--compile-mode", default="default", help="torch.compile mode (default, reduce-overhead, ...)")
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=3, help="frames left out of the percentiles and frames/s")

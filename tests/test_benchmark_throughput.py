@@ -83,3 +83,21 @@ def test_a_configuration_error_is_reported_without_a_traceback(tmp_path):
     )
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1].startswith("throughput.py: error: cache budget 10 is too small")
+
+
+def test_static_mode_runs_the_static_shape_cache_eagerly_and_compiled_none_is_skipped(tmp_path):
+    budget = 4 * 200
+    result = run_benchmark(
+        "--size", "tiny", "--frames", "3", "--warmup", "1", "--modes", "eager,static", "--compressors", "none,evict",
+        "--budget", str(budget), "--budget-allocation", "uniform", "--device", "cpu", "--threads", "1",
+        "--out-dir", str(tmp_path),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    record = json.loads((tmp_path / "throughput_tiny.json").read_text())
+    assert [row["variant"] for row in record["summary"]] == ["eager / none", "eager / evict", "static / evict"]
+    assert record["skipped"] == ["static / none: not run (static needs a bounded cache)"]
+    assert record["budget_allocation"] == "uniform"
+    eager, static = (record["per_frame"][name] for name in ("eager / evict", "static / evict"))
+    assert static["stored_tokens"] == eager["stored_tokens"]  # the same tokens kept
+    assert static["cache_bytes"] == eager["cache_bytes"]  # the same exact-size buffers
+    assert "static / none: not run" in (tmp_path / "throughput_tiny.md").read_text()
