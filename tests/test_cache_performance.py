@@ -402,3 +402,11 @@ def test_pipeline_under_autocast_stores_bf16_global_keys_and_fp32_camera_keys(ti
     assert all(result["depth"].dtype == torch.float32 for result in half) and len(half) == len(full)
     slots = sum(cache.capacity_tokens())
     assert fp32_bytes - cache.memory_bytes() == slots * GLOBAL_KV_BYTES // 2  # the global K/V bytes halve
+
+
+def test_compile_with_dynamic_allocation_warns_that_uniform_is_the_tight_step(tiny_model, caplog):
+    with caplog.at_level("WARNING", logger="streamcache_vggt.stream_session"):
+        tiny_model.new_session(compile=True, **options("hybrid", "uniform"))
+        assert caplog.records == []
+        tiny_model.new_session(compile=True, **options("hybrid", "dynamic"))
+    assert len(caplog.records) == 1 and "budget_allocation='uniform'" in caplog.records[0].getMessage()

@@ -15,6 +15,7 @@ differing fields), instead of streaming on with a cache that does not fit.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import zlib
 from typing import TYPE_CHECKING, Any
@@ -30,7 +31,15 @@ if TYPE_CHECKING:
     from .outputs import StreamVGGTOutput
     from .track_streaming import StreamingTracker
 
+logger = logging.getLogger(__name__)
+
 SESSION_FORMAT_VERSION = 1
+
+DYNAMIC_COMPILE_WARNING = (
+    "compile=True with budget_allocation='dynamic': static shapes size every layer for its largest possible share of "
+    "the budget (about twice the uniform share) and compact over a window of that size, so the compiled step does "
+    "more work than the eager one; budget_allocation='uniform' gives the tight compiled step (docs/devices.md)"
+)
 
 #: Config fields (and derived numbers) that shape a session's cached keys and values, checked when loading.
 SIGNATURE_FIELDS = (
@@ -129,6 +138,8 @@ class StreamVGGTSession:
                 "'hybrid' with a budget, or stream without compile"
             )
         self.cache = cache
+        if self.compile:
+            _warn_if_dynamic(cache)
         self.device = torch.device(device) if device is not None else None
         self.dtype = dtype
         self.tracker: StreamingTracker | None = None
@@ -146,6 +157,7 @@ class StreamVGGTSession:
                 "compile"
             )
         self.cache.enable_static_shapes()
+        _warn_if_dynamic(self.cache)
         self.compile = True
         self.compile_options = dict(compile) if isinstance(compile, dict) else {}
 
@@ -286,6 +298,11 @@ class StreamVGGTSession:
         anchor_tensors = {k: v.to(target) for k, v in tensors.items() if k.startswith("anchors.")}
         session.anchor_state = AnchorState.from_dict(anchor_tensors)
         return session
+
+
+def _warn_if_dynamic(cache: StreamVGGTCache) -> None:
+    if cache.cache_config.budget_allocation == "dynamic":
+        logger.warning(DYNAMIC_COMPILE_WARNING)
 
 
 def _read_session_file(path: str, with_tensors: bool = True) -> tuple[dict, dict[str, torch.Tensor]]:
