@@ -178,6 +178,32 @@ def test_stride_max_frames_compressor_and_bfloat16(model_dir, video, tmp_path, c
     assert "reconstructed 2 frames" in stdout and "bfloat16" in stdout and "compressor evict" in stdout
 
 
+def peak_cache_bytes(stdout: str) -> int:
+    line = next(line for line in stdout.splitlines() if line.startswith("peak cache memory:"))
+    return int(line.rsplit("(", 1)[1].split()[0].replace(",", ""))
+
+
+def test_bfloat16_stores_the_global_keys_and_values_in_half_the_bytes(model_dir, video, tmp_path, capsys):
+    """``--dtype bfloat16`` (fp32 weights under autocast) halves the global layers' K/V bytes; camera caches and
+    token metadata keep their float32 / integer sizes, so the whole cache shrinks by exactly half the global K/V."""
+    options = ["--compressor", "evict", "--budget", "200", "--no-progress", "--export", "poses"]
+    peaks = {}
+    for dtype in ("float32", "bfloat16"):
+        argv = ["reconstruct", str(video), "--model", str(model_dir), "--out", str(tmp_path / dtype), *options]
+        assert main([*argv, "--dtype", dtype]) == 0
+        peaks[dtype] = peak_cache_bytes(capsys.readouterr().out)
+
+    # The same bounded stream in float32 through the Python pipeline, to read the global layers' K/V bytes.
+    pipe = StreamingReconstructionPipeline(model=StreamVGGTModel.from_pretrained(model_dir), device=torch.device("cpu"))
+    for _ in pipe(str(video), compressor="evict", budget=200):
+        pass
+    layers = pipe.session.cache.layers
+    global_kv = sum(layer.keys.numel() * layer.keys.element_size() * 2 for layer in layers)
+    assert all(layer.keys.dtype == torch.float32 for layer in layers)
+    assert peaks["float32"] == pipe.session.cache.memory_bytes()
+    assert peaks["float32"] - peaks["bfloat16"] == global_kv // 2
+
+
 def test_official_checkpoint_is_converted_once_and_cached(fixture_weights, tiny_config, video, tmp_path, monkeypatch):
     monkeypatch.setenv(loading.CACHE_ENV_VAR, str(tmp_path / "cache"))
     checkpoint = tmp_path / "official.safetensors"

@@ -11,6 +11,8 @@ import argparse
 import os
 import sys
 
+from .arguments import add_device_arguments
+
 HELP = "serve the Gradio web demo (upload a video, watch the point cloud and the cache grow, download the exports)"
 DEFAULT_MODEL = "demo"
 
@@ -25,15 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0: all)")
     parser.add_argument("--port", type=int, default=7860, help="port (default 7860)")
     parser.add_argument("--share", action="store_true", help="also open a public gradio.live link (needs internet)")
-    parser.add_argument(
-        "--device", default="auto", help="auto (default: the available accelerator, else cpu), cpu, cuda:0, npu:0, mps"
-    )
-    parser.add_argument(
-        "--dtype",
-        default="float32",
-        choices=("float32", "bfloat16", "float16"),
-        help="float32 (default), or bfloat16 / float16: the aggregator runs under autocast, the heads stay fp32",
-    )
+    add_device_arguments(parser)
     parser.add_argument("--max-frames", type=int, default=300, help="largest 'max frames' a user can choose (300)")
     parser.add_argument(
         "--max-concurrent-runs", type=int, default=1, help="runs using the model at once (default 1; others wait)"

@@ -24,6 +24,19 @@ def positive_int(value: str) -> int:
     return number
 
 
+def add_device_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--device`` and ``--dtype`` as the streaming commands (``reconstruct``, ``app``) take them."""
+    parser.add_argument(
+        "--device", default="auto", help="auto (default: the available accelerator, else cpu), cpu, cuda:0, npu:0, mps"
+    )
+    parser.add_argument(
+        "--dtype",
+        default="float32",
+        choices=("float32", "bfloat16", "float16"),
+        help="float32 (default), or bfloat16 / float16: the aggregator runs under autocast, the heads stay fp32",
+    )
+
+
 def load_config_argument(value: str | None, flag: str = "--config") -> dict[str, Any] | None:
     """The `StreamVGGTConfig` fields given as a JSON file or an inline JSON object, checked.
 

@@ -21,7 +21,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from .arguments import positive_int
+from .arguments import add_device_arguments, positive_int
 
 HELP = "stream a video / image folder through a (Stream)VGGT model and export point clouds, cameras and depth"
 DEFAULT_EXPORTS = "ply,poses"
@@ -65,15 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
-    parser.add_argument(
-        "--device", default="auto", help="auto (default: the available accelerator, else cpu), cpu, cuda:0, npu:0, mps"
-    )
-    parser.add_argument(
-        "--dtype",
-        default="float32",
-        choices=("float32", "bfloat16", "float16"),
-        help="float32 (default), or bfloat16 / float16: the aggregator runs under autocast, the heads stay fp32",
-    )
+    add_device_arguments(parser)
     parser.add_argument(
         "--conf-threshold",
         default="50%",
@@ -443,7 +435,7 @@ def _run(args: argparse.Namespace) -> int:
         )
     elif stream_error is not None:
         print(f"stopped by an error after {outcome.frames} frames: the outputs hold them (see the error below)")
-    print(f"peak cache memory: {format_bytes(peak_cache_bytes)}")
+    print(f"peak cache memory: {format_bytes(peak_cache_bytes)} ({peak_cache_bytes:,} bytes)")
     print(f"wrote {len(outcome.files)} files under {out_dir}:")
     for line in _summarise_files(outcome.files, out_dir):
         print(f"  {line}")
