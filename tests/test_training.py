@@ -115,6 +115,28 @@ def test_gradient_checkpointing_gives_the_same_gradients() -> None:
     assert calls == []
 
 
+def test_camera_refinement_detaches_the_running_pose_like_the_reference() -> None:
+    # VGGT's CameraHead detaches the previous estimate before adding the next delta ("no backprop through time"):
+    # iteration k's output is detach(sum of deltas < k) + delta_k, so its loss trains only delta_k. The learned
+    # empty pose tokens feed iteration 0 only, hence get no gradient from any later iteration's output.
+    model = _model()
+    head = model.camera_head
+    with torch.no_grad():
+        for parameter in head.parameters():
+            parameter.add_(0.05 * torch.randn_like(parameter))
+    tokens = torch.randn(2, 3, 2 * model.config.embed_dim)
+    outputs = head(tokens, causal=True)
+    assert len(outputs) == 2
+    first = torch.autograd.grad(outputs[0].sum(), head.empty_pose_tokens, retain_graph=True)[0]
+    assert first.abs().sum().item() > 1e-4  # the test can fail: iteration 0 does depend on the empty pose
+    last = torch.autograd.grad(outputs[-1].sum(), head.empty_pose_tokens, allow_unused=True)[0]
+    assert last is None or last.abs().sum().item() == 0.0
+    # The forward values are unchanged by the detach (inference parity): the last output is the full sum.
+    with torch.no_grad():
+        again = head(tokens, causal=True)
+    assert torch.equal(again[-1], outputs[-1].detach())
+
+
 def test_bidirectional_and_causal_training_differ() -> None:
     batch = _batch()
     model = _model(causal=False)

@@ -3,8 +3,9 @@
 Input is LayerNorm(camera token of the last aggregated layer) ``[B, S, 2C]``. Each refinement iteration embeds the
 running pre-activation pose (or a learned empty pose at iteration 0), modulates the same normalised camera tokens
 with adaLN (shift, scale, gate), runs a transformer trunk across frames (one token per frame) and adds a predicted
-delta to the running sum. The trunk is bidirectional in VGGT and frame-causal in StreamVGGT; in streaming it reads
-a per-(iteration, block) KV cache so that streaming equals the batch causal forward (see `docs/streaming.md`).
+delta to the detached running sum (as the reference, so each iteration's loss trains only its own delta). The
+trunk is bidirectional in VGGT and frame-causal in StreamVGGT; in streaming it reads a per-(iteration, block) KV
+cache so that streaming equals the batch causal forward (see `docs/streaming.md`).
 """
 
 from __future__ import annotations
@@ -69,7 +70,10 @@ class CameraHead(nn.Module):
             if pred is None:
                 pose_input = self.embed_pose(self.empty_pose_tokens.expand(batch, frames, -1))
             else:
-                pose_input = self.embed_pose(pred.detach())
+                # As the reference: the previous estimate is detached both as the next iteration's input and in
+                # the running sum, so iteration k's loss trains only its own delta (no backprop through time).
+                pred = pred.detach()
+                pose_input = self.embed_pose(pred)
             shift, scale, gate = self.poseLN_modulation(pose_input).chunk(3, dim=-1)
             hidden_states = gate * (normalised_tokens * (1 + scale) + shift) + pose_tokens
             for block_idx, block in enumerate(self.trunk):
