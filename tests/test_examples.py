@@ -54,3 +54,15 @@ def test_export_reconstruction(inputs, tmp_path, capsys):
     assert "3 frames (56x42)" in capsys.readouterr().out
     assert len(trimesh.load(tmp_path / "points.ply").vertices) > 0
     assert (tmp_path / "scene.glb").is_file()
+
+
+def test_train_tiny(tmp_path, capsys):
+    from streamcache_vggt import StreamVGGTModel
+
+    out = tmp_path / "run"
+    losses = load_example("train_tiny").main(["--out", str(out), "--steps", "6"])
+    # A few optimiser steps already lower VGGT's loss on held-out scenes (seeded, deterministic).
+    assert losses["after"] < 0.95 * losses["before"]
+    assert "6 steps of a 64,864-parameter 'test' model" in capsys.readouterr().out
+    loaded = StreamVGGTModel.from_pretrained(out)
+    assert loaded.config.causal and loaded.config.loss_camera_weight == 10.0
