@@ -13,7 +13,7 @@ hide a degenerate trajectory by stretching it, so the table also gives the Sim(3
 path and the one that aligned the predicted depth (median ratio); ``scale consistency`` is their ratio (1 = the
 trajectory is at the depth's scale, i.e. not stretched).
 
-Run: ``python benchmarks/demo_quality.py [--model demo] [--seeds 5] [--json out.json]``.
+Run: ``python benchmarks/demo_quality.py [--model demo] [--seeds 5] [--first-seed N] [--json out.json]``.
 """
 
 from __future__ import annotations
@@ -36,6 +36,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", default="demo", help="'demo' (the shipped model), a folder or a checkpoint")
     parser.add_argument("--seeds", type=int, default=5, help="number of held-out sequences")
+    parser.add_argument("--first-seed", type=int, help="seed of the first sequence (default: the reported block, "
+                        "HELD_OUT_SEED_BASE + 1000; checkpoint selection uses another block, e.g. 1003000)")
     parser.add_argument("--frames", type=int, default=32, help="frames per sequence")
     parser.add_argument("--path-frames", type=int, default=40, help="frames per camera path (the demo's training)")
     parser.add_argument("--height", type=int, default=70)
@@ -57,10 +59,15 @@ def main(argv=None) -> int:
     )
 
     args = parse_args(argv)
+    first = HELD_OUT_SEED_BASE + SEED_OFFSET if args.first_seed is None else args.first_seed
+    if first < HELD_OUT_SEED_BASE:
+        print(f"error: --first-seed must be >= {HELD_OUT_SEED_BASE} (held-out scenes; training uses lower seeds)",
+              file=sys.stderr)
+        return 2
     torch.manual_seed(0)
     model = load_model(args.model, device="cpu")
     spec = SequenceSpec(num_frames=args.frames, height=args.height, width=args.width, path_frames=args.path_frames)
-    seeds = [HELD_OUT_SEED_BASE + SEED_OFFSET + k for k in range(args.seeds)]
+    seeds = [first + k for k in range(args.seeds)]
     started = time.perf_counter()
     rows = []
     for sequence in held_out_sequences(seeds, spec):
