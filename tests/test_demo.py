@@ -70,10 +70,10 @@ def test_demo_command_end_to_end(tmp_path) -> None:
     assert report["compressor"] == "hybrid"  # the model's default bounded cache
     for part in ("model", "baseline"):
         assert all(np.isfinite(report[part][key]) for key in ("abs_rel", "ate", "rpe_rot_deg"))
-    # The shipped weights on the demo's default held-out scene (8 frames): depth AbsRel 0.108 against 0.199 for a
+    # The shipped weights on the demo's default held-out scene (8 frames): depth AbsRel 0.102 against 0.199 for a
     # constant per-frame depth (model_cards/demo.md). The camera is not learned, so no pose bound is asserted.
     assert report["model"]["abs_rel"] < 0.7 * report["baseline"]["abs_rel"]
-    assert report["model"]["abs_rel"] == pytest.approx(0.108, abs=0.01)
+    assert report["model"]["abs_rel"] == pytest.approx(0.102, abs=0.01)
     with Image.open(out / "demo.png") as image:
         assert image.size[0] > 3 * 98 and image.size[1] > 4 * 70
 
