@@ -22,6 +22,16 @@ PARITY_DIR = FIXTURES_DIR / "parity_tiny"
 torch.use_deterministic_algorithms(True, warn_only=True)
 
 
+@pytest.fixture(scope="module")
+def single_thread():
+    """One intra-op thread for a module (restored afterwards): the fixture model's ops are tiny, so one thread is
+    faster and steadier on a loaded machine, and float summation order matches the single-threaded reference."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 def require_fixture(path: Path) -> Path:
     if not path.exists():
         pytest.fail(

@@ -112,13 +112,7 @@ def _synthetic_case() -> StreamCase:
     )
 
 
-@pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    """The fixture model's ops are tiny: one intra-op thread is faster (and steadier on a loaded machine)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")  # conftest: one intra-op thread
 
 
 # The synthetic case is a 30-frame stream: its tests carry the declared `slow` marker (they still run by default).

@@ -255,13 +255,8 @@ def test_merge_conserves_mass_and_averages_keys_and_values_on_random_layers():
 SMOKE_FRAMES = 6
 
 
-@pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    """The fixture model's ops are tiny: one intra-op thread is faster (and steadier on a loaded machine)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")  # conftest: one intra-op thread
+
 SMOKE_OUTPUTS = ("pose_enc", "extrinsics", "intrinsics", "depth", "depth_conf", "world_points", "world_points_conf")
 CASES = list(compressor_cases())
 

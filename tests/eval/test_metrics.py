@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from scipy.spatial.transform import Rotation
 
 from streamcache_vggt.eval.metrics import (
@@ -216,15 +215,6 @@ def test_fixture_recon_b(expected: dict, frame: str) -> None:
     assert intermediates["n_points_after_crop_and_mask"] == steps["n_points_after_crop_and_mask"]
     if frame == "first_camera":
         np.testing.assert_allclose(intermediates["icp_transformation"], steps["icp_transformation"], atol=1e-5)
-
-
-@pytest.fixture
-def single_thread():
-    """The reference ran single-threaded; this keeps float summation order stable (restored afterwards)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 @pytest.mark.parametrize("case", ["depth_indoor", "depth_outdoor"])

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from streamcache_vggt.cli.main import main as cli_main
 from streamcache_vggt.eval.registry import build_dataset, get_dataset_class
@@ -38,14 +37,6 @@ NUM_FRAMES = 5
 # intrinsics are exact; the runner crop-resizes them to the tiny model's 56x42.
 FOV_DEG = float(np.degrees(2 * np.arctan(320 / 525)))
 METRIC_HEADERS = [header for columns in TABLE_COLUMNS.values() for _, header in columns]
-
-
-@pytest.fixture(scope="module")
-def single_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope="module")
