@@ -204,6 +204,24 @@ def test_bfloat16_stores_the_global_keys_and_values_in_half_the_bytes(model_dir,
     assert peaks["float32"] - peaks["bfloat16"] == global_kv // 2
 
 
+def test_uniform_budget_allocation_sizes_the_cache_tighter_than_dynamic(model_dir, video, tmp_path, capsys):
+    """``--budget-allocation`` reaches the cache: uniform buffers hold budget / layers + one frame each, dynamic ones
+    a layer's largest possible share, so the same budget takes fewer bytes under uniform."""
+    options = ["--compressor", "evict", "--budget", "200", "--no-progress", "--export", "poses"]
+    peaks = {}
+    for allocation in ("dynamic", "uniform"):
+        argv = ["reconstruct", str(video), "--model", str(model_dir), "--out", str(tmp_path / allocation), *options]
+        assert main([*argv, "--budget-allocation", allocation]) == 0
+        peaks[allocation] = peak_cache_bytes(capsys.readouterr().out)
+
+    pipe = StreamingReconstructionPipeline(model=StreamVGGTModel.from_pretrained(model_dir), device=torch.device("cpu"))
+    for _ in pipe(str(video), compressor="evict", budget=200, budget_allocation="uniform"):
+        pass
+    assert peaks["uniform"] == pipe.session.cache.memory_bytes() < peaks["dynamic"]
+    layers, tokens_per_frame = pipe.session.cache.layers, pipe.session.cache.tokens_per_frame
+    assert [layer.capacity for layer in layers] == [200 // len(layers) + tokens_per_frame] * len(layers)
+
+
 def test_official_checkpoint_is_converted_once_and_cached(fixture_weights, tiny_config, video, tmp_path, monkeypatch):
     monkeypatch.setenv(loading.CACHE_ENV_VAR, str(tmp_path / "cache"))
     checkpoint = tmp_path / "official.safetensors"

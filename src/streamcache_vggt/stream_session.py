@@ -38,7 +38,8 @@ SESSION_FORMAT_VERSION = 1
 DYNAMIC_COMPILE_WARNING = (
     "compile=True with budget_allocation='dynamic': static shapes size every layer for its largest possible share of "
     "the budget (about twice the uniform share) and compact over a window of that size, so the compiled step does "
-    "more work than the eager one; budget_allocation='uniform' gives the tight compiled step (docs/devices.md)"
+    "more work than the eager one; budget_allocation='uniform' (CLI: --budget-allocation uniform) gives the tight "
+    "compiled step (docs/devices.md)"
 )
 
 #: Config fields (and derived numbers) that shape a session's cached keys and values, checked when loading.

@@ -39,6 +39,7 @@ RESUME_SETTINGS = (
     "config",
     "compressor",
     "budget",
+    "budget_allocation",
     "stride",
     "start",
     "max_frames",
@@ -62,6 +63,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--compressor", help="cache compressor: none, evict, merge or hybrid (default: the model's)")
     parser.add_argument("--budget", type=int, help="cache budget in tokens, summed over the global layers")
+    parser.add_argument(
+        "--budget-allocation",
+        choices=("dynamic", "uniform"),
+        help="split of --budget over the global layers: dynamic (OVGGT's score-driven split; buffers sized for a "
+        "layer's largest share) or uniform (budget / layers each: the tightest memory and the tightest --compile "
+        "step); default: the model's",
+    )
     parser.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
@@ -313,7 +321,11 @@ def _run(args: argparse.Namespace) -> int:
     source = open_frame_source(
         args.input, stride=args.stride, start=args.start, max_frames=args.max_frames, on_error=args.on_error
     )
-    cache_options = {name: getattr(args, name) for name in ("compressor", "budget") if getattr(args, name) is not None}
+    cache_options = {
+        name: getattr(args, name)
+        for name in ("compressor", "budget", "budget_allocation")
+        if getattr(args, name) is not None
+    }
     if args.rerun:
         from .live_view import require_rerun
 
