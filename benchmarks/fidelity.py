@@ -33,6 +33,11 @@ def _numbers(text: str, kind=float) -> list:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def _names(text: str) -> list[str]:
+    """``"a, b,,c"`` -> ``["a", "b", "c"]``."""
+    return [name.strip() for name in text.split(",") if name.strip()]
+
+
 def _size(text: str) -> tuple[int, int]:
     try:
         width, height = (int(side) for side in text.lower().split("x"))
@@ -92,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         config = FidelityConfig(
-            paths=[path.strip() for path in args.paths.split(",") if path.strip()],
+            paths=_names(args.paths),
             seeds=args.seeds,
             num_frames=args.frames,
             image_size=args.size,
@@ -101,10 +106,10 @@ def main(argv: list[str] | None = None) -> int:
             sweep_budget=args.sweep_budget,
             methods=None if args.methods is None else [label.strip() for label in args.methods.split(";")],
             sweeps={"all": True, "none": False}.get(args.sweeps) if args.sweeps in ("all", "none")
-            else [group.strip() for group in args.sweeps.split(",") if group.strip()],
+            else _names(args.sweeps),
             camera_frames=args.camera_frames,
             attention_recall=not args.no_recall,
-            recall_groups=[group.strip() for group in args.recall_groups.split(",") if group.strip()],
+            recall_groups=_names(args.recall_groups),
             recon_stride=args.recon_stride,
             pixel_stride=args.pixel_stride,
             recon_backend=args.recon_backend,

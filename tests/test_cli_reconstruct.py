@@ -178,48 +178,51 @@ def test_stride_max_frames_compressor_and_bfloat16(model_dir, video, tmp_path, c
     assert "reconstructed 2 frames" in stdout and "bfloat16" in stdout and "compressor evict" in stdout
 
 
+BOUNDED_OPTIONS = ["--compressor", "evict", "--budget", "200", "--no-progress", "--export", "poses"]
+
+
 def peak_cache_bytes(stdout: str) -> int:
     line = next(line for line in stdout.splitlines() if line.startswith("peak cache memory:"))
     return int(line.rsplit("(", 1)[1].split()[0].replace(",", ""))
 
 
+def peak_bytes_by_value(model_dir, video, tmp_path, capsys, flag: str, values: tuple[str, ...]) -> dict[str, int]:
+    """The exact peak cache bytes ``reconstruct`` reports for each value of ``flag`` (bounded evict stream)."""
+    peaks = {}
+    for value in values:
+        argv = ["reconstruct", str(video), "--model", str(model_dir), "--out", str(tmp_path / value), *BOUNDED_OPTIONS]
+        assert main([*argv, flag, value]) == 0
+        peaks[value] = peak_cache_bytes(capsys.readouterr().out)
+    return peaks
+
+
+def bounded_pipeline_cache(model_dir, video, **options):
+    """The cache after the same bounded stream through the Python pipeline (float32)."""
+    pipe = StreamingReconstructionPipeline(model=StreamVGGTModel.from_pretrained(model_dir), device=torch.device("cpu"))
+    for _ in pipe(str(video), compressor="evict", budget=200, **options):
+        pass
+    return pipe.session.cache
+
+
 def test_bfloat16_stores_the_global_keys_and_values_in_half_the_bytes(model_dir, video, tmp_path, capsys):
     """``--dtype bfloat16`` (fp32 weights under autocast) halves the global layers' K/V bytes; camera caches and
     token metadata keep their float32 / integer sizes, so the whole cache shrinks by exactly half the global K/V."""
-    options = ["--compressor", "evict", "--budget", "200", "--no-progress", "--export", "poses"]
-    peaks = {}
-    for dtype in ("float32", "bfloat16"):
-        argv = ["reconstruct", str(video), "--model", str(model_dir), "--out", str(tmp_path / dtype), *options]
-        assert main([*argv, "--dtype", dtype]) == 0
-        peaks[dtype] = peak_cache_bytes(capsys.readouterr().out)
-
-    # The same bounded stream in float32 through the Python pipeline, to read the global layers' K/V bytes.
-    pipe = StreamingReconstructionPipeline(model=StreamVGGTModel.from_pretrained(model_dir), device=torch.device("cpu"))
-    for _ in pipe(str(video), compressor="evict", budget=200):
-        pass
-    layers = pipe.session.cache.layers
-    global_kv = sum(layer.keys.numel() * layer.keys.element_size() * 2 for layer in layers)
-    assert all(layer.keys.dtype == torch.float32 for layer in layers)
-    assert peaks["float32"] == pipe.session.cache.memory_bytes()
+    peaks = peak_bytes_by_value(model_dir, video, tmp_path, capsys, "--dtype", ("float32", "bfloat16"))
+    cache = bounded_pipeline_cache(model_dir, video)
+    global_kv = sum(layer.keys.numel() * layer.keys.element_size() * 2 for layer in cache.layers)
+    assert all(layer.keys.dtype == torch.float32 for layer in cache.layers)
+    assert peaks["float32"] == cache.memory_bytes()
     assert peaks["float32"] - peaks["bfloat16"] == global_kv // 2
 
 
 def test_uniform_budget_allocation_sizes_the_cache_tighter_than_dynamic(model_dir, video, tmp_path, capsys):
     """``--budget-allocation`` reaches the cache: uniform buffers hold budget / layers + one frame each, dynamic ones
     a layer's largest possible share, so the same budget takes fewer bytes under uniform."""
-    options = ["--compressor", "evict", "--budget", "200", "--no-progress", "--export", "poses"]
-    peaks = {}
-    for allocation in ("dynamic", "uniform"):
-        argv = ["reconstruct", str(video), "--model", str(model_dir), "--out", str(tmp_path / allocation), *options]
-        assert main([*argv, "--budget-allocation", allocation]) == 0
-        peaks[allocation] = peak_cache_bytes(capsys.readouterr().out)
-
-    pipe = StreamingReconstructionPipeline(model=StreamVGGTModel.from_pretrained(model_dir), device=torch.device("cpu"))
-    for _ in pipe(str(video), compressor="evict", budget=200, budget_allocation="uniform"):
-        pass
-    assert peaks["uniform"] == pipe.session.cache.memory_bytes() < peaks["dynamic"]
-    layers, tokens_per_frame = pipe.session.cache.layers, pipe.session.cache.tokens_per_frame
-    assert [layer.capacity for layer in layers] == [200 // len(layers) + tokens_per_frame] * len(layers)
+    peaks = peak_bytes_by_value(model_dir, video, tmp_path, capsys, "--budget-allocation", ("dynamic", "uniform"))
+    cache = bounded_pipeline_cache(model_dir, video, budget_allocation="uniform")
+    assert peaks["uniform"] == cache.memory_bytes() < peaks["dynamic"]
+    layers = cache.layers
+    assert [layer.capacity for layer in layers] == [200 // len(layers) + cache.tokens_per_frame] * len(layers)
 
 
 def test_official_checkpoint_is_converted_once_and_cached(fixture_weights, tiny_config, video, tmp_path, monkeypatch):
