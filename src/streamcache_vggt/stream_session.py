@@ -126,21 +126,10 @@ class StreamVGGTSession:
         compile: bool | dict[str, Any] = False,
     ):
         self.config = config
-        self.compile = bool(compile)
-        self.compile_options: dict[str, Any] = dict(compile) if isinstance(compile, dict) else {}
-        if cache is None:
-            cache = StreamVGGTCache(config, cache_config, static_shapes=self.compile)
-        elif self.compile and not cache.static_shapes:
-            cache.enable_static_shapes()  # also for a cache that holds frames (a resumed session)
-        if self.compile and not cache.compressor.bounded:
-            raise ValueError(
-                f"compile=True needs a bounded cache, got compressor={cache.cache_config.compressor!r}: an unbounded "
-                "cache grows every frame, so every step would be compiled again; use compressor='evict', 'merge' or "
-                "'hybrid' with a budget, or stream without compile"
-            )
-        self.cache = cache
-        if self.compile:
-            _warn_if_dynamic(cache)
+        self.compile = False
+        self.compile_options: dict[str, Any] = {}
+        self.cache = cache if cache is not None else StreamVGGTCache(config, cache_config, static_shapes=bool(compile))
+        self.enable_compile(compile)  # also for a given cache that holds frames: it switches to static shapes
         self.device = torch.device(device) if device is not None else None
         self.dtype = dtype
         self.tracker: StreamingTracker | None = None
@@ -154,11 +143,13 @@ class StreamVGGTSession:
             return
         if not self.cache.compressor.bounded:
             raise ValueError(
-                f"compile=True needs a bounded cache, got compressor={self.cache_config.compressor!r}; stream without "
-                "compile"
+                f"compile=True needs a bounded cache, got compressor={self.cache_config.compressor!r}: an unbounded "
+                "cache grows every frame, so every step would be compiled again; use compressor='evict', 'merge' or "
+                "'hybrid' with a budget, or stream without compile"
             )
         self.cache.enable_static_shapes()
-        _warn_if_dynamic(self.cache)
+        if self.cache_config.budget_allocation == "dynamic":
+            logger.warning(DYNAMIC_COMPILE_WARNING)
         self.compile = True
         self.compile_options = dict(compile) if isinstance(compile, dict) else {}
 
@@ -299,11 +290,6 @@ class StreamVGGTSession:
         anchor_tensors = {k: v.to(target) for k, v in tensors.items() if k.startswith("anchors.")}
         session.anchor_state = AnchorState.from_dict(anchor_tensors)
         return session
-
-
-def _warn_if_dynamic(cache: StreamVGGTCache) -> None:
-    if cache.cache_config.budget_allocation == "dynamic":
-        logger.warning(DYNAMIC_COMPILE_WARNING)
 
 
 def _read_session_file(path: str, with_tensors: bool = True) -> tuple[dict, dict[str, torch.Tensor]]:
