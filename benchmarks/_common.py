@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = REPO_ROOT.parent / "shared" / "fixtures" / "parity_tiny"
+FIXTURES = REPO_ROOT / "tests" / "fixtures" / "parity_tiny"
 
 
 def tiny_model(use_fixture_weights: bool = True, enable_track: bool = False):

@@ -1,7 +1,7 @@
-"""Shared test fixtures: the upstream parity data in ../shared/fixtures and tiny models built from it.
+"""Shared test fixtures: the upstream parity data in tests/fixtures and tiny models built from it.
 
-The parity fixtures are the backbone of the suite: when ../shared/fixtures is missing, tests that need it fail
-loudly (they never skip).
+The parity fixtures are the backbone of the suite: when a file of tests/fixtures is missing, tests that need it
+fail loudly (they never skip).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from safetensors.torch import load_file
 from streamcache_vggt import StreamVGGTConfig, StreamVGGTModel
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-FIXTURES_DIR = REPO_ROOT.parent / "shared" / "fixtures"
+FIXTURES_DIR = REPO_ROOT / "tests" / "fixtures"
 PARITY_DIR = FIXTURES_DIR / "parity_tiny"
 
 torch.use_deterministic_algorithms(True, warn_only=True)
@@ -35,7 +35,7 @@ def single_thread():
 def require_fixture(path: Path) -> Path:
     if not path.exists():
         pytest.fail(
-            f"Required fixture {path} is missing. The parity data must be at ../shared/fixtures beside the checkout "
+            f"Required fixture {path} is missing. The parity data lives in the repository under tests/fixtures "
             "(tests never skip it).",
             pytrace=False,
         )

@@ -15,7 +15,7 @@ from transformers import AutoImageProcessor, PreTrainedConfig
 
 from streamcache_vggt.image_processing_streamvggt import StreamVGGTImageProcessor
 
-FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "preprocess"
+FIXTURES = Path(__file__).resolve().parent / "fixtures" / "preprocess"
 TOLERANCE = 1 / 255  # fixture README: exact, or at most 1/255
 
 

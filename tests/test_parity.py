@@ -1,4 +1,4 @@
-"""Parity with the upstream reference outputs (../shared/fixtures/parity_tiny)."""
+"""Parity with the upstream reference outputs (tests/fixtures/parity_tiny)."""
 
 from __future__ import annotations
 

@@ -21,7 +21,7 @@ from streamcache_vggt.head_track import TrackHead
 from streamcache_vggt.track_predictor import TrackerSettings, TrackPredictor
 from streamcache_vggt.track_streaming import StreamingTracker
 
-FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures"
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
 PARITY_TINY = FIXTURES / "parity_tiny"
 PREFIX = "track_head.tracker."
 

@@ -1,4 +1,4 @@
-"""Metric tests: hand-checkable cases and the upstream reference fixtures (../shared/fixtures/metrics)."""
+"""Metric tests: hand-checkable cases and the upstream reference fixtures (tests/fixtures/metrics)."""
 
 from __future__ import annotations
 
@@ -27,14 +27,14 @@ from streamcache_vggt.eval.metrics import (
 from streamcache_vggt.eval.scene_renderer import make_sequence
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-FIXTURES = REPO_ROOT.parent / "shared" / "fixtures" / "metrics"
+FIXTURES = REPO_ROOT / "tests" / "fixtures" / "metrics"
 
 
 @pytest.fixture(scope="module")
 def expected() -> dict:
     path = FIXTURES / "expected.json"
     if not path.is_file():
-        pytest.fail(f"Metric fixtures missing: {path} (expected ../shared/fixtures/metrics next to the repo).")
+        pytest.fail(f"Metric fixtures missing: {path} (expected in the repository under tests/fixtures/metrics).")
     return json.loads(path.read_text(encoding="utf-8"))
 
 

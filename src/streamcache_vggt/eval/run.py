@@ -16,7 +16,7 @@ each:
 6. :mod:`.report` -- dataset means and ``results.md`` (per-sequence rows, a mean row, peak cache memory and FPS).
 
 The runner is device-agnostic: the model runs on the ``accelerate`` state's device (or ``EvaluationConfig.device``).
-The protocol it follows is ``shared/spec/evaluation.md``; see ``docs/evaluation.md`` ("Running the benchmarks").
+The protocol it follows is described in ``docs/evaluation.md`` ("Running the benchmarks").
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Benchmark metrics: 3D reconstruction (Acc / Comp / NC), video depth (Abs Rel, δ) and camera pose (ATE / RPE).
 
-Pure functions on numpy arrays (or torch tensors for depth); see ``shared/spec/evaluation.md`` for the protocol
+Pure functions on numpy arrays (or torch tensors for depth); see ``docs/evaluation.md`` for the protocol
 each one reproduces.
 """
 
