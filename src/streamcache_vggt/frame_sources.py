@@ -399,6 +399,8 @@ def open_frame_source(
         - a file with a video extension (`VIDEO_EXTENSIONS`): `VideoFrameSource`;
         - another file: a single image;
         - a list/tuple of paths: `ImageFilesFrameSource`, in the given order;
+        - ``"-"``, a stream URL or a capture device: `live_sources.LiveFrameSource` (every frame, default stall
+          timeout; build one yourself for real-time dropping);
         - a `FrameSource`: returned as is (the selection arguments must then be left at their defaults).
     stride, start, max_frames : int
         Frame selection (see the module docstring).
@@ -427,6 +429,10 @@ def open_frame_source(
             f"Unsupported frame source of type {type(source).__name__}; expected a path, a glob pattern, a list "
             "of paths or a FrameSource."
         )
+    from .live_sources import LiveFrameSource, is_live_source  # it builds on this module
+
+    if is_live_source(source):
+        return LiveFrameSource(str(source), stride, start, max_frames)
     path = Path(source)
     if path.is_dir():
         return ImageFolderFrameSource(path, stride, start, max_frames, on_error)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from .arguments import add_device_arguments, positive_int
+from .live_input import LIVE_INPUT_HELP, add_live_arguments, live_fields, live_summary, open_input
 
 HELP = "stream a video / image folder through a (Stream)VGGT model and export point clouds, cameras and depth"
 DEFAULT_EXPORTS = "ply,poses"
@@ -53,7 +54,9 @@ RESUME_SETTINGS = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("input", help="a video file, an image folder, or a quoted glob pattern of images")
+    parser.add_argument(
+        "input", help=f"a video file, an image folder, a quoted glob pattern of images, or {LIVE_INPUT_HELP}"
+    )
     parser.add_argument(
         "--model",
         required=True,
@@ -73,6 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    add_live_arguments(parser)
     add_device_arguments(parser)
     parser.add_argument(
         "--conf-threshold",
@@ -167,8 +171,9 @@ class StopSignals:
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self) -> None:
+    def __init__(self, on_stop: Any = None) -> None:
         self.received: str | None = None
+        self.on_stop = on_stop  # called on the first signal: ends a live source that may be waiting for frames
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> StopSignals:
@@ -181,6 +186,8 @@ class StopSignals:
         if self.received is not None:
             raise KeyboardInterrupt
         self.received = signal.Signals(number).name
+        if self.on_stop is not None:
+            self.on_stop()
         print(
             f"\nstreamcache-vggt reconstruct: {self.received} received: stopping after the current frame and writing "
             "the outputs of the frames done (send it again to abort)",
@@ -306,7 +313,6 @@ def _run(args: argparse.Namespace) -> int:
 
     from ..exports import StreamingExport, check_output_dir, parse_formats
     from ..exports.selection import conf_threshold_from_text
-    from ..frame_sources import open_frame_source
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
     from ..loading import autocast_context, load_model, parse_dtype, resolve_device
     from ..pipeline_streamvggt import StreamingReconstructionPipeline
@@ -318,9 +324,7 @@ def _run(args: argparse.Namespace) -> int:
     conf_threshold = conf_threshold_from_text(args.conf_threshold)
     _check_numbers(args)
     device, dtype = resolve_device(args.device), parse_dtype(args.dtype)
-    source = open_frame_source(
-        args.input, stride=args.stride, start=args.start, max_frames=args.max_frames, on_error=args.on_error
-    )
+    source = open_input(args)
     cache_options = {
         name: getattr(args, name)
         for name in ("compressor", "budget", "budget_allocation")
@@ -391,7 +395,9 @@ def _run(args: argparse.Namespace) -> int:
     peak_cache_bytes = 0
     stream_error: BaseException | None = None
     started = time.perf_counter()
-    with StopSignals() as stop:
+    from ..live_sources import stop_callback
+
+    with StopSignals(on_stop=None if remaining is None else stop_callback(remaining)) as stop:
         bar = None
         if remaining is not None and not args.no_progress:
             from tqdm.auto import tqdm
@@ -411,13 +417,13 @@ def _run(args: argparse.Namespace) -> int:
                             recorder.log_frame(result)
                         if bar is not None:
                             bar.update(1)
-                            bar.set_postfix(cache=format_bytes(cache_bytes), refresh=False)
+                            bar.set_postfix(cache=format_bytes(cache_bytes), **live_fields(remaining), refresh=False)
                         if args.save_every and export.frames % args.save_every == 0:
                             _save_session(result_session(pipe), session_path)
                         if stop.received:
                             break
                     else:
-                        complete = True
+                        complete = not stop.received  # a live source ended by Ctrl-C stays resumable
         except (ValueError, OSError) as error:  # a bad frame mid-stream: keep and export the frames done
             stream_error = error
         finally:
@@ -440,6 +446,9 @@ def _run(args: argparse.Namespace) -> int:
         f"reconstructed {streamed} frames{resumed} in {elapsed:.2f} s ({streamed / max(elapsed, 1e-9):.2f} frames/s "
         f"mean) on {device.type}, {args.dtype}, compressor {compressor}"
     )
+    live_line = None if remaining is None else live_summary(remaining)
+    if live_line is not None:
+        print(live_line)
     if stop.received:
         print(
             f"interrupted ({stop.received}) after {outcome.frames} frames: the outputs hold them; continue with "

@@ -1,0 +1,485 @@
+"""Live frame sources: capture devices, network streams and standard input, decoded in a thread of their own.
+
+A live source never ends on its own schedule and cannot be rewound, so it is read differently from a file: a
+decoding thread reads the stream as it arrives and hands frames to the consumer (the pipeline, `reconstruct`)
+through a small bounded queue. Two ways to read it:
+
+- **every frame** (default): when the queue is full the decoder waits, so every frame of the stream is processed.
+  The source is slowed down to the model's pace where it can be (pipes, TCP); a UDP sender cannot be slowed, and
+  datagrams the socket cannot hold are lost before they are decoded.
+- **real time** (``realtime=True``): the decoder never waits; when the model is slower than the source, the
+  oldest waiting frame is dropped so that the model always gets the newest one. Dropped frames are counted
+  (`LiveStats.dropped`), live and at the end.
+
+A source that stalls (no frame for ``stall_timeout`` seconds; ``start_timeout`` for the first one) or ends (end of
+stream, closed pipe) ends the iteration cleanly: the consumer finishes and writes its outputs. `request_stop` ends it
+from another thread (Ctrl-C in `reconstruct`).
+
+Accepted specs (`is_live_source`):
+
+- ``"-"``: standard input, e.g. ``ffmpeg -i camera.mp4 -f mpegts - | streamcache-vggt reconstruct - ...``;
+- a network URL: ``rtsp://``, ``rtsps://``, ``rtmp://``, ``srt://``, ``udp://``, ``rtp://``, ``tcp://`` and
+  ``http(s)://`` (MJPEG over HTTP, HLS playlists, ...); whatever FFmpeg reads from that protocol;
+- a capture device: ``/dev/videoN`` (Linux, Video4Linux2), or ``FORMAT:DEVICE`` with an FFmpeg input device
+  format, e.g. ``avfoundation:0`` (macOS), ``dshow:video=Integrated Camera`` (Windows), ``v4l2:/dev/video2``.
+
+Example
+-------
+>>> source = LiveFrameSource("udp://127.0.0.1:5000", realtime=True)
+>>> for frame in source.iter_frames():
+...     frame.index, source.stats.dropped
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import select
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from .frame_sources import Frame, FrameSource, _import_av
+
+logger = logging.getLogger(__name__)
+
+STDIN_SPEC = "-"
+NETWORK_SCHEMES = ("rtsp", "rtsps", "rtmp", "rtmps", "srt", "udp", "rtp", "tcp", "http", "https")
+#: FFmpeg input devices accepted as ``FORMAT:DEVICE``.
+CAPTURE_FORMATS = ("v4l2", "video4linux2", "avfoundation", "dshow", "x11grab", "gdigrab", "kmsgrab")
+DEFAULT_STALL_TIMEOUT = 10.0
+#: The wait for the first frame: long enough to start the sender after the reader (which listens first).
+DEFAULT_START_TIMEOUT = 60.0
+DEFAULT_QUEUE_SIZE = 8
+#: Frames waiting for the model in real-time mode: the newest only, so the model never works on stale frames.
+DEFAULT_REALTIME_QUEUE_SIZE = 1
+# How often a waiting consumer or decoder looks at the stop flag and the stall clock (seconds).
+_POLL_SECONDS = 0.05
+# Demuxer options that make FFmpeg start on the first frames instead of analysing seconds of a live stream
+# (not `fflags=nobuffer`: it discards the frames read while probing).
+_LOW_LATENCY_OPTIONS = {"probesize": "32768", "analyzeduration": "1"}
+
+
+def is_live_source(spec: Any) -> bool:
+    """Whether ``spec`` names a live source (standard input, a network URL or a capture device)."""
+    if not isinstance(spec, str):
+        return False
+    if spec == STDIN_SPEC or spec.startswith("/dev/video"):
+        return True
+    scheme, separator, rest = spec.partition(":")
+    if not separator or not rest:
+        return False
+    scheme = scheme.lower()
+    return (scheme in NETWORK_SCHEMES and rest.startswith("//")) or scheme in CAPTURE_FORMATS
+
+
+@dataclass
+class LiveStats:
+    """What a live source did so far (updated while it runs).
+
+    Attributes
+    ----------
+    received : int
+        Frames decoded and selected (``stride`` / ``start`` / ``max_frames``).
+    delivered : int
+        Frames handed to the consumer.
+    dropped : int
+        Frames discarded in real-time mode because the consumer was busy (``received - delivered`` at the end of a
+        stream that was read to its end).
+    ended_by : str or None
+        Why the stream ended: ``"end of stream"``, ``"stalled"``, ``"stopped"``, ``"max frames"`` or
+        ``"error: ..."`` (``None`` while running).
+    first_frame_at, last_frame_at : float or None
+        `time.perf_counter` times of the first and the last received frame.
+    """
+
+    received: int = 0
+    delivered: int = 0
+    dropped: int = 0
+    ended_by: str | None = None
+    first_frame_at: float | None = None
+    last_frame_at: float | None = None
+
+    @property
+    def source_fps(self) -> float | None:
+        """Frames per second at which the source delivered frames (``None`` before the second frame)."""
+        if self.first_frame_at is None or self.last_frame_at is None or self.received < 2:
+            return None
+        return (self.received - 1) / max(self.last_frame_at - self.first_frame_at, 1e-9)
+
+
+class _FrameQueue:
+    """A bounded queue between the decoding thread and the consumer, which can drop its oldest frame.
+
+    Closing is a flag, not an item, so the consumer still gets every frame queued before the end.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._frames: deque[Frame] = deque()
+        self._condition = threading.Condition()
+        self.closed = False
+        self.error: BaseException | None = None
+
+    def put(self, frame: Frame, drop_oldest: bool, stop: threading.Event) -> int:
+        """Queue ``frame``; returns the number of frames dropped for it (``drop_oldest``) or waits for room."""
+        with self._condition:
+            dropped = 0
+            while len(self._frames) >= self.capacity:
+                if drop_oldest:
+                    self._frames.popleft()
+                    dropped += 1
+                elif stop.is_set():
+                    return 0
+                else:
+                    self._condition.wait(_POLL_SECONDS)
+            self._frames.append(frame)
+            self._condition.notify_all()
+            return dropped
+
+    def get(self, timeout: float) -> Frame | None:
+        """The oldest queued frame; ``None`` after ``timeout`` seconds without one, or when closed and empty."""
+        with self._condition:
+            if not self._frames and not self.closed:
+                self._condition.wait(timeout)
+            if not self._frames:
+                return None
+            frame = self._frames.popleft()
+            self._condition.notify_all()
+            return frame
+
+    def close(self, error: BaseException | None = None) -> None:
+        with self._condition:
+            self.closed = True
+            self.error = error
+            self._condition.notify_all()
+
+    def __len__(self) -> int:
+        with self._condition:
+            return len(self._frames)
+
+
+class _PipeReader:
+    """Standard input as a file object for PyAV that gives up when asked to stop (a bare ``read`` would block)."""
+
+    def __init__(self, fd: int, stop: threading.Event) -> None:
+        self.fd = fd
+        self.stop = stop
+
+    def read(self, size: int) -> bytes:
+        while not self.stop.is_set():
+            if os.name == "nt":  # no select() on Windows pipes: a blocking read (stops once the writer closes)
+                return os.read(self.fd, size)
+            ready, _, _ = select.select([self.fd], [], [], _POLL_SECONDS)
+            if ready:
+                return os.read(self.fd, size)
+        return b""  # end of stream for the demuxer
+
+
+def _stdin_fd() -> int:
+    stream = getattr(sys.stdin, "buffer", sys.stdin)
+    try:
+        return stream.fileno()
+    except (AttributeError, OSError, ValueError) as error:  # pytest capture, a closed stdin
+        raise ValueError(f"standard input ('-') cannot be read as a stream here: {error}") from None
+
+
+class LiveFrameSource(FrameSource):
+    """Frames of a live stream, decoded with PyAV in a background thread (see the module docstring).
+
+    Parameters
+    ----------
+    spec : str
+        ``"-"`` (standard input), a network URL or a capture device (see `is_live_source`).
+    stride, start, max_frames : int
+        Frame selection over the decoded frame numbers, applied before real-time dropping.
+    realtime : bool, default False
+        Drop the oldest waiting frame when the consumer is slower than the source (the newest is kept); otherwise
+        every frame is processed.
+    stall_timeout : float, default 10
+        End the stream when no frame arrives for this many seconds after the first one.
+    start_timeout : float, default 60
+        Give up (a `ValueError`) when the first frame has not arrived after this many seconds.
+    queue_size : int, optional
+        Frames decoded ahead of the consumer (default 8; 1 in real-time mode).
+    format : str, optional
+        FFmpeg input format, when it cannot be told from the spec (e.g. ``"mpegts"`` for a raw pipe).
+    options : dict, optional
+        FFmpeg demuxer / protocol / device options (e.g. ``{"framerate": "30", "video_size": "640x480"}`` for a
+        camera), added to low-latency defaults.
+
+    Attributes
+    ----------
+    stats : LiveStats
+        Counters of the current (or last) iteration.
+    """
+
+    def __init__(
+        self,
+        spec: str,
+        stride: int = 1,
+        start: int = 0,
+        max_frames: int | None = None,
+        realtime: bool = False,
+        stall_timeout: float = DEFAULT_STALL_TIMEOUT,
+        start_timeout: float = DEFAULT_START_TIMEOUT,
+        queue_size: int | None = None,
+        format: str | None = None,
+        options: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(stride=stride, start=start, max_frames=max_frames)
+        if not is_live_source(spec):
+            raise ValueError(
+                f"{spec!r} is not a live source; expected '-' (standard input), a network URL "
+                f"({', '.join(s + '://' for s in NETWORK_SCHEMES)}) or a capture device (/dev/videoN, FORMAT:DEVICE "
+                f"with FORMAT among {', '.join(CAPTURE_FORMATS)})."
+            )
+        for name, value in (("stall_timeout", stall_timeout), ("start_timeout", start_timeout)):
+            if not value > 0:
+                raise ValueError(f"`{name}` must be > 0 seconds, got {value!r}.")
+        if queue_size is None:
+            queue_size = DEFAULT_REALTIME_QUEUE_SIZE if realtime else DEFAULT_QUEUE_SIZE
+        if not isinstance(queue_size, int) or queue_size < 1:
+            raise ValueError(f"`queue_size` must be an integer >= 1, got {queue_size!r}.")
+        _import_av()  # fail now, not in the decoding thread, when PyAV is missing
+        self.spec = spec
+        self.realtime = realtime
+        self.stall_timeout = float(stall_timeout)
+        self.start_timeout = float(start_timeout)
+        self.queue_size = queue_size
+        self.format = format
+        self.options = dict(options or {})
+        self.stats = LiveStats()
+        self._stop = threading.Event()
+        self.on_error = "raise"
+
+    @property
+    def label(self) -> str:
+        """A short name for frame names and messages: ``stdin``, ``stream`` or ``camera``."""
+        if self.spec == STDIN_SPEC:
+            return "stdin"
+        return "stream" if self.spec.partition(":")[0].lower() in NETWORK_SCHEMES else "camera"
+
+    def after(self, index: int, done: int) -> FrameSource | None:
+        """A live source cannot be rewound: resuming continues with the frames arriving from now on."""
+        remaining = None if self.max_frames is None else self.max_frames - done
+        if remaining is not None and remaining <= 0:
+            return None
+        return LiveFrameSource(
+            self.spec, self.stride, 0, remaining, self.realtime, self.stall_timeout, self.start_timeout,
+            self.queue_size, self.format, self.options,
+        )  # fmt: skip
+
+    def request_stop(self) -> None:
+        """End the current iteration soon (from any thread): the consumer gets the frames already queued."""
+        self._stop.set()
+
+    # -- opening and decoding (the decoding thread) -------------------------------------------------------------------
+
+    def _open(self, av: Any) -> Any:
+        options = {**_LOW_LATENCY_OPTIONS, **self.options}
+        if self.spec == STDIN_SPEC:
+            return av.open(_PipeReader(_stdin_fd(), self._stop), format=self.format, container_options=options)
+        scheme, _, rest = self.spec.partition(":")
+        scheme = scheme.lower()
+        if self.spec.startswith("/dev/video"):
+            return av.open(self.spec, format=self.format or "v4l2", container_options=self.options)
+        if scheme in CAPTURE_FORMATS:
+            return av.open(rest, format=self.format or scheme, container_options=self.options)
+        if scheme == "udp":
+            # A slow consumer must not kill the stream: FFmpeg's UDP ring buffer then drops datagrams instead.
+            options.setdefault("overrun_nonfatal", "1")
+        # The read timeout aborts a blocked network read, so that a stalled stream ends the decoding thread too.
+        return av.open(
+            self.spec, format=self.format, container_options=options, timeout=(self.start_timeout, self.stall_timeout)
+        )
+
+    def _decode(self, queue: _FrameQueue) -> None:
+        av = _import_av()
+        selected = 0
+        error: BaseException | None = None
+        try:
+            container = self._open(av)
+        except (av.error.FFmpegError, OSError, ValueError) as open_error:
+            if self._stop.is_set():
+                queue.close()
+            elif isinstance(open_error, av.error.ExitError):  # PyAV's open timeout interrupted FFmpeg
+                queue.close(ValueError(self._no_frame_message()))
+            else:
+                queue.close(ValueError(f"Cannot open live source {self.spec!r}: {open_error}"))
+            return
+        try:
+            with container:
+                if not container.streams.video:
+                    raise ValueError(f"live source {self.spec!r} has no video stream")
+                stream = container.streams.video[0]
+                for index, video_frame in enumerate(container.decode(stream)):
+                    if self._stop.is_set():
+                        self.stats.ended_by = self.stats.ended_by or "stopped"
+                        break
+                    if index < self.start or (index - self.start) % self.stride:
+                        continue
+                    frame = Frame(
+                        image=video_frame.to_image(),
+                        index=index,
+                        name=f"{self.label}_{index:06d}",
+                        timestamp=None if video_frame.time is None else float(video_frame.time),
+                    )
+                    now = time.perf_counter()
+                    self.stats.received += 1
+                    self.stats.first_frame_at = self.stats.first_frame_at or now
+                    self.stats.last_frame_at = now
+                    self.stats.dropped += queue.put(frame, drop_oldest=self.realtime, stop=self._stop)
+                    selected += 1
+                    if self.max_frames is not None and selected >= self.max_frames:
+                        self.stats.ended_by = "max frames"
+                        break
+                else:
+                    self.stats.ended_by = self.stats.ended_by or ("stopped" if self._stop.is_set() else "end of stream")
+        except (av.error.FFmpegError, OSError, ValueError) as decode_error:
+            if self._stop.is_set():
+                self.stats.ended_by = self.stats.ended_by or "stopped"
+            elif isinstance(decode_error, av.error.ExitError):  # PyAV's read timeout: no data for stall_timeout
+                if selected == 0:
+                    error = ValueError(self._no_frame_message())
+                else:
+                    self._log_stall()
+            elif selected == 0:
+                error = ValueError(f"Cannot read live source {self.spec!r}: {decode_error}")
+            else:
+                # A broken or timed-out connection mid-stream ends it like an end of stream: keep what arrived.
+                self.stats.ended_by = f"error: {decode_error}"
+                logger.warning(f"live source {self.spec!r}: {decode_error}; ending the stream after {selected} frames")
+        queue.close(error)
+
+    def _log_stall(self) -> None:
+        if self.stats.ended_by == "stalled":  # the decoder's read timeout and the consumer's clock both see it
+            return
+        self.stats.ended_by = "stalled"
+        logger.warning(
+            f"live source {self.spec!r}: no frame for {self.stall_timeout:g} s; ending the stream after "
+            f"{self.stats.received} frames"
+        )
+
+    def _no_frame_message(self) -> str:
+        return (
+            f"live source {self.spec!r} delivered no frame within {self.start_timeout:g} s (is the stream running? "
+            "raise the start timeout if it starts later)"
+        )
+
+    # -- the consumer side ----------------------------------------------------------------------------------------
+
+    def iter_frames(self) -> Iterator[Frame]:
+        self._stop.clear()
+        self.stats = LiveStats()
+        queue = _FrameQueue(self.queue_size)
+        decoder = threading.Thread(target=self._decode, args=(queue,), name="live-source-decoder", daemon=True)
+        waiting_since = time.perf_counter()
+        decoder.start()
+        try:
+            while True:
+                frame = queue.get(_POLL_SECONDS)
+                if frame is not None:
+                    self.stats.delivered += 1
+                    yield frame
+                    continue
+                if queue.closed and not len(queue):
+                    if queue.error is not None:
+                        raise queue.error
+                    return
+                if self._stop.is_set():
+                    self.stats.ended_by = self.stats.ended_by or "stopped"
+                    return
+                last = self.stats.last_frame_at
+                if last is None and time.perf_counter() - waiting_since > self.start_timeout:
+                    self.stats.ended_by = "no frame"
+                    raise ValueError(self._no_frame_message())
+                if last is not None and time.perf_counter() - last > self.stall_timeout:
+                    self._log_stall()
+                    return
+        finally:
+            self._stop.set()
+            # The decoder notices the stop flag within a poll; a read blocked in FFmpeg ends at its own timeout.
+            decoder.join(timeout=1.0)
+            if self.stats.ended_by is None:
+                self.stats.ended_by = "stopped"
+
+
+def progress_fields(source: LiveFrameSource) -> dict[str, int]:
+    """Fields for a progress bar: frames received and, in real-time mode, dropped so far."""
+    values = {"received": source.stats.received}
+    if source.realtime:
+        values["dropped"] = source.stats.dropped
+    return values
+
+
+def summary_line(source: LiveFrameSource) -> str:
+    """One line about a finished (or running) live source: received / processed / dropped and why it ended."""
+    stats = source.stats
+    rate = stats.source_fps
+    text = f"live source: received {stats.received} frames"
+    if rate is not None:
+        text += f" ({rate:.1f} frames/s)"
+    text += f", processed {stats.delivered}"
+    if source.realtime:
+        text += f", dropped {stats.dropped} (--realtime)"
+    return text + f"; ended by: {stats.ended_by or 'running'}"
+
+
+def open_source(
+    spec: Any,
+    stride: int = 1,
+    start: int = 0,
+    max_frames: int | None = None,
+    on_error: str = "raise",
+    realtime: bool = False,
+    stall_timeout: float | None = None,
+    start_timeout: float | None = None,
+) -> FrameSource:
+    """`open_frame_source` for files and folders, `LiveFrameSource` for live specs (`is_live_source`).
+
+    ``realtime`` and the timeouts (``None``: the defaults) apply to live sources only; passing them with a file is
+    an error.
+    """
+    from .frame_sources import open_frame_source
+
+    if is_live_source(spec):
+        return LiveFrameSource(
+            spec,
+            stride,
+            start,
+            max_frames,
+            realtime=realtime,
+            stall_timeout=DEFAULT_STALL_TIMEOUT if stall_timeout is None else stall_timeout,
+            start_timeout=DEFAULT_START_TIMEOUT if start_timeout is None else start_timeout,
+        )
+    if realtime or stall_timeout is not None or start_timeout is not None:
+        raise ValueError(
+            "--realtime, --stall-timeout and --start-timeout apply to live sources ('-', a stream URL or a camera), "
+            f"not to {spec!r}"
+        )
+    return open_frame_source(spec, stride=stride, start=start, max_frames=max_frames, on_error=on_error)
+
+
+def stop_callback(source: FrameSource) -> Callable[[], None] | None:
+    """What ends ``source`` early from a signal handler (live sources only)."""
+    return source.request_stop if isinstance(source, LiveFrameSource) else None
+
+
+__all__ = [
+    "CAPTURE_FORMATS",
+    "DEFAULT_START_TIMEOUT",
+    "DEFAULT_STALL_TIMEOUT",
+    "NETWORK_SCHEMES",
+    "LiveFrameSource",
+    "LiveStats",
+    "is_live_source",
+    "open_source",
+    "progress_fields",
+    "stop_callback",
+    "summary_line",
+]
