@@ -58,6 +58,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "input", help=f"a video file, an image folder, a quoted glob pattern of images, or {LIVE_INPUT_HELP}"
     )
     parser.add_argument(
+        "more_inputs",
+        nargs="*",
+        metavar="INPUT",
+        help="more inputs: with several inputs, a folder of videos or a .txt list of paths / URLs, each video goes "
+        "to its own folder OUT/<name> (sharded over the processes of accelerate launch / torchrun) and OUT/summary.md "
+        "sums them up",
+    )
+    parser.add_argument(
         "--model",
         required=True,
         help="a converted folder, a Hub repo in this package's format, or an official checkpoint (Hub repo id such as "
@@ -202,7 +210,12 @@ class StopSignals:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .reconstruct_many import expand_inputs, run_many
+
     try:
+        inputs = expand_inputs([args.input, *getattr(args, "more_inputs", [])])
+        if inputs is not None:
+            return run_many(args, inputs, _run)
         return _run(args)
     except ImportError as error:  # an optional dependency (PyAV, trimesh, pycolmap, rerun-sdk) is missing
         print(f"streamcache-vggt reconstruct: error: {error}", file=sys.stderr)
@@ -308,7 +321,8 @@ def _format_options(args: argparse.Namespace, formats: list[str]) -> dict[str, d
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def _run(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace, report: dict[str, Any] | None = None) -> int:
+    """One input into ``--out``; ``report`` (optional) receives its frames, seconds, peak cache and error."""
     import torch
 
     from ..exports import StreamingExport, check_output_dir, parse_formats
@@ -466,6 +480,11 @@ def _run(args: argparse.Namespace) -> int:
         print(f"streamcache-vggt reconstruct: error: the {name} export failed: {message}", file=sys.stderr)
     if stream_error is not None:
         print(f"streamcache-vggt reconstruct: error: {stream_error}", file=sys.stderr)
+    if report is not None:
+        errors = [f"the {name} export failed: {message}" for name, message in outcome.failures.items()]
+        errors += [] if stream_error is None else [str(stream_error)]
+        report.update(frames=outcome.frames, seconds=elapsed, peak_cache_bytes=peak_cache_bytes)
+        report["error"] = "; ".join(errors) or None
     if stop.received:
         return EXIT_INTERRUPTED
     return 2 if outcome.failures or stream_error is not None else 0
