@@ -21,6 +21,7 @@ import torch
 
 from ..cache_policies import COMPRESSORS
 from .inputs import DEMO_SEQUENCE_FRAMES, InputError, open_demo_sequence, open_uploads, user_message
+from .live_blocks import add_live_inputs, wire_live
 from .runner import EXPORT_FILES, LAYER_TABLE_HEADERS, RunOptions, check_input_size, stream_reconstruction
 
 logger = logging.getLogger(__name__)
@@ -185,20 +186,28 @@ def build_app(
     with gr.Blocks(title=title, analytics_enabled=False, delete_cache=delete_cache) as blocks:
         gr.Markdown(
             f"## {title}\n"
-            "Upload a video or a set of images: frames stream one at a time through the model, the point cloud "
+            "Upload a video or a set of images, or stream your camera (*Live camera*): frames stream one at a time "
+            "through the model, the point cloud "
             "and the cameras grow in the 3D view, and the cache panel shows what the bounded KV cache keeps: "
             "stored tokens per global layer against the budget, and the current frame's triage map "
             "(green retained, orange merged, red evicted, blue protected)."
         )
         with gr.Row():
             with gr.Column(scale=1, min_width=300):
-                # No `file_types` filter: every upload is checked by `open_uploads`, with the CLI's messages.
-                uploads = gr.File(label="Video or images", file_count="multiple")
-                use_demo = gr.Checkbox(
-                    label=f"Use the demo sequence instead ({DEMO_SEQUENCE_FRAMES} rendered frames of a synthetic room)",
-                    value=False,
-                    visible=demo_sequence,
-                )
+                with gr.Tab("Upload"):
+                    # No `file_types` filter: every upload is checked by `open_uploads`, with the CLI's messages.
+                    uploads = gr.File(label="Video or images", file_count="multiple")
+                    use_demo = gr.Checkbox(
+                        label=f"Use the demo sequence instead ({DEMO_SEQUENCE_FRAMES} rendered frames of a synthetic "
+                        "room)",
+                        value=False,
+                        visible=demo_sequence,
+                    )
+                    with gr.Row():
+                        run_button = gr.Button("Reconstruct", variant="primary")
+                        stop_button = gr.Button("Stop", variant="stop")
+                with gr.Tab("Live camera", elem_id="live-tab"):
+                    live = add_live_inputs(gr)
                 with gr.Group():
                     compressor = gr.Dropdown(
                         [MODEL_DEFAULT, *COMPRESSORS.names()],
@@ -226,9 +235,6 @@ def build_app(
                         label="Confidence threshold",
                         info="a percentile like 50% or an absolute value like 3.0 (none keeps every point)",
                     )
-                with gr.Row():
-                    run_button = gr.Button("Reconstruct", variant="primary")
-                    stop_button = gr.Button("Stop", variant="stop")
                 status = gr.Markdown("Ready.", elem_id="status")
                 with gr.Row():
                     downloads = {
@@ -366,6 +372,34 @@ def build_app(
             concurrency_limit=None,  # the guard limits runs per session and on the model
         )
         stop_button.click(None, cancels=[run_event], api_visibility="private")
+
+        def live_options(*values) -> RunOptions:
+            compressor_name, budget_value, stride_value, max_frames_value, input_size_value, conf_value = values
+            return _parse_options(
+                config,
+                compressor_name,
+                budget_value,
+                stride_value,
+                max_frames_value,
+                input_size_value,
+                conf_value,
+                dtype,
+                refresh_every,
+                preview_max_points,
+            )
+
+        wire_live(
+            gr,
+            live,
+            model=model,
+            controls=[compressor, budget, stride, max_frames, input_size, conf_threshold],
+            parse_options=live_options,
+            guard=guard,
+            work_root=work_root,
+            outputs=outputs,
+            downloads=downloads,
+            busy_message=BUSY_MESSAGE,
+        )
     return blocks
 
 

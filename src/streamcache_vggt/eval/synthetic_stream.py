@@ -100,6 +100,34 @@ def send_stream(
     return count
 
 
+def write_y4m(path, frames: np.ndarray, fps: int = 10) -> None:
+    """Write ``frames`` (``[N, H, W, 3]`` uint8 RGB, even ``H, W``) as a YUV4MPEG2 file (4:2:0, full-range BT.601).
+
+    Chromium plays such a file as a fake camera (``--use-fake-device-for-media-stream
+    --use-file-for-fake-video-capture=FILE.y4m``), which is how the web demo's live mode is tested.
+    """
+    count, height, width = frames.shape[:3]
+    if height % 2 or width % 2:
+        raise ValueError(f"y4m 4:2:0 frames need an even size, got {width}x{height}")
+    rgb = frames.astype(np.float32)
+    red, green, blue = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    luma = 0.299 * red + 0.587 * green + 0.114 * blue
+    chroma_u = -0.168736 * red - 0.331264 * green + 0.5 * blue + 128
+    chroma_v = 0.5 * red - 0.418688 * green - 0.081312 * blue + 128
+
+    def subsample(plane: np.ndarray) -> np.ndarray:  # 2x2 means: [N, H/2, W/2]
+        return plane.reshape(count, height // 2, 2, width // 2, 2).mean(axis=(2, 4))
+
+    planes = [luma, subsample(chroma_u), subsample(chroma_v)]
+    planes = [np.clip(np.round(plane), 0, 255).astype(np.uint8) for plane in planes]
+    with open(path, "wb") as file:
+        file.write(f"YUV4MPEG2 W{width} H{height} F{fps}:1 Ip A1:1 C420jpeg\n".encode())
+        for index in range(count):
+            file.write(b"FRAME\n")
+            for plane in planes:
+                file.write(plane[index].tobytes())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("target", help="'-' (standard output), udp://HOST:PORT or tcp://HOST:PORT")
