@@ -32,7 +32,10 @@ NUM_FRAMES = 24
 FPS = 30.0
 SLOW_STEP_SECONDS = 0.3  # the artificially slow model: ~9 frames of the stream arrive during one step
 BASE_OPTIONS = ["--compressor", "none", "--no-progress", "--export", "poses"]
-SUMMARY = re.compile(r"live source: received (\d+) frames.*, processed (\d+)(?:, dropped (\d+))?.*; ended by: (.+)")
+SUMMARY = re.compile(
+    r"live source: received (\d+) frames.*, processed (\d+)(?: \([\d.]+ frames/s\))?(?:, dropped (\d+))?.*"
+    r"; ended by: (.+)"
+)
 
 
 @pytest.fixture(scope="module")

@@ -95,6 +95,8 @@ class LiveStats:
         ``"error: ..."`` (``None`` while running).
     first_frame_at, last_frame_at : float or None
         `time.perf_counter` times of the first and the last received frame.
+    finished_at : float or None
+        When the consumer came back for a frame after the last one it processed (the end of its work).
     """
 
     received: int = 0
@@ -103,6 +105,7 @@ class LiveStats:
     ended_by: str | None = None
     first_frame_at: float | None = None
     last_frame_at: float | None = None
+    finished_at: float | None = None
 
     @property
     def source_fps(self) -> float | None:
@@ -110,6 +113,13 @@ class LiveStats:
         if self.first_frame_at is None or self.last_frame_at is None or self.received < 2:
             return None
         return (self.received - 1) / max(self.last_frame_at - self.first_frame_at, 1e-9)
+
+    @property
+    def processed_fps(self) -> float | None:
+        """Frames per second the consumer processed, from the first frame's arrival to its last frame's end."""
+        if self.first_frame_at is None or self.finished_at is None or self.delivered < 1:
+            return None
+        return self.delivered / max(self.finished_at - self.first_frame_at, 1e-9)
 
 
 class _FrameQueue:
@@ -386,6 +396,7 @@ class LiveFrameSource(FrameSource):
                 if frame is not None:
                     self.stats.delivered += 1
                     yield frame
+                    self.stats.finished_at = time.perf_counter()
                     continue
                 if queue.closed and not len(queue):
                     if queue.error is not None:
@@ -484,6 +495,7 @@ class PushedFrameSource(FrameSource):
                 if frame is not None:
                     self.stats.delivered += 1
                     yield frame
+                    self.stats.finished_at = time.perf_counter()
                     continue
                 if self._queue.closed and not len(self._queue):
                     return
@@ -511,6 +523,8 @@ def summary_line(source: LiveFrameSource | PushedFrameSource) -> str:
     if rate is not None:
         text += f" ({rate:.1f} frames/s)"
     text += f", processed {stats.delivered}"
+    if stats.processed_fps is not None:
+        text += f" ({stats.processed_fps:.1f} frames/s)"
     if source.realtime:
         text += f", dropped {stats.dropped} (--realtime)"
     return text + f"; ended by: {stats.ended_by or 'running'}"

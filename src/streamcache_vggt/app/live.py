@@ -80,7 +80,8 @@ class LiveRun:
         """One Markdown line: camera frames received and their rate, frames reconstructed, frames dropped."""
         stats = self.source.stats
         camera_rate = stats.source_fps
-        model_rate = self.latest.frames_per_second if self.latest is not None else 0.0
+        # From the first camera frame on (the run's own mean would count the wait for the camera).
+        model_rate = stats.processed_fps or 0.0
         done = self.latest.frames_done if self.latest is not None else 0
         camera = f"{stats.received} camera frames" + (f" ({camera_rate:.1f}/s)" if camera_rate is not None else "")
         text = f"**Live:** {camera} · {done} reconstructed ({model_rate:.2f}/s) · {stats.dropped} dropped"
