@@ -17,8 +17,10 @@ from .inputs import InputError, user_message
 from .live import LiveRun
 from .runner import EXPORT_FILES, LAYER_TABLE_HEADERS, RunOptions
 
-#: Seconds between two camera frames sent by the browser (10 frames per second).
+#: Seconds between two camera frames sent by the browser (10 frames per second at most).
 STREAM_EVERY = 0.1
+#: Seconds between two refreshes of the panels while a live run streams.
+REFRESH_SECONDS = 1.0
 IDLE_READOUT = "**Live:** press *Start live run*, then the camera panel's record button."
 
 
@@ -29,6 +31,7 @@ class LiveInputs:
     finish: Any
     readout: Any
     state: Any
+    timer: Any
 
 
 def add_live_inputs(gr) -> LiveInputs:
@@ -47,7 +50,10 @@ def add_live_inputs(gr) -> LiveInputs:
     readout = gr.Markdown(IDLE_READOUT, elem_id="live-readout")
     # The run of this browser session; a closed session's run is stopped and its folder removed.
     state = gr.State(None, delete_callback=_discard)
-    return LiveInputs(webcam, start, finish, readout, state)
+    # The panels follow the run on a timer, not on every camera frame: a frame's round trip stays small (the camera
+    # keeps its rate) and each panel is sent once per refresh.
+    timer = gr.Timer(REFRESH_SECONDS, active=False)
+    return LiveInputs(webcam, start, finish, readout, state, timer)
 
 
 def _discard(run: Any) -> None:
@@ -97,7 +103,7 @@ def wire_live(
     ``parse_options`` in that order; ``outputs``: status, 3D view, depth, triage, chart, table, cache summary, then
     the download buttons.
     """
-    panel_outputs = [live.readout, live.state, *outputs]
+    panel_outputs = [live.readout, live.state, live.timer, *outputs]
     skip_panels = [gr.skip() for _ in outputs]
     hidden = [gr.update(value=None, visible=False) for _ in downloads]
 
@@ -127,24 +133,34 @@ def wire_live(
             run.close()
         page_run = _PageRun(model, options, work_root, guard, session)
         status = "Live run started: waiting for camera frames."
-        return ("**Live:** waiting for camera frames...", page_run, status, None, None, None, None, None, "", *hidden)
+        panels = (status, None, None, None, None, None, "", *hidden)
+        return ("**Live:** waiting for camera frames...", page_run, gr.Timer(active=True), *panels)
 
     def on_frame(frame: Any, run: Any):
         if not isinstance(run, _PageRun):
-            return (IDLE_READOUT, run, *skip_panels)
+            return IDLE_READOUT
         run.live.push(frame)
         if run.live.finished:
             run.release()  # max frames reached, or an error: the model is free again
+        return run.live.readout()
+
+    def refresh(run: Any):
+        if not isinstance(run, _PageRun):
+            return (IDLE_READOUT, run, gr.Timer(active=False), *skip_panels)
+        readout = run.live.readout()
+        if run.live.finished and run.live.error is None:
+            readout += " — press *Finish and export* for the downloads"
         update = run.live.latest
         if update is None or update.frames_done == run.shown_frames:
-            return (run.live.readout(), run, *skip_panels)
+            return (readout, run, gr.skip(), *skip_panels)
         run.shown_frames = update.frames_done
         scene = run.live.latest_scene
         scene_value = str(scene) if scene is not None and scene != run.shown_scene and scene.exists() else gr.skip()
         run.shown_scene = scene
         return (
-            run.live.readout(),
+            readout,
             run,
+            gr.skip(),
             update.status,
             scene_value,
             update.depth,
@@ -163,7 +179,7 @@ def wire_live(
         except (InputError, ValueError, OSError) as error:
             message = user_message(error, run.run_dir)
             run.close()
-            yield (run.live.readout(), None, f"**Error:** {message}", *skip_panels[1:])
+            yield (run.live.readout(), None, gr.Timer(active=False), f"**Error:** {message}", *skip_panels[1:])
             return
         finally:
             run.release()
@@ -175,16 +191,20 @@ def wire_live(
         ]
         scene = str(final.scene) if final.scene is not None else gr.skip()
         status = final.status + "".join(f"\n\n- {note}" for note in final.notes)
-        yield (run.live.readout(), run, status, scene, *[gr.skip() for _ in range(5)], *buttons)
+        panels = (status, scene, *[gr.skip() for _ in range(5)], *buttons)
+        yield (run.live.readout(), run, gr.Timer(active=False), *panels)
         shutil.rmtree(run.run_dir, ignore_errors=True)  # Gradio has its own copies of the files it was sent
 
     live.start.click(
         start, inputs=[live.state, *controls], outputs=panel_outputs, api_visibility="private", concurrency_limit=None
     )
+    live.timer.tick(
+        refresh, inputs=[live.state], outputs=panel_outputs, api_visibility="private", show_progress="hidden"
+    )
     live.webcam.stream(
         on_frame,
         inputs=[live.webcam, live.state],
-        outputs=panel_outputs,
+        outputs=[live.readout],
         stream_every=STREAM_EVERY,
         concurrency_limit=None,
         show_progress="hidden",
