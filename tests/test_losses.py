@@ -12,6 +12,7 @@ from streamcache_vggt.geometry import extrinsics_intrinsics_to_pose_encoding
 from streamcache_vggt.loss_vggt import (
     LossSettings,
     camera_loss,
+    constant_pose_baseline,
     gradient_loss,
     normalize_labels,
     regression_loss,
@@ -144,7 +145,8 @@ def test_forward_with_labels_returns_loss_and_components() -> None:
     batch = _batch(model)
     output = model(batch["pixel_values"], labels=batch["labels"])
     expected = {"loss_camera", "loss_T", "loss_R", "loss_FL", "loss_conf_depth", "loss_grad_depth",
-                "loss_reg_depth", "loss_conf_point", "loss_grad_point", "loss_reg_point"}
+                "loss_reg_depth", "loss_conf_point", "loss_grad_point", "loss_reg_point", "loss_camera_constant",
+                "loss_R_constant"}
     assert set(output.loss_dict) == expected
     settings = model.config.loss_settings
     total = (settings.camera_weight * output.loss_dict["loss_camera"]
@@ -157,8 +159,30 @@ def test_forward_with_labels_returns_loss_and_components() -> None:
     weights = (gt["valid_mask"].flatten(2).sum(-1) >= settings.min_valid_pixels).float()
     camera = camera_loss(output.pose_enc_list, target, weights, settings)
     assert output.loss_dict["loss_camera"].item() == pytest.approx(camera["loss_camera"].item(), rel=1e-6)
+    # The logged constant-predictor baseline is that loss for the batch's median encoding, and no part of `loss`.
+    constant = constant_pose_baseline(target, weights)
+    baseline = camera_loss([constant] * len(output.pose_enc_list), target, weights, settings)
+    assert output.loss_dict["loss_camera_constant"].item() == pytest.approx(baseline["loss_camera"].item(), rel=1e-6)
+    assert output.loss_dict["loss_R_constant"].item() == pytest.approx(baseline["loss_R"].item(), rel=1e-6)
     # Without labels there is no loss.
     assert model(batch["pixel_values"]).loss is None
+
+
+def test_constant_pose_baseline_is_the_median_of_the_counted_frames() -> None:
+    target = torch.arange(2 * 3 * 9, dtype=torch.float32).view(2, 3, 9)
+    target[1, 1] += 500.0  # an outlier that counts: it moves the mean, not the median
+    target[1, 2] = -1000.0  # a frame that does not count must not move anything
+    weights = torch.tensor([[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]])
+    constant = constant_pose_baseline(target, weights)
+    assert constant.shape == (2, 3, 9)
+    counted = target[weights > 0]  # 5 frames: rows 0, 1, 2 of clip 0 and rows 0, 1 of clip 1
+    assert torch.equal(constant[0, 0], counted.median(dim=0).values) and torch.equal(constant[0, 0], target[0, 2])
+    assert torch.equal(constant[1, 2], constant[0, 0])  # the same encoding for every frame
+    # Under L1 the median beats any other constant on these frames, e.g. the mean.
+    settings = LossSettings()
+    mean = counted.mean(dim=0).expand_as(target)
+    assert camera_loss([constant], target, weights, settings)["loss_camera"] < camera_loss(
+        [mean], target, weights, settings)["loss_camera"]
 
 
 def test_weights_zero_switch_terms_off_and_bad_labels_are_reported() -> None:

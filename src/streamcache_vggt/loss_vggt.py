@@ -11,7 +11,8 @@ What is computed (VGGT ``training/loss.py``, with the constants in `StreamVGGTCo
 2. **Camera** (`camera_loss`): L1 between each refinement iteration's pose encoding and the GT encoding
    (translation, quaternion, field of view; the field of view weighted by ``loss_camera_fov_weight``), iteration
    ``k`` of ``K`` weighted ``gamma^(K-1-k)``, summed and divided by ``K``. Frames with fewer than
-   ``loss_min_valid_pixels`` valid pixels are left out.
+   ``loss_min_valid_pixels`` valid pixels are left out. Logged beside it, never trained on: the same loss for the
+   best constant prediction of the batch (`constant_pose_baseline`), ``loss_camera_constant`` / ``loss_R_constant``.
 3. **Depth / points** (`regression_loss`): ``gamma * ||pred - gt|| * conf - alpha * log(conf)`` over the valid
    pixels (first frame and the other frames averaged separately, then added), with an optional quantile filter
    that drops the largest per-pixel losses, plus a multi-scale, confidence-weighted gradient term
@@ -174,6 +175,19 @@ def camera_loss(
     return parts
 
 
+def constant_pose_baseline(gt_pose_encoding: torch.Tensor, frame_weights: torch.Tensor) -> torch.Tensor:
+    """The trivial camera predictor: one pose encoding for every frame of the batch, the per-component median of the
+    GT encodings of the frames that count (the best constant under L1 for this batch, so slightly optimistic).
+
+    Returns ``[B, S, 9]``. A camera loss that stays above this one has not even learned the trivial solution: on the
+    CPU, small-batch training sat there (docs/training.md, "Camera pose on a CPU").
+    """
+    counted = gt_pose_encoding[frame_weights > 0]
+    if counted.shape[0] == 0:
+        counted = gt_pose_encoding.flatten(0, -2)
+    return counted.median(dim=0).values.expand_as(gt_pose_encoding)
+
+
 def gradient_loss(
     prediction: torch.Tensor,
     target: torch.Tensor,
@@ -293,7 +307,8 @@ def vggt_loss(outputs, labels: dict[str, torch.Tensor], settings: LossSettings) 
     """The whole objective for model ``outputs`` (a `StreamVGGTOutput`) and raw ``labels``.
 
     Returns ``loss`` (the weighted sum) and the named components (``loss_camera``, ``loss_T``, ``loss_R``,
-    ``loss_FL``, ``loss_conf_depth``, ``loss_grad_depth``, ``loss_reg_depth``, ``loss_conf_point``, ...).
+    ``loss_FL``, ``loss_conf_depth``, ``loss_grad_depth``, ``loss_reg_depth``, ``loss_conf_point``, ...), plus
+    ``loss_camera_constant`` and ``loss_R_constant``: the camera loss of `constant_pose_baseline` (logged only).
     A head whose weight is 0 (or that the model does not have) contributes nothing.
     """
     gt = normalize_labels(labels)
@@ -314,6 +329,11 @@ def vggt_loss(outputs, labels: dict[str, torch.Tensor], settings: LossSettings) 
             frame_weights = frame_weights * weights.flatten(2).mean(-1)
         camera = camera_loss(outputs.pose_enc_list, target, frame_weights, settings)
         components.update(camera)
+        with torch.no_grad():  # a yardstick for the logs, not a training term
+            constant = [constant_pose_baseline(target, frame_weights)] * len(outputs.pose_enc_list)
+            baseline = camera_loss(constant, target, frame_weights, settings)
+        components["loss_camera_constant"] = baseline["loss_camera"]
+        components["loss_R_constant"] = baseline["loss_R"]
         add(camera["loss_camera"], settings.camera_weight)
     for name, weight, prediction, conf, target in (
         ("depth", settings.depth_weight, outputs.depth, outputs.depth_conf, gt["depth"][..., None]),
@@ -336,6 +356,7 @@ __all__ = [
     "LABEL_KEYS",
     "LossSettings",
     "camera_loss",
+    "constant_pose_baseline",
     "depth_to_camera_points",
     "gradient_loss",
     "gradient_loss_multi_scale",
