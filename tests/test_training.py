@@ -17,6 +17,7 @@ from streamcache_vggt.training import (
     RGBDClipDataset,
     StreamVGGTTrainer,
     SyntheticClipDataset,
+    TimeBudget,
     collate_clips,
     freeze_modules,
     preset_config,
@@ -293,6 +294,52 @@ def test_trainer_runs_saves_resumes_and_reports(tmp_path) -> None:
     assert main(common + ["--max-steps", "3", "--resume"]) == 0
     state = (out / "checkpoint-3" / "trainer_state.json").read_text()
     assert '"global_step": 3' in state
+
+
+def test_time_budget_schedule_follows_the_clock_and_stops_with_a_checkpoint() -> None:
+    from transformers import TrainerControl, TrainerState
+
+    now = [100.0]
+    budget = TimeBudget(10.0, warmup_steps=2, min_lr_rate=0.1, clock=lambda: now[0])
+    assert [budget.lr_factor(0), budget.lr_factor(1)] == pytest.approx([1 / 3, 2 / 3])  # warm-up by steps
+    budget.on_train_begin(None, None, None)
+    assert budget.lr_factor(2) == pytest.approx(1.0)
+    now[0] = 105.0  # half the budget: half-way down the cosine, whatever the step
+    assert budget.lr_factor(3) == pytest.approx(0.1 + 0.9 * 0.5) == budget.lr_factor(3000)
+    state, control = TrainerState(), TrainerControl()
+    state.global_step = 7
+    budget.on_step_end(None, state, control)
+    assert not control.should_training_stop and budget.exhausted_at_step is None
+    now[0] = 111.0
+    assert budget.lr_factor(8) == pytest.approx(0.1)  # the floor, and no further
+    budget.on_step_end(None, state, control)
+    assert control.should_training_stop and control.should_save and budget.exhausted_at_step == 7
+    with pytest.raises(ValueError, match="positive number of seconds"):
+        TimeBudget(0.0)
+
+
+def test_train_with_a_time_budget_stops_early_and_decays_the_learning_rate(tmp_path, capsys) -> None:
+    from streamcache_vggt.cli.main import main
+
+    out = tmp_path / "run"
+    argv = ["train", "--out", str(out), "--preset", "test", "--image-size", "28", "42", "--clip-frames", "2",
+            "--batch-size", "1", "--num-clips", "1000", "--logging-steps", "1", "--save-steps", "100000",
+            "--eval-steps", "100000", "--eval-seeds", "1", "--eval-frames", "2", "--workers", "0", "--no-progress",
+            "--warmup-steps", "1", "--lr", "1e-3", "--min-lr-rate", "0.05", "--max-steps", "100000",
+            "--time-budget", "3"]
+    assert main(argv) == 0
+    checkpoints = sorted(out.glob("checkpoint-*"))
+    assert len(checkpoints) == 1, checkpoints  # the budget's own save (save-steps is never reached)
+    step = int(checkpoints[0].name.split("-")[1])
+    assert 1 <= step < 100000 and (checkpoints[0] / "model.safetensors").is_file()
+    assert f"stopped at step {step}" in capsys.readouterr().out
+    rates = [float(row["learning_rate"]) for row in csv.DictReader((out / "metrics.csv").open())
+             if row.get("learning_rate")]
+    assert rates and rates[-1] < 0.5e-3  # the decay reached the second half of the cosine within the budget
+    assert all(later <= earlier + 1e-12 for earlier, later in zip(rates[1:], rates[2:]))  # monotone after warm-up
+    assert main(argv[:-1] + ["0"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "streamcache-vggt train: error: --time-budget must be a positive number of seconds, got 0.0")
 
 
 def test_trainer_distillation_mode(tmp_path) -> None:

@@ -56,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument("--eval-frames", type=int, default=32, help="frames per held-out sequence")
     optim = parser.add_argument_group("optimisation")
     optim.add_argument("--max-steps", type=int, default=8000)
+    optim.add_argument("--time-budget", type=float, metavar="SECONDS",
+                       help="stop after this many seconds of training, with a checkpoint; the cosine decay then "
+                       "follows the elapsed fraction of it (--max-steps stays an upper bound)")
     optim.add_argument("--batch-size", type=int, default=4)
     optim.add_argument("--grad-accum", type=int, default=1)
     optim.add_argument("--lr", type=float, default=1e-3)
@@ -176,6 +179,8 @@ def run(args: argparse.Namespace) -> int:
     height, width = args.image_size
     if height % 14 or width % 14:
         raise ValueError(f"--image-size must be multiples of the patch size 14, got {height} {width}")
+    if args.time_budget is not None and not args.time_budget > 0:
+        raise ValueError(f"--time-budget must be a positive number of seconds, got {args.time_budget}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     command = "streamcache-vggt train " + " ".join(shlex.quote(a) for a in sys.argv[2:])
@@ -208,11 +213,14 @@ def run(args: argparse.Namespace) -> int:
         teacher=teacher,
         eval_sequences=eval_sequences,
         camera_lr_scale=args.camera_lr_scale,
+        time_budget_s=args.time_budget,
     )
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     print(f"training {trainable:,} parameters ({len(frozen)} frozen tensors), causal={model.config.causal}, "
           f"distillation={'yes' if teacher is not None else 'no'}; {command}", flush=True)
     trainer.train(resume_from_checkpoint=True if args.resume and _has_checkpoint(out) else None)
+    if trainer.time_budget is not None and trainer.time_budget.exhausted_at_step is not None:
+        print(f"time budget of {args.time_budget:g} s spent: stopped at step {trainer.state.global_step}", flush=True)
     trainer.save_model(str(out))
     final = trainer.evaluate()
     (out / "final_eval.json").write_text(json.dumps(final, indent=2))

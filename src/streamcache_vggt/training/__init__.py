@@ -7,7 +7,7 @@ Not part of the hub core (the flat modules never import it). The losses themselv
 from .data import AugmentSettings, RGBDClipDataset, SyntheticClipDataset, augment_clip, collate_clips
 from .evaluation import HELD_OUT_SEED_BASE, SequenceSpec, evaluate_model, held_out_sequences
 from .recipes import MODEL_PRESETS, preset_config
-from .trainer import StreamVGGTTrainer, TrainingReportCallback, freeze_modules, teacher_labels
+from .trainer import StreamVGGTTrainer, TimeBudget, TrainingReportCallback, freeze_modules, teacher_labels
 
 __all__ = [
     "HELD_OUT_SEED_BASE",
@@ -17,6 +17,7 @@ __all__ = [
     "SequenceSpec",
     "StreamVGGTTrainer",
     "SyntheticClipDataset",
+    "TimeBudget",
     "TrainingReportCallback",
     "augment_clip",
     "collate_clips",

@@ -12,7 +12,9 @@ launch`` / ``torchrun``, with checkpoints, resume, mixed precision and gradient 
 - the loss components (``loss_camera``, ``loss_conf_depth``, ...) averaged over each logging window;
 - evaluation on held-out synthetic sequences (`training.evaluation`: depth AbsRel / δ, ATE, RPE, and the same
   for scene-blind baselines) plus the mean loss of held-out clips;
-- ``metrics.csv`` and ``loss_curve.png`` in the output folder at every save and at the end.
+- ``metrics.csv`` and ``loss_curve.png`` in the output folder at every save and at the end;
+- an optional wall-time budget (``time_budget_s``, `TimeBudget`): training stops, with a checkpoint, once the budget
+  is spent, and the cosine learning-rate decay follows the elapsed fraction of the budget instead of the step count.
 """
 
 from __future__ import annotations
@@ -21,7 +23,9 @@ import csv
 import fnmatch
 import logging
 import math
+import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +38,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "StreamVGGTTrainer",
+    "TimeBudget",
     "TrainingReportCallback",
     "freeze_modules",
     "teacher_labels",
@@ -100,11 +105,17 @@ class StreamVGGTTrainer(Trainer):
         eval_sequences: held-out `SyntheticSequence` s evaluated at every evaluation.
         eval_streaming: evaluate those by streaming with the model's cache (else one frame-causal batch forward).
         camera_lr_scale: learning-rate multiplier of the camera head's parameters.
+        time_budget_s: wall-time budget of the training loop in seconds (`TimeBudget`); ``None`` = steps only.
     """
 
     def __init__(self, *args, teacher=None, eval_sequences=None, eval_streaming: bool = False,
-                 camera_lr_scale: float = 1.0, **kwargs):
+                 camera_lr_scale: float = 1.0, time_budget_s: float | None = None, **kwargs):
         super().__init__(*args, **kwargs)
+        self.time_budget: TimeBudget | None = None
+        if time_budget_s is not None:
+            lr_kwargs = self.args.lr_scheduler_kwargs if isinstance(self.args.lr_scheduler_kwargs, dict) else {}
+            self.time_budget = TimeBudget(time_budget_s, min_lr_rate=float(lr_kwargs.get("min_lr_rate", 0.0)))
+            self.add_callback(self.time_budget)
         self.teacher = teacher
         if teacher is not None:
             teacher.requires_grad_(False)
@@ -134,6 +145,15 @@ class StreamVGGTTrainer(Trainer):
         optimizer_cls, optimizer_kwargs = self.get_optimizer_cls_and_kwargs(self.args, opt_model)
         self.optimizer = optimizer_cls(parameter_groups, **optimizer_kwargs)
         return self.optimizer
+
+    def create_scheduler(self, num_training_steps: int, optimizer=None):
+        if self.time_budget is None or self.lr_scheduler is not None:
+            return super().create_scheduler(num_training_steps, optimizer)
+        optimizer = optimizer if optimizer is not None else self.optimizer
+        assert optimizer is not None, "create_optimizer runs first"
+        self.time_budget.warmup_steps = self.args.get_warmup_steps(num_training_steps)  # a count or a ratio
+        self.lr_scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self.time_budget.lr_factor)
+        return self.lr_scheduler
 
     def compute_loss(self, model, inputs, return_outputs: bool = False, num_items_in_batch=None):
         if self.teacher is not None:
@@ -266,6 +286,51 @@ def write_loss_curve(log_history: list[dict[str, Any]], path: str | Path, size: 
         draw.text((margin_left + 8, margin_top + 4 + 14 * index), key, fill=colour)
     image.save(path)
     return Path(path)
+
+
+class TimeBudget(TrainerCallback):
+    """A wall-time budget for `Trainer.train`: once ``seconds`` have passed since training began, the step that
+    ends saves a checkpoint and stops training (``--max-steps`` stays an upper bound).
+
+    `lr_factor` is the matching schedule: linear warm-up over ``warmup_steps`` steps, then a cosine from 1 down to
+    ``min_lr_rate`` over the *elapsed fraction of the budget* — with a fixed time rather than a fixed step count, the
+    learning rate still ends at its floor however fast the machine turns out to be. The clock starts at the first
+    use (the scheduler's creation) and again at ``on_train_begin``; a resumed run gets a fresh budget.
+    """
+
+    def __init__(self, seconds: float, warmup_steps: int = 0, min_lr_rate: float = 0.0,
+                 clock: Callable[[], float] = time.monotonic):
+        if not seconds > 0:
+            raise ValueError(f"the training time budget must be a positive number of seconds, got {seconds}")
+        self.seconds = float(seconds)
+        self.warmup_steps = int(warmup_steps)
+        self.min_lr_rate = float(min_lr_rate)
+        self.clock = clock
+        self.started: float | None = None
+        self.exhausted_at_step: int | None = None
+
+    def elapsed_fraction(self) -> float:
+        if self.started is None:
+            self.started = self.clock()
+        return min(1.0, max(0.0, (self.clock() - self.started) / self.seconds))
+
+    def lr_factor(self, step: int) -> float:
+        if step < self.warmup_steps:
+            return (step + 1) / (self.warmup_steps + 1)
+        cosine = 0.5 * (1.0 + math.cos(math.pi * self.elapsed_fraction()))
+        return self.min_lr_rate + (1.0 - self.min_lr_rate) * cosine
+
+    def on_train_begin(self, args, state, control, **kwargs):
+        self.started = self.clock()
+
+    def on_step_end(self, args, state, control, **kwargs):
+        if self.elapsed_fraction() >= 1.0 and not control.should_training_stop:
+            logger.info("training time budget of %.0f s spent at step %d: saving and stopping",
+                        self.seconds, state.global_step)
+            self.exhausted_at_step = state.global_step
+            control.should_training_stop = True
+            control.should_save = True
+        return control
 
 
 class TrainingReportCallback(TrainerCallback):
