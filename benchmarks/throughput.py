@@ -29,6 +29,9 @@ latency of both ("before" = that checkout, "after" = this one).
     python benchmarks/throughput.py --size tiny --frames 100
     python benchmarks/throughput.py --size vggt-1b --frames 3 --warmup 1 --modes eager --compressors hybrid
     python benchmarks/throughput.py --size vggt-1b --device cuda --dtype bfloat16 --budget 200000 --frames 300
+
+``--time-budget SECONDS`` stops the stream early (all variants after the same frame) and reports the frames done, so
+a run with a hard time limit (benchmarks/accelerator_run.py) still writes its table.
 """
 
 from __future__ import annotations
@@ -322,8 +325,13 @@ def run(args) -> dict:
 
         autocast = torch.autocast(device_type=autocast_device_type(device), dtype=dtype)
     peaks: dict[str, int | None] = {variant.name: None for variant in variants}
+    started = time.monotonic()
+    frames_done = 0
     with torch.inference_mode(), autocast:
         for index in range(args.frames):
+            if args.time_budget is not None and index > 0 and time.monotonic() - started > args.time_budget:
+                break  # every variant has streamed the same `index` frames: the numbers stay comparable
+            frames_done = index + 1
             for variant in variants:
                 tracked = reset_device_peak(device)
                 output, elapsed, cpu = timer(lambda: next(streams[variant.name]))
@@ -366,7 +374,9 @@ def run(args) -> dict:
         "threads": torch.get_num_threads(),
         "budget": budget,
         "budget_allocation": args.budget_allocation or "the model's",
-        "frames": args.frames,
+        "frames": frames_done,
+        "frames_requested": args.frames,
+        "time_budget_s": args.time_budget,
         "warmup": args.warmup,
         "torch": torch.__version__,
         "timing": "device events" if timer.uses_events else "wall clock",
@@ -429,6 +439,11 @@ def markdown(result: dict) -> str:
             f"compiled: {stats['how']}; {stats['frames_compiled']} frame compilation(s), {stats['graphs']} graph(s), "
             f"{stats['graph_breaks']} graph break(s), {stats['recompile_limit_hits']} recompile-limit hit(s) (the "
             "frame then runs eagerly)."
+        )
+    if result.get("frames_requested", result["frames"]) > result["frames"]:
+        lines.append(
+            f"stopped by --time-budget {result['time_budget_s']:g} s after {result['frames']} of "
+            f"{result['frames_requested']} frames."
         )
     for note in result.get("skipped", []):
         lines.append(f"{note}.")
@@ -581,6 +596,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--compile-mode", default="default", help="torch.compile mode (default, reduce-overhead, ...)")
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=3, help="frames left out of the percentiles and frames/s")
+    parser.add_argument(
+        "--time-budget", type=float, metavar="SECONDS", help="stop streaming (every variant at the same frame) once "
+        "this many seconds have passed since the first frame, and report the frames done"
+    )
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out-dir", type=Path, default=Path("outputs/benchmarks"))
@@ -593,6 +612,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         parser.error(f"--compare-src {args.compare_src!r} holds no streamcache_vggt package")
     if args.resolution is None:
         args.resolution = DEFAULT_RESOLUTION[args.size]
+    if args.time_budget is not None and not args.time_budget > 0:
+        parser.error("--time-budget must be a positive number of seconds")
     if args.budget is not None and args.budget < 1:
         parser.error("--budget must be a positive number of tokens")
     return args

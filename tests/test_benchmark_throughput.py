@@ -101,3 +101,21 @@ def test_static_mode_runs_the_static_shape_cache_eagerly_and_compiled_none_is_sk
     assert static["stored_tokens"] == eager["stored_tokens"]  # the same tokens kept
     assert static["cache_bytes"] == eager["cache_bytes"]  # the same exact-size buffers
     assert "static / none: not run" in (tmp_path / "throughput_tiny.md").read_text()
+
+
+def test_time_budget_stops_every_variant_after_the_same_frame(tmp_path, single_thread, monkeypatch):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("throughput_benchmark", SCRIPT)
+    throughput = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, throughput)  # its dataclasses look their module up
+    spec.loader.exec_module(throughput)
+    args = throughput.parse_args([
+        "--size", "tiny", "--frames", "100000", "--warmup", "1", "--modes", "eager", "--compressors", "none,hybrid",
+        "--budget", "800", "--device", "cpu", "--threads", "1", "--time-budget", "0.5", "--out-dir", str(tmp_path),
+    ])  # fmt: skip
+    record = throughput.run(args)
+    done = record["frames"]
+    assert 2 <= done < 100000 and record["frames_requested"] == 100000 and record["time_budget_s"] == 0.5
+    assert all(len(values["latency_ms"]) == done for values in record["per_frame"].values())
+    assert f"stopped by --time-budget 0.5 s after {done} of 100000 frames." in throughput.markdown(record)
