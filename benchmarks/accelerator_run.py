@@ -664,9 +664,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
+def use_this_checkout() -> None:
+    """Import the package from this checkout's ``src`` (the accelerator machine has it uninstalled), and make CUDA's
+    availability check go through NVML: the stages are forked from this process, which must not initialise CUDA."""
+    source = str(REPO_ROOT / "src")
+    if (REPO_ROOT / "src" / "streamcache_vggt").is_dir() and source not in sys.path:
+        sys.path.insert(0, source)
+        os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [source, os.environ.get("PYTHONPATH")]))
+    os.environ.setdefault("PYTORCH_NVML_BASED_CUDA_CHECK", "1")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     started = time.monotonic()
+    use_this_checkout()
     out = args.out or Path(os.environ.get("OUT") or REPO_ROOT / "outputs" / "accelerator_run")
     out.mkdir(parents=True, exist_ok=True)
     work = args.work_dir or Path(tempfile.mkdtemp(prefix="accelerator_run_"))
@@ -712,6 +723,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     for problem in summary["problems"]:
         log(f"requirement: {problem}")
+    import torch
+
+    if torch.cuda.is_initialized():  # something initialised CUDA before the forks: the stages could not use it
+        summary["problems"].append("CUDA was initialised in the parent process before the stages were forked")
+        log(summary["problems"][-1])
 
     ctx = Context(dry_run=args.dry_run, work=work, train_seconds=args.train_seconds,
                   train_extra=args.train_extra.split() if args.train_extra else [], fidelity=args.fidelity,

@@ -150,3 +150,22 @@ def test_bad_arguments_are_one_error_line(runner, capsys):
         runner.main(["--stages", "train,warp"])
     assert exit_.value.code == 2
     assert "--stages: unknown stage(s) warp; known: environment, device_tests, train" in capsys.readouterr().err
+
+
+def test_requirement_problems_name_what_is_missing_or_too_old(runner, monkeypatch):
+    from importlib import metadata
+
+    real = metadata.version
+
+    def version(name: str) -> str:
+        if name == "transformers":
+            return "5.17.0"  # what the accelerator image held in 2026-11
+        if name == "accelerate":
+            raise metadata.PackageNotFoundError(name)
+        return real(name)
+
+    monkeypatch.setattr(metadata, "version", version)
+    problems = runner.requirement_problems()
+    assert "transformers 5.17.0 does not satisfy <6,>=5.27" in problems
+    assert "accelerate is missing (needs >=1.10)" in problems
+    assert len(problems) == 2
