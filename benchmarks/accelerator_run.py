@@ -15,15 +15,16 @@ Stages (limits in seconds; each is also cut to the time left before ``--total-se
 
 | stage | limit | what |
 |---|---:|---|
-| environment | 20 | device, torch / CUDA / cuDNN versions, packages against pyproject's requirements, nvidia-smi |
+| environment | 15 | device, torch / CUDA / cuDNN versions, packages against pyproject's requirements, nvidia-smi |
 | device_tests | 60 | ``pytest -m device tests/test_device.py`` (bounded stream = CPU, autocast, device_map, compile) |
-| train | 240 | ``streamcache-vggt train`` for ``--train-seconds`` (190) of the recipe `TRAIN_RECIPE`, bf16 |
-| demo_quality | 35 | ``benchmarks/demo_quality.py`` of the trained model on 5 held-out rooms (issue 11's bar) |
-| throughput_eager_dynamic | 40 | ``throughput.py``: VGGT-1B, 518x392, bf16, budget 200,000, 300 frames, eager |
-| throughput_eager_uniform | 20 | the same, eager hybrid, uniform allocation |
-| throughput_compiled_uniform | 60 | compiled hybrid, uniform allocation |
-| throughput_compiled_dynamic | 60 | compiled hybrid, dynamic allocation |
+| train | 200 | ``streamcache-vggt train`` for ``--train-seconds`` (150) of the recipe `TRAIN_RECIPE`, bf16 |
+| demo_quality | 30 | ``benchmarks/demo_quality.py`` of the trained model on 5 held-out rooms (issue 11's bar) |
+| throughput_eager_dynamic | 55 | ``throughput.py``: VGGT-1B, 518x392, bf16, budget 200,000, 300 frames, eager |
+|  |  | ``none`` and ``hybrid``, dynamic allocation |
+| throughput_eager_uniform | 30 | the same, eager hybrid, uniform allocation |
+| throughput_compiled_uniform | 130 | compiled hybrid, uniform allocation (the compilation is in the limit) |
 | fidelity | the rest | ``fidelity.py`` on the trained model, sized to the time left, if it beats the pose baselines |
+| throughput_compiled_dynamic | 130 | compiled hybrid, dynamic allocation, in the time left (else a second call) |
 
 The throughput stages pass ``--time-budget`` (their limit less a margin), so a slow one still writes its table for
 the frames it did. ``--dry-run`` runs the same stages and outputs on the CPU with tiny sizes and a few steps
@@ -262,19 +263,19 @@ def stage_fidelity(ctx: Context, folder: Path, limit: float) -> dict:
 
 
 STAGES = [
-    Stage("environment", 20, 30, stage_environment, "device, versions, packages"),
+    Stage("environment", 15, 30, stage_environment, "device, versions, packages"),
     Stage("device_tests", 60, 60, stage_device_tests, "pytest -m device tests/test_device.py"),
-    Stage("train", 240, 90, stage_train, "streamcache-vggt train for --train-seconds"),
-    Stage("demo_quality", 35, 60, stage_demo_quality, "benchmarks/demo_quality.py on held-out rooms"),
-    Stage("throughput_eager_dynamic", 40, 30, throughput_stage("eager", "none,hybrid", "dynamic"),
+    Stage("train", 200, 90, stage_train, "streamcache-vggt train for --train-seconds"),
+    Stage("demo_quality", 30, 60, stage_demo_quality, "benchmarks/demo_quality.py on held-out rooms"),
+    Stage("throughput_eager_dynamic", 55, 30, throughput_stage("eager", "none,hybrid", "dynamic"),
           "VGGT-1B eager none + hybrid, dynamic allocation"),
-    Stage("throughput_eager_uniform", 20, 30, throughput_stage("eager", "hybrid", "uniform"),
+    Stage("throughput_eager_uniform", 30, 30, throughput_stage("eager", "hybrid", "uniform"),
           "VGGT-1B eager hybrid, uniform allocation"),
-    Stage("throughput_compiled_uniform", 60, 30, throughput_stage("compiled", "hybrid", "uniform"),
+    Stage("throughput_compiled_uniform", 130, 30, throughput_stage("compiled", "hybrid", "uniform"),
           "VGGT-1B compiled hybrid, uniform allocation"),
-    Stage("throughput_compiled_dynamic", 60, 30, throughput_stage("compiled", "hybrid", "dynamic"),
-          "VGGT-1B compiled hybrid, dynamic allocation"),
     Stage("fidelity", math.inf, 90, stage_fidelity, "benchmarks/fidelity.py on the trained model"),
+    Stage("throughput_compiled_dynamic", 130, 30, throughput_stage("compiled", "hybrid", "dynamic"),
+          "VGGT-1B compiled hybrid, dynamic allocation (what time is left)"),
 ]
 STAGE_NAMES = tuple(stage.name for stage in STAGES)
 MIN_STAGE_SECONDS = 10.0
@@ -639,7 +640,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--work-dir", type=Path, help="the stages' working folder (default: a temporary one)")
     parser.add_argument("--dry-run", action="store_true", help="CPU, tiny sizes, a few steps: the same stages")
     parser.add_argument("--total-seconds", type=float, help="wall-time budget of the run (default 540; dry 300)")
-    parser.add_argument("--train-seconds", type=float, default=190.0, help="training time budget (accelerator)")
+    parser.add_argument("--train-seconds", type=float, default=150.0, help="training time budget (accelerator)")
     parser.add_argument("--train-extra", default="", help="options appended to the train command (quoted string)")
     parser.add_argument("--stages", help=f"comma-separated subset of: {', '.join(STAGE_NAMES)}")
     parser.add_argument("--fidelity", choices=("if-pose", "always", "never"),
