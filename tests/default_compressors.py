@@ -27,7 +27,7 @@ FRAME_HEIGHT, FRAME_WIDTH = 42, 56
 
 
 def anchor_share(anchor_eta: float = 0.05) -> int:
-    """Tokens one history anchor protects per layer (cache.md §6: top eta of the patches + the camera token)."""
+    """Tokens one history anchor protects per layer (design/cache.md §6: top eta of the patches + the camera token)."""
     return math.ceil(anchor_eta * GRID[0] * GRID[1]) + 1
 
 

@@ -1,4 +1,4 @@
-"""Dynamic anchor protection (cache.md §6): `AnchorPolicy` coverage, protected tokens, anchor placement with the
+"""Dynamic anchor protection (design/cache.md §6): `AnchorPolicy` coverage, protected tokens, anchor placement with the
 minimum interval and the FIFO of at most ``K_max`` anchors, and `AnchorState` persistence — on hand-built camera
 predictions with hand-checkable numbers.
 """

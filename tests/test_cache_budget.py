@@ -1,4 +1,4 @@
-"""The per-layer budgets (cache.md §7): `UniformBudgetAllocator`, `DynamicBudgetAllocator` by hand, their state
+"""The per-layer budgets (design/cache.md §7): `UniformBudgetAllocator`, `DynamicBudgetAllocator` by hand, their state
 across a cache reset, and the configuration error for an impossible budget.
 """
 

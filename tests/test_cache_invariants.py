@@ -1,4 +1,4 @@
-"""The invariants of cache.md §10, each pinned by a test, on the fixture model.
+"""The invariants of docs/design/cache.md §10, each pinned by a test, on the fixture model.
 
 Every invariant runs on two streams of the fixture model (frames 42x56, P = 17 tokens per frame, 4 global layers,
 4 x 4 camera caches):
@@ -679,7 +679,7 @@ BATCH_CASES = [("fixture", "evict"), ("fixture", "merge"), ("fixture", "hybrid")
 )
 def test_streams_in_a_batch_are_independent(tiny_model, fixture_inputs, stream, compressor):
     case = _fixture_case(fixture_inputs) if stream == "fixture" else _synthetic_case()
-    # Uniform budgets: the dynamic split is shared by the batch (batch-mean layer scores, cache.md §7), so only
+    # Uniform budgets: the dynamic split is shared by the batch (batch-mean layer scores, design/cache.md §7), so only
     # uniform allocation makes B_l independent of the other streams.
     options = case.tight_options(compressor=compressor, budget_allocation="uniform")
     pair = run_stream(tiny_model, torch.cat([case.images, case.other]), **options)

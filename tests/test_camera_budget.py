@@ -1,4 +1,4 @@
-"""The camera-cache budget: 384 tokens by default (cache spec); `None` scales with the camera head."""
+"""The camera-cache budget: 384 tokens by default (design/cache.md §7, §11); `None` scales with the camera head."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from streamcache_vggt.configuration_streamvggt import DEFAULT_CAMERA_FRAMES
 
 def test_none_keeps_the_same_frames_in_every_camera_cache(tiny_config):
     caches = tiny_config.camera_trunk_depth * tiny_config.camera_iterations
-    assert StreamCacheConfig().camera_budget == 384  # the spec's default
+    assert StreamCacheConfig().camera_budget == 384  # the design's default (design/cache.md §8)
     exact = StreamVGGTCache(tiny_config, StreamCacheConfig(compressor="evict", camera_budget=None))
     assert exact.camera.num_caches == caches and exact.camera_layer_budget == DEFAULT_CAMERA_FRAMES == 256
     # "reference" mode: one cache per trunk block holding every iteration's entry of a frame.

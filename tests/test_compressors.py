@@ -1,6 +1,6 @@
-"""Unit tests of the compressors with hand-checkable numbers (cache.md §5): `rank_slots`, the retain / merge / evict
-split of every compressor, the compaction, `merge_into_targets`; and a kvpress-style smoke test over the table of
-`default_compressors.py`.
+"""Unit tests of the compressors with hand-checkable numbers (design/cache.md §5): `rank_slots`, the retain /
+merge / evict split of every compressor, the compaction, `merge_into_targets`; and a kvpress-style smoke test over
+the table of `default_compressors.py`.
 """
 
 from __future__ import annotations

@@ -6,11 +6,11 @@ import re
 
 import pytest
 import torch
-from conftest import FIXTURES_DIR, require_fixture
+from conftest import REPO_ROOT, require_fixture
 
 from streamcache_vggt import StreamCacheConfig, StreamVGGTConfig, StreamVGGTModel
 
-SPEC_ARCHITECTURE = FIXTURES_DIR.parent / "spec" / "architecture.md"
+SPEC_ARCHITECTURE = REPO_ROOT / "docs" / "design" / "architecture.md"
 
 REQUIRED_FIELDS = (
     "img_size patch_size embed_dim depth num_heads mlp_ratio num_register_tokens qkv_bias proj_bias ffn_bias qk_norm "
@@ -92,7 +92,7 @@ def test_invalid_cache_values_name_the_field(kwargs, field):
 
 
 def _official_keys(include_track: bool) -> dict[str, tuple[int, ...]]:
-    """Expand Appendix A of the architecture spec into {key: shape}."""
+    """Expand Appendix A of docs/design/architecture.md into {key: shape}."""
     text = require_fixture(SPEC_ARCHITECTURE).read_text()
     block = text.split("## Appendix A")[1].split("```")[1]
     keys = {}

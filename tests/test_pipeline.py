@@ -200,7 +200,7 @@ def test_streaming_options_are_validated(pipe, frames):
 
 
 def test_session_and_cache_are_not_moved_by_accelerate(tiny_model):
-    # accelerate's hooks call .to() on every forward kwarg except these (hf_conventions.md trap #11).
+    # accelerate's hooks call .to() on every forward kwarg except these (design/hf_conventions.md trap #11).
     assert {"cache", "session"} <= set(tiny_model._skip_keys_device_placement)
 
 

@@ -1,4 +1,4 @@
-"""Unit tests of the scoring steps with hand-checkable numbers (cache.md §4): `normalised_ranks`,
+"""Unit tests of the scoring steps with hand-checkable numbers (design/cache.md §4): `normalised_ranks`,
 `smooth_patch_scores`, `key_diversity`, `min_max_normalise`, `hybrid_ranking`, the scorers (`FFNNormScorer`,
 `CLCESScorer`) and the `TokenRanker` that chains them.
 """
@@ -258,7 +258,7 @@ def test_ranker_is_built_from_the_config():
 
 
 def test_ranker_chains_enhance_smoothing_diversity_and_hybrid_ranking():
-    """The ranker's output equals the steps of cache.md §4 applied by hand, in order, over the layers of a step."""
+    """The ranker's output equals the steps of design/cache.md §4 applied by hand, in order, over a step's layers."""
     generator = torch.Generator().manual_seed(5)
     grid, start, frames = (3, 4), 5, 1
     tokens_per_frame = start + grid[0] * grid[1]

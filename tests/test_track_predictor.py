@@ -116,7 +116,7 @@ def test_state_dict_keys_equal_official(settings, tracker_state):
 
 def test_default_settings_have_vggt_1b_shapes():
     state = TrackPredictor(TrackerSettings()).state_dict()
-    expected_shapes = {  # architecture.md Appendix A, without the "track_head.tracker." prefix
+    expected_shapes = {  # design/architecture.md Appendix A, without the "track_head.tracker." prefix
         "query_ref_token": (1, 2, 388),
         "corr_mlp.fc1.weight": (384, 567),
         "corr_mlp.fc2.weight": (128, 384),

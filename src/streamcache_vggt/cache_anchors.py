@@ -1,4 +1,4 @@
-"""Dynamic Anchor Protection (DAP): which frames' tokens the cache must keep (`docs/cache.md` §6).
+"""Dynamic Anchor Protection (DAP): which frames' tokens the cache must keep (`docs/design/cache.md` §6).
 
 Frame 0 is protected forever by the cache itself (global anchor, coordinate frame). After every streamed frame the
 policy measures how much of the latest anchor the new frame still sees — the *coverage* ``rho_t``: a

@@ -62,7 +62,7 @@ class StreamCacheConfig(PreTrainedConfig):
     anchor_max (`int`, defaults to 3): maximum number of history anchors (0 disables dynamic anchors).
     anchor_min_interval (`int`, defaults to 100): minimum number of frames between two anchors.
     camera_budget (`int`, *optional*, defaults to 384): tokens over all camera-head caches (`camera_budget //
-        num_caches` each; 384 is the default fixed by the cache spec). `None` scales with the model instead: every
+        num_caches` each; 384 is the default fixed by design/cache.md §11). `None` scales with the model instead: every
         camera cache keeps `DEFAULT_CAMERA_FRAMES` (256) frames (see docs/cache.md, camera-cache study).
     track_window (`int`, defaults to 16): frames the streaming tracker sees per step (query frame included); the
         window bounds tracking memory.

@@ -1,6 +1,6 @@
 """Official VGGT-1B / StreamVGGT checkpoints: where they are, reading them, converting them.
 
-The port's parameter names equal the official ones (Appendix A of the architecture spec), so conversion is a
+The port's parameter names equal the official ones (Appendix A of `docs/design/architecture.md`), so conversion is a
 strict, checked load: no renaming table is needed and a converted model re-saves under the official names. All
 official checkpoints (VGGT-1B ``model.pt`` / ``model.safetensors``, VGGT-1B-Commercial, StreamVGGT
 ``checkpoints.pth``) share one layout; they differ only in whether the network was trained frame-causal.

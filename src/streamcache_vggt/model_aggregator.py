@@ -148,7 +148,7 @@ class Aggregator(nn.Module):
                     return_ffn_score=score_layers,
                 )
             if cache is not None:
-                # Attend, then compress: the layer's own FFN score ranks old + new tokens (cache.md §3).
+                # Attend, then compress: the layer's own FFN score ranks old + new tokens (design/cache.md §3).
                 cache.compress(layer, score)
             if return_ffn_scores and score is not None:
                 ffn_scores.append(score.view(batch, frames, tokens_per_frame))

@@ -57,7 +57,7 @@ class Attention(nn.Module):
         super().__init__()
         self.num_heads = settings.num_heads
         self.head_dim = settings.head_dim
-        # Never let an attention backend infer causality from the shapes (hf_conventions.md, trap #3).
+        # Never let an attention backend infer causality from the shapes (design/hf_conventions.md, trap #3).
         self.is_causal = False
         self.qkv = nn.Linear(settings.dim, 3 * settings.dim, bias=settings.qkv_bias)
         self.q_norm: nn.Module

@@ -15,7 +15,7 @@ def frame_causal_mask(
     ``[num_frames * tokens_per_frame, num_past_tokens + num_frames * tokens_per_frame]``. Returns `None` when a
     single frame is processed (nothing to mask), so streaming frame by frame never materialises a mask.
     A boolean mask (rather than the reference's additive ``finfo.min``) gives identical softmax weights and is the
-    form NPU SDPA kernels keep intact (hf_conventions.md, trap #12).
+    form NPU SDPA kernels keep intact (design/hf_conventions.md, trap #12).
     """
     if num_frames == 1:
         return None

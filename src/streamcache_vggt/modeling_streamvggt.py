@@ -47,7 +47,7 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
     # Residual blocks and multi-layer-reading heads must stay whole on one device (accelerate device_map).
     _no_split_modules = ["Block", "CameraHead", "DPTHead", "TrackHead"]
     # The reference runs these heads in fp32 under bf16/fp16 autocast; keep their weights fp32 when loading in
-    # half precision too (`_strict` also covers bf16, hf_conventions.md trap #14).
+    # half precision too (`_strict` also covers bf16, design/hf_conventions.md trap #14).
     _keep_in_fp32_modules_strict = ["camera_head", "depth_head", "point_head"]
     _skip_keys_device_placement = ["cache", "session"]
 

@@ -1,7 +1,7 @@
 """Streaming point tracking with bounded memory.
 
 The reference StreamVGGT streaming path runs the track head on one frame at a time, where the tracker pins
-frame 0 to the query, so every "track" equals the query points (architecture.md §11.7). `StreamingTracker`
+frame 0 to the query, so every "track" equals the query points (docs/design/architecture.md §11.7). `StreamingTracker`
 replaces it with a real tracker that sees the query frame and a bounded window of recent frames.
 
 Design

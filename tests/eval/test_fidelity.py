@@ -2,9 +2,9 @@
 
 Two short leave-and-revisit sequences, two budgets (2 frames per layer and one larger than the stream), the
 merge-ratio sweep, the tiny parity-fixture model. Checks the tables' structure and the invariants the cache
-specification promises: a budget that holds the whole stream gives exactly `none`'s numbers (and attention recall
-1), `merge_ratio = 0` gives `evict`'s and `merge_ratio = 1` gives `merge`'s, rows that resolve to one setting share
-one run.
+design promises (design/cache.md §10): a budget that holds the whole stream gives exactly `none`'s numbers (and
+attention recall 1), `merge_ratio = 0` gives `evict`'s and `merge_ratio = 1` gives `merge`'s, rows that resolve to
+one setting share one run.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ def test_video_depth_and_pose_defaults(tmp_path):
     for dataset, metrics, max_depth in (("bonn", ["depth"], 70.0), ("kitti", ["depth"], None), ("tum", ["pose"], None)):
         config = EvaluationConfig(dataset=dataset, root=str(tmp_path))
         loader = build_dataset_for_run(config, MODEL_CONFIG)
-        assert loader.resolution is None  # native size: the model-input resize of spec §3.1 handles it
+        assert loader.resolution is None  # native size: the model-input resize (evaluation_protocol.md §3.1) handles it
         protocol = evaluation_protocol(config, loader)
         assert protocol["metrics"] == metrics and "crop_size" not in protocol
         if metrics == ["depth"]:

@@ -10,7 +10,8 @@ Not part of the hub core: nothing under ``streamcache_vggt/*.py`` imports this s
 * the runner: :mod:`.config` (one run), :mod:`.protocol`, :mod:`.sequence`, :mod:`.results`, :mod:`.report`,
   :mod:`.distributed` and :mod:`.run` (``run_evaluation``).
 
-The protocol they implement is described in ``docs/evaluation.md``.
+The protocol they implement is specified in ``docs/design/evaluation_protocol.md`` (the modules cite its sections as
+``evaluation_protocol.md §N``); how to run it is in ``docs/evaluation.md``.
 """
 
 __all__: list[str] = []

@@ -28,7 +28,7 @@ MAIN_METHODS: dict[str, dict[str, Any]] = {
     "hybrid (ffn)": {"compressor": "hybrid", "scorer": "ffn"},
     "hybrid (clces)": {"compressor": "hybrid", "scorer": "clces"},
     # OVGGT: FFN-residual scores, key diversity for old tokens, eviction, the dynamic per-layer split and anchor
-    # protection. OVGGT's own DAP constants are not recorded in the specification; the package's (= the seed
+    # protection. OVGGT's own DAP constants are not recorded in design/cache.md; the package's (= the seed
     # paper's) are used, so with a default cache config this is the same setting as "evict (ffn)".
     "OVGGT": {
         "compressor": "evict",

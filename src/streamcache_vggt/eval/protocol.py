@@ -82,7 +82,7 @@ def evaluation_protocol(config: EvaluationConfig, dataset: BaseSequenceDataset) 
                 "crop_size": crop_size,
                 "icp_threshold": config.icp_threshold,
                 "recon_backend": config.recon_backend,
-                "confidence_filter": None,  # no standard protocol filters by confidence (spec §8.4)
+                "confidence_filter": None,  # no standard protocol filters by confidence (evaluation_protocol.md §8.4)
             }
         )
     if "depth" in metrics:

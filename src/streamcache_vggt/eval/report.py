@@ -31,7 +31,7 @@ _POSE_KEYS: tuple[str, ...] = ("ATE", "RPE_trans", "RPE_rot_deg")
 
 def summarize(records: Sequence[Mapping[str, Any]], groups: Sequence[str]) -> dict[str, dict[str, float]]:
     """Dataset scores: reconstruction and pose as unweighted means over sequences, video depth weighted by each
-    sequence's valid-pixel count (spec §1.8, §3.4, §8.3).
+    sequence's valid-pixel count (evaluation_protocol.md §1.8, §3.4, §8.3).
 
     Parameters
     ----------

@@ -1,10 +1,11 @@
 """Deterministic synthetic posed RGB-D sequences: textured indoor rooms rendered by vectorised ray casting.
 
-The project's own test data (no real RGB-D data can be fetched in CI, spec §7). A scene is a closed room box with
-axis-aligned boxes on the floor, a tilted rectangular panel and a sphere; surfaces carry procedural textures
-(checkerboard, stripes, smooth value noise) and deliberately **low-texture** surfaces (flat colour with shading
-only), so feature-poor regions are represented. A camera moves smoothly (Lissajous translation, steady pan, gentle
-pitch) inside the room. Depth is the exact analytic z-depth; everything is a pure function of ``seed``.
+The project's own test data (no real RGB-D data can be fetched in CI, evaluation_protocol.md §7). A scene is a
+closed room box with axis-aligned boxes on the floor, a tilted rectangular panel and a sphere; surfaces carry
+procedural textures (checkerboard, stripes, smooth value noise) and deliberately **low-texture** surfaces (flat
+colour with shading only), so feature-poor regions are represented. A camera moves smoothly (Lissajous
+translation, steady pan, gentle pitch) inside the room. Depth is the exact analytic z-depth; everything is a pure
+function of ``seed``.
 
 Conventions match the evaluation code: OpenCV cameras (x right, y down, z forward), camera-to-world 4x4 poses,
 pixel ``(u, v)`` rays through integer pixel positions, ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]``. The world

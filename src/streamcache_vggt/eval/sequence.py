@@ -28,8 +28,8 @@ __all__ = ["evaluate_sequence", "model_input_size", "score_sequence", "stream_se
 def model_input_size(height: int, width: int, img_size: int, patch_size: int) -> tuple[int, int]:
     """``(H, W)`` the frames are fed at: long side = ``img_size``, each side floored to a multiple of the patch.
 
-    The video-depth protocol's "eval" resize (spec §3.1: 640x480 -> 518x378 at 518). Frames that already have
-    this size (the crop-resized reconstruction datasets, e.g. 518x392) are fed unchanged.
+    The video-depth protocol's "eval" resize (evaluation_protocol.md §3.1: 640x480 -> 518x378 at 518). Frames that
+    already have this size (the crop-resized reconstruction datasets, e.g. 518x392) are fed unchanged.
     """
     scale = img_size / max(height, width)
     new_height = max(patch_size, int(round(height * scale)) // patch_size * patch_size)

@@ -4,9 +4,9 @@ A loader enumerates a benchmark's evaluation sequences (protocol split and frame
 sequence at a time into :class:`SequenceData`: RGB, metric depth (0 = invalid), intrinsics and camera-to-world
 poses in OpenCV axes. Protocol options that differ between papers (depth file, stride, frame cap, resolution)
 are explicit constructor arguments and are echoed by :meth:`BaseSequenceDataset.protocol` so the runner can
-write them into every result file (spec §8). Every loader names its frame sampling ``stride`` (the protocols'
-``kf_every``) and ``max_frames``, and states the runner's per-dataset defaults (metric groups, crop, alignment,
-default resolution) as class attributes.
+write them into every result file (evaluation_protocol.md §8). Every loader names its frame sampling ``stride``
+(the protocols' ``kf_every``) and ``max_frames``, and states the runner's per-dataset defaults (metric groups,
+crop, alignment, default resolution) as class attributes.
 
 Shape symbols: ``N`` frames, ``H, W`` image size.
 """
@@ -112,7 +112,8 @@ class BaseSequenceDataset(ABC):
     root : str or Path
         Dataset root folder (layout documented by each subclass).
     resolution : tuple[int, int], optional
-        ``(W, H)`` target of the crop-resize of spec §2.3 (e.g. ``(518, 392)``); ``None`` keeps native size.
+        ``(W, H)`` target of the crop-resize of evaluation_protocol.md §2.3 (e.g. ``(518, 392)``); ``None`` keeps
+        native size.
 
     Attributes
     ----------
@@ -122,7 +123,7 @@ class BaseSequenceDataset(ABC):
         The frame-sampling arguments the constructor takes, among ``"stride"`` and ``"max_frames"``; the runner's
         ``stride`` / ``frames`` options map onto them by these shared names.
     default_metrics : tuple[str, ...]
-        Metric groups the runner computes by default (spec §1-§4).
+        Metric groups the runner computes by default (evaluation_protocol.md §1-§4).
     default_crop_size : int or None
         Central crop of the reconstruction metrics (224 in the CUT3R family; ``None`` = full image).
     default_recon_alignment : {"median", "umeyama"}
@@ -130,7 +131,7 @@ class BaseSequenceDataset(ABC):
     default_aspect : float or None
         ``H / W`` of the runner's default crop-resize: width = the model's ``img_size``, height rounded to the patch
         size as VGGT's preprocessing does (518 -> 518x392 for 3:4). ``None`` keeps the native size (video depth and
-        pose evaluate at GT size after the model-input resize of spec §3.1).
+        pose evaluate at GT size after the model-input resize of evaluation_protocol.md §3.1).
     max_depth, post_clip_max : float or None
         Video-depth validity range of the protocol.
     """
@@ -266,7 +267,7 @@ def _resize_nearest(array: np.ndarray, width: int, height: int) -> np.ndarray:
 def crop_resize(
     image: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray | None, resolution: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Crop-resize of spec §2.3 (DUSt3R-style loaders of the 7-Scenes / NRGBD protocols).
+    """Crop-resize of evaluation_protocol.md §2.3 (DUSt3R-style loaders of the 7-Scenes / NRGBD protocols).
 
     1. crop symmetrically around the (rounded) principal point;
     2. rescale so both sides are >= the target (image: Lanczos when shrinking, bicubic when growing; depth:

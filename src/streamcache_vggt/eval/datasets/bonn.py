@@ -1,4 +1,4 @@
-"""Bonn RGB-D Dynamic loader (video depth, spec §3.5, §5).
+"""Bonn RGB-D Dynamic loader (video depth, evaluation_protocol.md §3.5, §5).
 
 Layout (``rgbd_bonn_dataset.zip`` extracted; optionally prepared as the reference does)::
 

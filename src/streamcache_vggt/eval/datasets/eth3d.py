@@ -1,4 +1,4 @@
-"""ETH3D high-resolution multi-view (DSLR) loader (multi-view reconstruction, Pi3 protocol, spec §5.2).
+"""ETH3D high-resolution multi-view (DSLR) loader (reconstruction, Pi3 protocol, evaluation_protocol.md §5.2).
 
 Layout (``multi_view_training_dslr_jpg.7z`` and ``<scene>_dslr_depth.7z`` extracted)::
 

@@ -1,4 +1,4 @@
-"""KITTI depth (validation drives) loader (video depth, spec §3.5, §5).
+"""KITTI depth (validation drives) loader (video depth, evaluation_protocol.md §3.5, §5).
 
 Layout (GT and images gathered per drive, as the reference preparation does)::
 

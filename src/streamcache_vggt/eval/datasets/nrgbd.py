@@ -1,4 +1,4 @@
-"""Neural RGB-D (NRGBD) synthetic scenes loader (multi-view reconstruction, spec §2, §5).
+"""Neural RGB-D (NRGBD) synthetic scenes loader (multi-view reconstruction, evaluation_protocol.md §2, §5).
 
 Layout (``neural_rgbd_data.zip`` extracted)::
 

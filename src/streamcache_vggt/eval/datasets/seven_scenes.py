@@ -1,4 +1,4 @@
-"""Microsoft 7-Scenes loader (multi-view reconstruction, spec §1-§2, §5).
+"""Microsoft 7-Scenes loader (multi-view reconstruction, evaluation_protocol.md §1-§2, §5).
 
 Layout (the official per-sequence zips extracted in place)::
 
@@ -9,7 +9,7 @@ Layout (the official per-sequence zips extracted in place)::
 
 Intrinsics are fixed: ``fx = fy = 525, cx = 320, cy = 240`` at 640x480. Depths > 10 m or < 1e-3 m become
 invalid. The default depth file is ``depth.proj.png`` (Spann3R / CUT3R / StreamVGGT / TTT3R / Pi3); OVGGT reads
-the raw ``depth.png`` -- pass ``depth_file="raw"``; results on the two are not comparable (spec §2.4).
+the raw ``depth.png`` -- pass ``depth_file="raw"``; results on the two are not comparable (evaluation_protocol.md §2.4).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""TUM RGB-D loader (camera pose: TUM-dynamics, spec §4) and TUM-format trajectory helpers.
+"""TUM RGB-D loader (camera pose: TUM-dynamics, evaluation_protocol.md §4) and TUM-format trajectory helpers.
 
 Layout (an extracted ``rgbd_dataset_freiburgX_*`` archive)::
 

@@ -1,7 +1,7 @@
 """Benchmark metrics: 3D reconstruction (Acc / Comp / NC), video depth (Abs Rel, δ) and camera pose (ATE / RPE).
 
-Pure functions on numpy arrays (or torch tensors for depth); see ``docs/evaluation.md`` for the protocol
-each one reproduces.
+Pure functions on numpy arrays (or torch tensors for depth); see ``docs/design/evaluation_protocol.md`` for the
+protocol each one reproduces.
 """
 
 from .depth import (

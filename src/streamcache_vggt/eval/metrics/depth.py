@@ -1,4 +1,4 @@
-"""Video-depth metrics with one alignment per sequence (Sintel / Bonn / KITTI protocol, spec §3).
+"""Video-depth metrics with one alignment per sequence (Sintel / Bonn / KITTI protocol, evaluation_protocol.md §3).
 
 All frames of a sequence are flattened together and **one** alignment is fitted over its valid pixels:
 

@@ -1,8 +1,8 @@
 """Camera-pose metrics: ATE (Sim(3)-aligned RMSE) and RPE (translation, rotation in degrees).
 
-Re-implements what the reference calls through evo (spec §4): ``main_ape`` on the translation part with a
-Umeyama Sim(3) alignment (``align=True, correct_scale=True``) and ``main_rpe`` with ``delta=1`` frame over all
-consecutive pairs on the aligned trajectory. Reported values are RMSEs. Poses are camera-to-world ``[N, 4, 4]``
+Re-implements what the reference calls through evo (evaluation_protocol.md §4): ``main_ape`` on the translation part
+with a Umeyama Sim(3) alignment (``align=True, correct_scale=True``) and ``main_rpe`` with ``delta=1`` frame over
+all consecutive pairs on the aligned trajectory. Reported values are RMSEs. Poses are camera-to-world ``[N, 4, 4]``
 matrices (OpenCV axes; the metrics do not depend on the camera-axis convention as long as both share one).
 """
 

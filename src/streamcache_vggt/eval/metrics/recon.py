@@ -1,6 +1,7 @@
 """Multi-view 3D reconstruction metrics: Accuracy, Completeness and Normal Consistency.
 
-Implements the reconstruction protocol of ``docs/evaluation.md`` (CUT3R family: StreamVGGT, OVGGT, CUT3R, TTT3R; and the Pi3 variant):
+Implements the reconstruction protocol of evaluation_protocol.md §1 (CUT3R family: StreamVGGT, OVGGT, CUT3R,
+TTT3R; and the Pi3 variant; how to run it: ``docs/evaluation.md``):
 
 1. back-project the GT depth into a pixel-aligned GT point cloud (:func:`backproject_depth`);
 2. coarse alignment -- median z-shift plus median scale, no rotation (:func:`median_scale_shift_alignment`),
@@ -205,7 +206,7 @@ def central_crop_mask(height: int, width: int, crop_size: int | None = 224) -> n
 def median_scale_shift_alignment(
     pred_points: np.ndarray, gt_points: np.ndarray, valid_mask: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
-    """Coarse CUT3R-family alignment: median z-shift and median scale, no rotation (spec §1.4).
+    """Coarse CUT3R-family alignment: median z-shift and median scale, no rotation (evaluation_protocol.md §1.4).
 
     Both clouds must already be in the same camera-1 frame (GT moved by ``inv(cam2world[0])``). Statistics are
     lower medians over the GT-valid pixels of all views. Each cloud's z is shifted by its own median z; the
@@ -405,7 +406,7 @@ def reconstruction_metrics(
     gt_normals: np.ndarray | None = None,
     backend: Backend = "open3d",
 ) -> dict[str, float]:
-    """Accuracy, Completeness and (unoriented) Normal Consistency of two clouds in the same frame (spec §1.8).
+    """Accuracy, Completeness and unoriented Normal Consistency of two aligned clouds (evaluation_protocol.md §1.8).
 
     * ``acc`` / ``acc_med``: mean / median distance from each predicted point to its nearest GT point;
       ``nc1`` / ``nc1_med``: mean / median of ``|n_gt[nn(p)] . n_pred[p]|`` over the same pairs.
@@ -471,7 +472,7 @@ def evaluate_reconstruction(
     icp_threshold: float = 0.1,
     backend: Backend = "open3d",
 ) -> dict[str, Any]:
-    """Full multi-view reconstruction evaluation of one sequence (spec §1.2-§1.10).
+    """Full multi-view reconstruction evaluation of one sequence (evaluation_protocol.md §1.2-§1.10).
 
     Parameters
     ----------
