@@ -1,6 +1,7 @@
 """Multi-view 3D reconstruction metrics: Accuracy, Completeness and Normal Consistency.
 
-Implements the reconstruction protocol of ``docs/evaluation.md`` (CUT3R family: StreamVGGT, OVGGT, CUT3R, TTT3R; and the Pi3 variant):
+Implements the reconstruction protocol of ``docs/evaluation.md`` (CUT3R family: StreamVGGT, OVGGT, CUT3R, TTT3R;
+and the Pi3 variant):
 
 1. back-project the GT depth into a pixel-aligned GT point cloud (:func:`backproject_depth`);
 2. coarse alignment -- median z-shift plus median scale, no rotation (:func:`median_scale_shift_alignment`),
