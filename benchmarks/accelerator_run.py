@@ -48,6 +48,7 @@ import json
 import math
 import multiprocessing
 import os
+import shlex
 import shutil
 import signal
 import subprocess
@@ -182,12 +183,11 @@ def stage_train(ctx: Context, folder: Path, limit: float) -> dict:
 
     run_dir = folder / "run"
     argv = ["train", "--out", str(run_dir)]
-    if ctx.dry_run:
+    if ctx.dry_run:  # the same options as on the accelerator, tiny; the step limit ends it before the time budget
         argv += DRY_TRAIN_RECIPE
     else:
-        workers = max(1, (os.cpu_count() or 2) - 2)
-        argv += TRAIN_RECIPE + ["--workers", str(workers), "--cache-dir", str(folder / "clip_cache")]
-        argv += ["--time-budget", f"{ctx.train_seconds:g}"] + ctx.train_extra
+        argv += TRAIN_RECIPE + ["--workers", str(max(1, (os.cpu_count() or 2) - 2))]
+    argv += ["--cache-dir", str(folder / "clip_cache"), "--time-budget", f"{ctx.train_seconds:g}"] + ctx.train_extra
     sys.argv = ["streamcache-vggt", *argv]  # what train records in command.txt (this is the stage's own process)
     code = main(argv)
     if code != 0:
@@ -731,7 +731,7 @@ def main(argv: list[str] | None = None) -> int:
         log(summary["problems"][-1])
 
     ctx = Context(dry_run=args.dry_run, work=work, train_seconds=args.train_seconds,
-                  train_extra=args.train_extra.split() if args.train_extra else [], fidelity=args.fidelity,
+                  train_extra=shlex.split(args.train_extra), fidelity=args.fidelity,
                   deadline=started + args.total_seconds)
     selected = [stage for stage in STAGES if args.stages is None or stage.name in args.stages]
     for stage in selected:

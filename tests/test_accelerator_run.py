@@ -35,7 +35,9 @@ def test_dry_run_goes_through_every_stage_and_returns_at_most_eight_files(runner
     monkeypatch.delenv("STREAMCACHE_VGGT_TEST_DEVICE", raising=False)
     out, work = tmp_path / "out", tmp_path / "work"
     # --max-file-mib 0.2: the 0.27 MiB float32 test model comes back as its bf16 copy, as a large model would
-    assert runner.main(["--dry-run", "--out", str(out), "--work-dir", str(work), "--max-file-mib", "0.2"]) == 0
+    extra = """--config-overrides '{"loss_point_weight": 1.0, "loss_camera_weight": 7}'"""
+    assert runner.main(["--dry-run", "--out", str(out), "--work-dir", str(work), "--max-file-mib", "0.2",
+                        "--train-extra", extra]) == 0
 
     # What the device tool brings back: at most 8 files, 2 folders deep, names of letters, digits and ._- only.
     files = sorted(str(path.relative_to(out)) for path in out.rglob("*") if path.is_file())
@@ -60,6 +62,10 @@ def test_dry_run_goes_through_every_stage_and_returns_at_most_eight_files(runner
     assert train["logged_steps"] == 3 and train["last_loss_camera_constant"] > 0
     assert train["camera_loss_below_constant"] == (train["last_loss_camera"] < train["last_loss_camera_constant"])
     assert "eval_abs_rel" in train["final_eval"]
+    command = (work / "train" / "run" / "command.txt").read_text()
+    assert "--time-budget 150" in command and "--cache-dir" in command  # the accelerator's options, tiny sizes
+    assert json.loads((out / "model" / "config.json").read_text())["loss_camera_weight"] == 7  # --train-extra won
+    assert list((work / "train" / "clip_cache").glob("*.npz"))
     quality = stages["demo_quality"]["result"]
     assert quality["image_size"] == [28, 42]
     assert quality["beats_pose_baselines"] == (quality["ratio"]["ate"] < 1 and quality["ratio"]["rpe_rot_deg"] < 1)
