@@ -175,3 +175,32 @@ def test_requirement_problems_name_what_is_missing_or_too_old(runner, monkeypatc
     assert "transformers 5.17.0 does not satisfy <6,>=5.27" in problems
     assert "accelerate is missing (needs >=1.10)" in problems
     assert len(problems) == 2
+
+
+def test_the_accelerator_settings_parse_and_fit_what_comes_back(runner):
+    """What only runs on a GPU is at least well-formed here: the train recipe and the throughput options parse, and
+    the recipe's model comes back from the device (a file of at most 16 MiB: its bf16 copy)."""
+    from streamcache_vggt.cli.main import build_parser
+    from streamcache_vggt.training import preset_config
+
+    args = build_parser().parse_args(["train", "--out", "run", *runner.TRAIN_RECIPE, "--time-budget", "150"])
+    assert args.preset == "small" and args.bf16 and args.batch_size == 32 and tuple(args.image_size) == (98, 140)
+    assert json.loads(args.config_overrides) == {"loss_camera_weight": 10.0, "loss_point_weight": 1.0}
+    with torch.device("meta"):
+        model = StreamVGGTModel(preset_config(args.preset, args.image_size[1]))
+    parameters = sum(parameter.numel() for parameter in model.parameters())
+    assert 4 * parameters > 15 * 2**20 > 2 * parameters  # float32 too large to come back, bf16 fits
+    throughput = runner.load_script("throughput")
+    options = throughput.parse_args([*runner.THROUGHPUT, "--device", "cpu", "--modes", "eager,compiled",
+                                     "--compressors", "none,hybrid", "--budget-allocation", "uniform"])
+    assert (options.size, options.resolution, options.dtype, options.budget, options.frames) == (
+        "vggt-1b", (518, 392), "bfloat16", 200_000, 300)
+
+
+@pytest.mark.skipif(torch.accelerator.is_available(), reason="this machine has an accelerator")
+def test_without_an_accelerator_the_real_run_stops_after_the_environment(runner, tmp_path):
+    out = tmp_path / "out"
+    assert runner.main(["--out", str(out), "--work-dir", str(tmp_path / "work")]) == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert [record["stage"] for record in summary["stages"]] == ["environment"]
+    assert "no accelerator found (torch.accelerator): use --dry-run on a CPU" in summary["problems"]
