@@ -705,8 +705,12 @@ def main(argv: list[str] | None = None) -> int:
     log(f"accelerator run{' (dry run)' if args.dry_run else ''}: out {out}, work {work}, "
         f"{args.total_seconds:.0f} s in all")
     if args.wheelhouse is not None:
-        summary["site"] = str(install_wheelhouse(args.wheelhouse, log))
-    summary["problems"] = requirement_problems()
+        try:
+            summary["site"] = str(install_wheelhouse(args.wheelhouse, log))
+        except (subprocess.CalledProcessError, subprocess.TimeoutExpired, OSError) as error:
+            summary["problems"].append(f"installing the wheels of {args.wheelhouse} failed: {error}")
+            log(summary["problems"][-1])  # go on: the packages already there may do
+    summary["problems"] += requirement_problems()
     try:  # import once here, so that every forked stage starts with it loaded
         import torch  # noqa: F401
         import transformers  # noqa: F401
