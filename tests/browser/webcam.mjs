@@ -13,13 +13,16 @@ const minFrames = Number(minFramesText || 3);
 const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 const text = (page, selector) => page.$eval(selector, (element) => element.textContent.trim());
 
+let page;
 async function waitFor(what, check, seconds) {
   for (let waited = 0; waited < seconds * 4; waited++) {
     const value = await check();
     if (value) return value;
     await sleep(250);
   }
-  throw new Error(`timed out after ${seconds} s waiting for ${what}`);
+  const status = page ? await text(page, "#status").catch(() => "?") : "?";
+  const readout = page ? await text(page, "#live-readout").catch(() => "?") : "?";
+  throw new Error(`timed out after ${seconds} s waiting for ${what} (status: ${status}; readout: ${readout})`);
 }
 
 const browser = await puppeteer.launch({
@@ -37,7 +40,7 @@ const browser = await puppeteer.launch({
 });
 const result = {};
 try {
-  const page = await browser.newPage();
+  page = await browser.newPage();
   await page.setViewport({ width: 1400, height: 1000 });
   await page.goto(url, { waitUntil: "load", timeout: 120000 });
   await page.waitForSelector("#live-tab-button, button[role=tab]", { timeout: 120000 });
@@ -61,11 +64,23 @@ try {
     180,
   );
   result.live_readout = live;
+  // The panels follow the run once a second: wait until the status line and the cache panel caught up too.
+  const cacheSummary = () =>
+    page.evaluate(() => {
+      const block = [...document.querySelectorAll(".prose, .md")].find((el) => el.textContent.includes("Cache after frame"));
+      return block ? block.textContent.trim() : "";
+    });
+  await waitFor(
+    `the panels at frame ${minFrames}`,
+    async () => {
+      const status = /Frame (\d+)/.exec(await text(page, "#status"));
+      const cache = /Cache after frame (\d+)/.exec(await cacheSummary());
+      return status && cache && Number(status[1]) >= minFrames && Number(cache[1]) >= minFrames;
+    },
+    120,
+  );
   result.live_status = await text(page, "#status");
-  result.cache_summary = await page.evaluate(() => {
-    const block = [...document.querySelectorAll(".prose, .md")].find((el) => el.textContent.includes("Cache after frame"));
-    return block ? block.textContent.trim() : null;
-  });
+  result.cache_summary = await cacheSummary();
   await page.screenshot({ path: path.join(outDir, "live.png") });
 
   await page.click("#live-finish");
@@ -98,6 +113,7 @@ try {
   await page.screenshot({ path: path.join(outDir, "done.png") });
 } catch (error) {
   result.error = String(error && error.stack ? error.stack : error);
+  if (page) await page.screenshot({ path: path.join(outDir, "error.png") }).catch(() => {});
 } finally {
   await browser.close();
 }
