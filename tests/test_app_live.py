@@ -11,13 +11,13 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import socket
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
 from PIL import Image
+from test_app import free_port
 from test_cli_reconstruct import with_fixed_field_of_view
 
 from streamcache_vggt.app.live import LiveRun
@@ -88,12 +88,6 @@ def _node_modules() -> Path:
     return modules
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_webcam_mode_in_headless_chromium_with_a_fake_camera(model, frames, tmp_path, monkeypatch):
     _node_modules()
@@ -110,7 +104,7 @@ def test_webcam_mode_in_headless_chromium_with_a_fake_camera(model, frames, tmp_
     out.mkdir()
     try:
         _, url, _ = blocks.queue().launch(
-            server_name="127.0.0.1", server_port=_free_port(), prevent_thread_lock=True, quiet=True
+            server_name="127.0.0.1", server_port=free_port(), prevent_thread_lock=True, quiet=True
         )
         completed = subprocess.run(
             ["node", str(BROWSER_DIR / "webcam.mjs"), url, str(camera), str(out), "4"],

@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 
 import av
 import numpy as np
 import pytest
+from test_app import free_port
 
 from streamcache_vggt.cli.main import main
 from streamcache_vggt.cli.reconstruct_many import expand_inputs, output_names
@@ -125,12 +125,6 @@ def test_many_inputs_reject_rerun(model_dir, videos, tmp_path, capsys):
     assert "--rerun records one input" in capsys.readouterr().err
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_accelerate_two_processes_shard_the_videos(model_dir, videos, alone, tmp_path):
     listed = tmp_path / "videos.txt"
@@ -139,7 +133,7 @@ def test_accelerate_two_processes_shard_the_videos(model_dir, videos, alone, tmp
     command = [
         sys.executable, "-m", "accelerate.commands.launch",
         "--multi_gpu", "--num_processes", "2", "--num_machines", "1", "--mixed_precision", "no",
-        "--dynamo_backend", "no", "--main_process_port", str(_free_port()),
+        "--dynamo_backend", "no", "--main_process_port", str(free_port()),
         "-m", "streamcache_vggt.cli.main", "reconstruct", str(listed), "--model", str(model_dir), "--out", str(out),
         *OPTIONS,
     ]  # fmt: skip

@@ -21,7 +21,7 @@ import torch
 
 from ..cache_policies import COMPRESSORS
 from .inputs import DEMO_SEQUENCE_FRAMES, InputError, open_demo_sequence, open_uploads, user_message
-from .live_blocks import add_live_inputs, wire_live
+from .live_blocks import add_live_inputs, download_updates, wire_live
 from .runner import EXPORT_FILES, LAYER_TABLE_HEADERS, RunOptions, check_input_size, stream_reconstruction
 
 logger = logging.getLogger(__name__)
@@ -267,6 +267,22 @@ def build_app(
                     table = gr.Dataframe(headers=LAYER_TABLE_HEADERS, datatype="number", interactive=False)
 
         outputs = [status, scene, depth, triage, chart, table, cache_summary, *downloads.values()]
+
+        def parse_controls(compressor_name, budget_value, stride_value, max_frames_value, input_size_value, conf_value):
+            """The run options of the controls' values (upload and live runs alike)."""
+            return _parse_options(
+                config,
+                compressor_name,
+                budget_value,
+                stride_value,
+                max_frames_value,
+                input_size_value,
+                conf_value,
+                dtype,
+                refresh_every,
+                preview_max_points,
+            )
+
         hidden = [gr.update(value=None, visible=False) for _ in downloads]
 
         def run(
@@ -288,17 +304,8 @@ def build_app(
             unchanged = [gr.skip() for _ in outputs[1:]]
             try:
                 try:
-                    options = _parse_options(
-                        config,
-                        compressor_name,
-                        budget_value,
-                        stride_value,
-                        max_frames_value,
-                        input_size_value,
-                        conf_value,
-                        dtype,
-                        refresh_every,
-                        preview_max_points,
+                    options = parse_controls(
+                        compressor_name, budget_value, stride_value, max_frames_value, input_size_value, conf_value
                     )
                     yield ("Starting...", None, None, None, None, None, "", *hidden)
                     while not guard.slots.acquire(timeout=0.5):
@@ -341,12 +348,7 @@ def build_app(
                 if update.done:
                     progress(1.0, desc="exports written")
                     status_text = update.status + "".join(f"\n\n- {note}" for note in [*notes, *update.notes])
-                    buttons = [
-                        gr.update(value=str(update.exports[name]), visible=True)
-                        if name in update.exports
-                        else gr.update(value=None, visible=False)
-                        for name in EXPORT_FILES
-                    ]
+                    buttons = download_updates(gr, update.exports)
                     scene_value = str(update.scene) if update.scene is not None else gr.skip()
                     yield (status_text, scene_value, *[gr.skip() for _ in range(5)], *buttons)
                     continue
@@ -373,27 +375,12 @@ def build_app(
         )
         stop_button.click(None, cancels=[run_event], api_visibility="private")
 
-        def live_options(*values) -> RunOptions:
-            compressor_name, budget_value, stride_value, max_frames_value, input_size_value, conf_value = values
-            return _parse_options(
-                config,
-                compressor_name,
-                budget_value,
-                stride_value,
-                max_frames_value,
-                input_size_value,
-                conf_value,
-                dtype,
-                refresh_every,
-                preview_max_points,
-            )
-
         wire_live(
             gr,
             live,
             model=model,
             controls=[compressor, budget, stride, max_frames, input_size, conf_threshold],
-            parse_options=live_options,
+            parse_options=parse_controls,
             guard=guard,
             work_root=work_root,
             outputs=outputs,

@@ -56,6 +56,14 @@ def add_live_inputs(gr) -> LiveInputs:
     return LiveInputs(webcam, start, finish, readout, state, timer)
 
 
+def download_updates(gr, exports: dict) -> list:
+    """The download buttons' updates for a finished run's exports (upload and live runs alike)."""
+    return [
+        gr.update(value=str(exports[name]), visible=True) if name in exports else gr.update(value=None, visible=False)
+        for name in EXPORT_FILES
+    ]
+
+
 def _discard(run: Any) -> None:
     if isinstance(run, _PageRun):
         run.close()
@@ -183,12 +191,7 @@ def wire_live(
             return
         finally:
             run.release()
-        buttons = [
-            gr.update(value=str(final.exports[name]), visible=True)
-            if name in final.exports
-            else gr.update(value=None, visible=False)
-            for name in EXPORT_FILES
-        ]
+        buttons = download_updates(gr, final.exports)
         scene = str(final.scene) if final.scene is not None else gr.skip()
         status = final.status + "".join(f"\n\n- {note}" for note in final.notes)
         panels = (status, scene, *[gr.skip() for _ in range(5)], *buttons)
@@ -215,4 +218,4 @@ def wire_live(
     )
 
 
-__all__ = ["IDLE_READOUT", "LiveInputs", "STREAM_EVERY", "add_live_inputs", "wire_live"]
+__all__ = ["IDLE_READOUT", "LiveInputs", "STREAM_EVERY", "add_live_inputs", "download_updates", "wire_live"]
