@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from default_compressors import synthetic_stream
 from PIL import Image
 from transformers import AutoImageProcessor, pipeline
 from transformers.pipelines import PIPELINE_REGISTRY
@@ -176,6 +177,16 @@ def test_a_rejected_frame_leaves_the_stream_usable(pipe, frames, reference):
     session = pipe.session
     assert session.frames_seen == 2
     assert_matches_stream([*good, *pipe(frames[2:], session=session)], reference)
+
+
+def test_a_bounded_stream_places_the_same_anchors_as_model_stream(pipe, tiny_model):
+    # The pipeline drives its session one step per frame; the session's anchors must be those of `model.stream`.
+    options = dict(compressor="evict", budget=4 * (4 * 17 + 8), anchor_max=2, anchor_min_interval=2, anchor_tau=0.95)
+    frames = synthetic_stream(10, seed=0)[0]
+    session = tiny_model.new_session(**options)
+    outputs = list(tiny_model.stream(frames, session=session))
+    assert_matches_stream(pipe(list(frames), **options), outputs)
+    assert session.anchors.tolist() == [[6, 8]] and torch.equal(pipe.session.anchors, session.anchors)
 
 
 def test_single_frame_and_max_frames(pipe, frames, reference):

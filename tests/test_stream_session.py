@@ -8,6 +8,7 @@ import struct
 import pytest
 import torch
 from conftest import config_from_fixture
+from default_compressors import synthetic_stream
 
 from streamcache_vggt import StreamVGGTModel
 from streamcache_vggt.stream_session import SIGNATURE_FIELDS, StreamVGGTSession, model_signature
@@ -152,3 +153,27 @@ def test_a_file_without_signature_still_loads(tiny_model, images, saved, tmp_pat
     resumed = StreamVGGTSession.load(older, tiny_model)
     output = next(tiny_model.stream([images[:, 2]], session=resumed))
     assert torch.equal(output.depth, expected.depth)
+
+
+# A bounded cache whose anchors are placed within ten frames of the synthetic stream: a coverage threshold close to
+# one makes every frame past the minimum interval an anchor candidate (placed at frames 6 and 8 of the fixture model).
+ANCHORED = dict(compressor="evict", budget=4 * (4 * 17 + 8), anchor_max=2, anchor_min_interval=2, anchor_tau=0.95)
+STEP_OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+
+
+def test_a_forward_with_a_session_is_the_step_model_stream_takes(tiny_model, single_thread):
+    # docs/api.md: ``model(x, session=session)`` is a streaming step. It must do the session's bookkeeping (dynamic
+    # anchors) itself, or a loop over it drifts from ``model.stream`` as soon as a bounded cache places an anchor.
+    images = synthetic_stream(10, seed=0)
+    frames = [images[:, t] for t in range(images.shape[1])]
+    streamed = tiny_model.new_session(**ANCHORED)
+    expected = list(tiny_model.stream(frames, session=streamed))
+    assert streamed.anchors is not None and streamed.anchors.tolist() == [[6, 8]]  # anchors were placed
+    stepped = tiny_model.new_session(**ANCHORED)
+    with torch.inference_mode():
+        outputs = [tiny_model(frame.unsqueeze(1), session=stepped) for frame in frames]
+    assert stepped.anchors is not None and torch.equal(stepped.anchors, streamed.anchors)
+    assert stepped.frames_seen == streamed.frames_seen == len(frames)
+    for t, (output, reference) in enumerate(zip(outputs, expected)):
+        for name in STEP_OUTPUTS:
+            assert torch.equal(getattr(output, name), getattr(reference, name)), f"frame {t}: {name}"

@@ -139,8 +139,10 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
                 kept by the ``session``.
             cache (`StreamVGGTCache`, *optional*): the S frames are the next frames of its B streams (streaming step).
                 A given cache is always used and updated.
-            session (`StreamVGGTSession`, *optional*): the streaming state (cache, streaming tracker) of the streams,
-                like sam2_video's inference session; its cache is used as ``cache``. Needed for streaming tracks.
+            session (`StreamVGGTSession`, *optional*): the streaming state (cache, streaming tracker, dynamic
+                anchors) of the streams, like sam2_video's inference session; its cache is used as ``cache``. A call
+                with a session is one whole streaming step (cache update, tracks and the session's anchors), the
+                same step ``model.stream`` takes per frame. Needed for streaming tracks.
             use_cache (`bool`, defaults to `False`): create a new cache when none is given and return it (the first
                 step of a stream).
             causal (`bool`, *optional*): `False` = offline VGGT, `True` = StreamVGGT frame-causal batch forward;
@@ -215,6 +217,10 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
         if cache is not None:
             cache.end_step(frames)
             output.cache = cache
+        if session is not None:
+            # The session's own bookkeeping (dynamic anchors) belongs to the step: a caller looping over
+            # ``model(x, session=session)`` streams exactly like ``model.stream``.
+            session.after_step(output)
         return output if return_dict else output.to_tuple()
 
     def _predict(

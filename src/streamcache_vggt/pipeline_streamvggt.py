@@ -1,8 +1,9 @@
 """`StreamingReconstructionPipeline`: the ``"streaming-3d-reconstruction"`` pipeline (frames in, 3D out, per frame).
 
-The pipeline is thin (sanitize -> preprocess -> session loop -> postprocess): frames are preprocessed with the
-model's `StreamVGGTImageProcessor`, the session loop is the model's own ``model.stream`` generator fed one frame per
-pipeline step (so the pipeline streams exactly like ``model.stream``), and every frame is postprocessed into a dict.
+The pipeline is thin (sanitize -> preprocess -> session step -> postprocess): frames are preprocessed with the
+model's `StreamVGGTImageProcessor`, each pipeline step is one streaming step of the call's `StreamVGGTSession`
+(``model(pixels, session=session)``, the very step ``model.stream`` takes per frame), and every frame is
+postprocessed into a dict.
 
 >>> from transformers import pipeline
 >>> pipe = pipeline("streaming-3d-reconstruction", model="path/to/converted-model")
@@ -27,7 +28,6 @@ from __future__ import annotations
 
 import logging
 import os
-from collections import deque
 from collections.abc import Iterable, Iterator
 from typing import TYPE_CHECKING, Any, cast
 
@@ -39,6 +39,7 @@ from .configuration_streamvggt import StreamCacheConfig
 from .frame_sources import Frame, FrameSource, open_frame_source
 from .image_processing_streamvggt import StreamVGGTImageProcessor
 from .input_checks import scale_integer_pixels
+from .stream_loop import warn_if_not_causal
 from .stream_session import StreamVGGTSession
 
 if TYPE_CHECKING:
@@ -55,53 +56,24 @@ RETURN_TENSORS = ("np", "pt")
 PREDICTION_FIELDS = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics", "pose_enc")
 
 
-class _FrameFeed:
-    """The iterator ``model.stream`` reads: the pipeline pushes one frame into it before asking for one output."""
+class _PipelineStream:
+    """One stream of one pipeline call: its session and the query points not yet started.
 
-    def __init__(self) -> None:
-        self._pending: deque[torch.Tensor] = deque()
-
-    def push(self, pixel_values: torch.Tensor) -> None:
-        self._pending.append(pixel_values)
-
-    def clear(self) -> None:
-        self._pending.clear()
-
-    def __iter__(self) -> "_FrameFeed":
-        return self
-
-    def __next__(self) -> torch.Tensor:
-        if not self._pending:
-            raise StopIteration
-        return self._pending.popleft()
-
-
-class _StreamDriver:
-    """One stream of one pipeline call: a session and the ``model.stream`` generator that advances it.
-
-    Keeping a single generator for the whole call (instead of one model call per frame) means the pipeline runs the
-    very loop ``model.stream`` runs, including whatever per-stream bookkeeping it does between frames.
+    Each frame is one ``model(pixels, session=session)`` call: that call is the whole streaming step (cache update,
+    streaming tracks, the session's anchors), exactly the step ``model.stream`` takes per frame.
     """
 
-    def __init__(self, model, session: StreamVGGTSession, query_points: torch.Tensor | None = None) -> None:
-        self.model = model
+    def __init__(self, session: StreamVGGTSession, query_points: torch.Tensor | None = None) -> None:
         self.session = session
-        self.query_points = query_points
-        self._feed = _FrameFeed()
-        self._outputs: Iterator | None = None
+        self.pending_queries = query_points  # start tracks on the first frame the model accepts
 
-    def step(self, pixel_values: torch.Tensor):
-        if self._outputs is None:
-            self._outputs = self.model.stream(self._feed, session=self.session, query_points=self.query_points)
-        self._feed.push(pixel_values)
-        try:
-            return next(self._outputs)
-        except BaseException:
-            # A rejected frame ends the generator, but the session is left intact (the model validates frames before
-            # touching the cache): drop the generator and start a new one on the same session for the next frame.
-            self._feed.clear()
-            self._outputs = None
-            raise
+    @torch.inference_mode()  # as `model.stream`: the session's cache tensors are inference tensors
+    def step(self, model: Any, pixel_values: torch.Tensor) -> Any:
+        pixels = pixel_values.to(device=model.device, dtype=model.dtype).unsqueeze(1)  # [1, 1, 3, H, W]
+        # A rejected frame raises before the cache changes (the model validates first): the stream stays usable.
+        output = model(pixels, query_points=self.pending_queries, session=self.session)
+        self.pending_queries = None
+        return output
 
 
 class StreamingReconstructionPipeline(Pipeline):
@@ -290,16 +262,17 @@ class StreamingReconstructionPipeline(Pipeline):
         query_points: torch.Tensor | None = None,
         compile: bool | dict[str, Any] = False,
         **cache_options: Any,
-    ) -> _StreamDriver:
+    ) -> _PipelineStream:
+        model = cast("StreamVGGTModel", self.model)
+        warn_if_not_causal(model.config)
         if session is None:
-            model = cast("StreamVGGTModel", self.model)
             session = model.new_session(cache_config, compile=compile, **cache_options)
         elif cache_config is not None or cache_options:
             raise ValueError("Pass either `session=` (to continue a stream) or cache options, not both.")
         elif compile and not session.compile:
             raise ValueError("This session was created without compile; pass compile=True when it is created.")
         self.session = session
-        return _StreamDriver(self.model, session, query_points)
+        return _PipelineStream(session, query_points)
 
     # -- preprocess -> forward -> postprocess -----------------------------------------------------------------------
 
@@ -317,11 +290,11 @@ class StreamingReconstructionPipeline(Pipeline):
             pixel_values = processor(images=[frame], return_tensors="pt")["pixel_values"]
         return {"pixel_values": pixel_values, "name": name, "timestamp": timestamp, "source_index": source_index}
 
-    def _forward(  # type: ignore[override]  # the stream driver replaces the generic forward parameters
-        self, model_inputs: dict[str, Any], stream: _StreamDriver
+    def _forward(  # type: ignore[override]  # the stream replaces the generic forward parameters
+        self, model_inputs: dict[str, Any], stream: _PipelineStream
     ) -> dict[str, Any]:
-        output = stream.step(model_inputs["pixel_values"])
-        # Keep only this frame's predictions (B = S = 1), not the cache: the session stays with the driver.
+        output = stream.step(self.model, model_inputs["pixel_values"])
+        # Keep only this frame's predictions (B = S = 1), not the cache: the session stays with the stream.
         predictions = {
             name: None if getattr(output, name) is None else getattr(output, name)[0, 0]
             for name in (*PREDICTION_FIELDS, "track", "vis", "track_conf")

@@ -36,6 +36,12 @@ def _warn_once(message: str) -> None:
     logger.warning(message)
 
 
+def warn_if_not_causal(config: StreamVGGTConfig) -> None:
+    """Warn once per process that streaming a non-causal (VGGT) config uses an attention it was not trained for."""
+    if not config.causal:
+        _warn_once(NON_CAUSAL_STREAM_WARNING)
+
+
 class _StreamingModel(Protocol):
     """What the mixin needs from the model it is mixed into (`StreamVGGTModel`)."""
 
@@ -157,8 +163,7 @@ class StreamVGGTStreamingMixin:
                 the cache keeps static shapes, so the compiled step never recompiles (see `docs/devices.md`).
         """
         # 1. prepare: resolve the per-stream cache config and the session holding the cache
-        if not self.config.causal:
-            _warn_once(NON_CAUSAL_STREAM_WARNING)
+        warn_if_not_causal(self.config)
         if session is None:
             if cache is not None:
                 if cache_config is not None or options:
@@ -186,8 +191,7 @@ class StreamVGGTStreamingMixin:
                 pixels = convert(frame).to(device=self.device, dtype=self.dtype)
                 # Queries start tracks on the first streamed frame; later frames continue them.
                 queries = query_points if step == 0 else None
-                output = self(pixels.unsqueeze(1), query_points=queries, session=session)
-                session.after_step(output)
+                output = self(pixels.unsqueeze(1), query_points=queries, session=session)  # the whole step
                 if streamer is not None:
                     streamer.put(output)
                 if bar is not None:
@@ -201,4 +205,4 @@ class StreamVGGTStreamingMixin:
             streamer.end()
 
 
-__all__ = ["FrameConverter", "StreamVGGTStreamingMixin", "resolve_cache_config"]
+__all__ = ["FrameConverter", "StreamVGGTStreamingMixin", "resolve_cache_config", "warn_if_not_causal"]
