@@ -1,7 +1,8 @@
 """Cache policies plug in through their registries alone (issue 10 item 3).
 
-The config validates policy names by asking the registries, so a compressor and a scorer defined and registered in
-this test file — no package edit — are accepted by name and used when streaming.
+A cache validates its config's policy names by asking the registries when it is built (the config imports none of
+them), so a compressor and a scorer defined and registered in this test file — no package edit — are accepted by
+name and used when streaming.
 """
 
 from __future__ import annotations
@@ -12,8 +13,8 @@ import pytest
 import torch
 from default_compressors import GRID, NUM_GLOBAL_LAYERS, TOKENS_PER_FRAME, layer_floor, synthetic_stream
 
-from streamcache_vggt import StreamCacheConfig, StreamVGGTSession
-from streamcache_vggt.cache_policies import BUDGET_ALLOCATORS, COMPRESSORS, SCORERS
+from streamcache_vggt import StreamCacheConfig, StreamVGGTCache, StreamVGGTSession
+from streamcache_vggt.cache_policies import BUDGET_ALLOCATORS, COMPRESSORS, SCORERS, check_policy_names
 from streamcache_vggt.compress_base import Compressor
 from streamcache_vggt.configuration_streamvggt import StreamVGGTConfig
 from streamcache_vggt.score_base import MIN_MASS, ScoringContext, TokenScorer, smooth_patch_scores
@@ -22,12 +23,13 @@ P = TOKENS_PER_FRAME
 L = NUM_GLOBAL_LAYERS
 
 
-def test_config_names_are_validated_by_the_registries():
+def test_config_names_are_validated_by_the_registries(tiny_model):
     for field, registry in (("compressor", COMPRESSORS), ("scorer", SCORERS), ("budget_allocation", BUDGET_ALLOCATORS)):
         for name in registry.names():
-            assert getattr(StreamCacheConfig(**{field: name}), field) == name
+            assert getattr(StreamVGGTCache(tiny_model.config, StreamCacheConfig(**{field: name})).cache_config,
+                           field) == name
         with pytest.raises(ValueError, match=f"`{field}`") as error:
-            StreamCacheConfig(**{field: "not-registered"})
+            StreamVGGTCache(tiny_model.config, StreamCacheConfig(**{field: "not-registered"}))
         assert str(registry.names()) in str(error.value)  # the message lists what is known
     assert {"none", "evict", "merge", "hybrid"} <= set(COMPRESSORS.names())
     assert {"ffn", "clces"} <= set(SCORERS.names()) and BUDGET_ALLOCATORS.names() == ["dynamic", "uniform"]
@@ -36,7 +38,7 @@ def test_config_names_are_validated_by_the_registries():
 # -- a compressor and a scorer defined here, registered by name, nothing else edited ---------------------------------
 
 with pytest.raises(ValueError, match="`compressor`"):  # not a known name before it is registered
-    StreamCacheConfig(compressor="test_merge_half")
+    check_policy_names(StreamCacheConfig(compressor="test_merge_half"))
 
 
 @COMPRESSORS.register("test_merge_half")

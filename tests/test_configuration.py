@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 from conftest import FIXTURES_DIR, require_fixture
 
-from streamcache_vggt import StreamCacheConfig, StreamVGGTConfig, StreamVGGTModel
+import streamcache_vggt.configuration_streamvggt
+from streamcache_vggt import StreamCacheConfig, StreamVGGTCache, StreamVGGTConfig, StreamVGGTModel
+from streamcache_vggt.cache_policies import COMPRESSORS
+from streamcache_vggt.compress_evict import EvictCompressor
 
 SPEC_ARCHITECTURE = FIXTURES_DIR.parent / "spec" / "architecture.md"
 
@@ -75,13 +82,11 @@ def test_invalid_network_values_name_the_field(kwargs, field):
 @pytest.mark.parametrize(
     "kwargs, field",
     [
-        (dict(compressor="lru"), "compressor"),
-        (dict(scorer="attention"), "scorer"),
-        (dict(budget_allocation="greedy"), "budget_allocation"),
         (dict(budget=0), "budget"),
         (dict(merge_ratio=1.5), "merge_ratio"),
         (dict(anchor_max=-1), "anchor_max"),
         (dict(camera_cache_mode="shared"), "camera_cache_mode"),
+        (dict(compressor=""), "compressor"),
     ],
 )
 def test_invalid_cache_values_name_the_field(kwargs, field):
@@ -89,6 +94,62 @@ def test_invalid_cache_values_name_the_field(kwargs, field):
         StreamCacheConfig(**kwargs)
     with pytest.raises(ValueError, match=f"`{field}`"):
         StreamVGGTConfig(cache_config=kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [(dict(compressor="lru"), "compressor"), (dict(scorer="attention"), "scorer"),
+     (dict(budget_allocation="greedy"), "budget_allocation")],
+)
+def test_unknown_policy_names_are_refused_when_a_cache_is_built(tiny_model, kwargs, field):
+    # The config stores names (a plugin may register its policy after the config is loaded); the registries check
+    # them when the cache is built, listing the known names.
+    config = StreamCacheConfig(**kwargs)
+    with pytest.raises(ValueError, match=f"Invalid value for `{field}`: .*; known: \\[") as error:
+        StreamVGGTCache(tiny_model.config, config)
+    assert "'hybrid'" in str(error.value) or "'clces'" in str(error.value) or "'dynamic'" in str(error.value)
+    with pytest.raises(ValueError, match=f"`{field}`"):
+        tiny_model.new_session(**kwargs)
+
+
+def test_the_configuration_module_imports_nothing_of_the_package(tmp_path):
+    # transformers' configuration_*.py files are leaves; so is ours: loaded alone (as trust_remote_code loads it,
+    # with no sibling file to import), it adds no module beyond what transformers' PreTrainedConfig imports.
+    source = Path(streamcache_vggt.configuration_streamvggt.__file__)
+    package = tmp_path / "leaf_package"
+    package.mkdir()
+    shutil.copy(source, package / source.name)
+    script = f"""
+import importlib.util, sys, types
+import huggingface_hub.dataclasses, transformers.configuration_utils
+before = set(sys.modules)
+package = types.ModuleType("leaf_package"); package.__path__ = [{str(package)!r}]; sys.modules["leaf_package"] = package
+spec = importlib.util.spec_from_file_location("leaf_package.configuration_streamvggt", {str(package / source.name)!r})
+module = importlib.util.module_from_spec(spec); sys.modules[spec.name] = module; spec.loader.exec_module(module)
+config = module.StreamVGGTConfig(cache_config={{"compressor": "registered_later", "budget": 5000}})
+print(config.cache_config.compressor)
+print(sorted(set(sys.modules) - before))
+print(sorted(name for name in sys.modules if name.startswith("streamcache_vggt")))
+"""
+    completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 0, completed.stderr
+    compressor, added, package_modules = completed.stdout.strip().splitlines()
+    assert compressor == "registered_later"
+    assert added == "['leaf_package', 'leaf_package.configuration_streamvggt']"
+    assert package_modules == "[]"
+
+
+def test_a_saved_config_naming_a_later_registered_policy_loads(tiny_model, tmp_path):
+    config = StreamVGGTConfig(**{**tiny_model.config.to_dict(), "cache_config": {"compressor": "test_plugin_later"}})
+    config.save_pretrained(tmp_path)
+    loaded = StreamVGGTConfig.from_pretrained(tmp_path)
+    assert loaded.cache_config.compressor == "test_plugin_later"
+    with pytest.raises(ValueError, match="`compressor`: 'test_plugin_later'; known: "):
+        StreamVGGTCache(loaded)
+    if "test_plugin_later" not in COMPRESSORS:  # the plugin registers its policy after the config was loaded
+        COMPRESSORS.register("test_plugin_later")(EvictCompressor)
+    cache = StreamVGGTCache(loaded)
+    assert isinstance(cache.compressor, EvictCompressor) and cache.compressor.bounded
 
 
 def _official_keys(include_track: bool) -> dict[str, tuple[int, ...]]:

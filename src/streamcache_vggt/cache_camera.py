@@ -15,11 +15,11 @@ import torch
 from .cache_layers import StreamCacheLayer
 from .cache_token_meta import TokenMeta
 from .compress_base import Compressor
+from .configuration_streamvggt import CAMERA_CACHE_MODES
 from .model_masks import frame_causal_mask
 from .score_ranking import TokenRanker
 
 #: ``camera_cache_mode`` values (`StreamCacheConfig`).
-CAMERA_CACHE_MODES = ("exact", "reference")
 
 
 class StreamCameraCache:

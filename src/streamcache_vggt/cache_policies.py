@@ -1,12 +1,15 @@
 """The cache policies that ship with the package, by registry.
 
 Importing this module registers every built-in compressor (``none``, ``evict``, ``merge``, ``hybrid``), scorer
-(``ffn``, ``clces``) and budget allocation (``uniform``, ``dynamic``); `StreamCacheConfig` validates its names
-against these registries. A policy defined elsewhere registers itself with the same decorator and is then accepted
+(``ffn``, ``clces``) and budget allocation (``uniform``, ``dynamic``). A cache validates the names of its
+`StreamCacheConfig` against these registries when it is built (`check_policy_names`; the config itself imports
+none of them). A policy defined elsewhere registers itself with the same decorator and is then accepted
 by name like the built-in ones (`docs/cache.md`, "Adding a policy").
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 from .cache_budget import BUDGET_ALLOCATORS, DynamicBudgetAllocator, UniformBudgetAllocator
 from .compress_base import COMPRESSORS, NoCompressor
@@ -16,6 +19,9 @@ from .compress_merge import MergeCompressor
 from .score_base import SCORERS
 from .score_clces import CLCESScorer
 from .score_ffn_norm import FFNNormScorer
+
+if TYPE_CHECKING:
+    from .configuration_streamvggt import StreamCacheConfig
 
 BUILTIN_POLICIES = (
     NoCompressor,
@@ -28,4 +34,17 @@ BUILTIN_POLICIES = (
     DynamicBudgetAllocator,
 )
 
-__all__ = ["BUDGET_ALLOCATORS", "BUILTIN_POLICIES", "COMPRESSORS", "SCORERS"]
+#: The cache config fields that name a registered policy, with their registry.
+POLICY_FIELDS = (("compressor", COMPRESSORS), ("scorer", SCORERS), ("budget_allocation", BUDGET_ALLOCATORS))
+
+
+def check_policy_names(cache_config: StreamCacheConfig) -> None:
+    """Refuse a cache config naming an unregistered policy, naming the field and the known names.
+
+    Called when a cache is built, before any policy is, so a rejected config builds nothing.
+    """
+    for field, registry in POLICY_FIELDS:
+        registry.check(getattr(cache_config, field), field)
+
+
+__all__ = ["BUDGET_ALLOCATORS", "BUILTIN_POLICIES", "COMPRESSORS", "POLICY_FIELDS", "SCORERS", "check_policy_names"]

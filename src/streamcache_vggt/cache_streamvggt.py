@@ -25,7 +25,7 @@ from transformers.cache_utils import Cache
 from .cache_budget import BUDGET_ALLOCATORS, BudgetAllocator
 from .cache_camera import StreamCameraCache
 from .cache_layers import StreamCacheLayer, export_layer, import_layer
-from .cache_policies import COMPRESSORS
+from .cache_policies import COMPRESSORS, check_policy_names
 from .cache_token_meta import TokenMeta
 from .compress_base import PROTECTED, RETAINED, Compressor, TriageResult
 from .compress_evict import EvictCompressor
@@ -111,6 +111,7 @@ class StreamVGGTCache(Cache):
         resolved = cache_config if cache_config is not None else config.cache_config
         if resolved is None or isinstance(resolved, dict):
             resolved = StreamCacheConfig.from_options(resolved or {})
+        check_policy_names(resolved)  # before anything is built: a rejected config leaves nothing behind
         self.cache_config: StreamCacheConfig = resolved
         super().__init__(layers=[StreamCacheLayer() for _ in range(config.depth)])
         self.camera = StreamCameraCache(

@@ -4,6 +4,11 @@
 `StreamCacheConfig` sub-config describing how the streaming KV cache is bounded (defaults = the paper's).
 The public field names are flat and named as VGGT users know them; modules receive only the small settings
 objects they need (see the ``*_settings`` properties), never the whole config.
+
+This module is a leaf, like transformers' ``configuration_*.py`` files: it imports nothing of its package, so
+loading a config imports no compressor, scorer, cache or model module. The cache policy names it stores
+(``compressor``, ``scorer``, ``budget_allocation``) are validated by their registries when a cache is built
+(`cache_policies.check_policy_names`), so a saved config naming a policy that a plugin registers later still loads.
 """
 
 from __future__ import annotations
@@ -14,10 +19,6 @@ from typing import TYPE_CHECKING
 from huggingface_hub.dataclasses import strict
 from transformers.configuration_utils import PreTrainedConfig, SubConfigSpec
 
-from .cache_camera import CAMERA_CACHE_MODES
-from .cache_policies import BUDGET_ALLOCATORS, COMPRESSORS, SCORERS
-from .registry import Registry
-
 if TYPE_CHECKING:
     from .loss_vggt import LossSettings
 
@@ -26,16 +27,14 @@ if TYPE_CHECKING:
 # (VGGT-1B: 256 frames x 16 caches = 33 MB in bf16, 4 % of the default global budget); see docs/cache.md.
 DEFAULT_CAMERA_FRAMES = 256
 
+# How the camera head's caches are laid out (a closed set, unlike the registered cache policies): `cache_camera.py`.
+CAMERA_CACHE_MODES = ("exact", "reference")
+
 
 def _require(condition: bool, field: str, message: str) -> None:
     """Raise a `ValueError` that names the offending field (configs never use `assert`)."""
     if not condition:
         raise ValueError(f"Invalid value for `{field}`: {message}")
-
-
-def _require_registered(registry: Registry, name: str, field: str) -> None:
-    """Policy names are validated by their registry (a newly registered policy is accepted by name at once)."""
-    _require(name in registry, field, f"{name!r}; known: {registry.names()}")
 
 
 @strict
@@ -94,9 +93,10 @@ class StreamCacheConfig(PreTrainedConfig):
     camera_cache_mode: str = "exact"
 
     def __post_init__(self, **kwargs):
-        _require_registered(COMPRESSORS, self.compressor, "compressor")
-        _require_registered(SCORERS, self.scorer, "scorer")
-        _require_registered(BUDGET_ALLOCATORS, self.budget_allocation, "budget_allocation")
+        # Policy names are checked by their registries when a cache is built (see the module docstring).
+        for name in ("compressor", "scorer", "budget_allocation"):
+            value = getattr(self, name)
+            _require(bool(value), name, f"{value!r}; expected the name of a registered policy")
         _require(
             self.camera_cache_mode in CAMERA_CACHE_MODES,
             "camera_cache_mode",

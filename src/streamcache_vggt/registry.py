@@ -37,6 +37,11 @@ class Registry:
             raise ValueError(f"Unknown {self.kind} {name!r}; known {self.kind}s: {sorted(self._entries)}")
         return self._entries[name]
 
+    def check(self, name: str, field: str) -> None:
+        """Raise a `ValueError` naming the config ``field`` and the known names when ``name`` is not registered."""
+        if name not in self._entries:
+            raise ValueError(f"Invalid value for `{field}`: {name!r}; known: {self.names()}")
+
     def build(self, name: str, **kwargs: Any) -> Any:
         """``get(name)(**kwargs)``."""
         return self.get(name)(**kwargs)
