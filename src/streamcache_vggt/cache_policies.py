@@ -47,4 +47,19 @@ def check_policy_names(cache_config: StreamCacheConfig) -> None:
         registry.check(getattr(cache_config, field), field)
 
 
-__all__ = ["BUDGET_ALLOCATORS", "BUILTIN_POLICIES", "COMPRESSORS", "POLICY_FIELDS", "SCORERS", "check_policy_names"]
+def compressor_bounds_the_cache(name: str) -> bool:
+    """Whether the compressor registered as ``name`` bounds the cache (``none`` does not); an unknown name is the
+    registry's `ValueError` naming the known ones."""
+    COMPRESSORS.check(name, "compressor")
+    return bool(COMPRESSORS.get(name).bounded)
+
+
+__all__ = [
+    "BUDGET_ALLOCATORS",
+    "BUILTIN_POLICIES",
+    "COMPRESSORS",
+    "POLICY_FIELDS",
+    "SCORERS",
+    "check_policy_names",
+    "compressor_bounds_the_cache",
+]

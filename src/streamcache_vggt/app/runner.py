@@ -1,17 +1,16 @@
 """One reconstruction run of the web demo, as a generator of page updates (no Gradio needed here).
 
-`stream_reconstruction` streams frames through the ``streaming-3d-reconstruction`` pipeline, the loop of
+`stream_reconstruction` streams frames through a `ReconstructionRun` (`exports/run.py`), the run of
 ``streamcache-vggt reconstruct``, and yields a `RunUpdate` after every frame: progress, the frame's depth map, the
 cache's state (stored tokens per layer against the budget, the triage map of the current frame) and, every
-``refresh_every`` frames, a GLB of the growing point cloud with the camera frustums. After the last frame it writes
-the exports (PLY, GLB, COLMAP, poses) and yields them in a final update.
+``refresh_every`` frames, a GLB of the growing point cloud with the camera frustums. The run writes the exports
+(PLY, GLB, COLMAP, poses) as the CLI does; the final update offers them for download.
 
 Shape symbols: ``H, W`` the model's input size, ``L`` global layers.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import os
@@ -23,11 +22,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from PIL import Image
 
 from ..cache_policies import COMPRESSORS
+from ..exports.poses import POSES_FILENAME, TUM_FILENAME
+from ..exports.run import ReconstructionRun, format_bytes
 from ..visualization import render_triage_map
 from .figures import cache_chart, depth_image, enlarge, write_preview_glb
 from .inputs import InputError
@@ -41,7 +41,6 @@ EXPORT_FILES = {
     "colmap": "colmap.zip",
     "poses": "poses.zip",
 }
-PREDICTION_FIELDS = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics")
 LAYER_TABLE_HEADERS = ["layer", "stored", "protected", "budget", "merged", "evicted"]
 
 
@@ -151,22 +150,6 @@ class RunUpdate:
     done: bool = False
 
 
-def _autocast(device: torch.device, dtype: torch.dtype) -> contextlib.AbstractContextManager:
-    if dtype == torch.float32:
-        return contextlib.nullcontext()
-    from ..modeling_streamvggt import autocast_device_type
-
-    return torch.autocast(device_type=autocast_device_type(device), dtype=dtype)
-
-
-def _format_bytes(count: float) -> str:
-    for unit in ("B", "KiB", "MiB"):
-        if count < 1024:
-            return f"{count:.0f} {unit}" if unit == "B" else f"{count:.1f} {unit}"
-        count /= 1024
-    return f"{count:.1f} GiB"
-
-
 def check_input_size(model_config, input_size: int | None) -> int:
     """The processor's target size: ``input_size`` checked against the model's patch size (default ``img_size``)."""
     if input_size is None:
@@ -192,7 +175,7 @@ def _cache_state(cache, frames_done: int) -> tuple[Image.Image, list[list], str]
     budget_text = f" of {sum(b for b in budgets if b is not None)} budgeted" if bounded else " (unbounded)"
     summary = (
         f"Cache after frame {frames_done}: **{sum(stored)}** tokens stored over {len(stats)} global layers"
-        f"{budget_text}, {_format_bytes(cache.memory_bytes())}; this frame merged "
+        f"{budget_text}, {format_bytes(cache.memory_bytes())}; this frame merged "
         f"{sum(entry.merged for entry in stats)} and evicted {sum(entry.evicted for entry in stats)} tokens."
     )
     chart = cache_chart(stored, protected, budgets, title=f"Stored tokens per global layer after frame {frames_done}")
@@ -206,23 +189,23 @@ def _zip(files: Iterable[Path], root: Path, target: Path) -> Path:
     return target
 
 
-def write_exports(recon, out_dir: Path, conf_threshold: float | str | None) -> tuple[dict[str, Path], list[str]]:
-    """Write the downloadable files; a format that fails (e.g. COLMAP on degenerate cameras) becomes a note."""
-    from ..exports import export_reconstruction
-
+def offered_exports(outcome, out_dir: Path) -> tuple[dict[str, Path], list[str]]:
+    """The downloadable files of a finished run in ``out_dir``; a format that failed (e.g. COLMAP on degenerate
+    cameras) becomes a note."""
     files: dict[str, Path] = {}
-    notes: list[str] = []
-    for name in EXPORT_FILES:
-        target = out_dir / name
-        try:
-            written = export_reconstruction(recon, target, formats=[name], conf_threshold=conf_threshold)
-        except (ValueError, ImportError, OSError) as error:
-            notes.append(f"{name} export failed: {error}")
+    notes = [f"{name} export failed: {message}" for name, message in outcome.failures.items()]
+    written = [Path(path) for path in outcome.files]
+    for name, offered in EXPORT_FILES.items():
+        if name in outcome.failures:
             continue
-        if name in ("colmap", "poses"):
-            files[name] = _zip(written, target, out_dir / EXPORT_FILES[name])
+        if name == "colmap":
+            colmap = [path for path in written if path.relative_to(out_dir).parts[0] == "colmap"]
+            files[name] = _zip(colmap, out_dir, out_dir.parent / offered)
+        elif name == "poses":
+            poses = [out_dir / POSES_FILENAME, out_dir / TUM_FILENAME]
+            files[name] = _zip(poses, out_dir, out_dir.parent / offered)
         else:
-            files[name] = written[0]
+            files[name] = out_dir / offered
     return files, notes
 
 
@@ -248,22 +231,17 @@ def stream_reconstruction(
     total_frames : int, optional
         Number of frames, for the progress bar.
     """
-    from ..exports import Reconstruction
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
-    from ..pipeline_streamvggt import StreamingReconstructionPipeline
 
     run_dir = Path(run_dir)
     preview_dir = run_dir / "preview"
     preview_dir.mkdir(parents=True, exist_ok=True)
     target_size = check_input_size(model.config, options.input_size)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=options.mode, target_size=target_size)
-    pipe = StreamingReconstructionPipeline(model=model, image_processor=processor, device=model.device)
-    if isinstance(frames, (list, tuple)):
-        frames = iter(frames)  # a list would make the pipeline eager; an iterator streams
-    results = pipe(frames, **options.cache_options())
-    session = pipe.session
-    if session is None:  # the pipeline opens its session when the first frame arrives
-        raise InputError("The upload held no readable frame.")
+    exports_dir = run_dir / "exports"
+    run = ReconstructionRun(exports_dir, list(EXPORT_FILES), options.conf_threshold)
+    run.open()
+    session = run.begin(model, frames, **options.cache_options())
     cache = session.cache
     num_layers = len(cache.layers)
     triage_layer = num_layers // 2 if options.triage_layer is None else options.triage_layer
@@ -271,9 +249,11 @@ def stream_reconstruction(
         raise InputError(f"The triage layer must be in [0, {num_layers - 1}], got {triage_layer}.")
     cache.triage_layer = triage_layer
     compressor = session.cache_config.compressor
-    budget = session.cache_config.budget
+    budget_text = f", budget {session.cache_config.budget} tokens" if cache.compressor.bounded else ""
 
-    collected: dict[str, list] = {name: [] for name in (*PREDICTION_FIELDS, "image", "name", "timestamp")}
+    # The 3D preview's points and cameras (the exports are written by the run, frame by frame).
+    collected: dict[str, list] = {name: [] for name in ("image", "world_points", "world_points_conf", "extrinsics",
+                                                        "intrinsics")}
     # The preview keeps every `step`-th pixel so that a refresh reads about 4x the cap of points at most.
     pixel_step = 1
 
@@ -293,29 +273,18 @@ def stream_reconstruction(
         )
         return scene
 
-    peak_cache_bytes = 0
     last_scene: Path | None = None
     started = time.perf_counter()
-    iterator = iter(results)
-    device = model.device
-    while True:
-        # Autocast is thread-local and the consumer may resume this generator from another thread: enter it per step.
-        with _autocast(device, options.dtype):
-            result = next(iterator, None)
-        if result is None:
-            break
-        missing = [name for name in PREDICTION_FIELDS if result[name] is None]
-        if missing:
-            raise InputError(f"The model has no {missing} output; the demo needs the camera, depth and point heads.")
+    done = 0
+    for result in run.stream(processor, dtype=options.dtype):
         for name in collected:
             collected[name].append(result[name])
-        done = len(collected["depth"])
+        done += 1
         elapsed = time.perf_counter() - started
         if done == 1:
             height, width = result["depth"].shape
             expected = total_frames or 50
             pixel_step = max(1, math.ceil(math.sqrt(expected * height * width / (4 * options.preview_max_points))))
-        peak_cache_bytes = max(peak_cache_bytes, cache.memory_bytes())
         chart, rows, summary = _cache_state(cache, done)
         labels = cache.last_triage_map
         triage = None if labels is None else enlarge(render_triage_map(result["image"], labels[0, -1]))
@@ -331,7 +300,7 @@ def stream_reconstruction(
             total_frames=total_frames,
             frames_per_second=done / max(elapsed, 1e-9),
             status=f"Frame {done}{of_total} · {done / max(elapsed, 1e-9):.2f} frames/s · compressor {compressor}"
-            + (f", budget {budget} tokens" if compressor != "none" else ""),
+            + budget_text,
             depth=enlarge(depth_image(result["depth"], result["depth_conf"])),
             triage=triage,
             cache_chart=chart,
@@ -339,29 +308,24 @@ def stream_reconstruction(
             cache_summary=summary,
             scene=scene,
         )
-    frames_done = len(collected["depth"])
-    if frames_done == 0:
+    if run.error is not None:
+        # A bad frame, or a model without the camera, depth and point heads: the page shows the CLI's message.
+        raise run.error
+    if done == 0:
         raise InputError("No frame was reconstructed: the input holds no frame for this selection.")
     elapsed = time.perf_counter() - started
 
-    if frames_done % options.refresh_every:
-        scene = write_scene(frames_done)
-    else:
-        scene = None
-    timestamps = None if any(t is None for t in collected["timestamp"]) else collected["timestamp"]
-    stacked = {name: np.stack(collected[name])[None] for name in PREDICTION_FIELDS}
-    recon = Reconstruction.from_outputs(
-        stacked, np.stack(collected["image"]), frame_names=collected["name"], timestamps=timestamps
-    )
-    exports, notes = write_exports(recon, run_dir / "exports", options.conf_threshold)
-    fps = frames_done / max(elapsed, 1e-9)
+    scene = write_scene(done) if done % options.refresh_every else None
+    outcome = run.finish()
+    exports, notes = offered_exports(outcome, exports_dir)
+    fps = done / max(elapsed, 1e-9)
     yield RunUpdate(
-        frames_done=frames_done,
-        total_frames=frames_done,
+        frames_done=done,
+        total_frames=done,
         frames_per_second=fps,
-        status=f"Done: {frames_done} frames in {elapsed:.1f} s ({fps:.2f} frames/s) · compressor {compressor}"
-        + (f", budget {budget} tokens" if compressor != "none" else "")
-        + f" · peak cache memory {_format_bytes(peak_cache_bytes)}",
+        status=f"Done: {done} frames in {elapsed:.1f} s ({fps:.2f} frames/s) · compressor {compressor}"
+        + budget_text
+        + f" · peak cache memory {format_bytes(outcome.peak_cache_bytes)}",
         scene=scene,
         exports=exports,
         notes=notes,
@@ -380,6 +344,6 @@ __all__ = [
     "RunUpdate",
     "check_input_size",
     "remove_run_dir",
+    "offered_exports",
     "stream_reconstruction",
-    "write_exports",
 ]

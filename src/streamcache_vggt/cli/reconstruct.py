@@ -11,12 +11,10 @@ the frames done and exits with status 130; ``--resume`` continues such a run fro
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import sys
 import threading
-import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -27,9 +25,6 @@ HELP = "stream a video / image folder through a (Stream)VGGT model and export po
 DEFAULT_EXPORTS = "ply,poses"
 DEFAULT_MAX_POINTS = 1_000_000
 DEFAULT_SAVE_EVERY = 100
-RUN_STATE_FILENAME = "run.json"
-SESSION_FILENAME = "session.safetensors"
-RUN_STATE_VERSION = 1
 EXIT_INTERRUPTED = 130
 #: Options that shape the outputs: a resumed run must be started with the same values.
 RESUME_SETTINGS = (
@@ -142,14 +137,6 @@ def input_size(size: int | None, config) -> int:
     return size
 
 
-def format_bytes(count: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if count < 1024 or unit == "GiB":
-            return f"{count:.1f} {unit}" if unit != "B" else f"{int(count)} B"
-        count /= 1024
-    return f"{count:.1f} GiB"
-
-
 def _summarise_files(files: list[Path], out_dir: Path) -> list[str]:
     """One line per top-level output: a file, or a folder with its file count."""
     counts: Counter[str] = Counter()
@@ -206,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The run state in OUT/frames: the settings of the run (checked by --resume) and whether it completed.
+# Arguments -> a `ReconstructionRun` (exports/run.py owns the run: its state, session, exports and flush).
 # ---------------------------------------------------------------------------------------------------------------
 
 
@@ -218,61 +205,10 @@ def _identity(spec: str | None) -> str | None:
 
 
 def run_settings(args: argparse.Namespace, formats: list[str]) -> dict[str, Any]:
-    """The options of this command that shape its outputs (`RESUME_SETTINGS`)."""
+    """The options of this command that shape its outputs (`RESUME_SETTINGS`): a resume must repeat them."""
     values = {name: getattr(args, name, None) for name in RESUME_SETTINGS}
     values.update(input=_identity(args.input), model=_identity(args.model), export=list(formats))
     return values
-
-
-def _write_run_state(path: Path, settings: dict[str, Any], complete: bool) -> None:
-    temporary = path.with_suffix(".json.tmp")
-    state = {"format_version": RUN_STATE_VERSION, "settings": settings, "complete": complete}
-    temporary.write_text(json.dumps(state, indent=2))
-    os.replace(temporary, path)
-
-
-def _read_run_state(path: Path, out_dir: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise ValueError(
-            f"--resume: {str(out_dir)!r} holds no run to resume (no {path.relative_to(out_dir)}); start the run "
-            "without --resume"
-        )
-    try:
-        state = json.loads(path.read_text())
-        settings, complete = state["settings"], bool(state["complete"])
-    except (json.JSONDecodeError, KeyError, TypeError) as error:
-        raise ValueError(
-            f"--resume: {path} is not a readable run state ({error}); start over with --overwrite"
-        ) from None
-    if state.get("format_version") != RUN_STATE_VERSION:
-        raise ValueError(f"--resume: {path} has an unsupported format {state.get('format_version')!r}")
-    return {"settings": settings, "complete": complete}
-
-
-def _check_same_settings(saved: dict[str, Any], current: dict[str, Any], out_dir: Path) -> None:
-    differing = [
-        f"{name} {saved.get(name)!r} (run) vs {current[name]!r} (now)"
-        for name in RESUME_SETTINGS
-        if saved.get(name) != current[name]
-    ]
-    if differing:
-        raise ValueError(
-            f"--resume: the run in {str(out_dir)!r} was started with other options: {'; '.join(differing)}; resume "
-            "with the same options, or start over with --overwrite"
-        )
-
-
-def _save_session(session: Any, path: Path) -> None:
-    temporary = path.with_suffix(".safetensors.tmp")
-    session.save(temporary)
-    os.replace(temporary, path)
-
-
-def result_session(pipe: Any) -> Any:
-    """The session the pipeline is streaming (set by its call)."""
-    if pipe.session is None:
-        raise ValueError("the pipeline has no session: it was not called")
-    return pipe.session
 
 
 def _check_numbers(args: argparse.Namespace) -> None:
@@ -282,11 +218,15 @@ def _check_numbers(args: argparse.Namespace) -> None:
         raise ValueError(f"--save-every must be >= 0 (0: only when stopped early), got {args.save_every}")
     if args.voxel_size is not None and not args.voxel_size > 0:
         raise ValueError(f"--voxel-size must be > 0, got {args.voxel_size}")
-    if args.compile and args.compressor == "none":
-        raise ValueError(
-            "--compile needs a bounded cache (--compressor evict, merge or hybrid): with --compressor none the cache "
-            "grows every frame and every step would be compiled again"
-        )
+    if args.compressor is not None:
+        from ..cache_policies import compressor_bounds_the_cache
+
+        bounded = compressor_bounds_the_cache(args.compressor)  # an unknown name fails here, before the model loads
+        if args.compile and not bounded:
+            raise ValueError(
+                f"--compile needs a bounded cache (--compressor evict, merge or hybrid): with --compressor "
+                f"{args.compressor} the cache grows every frame and every step would be compiled again"
+            )
 
 
 def _format_options(args: argparse.Namespace, formats: list[str]) -> dict[str, dict[str, Any]]:
@@ -302,18 +242,15 @@ def _format_options(args: argparse.Namespace, formats: list[str]) -> dict[str, d
 
 
 def _run(args: argparse.Namespace) -> int:
-    import torch
-
-    from ..exports import StreamingExport, check_output_dir, parse_formats
+    from ..exports import parse_formats
+    from ..exports.run import ReconstructionRun, format_bytes
     from ..exports.selection import conf_threshold_from_text
     from ..frame_sources import open_frame_source
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
-    from ..loading import autocast_context, load_model, parse_dtype, resolve_device
-    from ..pipeline_streamvggt import StreamingReconstructionPipeline
-    from ..stream_session import StreamVGGTSession
+    from ..loading import load_model, parse_dtype, resolve_device
     from .arguments import load_config_argument
 
-    # Validate everything cheap (options, input, output folder) before loading the model.
+    # Validate everything cheap (options, input, output folder, the run to resume) before loading the model.
     formats = parse_formats(args.export)
     conf_threshold = conf_threshold_from_text(args.conf_threshold)
     _check_numbers(args)
@@ -327,136 +264,76 @@ def _run(args: argparse.Namespace) -> int:
         if getattr(args, name) is not None
     }
     if args.rerun:
+        from ..exports import check_output_dir
         from .live_view import require_rerun
 
         require_rerun()  # fail before the (possibly long) model load
         check_output_dir(Path(os.path.abspath(args.rerun)).parent)
-    out_dir = check_output_dir(args.out)
-    export = StreamingExport(out_dir, formats, conf_threshold, options=_format_options(args, formats))
-    settings = run_settings(args, formats)
-    state_path = export.store.directory / RUN_STATE_FILENAME
-    session_path = export.store.directory / SESSION_FILENAME
-    state = None
-    if args.resume:
-        state = _read_run_state(state_path, out_dir)
-        _check_same_settings(state["settings"], settings, out_dir)
-    else:
-        existing = export.existing_outputs()
-        if existing and not args.overwrite:
-            raise ValueError(
-                f"--out {str(out_dir)!r} already holds the outputs of a previous run ({', '.join(existing)}); pass "
-                "--resume to continue it, --overwrite to replace them (other files stay), or choose another folder"
-            )
+    run = ReconstructionRun(
+        args.out,
+        formats,
+        conf_threshold,
+        options=_format_options(args, formats),
+        settings=run_settings(args, formats),
+        save_every=args.save_every,
+    )
+    run.open(resume=args.resume, overwrite=args.overwrite)
 
     model = load_model(args.model, device=device, config=load_config_argument(args.config), revision=args.revision)
     size = input_size(args.size, model.config)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=args.mode, target_size=size)
-    pipe = StreamingReconstructionPipeline(model=model, image_processor=processor, device=device)
-
-    # A new run, or where the interrupted one stopped: its last saved session and the frames it had recorded.
-    session = None
-    keep: int | None = None
-    if state is not None:
-        if state["complete"]:
-            keep = export.store.count_records()
-        elif session_path.is_file():
-            signature = StreamVGGTSession.saved_signature(session_path) or {}
-            saved_dtype = getattr(torch, signature["dtype"]) if signature.get("dtype") else None
-            session = StreamVGGTSession.load(
-                session_path, model, device=device, dtype=saved_dtype, compile=args.compile
-            )
-            keep = session.frames_seen
-        else:
-            keep = 0
-            print("no saved session in the run folder: starting again from the first frame", file=sys.stderr)
-    elif args.overwrite:
-        export.clean()
-    last = export.start(resume_frames=keep)
-    kept = export.frames
-    complete = bool(state and state["complete"])
-    _write_run_state(state_path, settings, complete)
-    remaining = None if complete else source
-    if last is not None and not complete:
-        remaining = source.after(last["source_index"], kept)
-        if remaining is None:
-            complete = True
+    session = run.begin(model, source, compile=args.compile, **cache_options)
 
     recorder = None
     if args.rerun:
         from .live_view import RerunRecorder
 
         recorder = RerunRecorder(args.rerun, conf_threshold=conf_threshold)
-
-    streamed = 0
-    peak_cache_bytes = 0
-    stream_error: BaseException | None = None
-    started = time.perf_counter()
     with StopSignals() as stop:
         bar = None
-        if remaining is not None and not args.no_progress:
+        if run.remaining is not None and not args.no_progress:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=remaining.num_frames, unit="frame", desc="reconstruct", dynamic_ncols=True)
+            bar = tqdm(total=run.total_frames, unit="frame", desc="reconstruct", dynamic_ncols=True)
         try:
-            if remaining is not None:
-                stream_options: dict = {"session": session} if session is not None else dict(cache_options)
-                stream_options["compile"] = args.compile
-                with autocast_context(device, dtype):
-                    for result in pipe(remaining, on_error=args.on_error, **stream_options):
-                        export.add_frame(result)
-                        streamed += 1
-                        cache_bytes = result_session(pipe).cache.memory_bytes()
-                        peak_cache_bytes = max(peak_cache_bytes, cache_bytes)
-                        if recorder is not None:
-                            recorder.log_frame(result)
-                        if bar is not None:
-                            bar.update(1)
-                            bar.set_postfix(cache=format_bytes(cache_bytes), refresh=False)
-                        if args.save_every and export.frames % args.save_every == 0:
-                            _save_session(result_session(pipe), session_path)
-                        if stop.received:
-                            break
-                    else:
-                        complete = True
-        except (ValueError, OSError) as error:  # a bad frame mid-stream: keep and export the frames done
-            stream_error = error
+            for result in run.stream(processor, dtype=dtype, on_error=args.on_error):
+                if recorder is not None:
+                    recorder.log_frame(result)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(cache=format_bytes(session.cache.memory_bytes()), refresh=False)
+                if stop.received:
+                    break
         finally:
             if bar is not None:
                 bar.close()
             if recorder is not None:
                 recorder.close()
-        elapsed = time.perf_counter() - started
-        if complete:
-            _write_run_state(state_path, settings, complete=True)
-            session_path.unlink(missing_ok=True)  # nothing left to resume
-        elif pipe.session is not None and pipe.session.frames_seen == export.frames and streamed:
-            _save_session(pipe.session, session_path)  # --resume continues exactly here
-        outcome = export.finish()
+        outcome = run.finish()
 
-    final_session = pipe.session or session
-    compressor = final_session.cache_config.compressor if final_session is not None else "-"
-    resumed = f" (resumed after {kept} frames)" if kept else ""
+    resumed = f" (resumed after {outcome.resumed_after} frames)" if outcome.resumed_after else ""
     print(
-        f"reconstructed {streamed} frames{resumed} in {elapsed:.2f} s ({streamed / max(elapsed, 1e-9):.2f} frames/s "
-        f"mean) on {device.type}, {args.dtype}, compressor {compressor}"
+        f"reconstructed {outcome.streamed} frames{resumed} in {outcome.seconds:.2f} s "
+        f"({outcome.streamed / max(outcome.seconds, 1e-9):.2f} frames/s mean) on {device.type}, {args.dtype}, "
+        f"compressor {outcome.compressor or '-'}"
     )
     if stop.received:
         print(
             f"interrupted ({stop.received}) after {outcome.frames} frames: the outputs hold them; continue with "
             "--resume"
         )
-    elif stream_error is not None:
+    elif outcome.error is not None:
         print(f"stopped by an error after {outcome.frames} frames: the outputs hold them (see the error below)")
-    print(f"peak cache memory: {format_bytes(peak_cache_bytes)} ({peak_cache_bytes:,} bytes)")
-    print(f"wrote {len(outcome.files)} files under {out_dir}:")
-    for line in _summarise_files(outcome.files, out_dir):
+    print(f"peak cache memory: {format_bytes(outcome.peak_cache_bytes)} ({outcome.peak_cache_bytes:,} bytes)")
+    print(f"wrote {len(outcome.files)} files under {run.out_dir}:")
+    for line in _summarise_files(outcome.files, run.out_dir):
         print(f"  {line}")
     if recorder is not None:
         print(f"  Rerun recording: {args.rerun}")
     for name, message in outcome.failures.items():
         print(f"streamcache-vggt reconstruct: error: the {name} export failed: {message}", file=sys.stderr)
-    if stream_error is not None:
-        print(f"streamcache-vggt reconstruct: error: {stream_error}", file=sys.stderr)
+    if outcome.error is not None:
+        print(f"streamcache-vggt reconstruct: error: {outcome.error}", file=sys.stderr)
     if stop.received:
         return EXIT_INTERRUPTED
-    return 2 if outcome.failures or stream_error is not None else 0
+    return 2 if outcome.failures or outcome.error is not None else 0
