@@ -84,7 +84,9 @@ def _run(args: argparse.Namespace) -> int:
         bar = tqdm(total=len(sequence), unit="frame", desc="demo", dynamic_ncols=True)
     started = time.perf_counter()
     try:
-        for result in pipe(list(sequence.images), **cache_options):
+        # An iterator, not a list: the pipeline returns a list for a list input (transformers' rule) only once every
+        # frame is done, and the bar would then jump from 0 to the end. An iterator yields each frame as it is done.
+        for result in pipe(iter(sequence.images), **cache_options):
             for name in collected:
                 collected[name].append(result[name])
             if bar is not None:
