@@ -149,13 +149,15 @@ def _summarise_files(files: list[Path], out_dir: Path) -> list[str]:
 class StopSignals:
     """While active: the first SIGINT / SIGTERM asks the run to stop after the current frame; a second one aborts.
 
-    The run checks `received` after every frame, so no file is left half-written by the first signal.
+    The first one calls ``on_stop`` (`ReconstructionRun.request_stop`): the run ends after the current frame, so no
+    file is left half-written.
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self) -> None:
+    def __init__(self, on_stop: Any = None) -> None:
         self.received: str | None = None
+        self.on_stop = on_stop  # called on the first signal (the run stops after the current frame)
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> StopSignals:
@@ -168,6 +170,8 @@ class StopSignals:
         if self.received is not None:
             raise KeyboardInterrupt
         self.received = signal.Signals(number).name
+        if self.on_stop is not None:
+            self.on_stop()
         print(
             f"\nstreamcache-vggt reconstruct: {self.received} received: stopping after the current frame and writing "
             "the outputs of the frames done (send it again to abort)",
@@ -289,7 +293,7 @@ def _run(args: argparse.Namespace) -> int:
         from .live_view import RerunRecorder
 
         recorder = RerunRecorder(args.rerun, conf_threshold=conf_threshold)
-    with StopSignals() as stop:
+    with StopSignals(on_stop=run.request_stop) as stop:
         bar = None
         if run.remaining is not None and not args.no_progress:
             from tqdm.auto import tqdm
@@ -302,8 +306,6 @@ def _run(args: argparse.Namespace) -> int:
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(cache=format_bytes(session.cache.memory_bytes()), refresh=False)
-                if stop.received:
-                    break
         finally:
             if bar is not None:
                 bar.close()

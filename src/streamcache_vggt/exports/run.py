@@ -10,7 +10,7 @@ turn their arguments into a run and display what it yields.
 >>> run.open(resume=False, overwrite=False)       # before the model loads: the folder and the saved run
 >>> session = run.begin(model, open_frame_source("video.mp4"), compressor="evict", budget=50_000)
 >>> for result in run.stream(processor):          # one pipeline result per frame, exported as it arrives
-...     show(result)                               # break at any frame: `finish` flushes what was done
+...     show(result)                               # run.request_stop() (or break): `finish` flushes what was done
 >>> outcome = run.finish()                        # whole-scene exports, the session saved for a resume
 
 A bad frame mid-stream (a `ValueError` or `OSError`) ends the stream: the frames done are still exported and the
@@ -139,6 +139,7 @@ class ReconstructionRun:
         self.streamed = 0
         self.peak_cache_bytes = 0
         self.error: BaseException | None = None
+        self.stop_requested = False
         self._saved_state: dict[str, Any] | None = None
         self._overwrite = False
         self._started: float | None = None
@@ -300,7 +301,7 @@ class ReconstructionRun:
                     with autocast_context(model.device, autocast_dtype):
                         result = next(results, None)
                     if result is None:
-                        self.complete = True
+                        self.complete = not self.stop_requested  # a source ended by a stop stays resumable
                         return
                     self.export.add_frame(result)
                 except (ValueError, OSError) as error:  # a bad frame mid-stream: keep and export the frames done
@@ -311,8 +312,15 @@ class ReconstructionRun:
                 if self.save_every and self.export.frames % self.save_every == 0:
                     self._save_session()
                 yield result
+                if self.stop_requested:
+                    return
         finally:
             self._seconds = time.perf_counter() - self._started
+
+    def request_stop(self) -> None:
+        """Stop after the current frame (e.g. on Ctrl-C): the stream ends, `finish` flushes the frames done and the run
+        stays resumable, even when the source happened to end at the same time. Safe to call from a signal handler."""
+        self.stop_requested = True
 
     def _save_session(self) -> None:
         if self.session is None:
