@@ -224,12 +224,12 @@ def test_a_failing_format_does_not_stop_the_others(recon, tmp_path):
 
 
 def test_a_per_frame_write_failure_stops_only_that_format(recon, tmp_path, monkeypatch):
-    import streamcache_vggt.exports.streaming as streaming
+    import streamcache_vggt.exports.frame_writers as frame_writers  # the depth format's per-frame writer
 
     def disk_full(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(streaming, "write_depth_floats", disk_full)
+    monkeypatch.setattr(frame_writers, "write_depth_floats", disk_full)
     _, outcome = stream_export(recon, tmp_path, formats="depth,ply,poses", conf_threshold="50%")
     assert list(outcome.failures) == ["depth"] and "No space left on device" in outcome.failures["depth"]
     assert (tmp_path / "points.ply").is_file() and (tmp_path / "poses.json").is_file()

@@ -20,8 +20,9 @@ from pathlib import Path
 import torch
 
 from ..cache_policies import COMPRESSORS
+from ..exports import EXPORTERS
 from .inputs import DEMO_SEQUENCE_FRAMES, InputError, open_demo_sequence, open_uploads, user_message
-from .runner import EXPORT_FILES, LAYER_TABLE_HEADERS, RunOptions, check_input_size, stream_reconstruction
+from .runner import LAYER_TABLE_HEADERS, OFFERED_FORMATS, RunOptions, check_input_size, stream_reconstruction
 
 logger = logging.getLogger(__name__)
 
@@ -31,12 +32,7 @@ BUSY_MESSAGE = (
 )
 WAITING_MESSAGE = "Waiting for the model: another session's reconstruction is running; this one starts after it."
 MODEL_DEFAULT = "model default"
-DOWNLOAD_LABELS = {
-    "ply": "Point cloud (PLY)",
-    "glb": "Scene with cameras (GLB)",
-    "colmap": "COLMAP model (zip)",
-    "poses": "Camera poses (JSON + TUM, zip)",
-}
+DOWNLOAD_LABELS = {name: EXPORTERS[name].label for name in OFFERED_FORMATS}  # declared with the formats
 USER_ERRORS = (InputError, ValueError, FileNotFoundError, OSError, ImportError)
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -233,7 +229,7 @@ def build_app(
                 with gr.Row():
                     downloads = {
                         name: gr.DownloadButton(DOWNLOAD_LABELS[name], visible=False, size="sm")
-                        for name in EXPORT_FILES
+                        for name in OFFERED_FORMATS
                     }
             with gr.Column(scale=2, min_width=480):
                 scene = gr.Model3D(
@@ -339,7 +335,7 @@ def build_app(
                         gr.update(value=str(update.exports[name]), visible=True)
                         if name in update.exports
                         else gr.update(value=None, visible=False)
-                        for name in EXPORT_FILES
+                        for name in OFFERED_FORMATS
                     ]
                     scene_value = str(update.scene) if update.scene is not None else gr.skip()
                     yield (status_text, scene_value, *[gr.skip() for _ in range(5)], *buttons)

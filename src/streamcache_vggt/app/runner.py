@@ -26,21 +26,15 @@ import torch
 from PIL import Image
 
 from ..cache_policies import COMPRESSORS
-from ..exports.poses import POSES_FILENAME, TUM_FILENAME
-from ..exports.run import ReconstructionRun, format_bytes
+from ..exports.run import ReconstructionRun, RunOutcome, format_bytes
 from ..visualization import render_triage_map
 from .figures import cache_chart, depth_image, enlarge, write_preview_glb
 from .inputs import InputError
 
 logger = logging.getLogger(__name__)
 
-# The exports offered for download: name -> (formats written, file offered).
-EXPORT_FILES = {
-    "ply": "points.ply",
-    "glb": "scene.glb",
-    "colmap": "colmap.zip",
-    "poses": "poses.zip",
-}
+# The formats offered for download (labels and files come from their `EXPORTERS` entries).
+OFFERED_FORMATS = ("ply", "glb", "colmap", "poses")
 LAYER_TABLE_HEADERS = ["layer", "stored", "protected", "budget", "merged", "evicted"]
 
 
@@ -128,7 +122,7 @@ class RunUpdate:
     scene : Path, optional
         A fresh 3D preview (GLB), only in the updates where it was rewritten.
     exports : dict of str to Path
-        Files to download (`EXPORT_FILES` keys), only in the final update.
+        Files to download (by `OFFERED_FORMATS` name), only in the final update.
     notes : list of str
         Warnings for the page (exports that failed, uploads left out).
     done : bool
@@ -189,23 +183,19 @@ def _zip(files: Iterable[Path], root: Path, target: Path) -> Path:
     return target
 
 
-def offered_exports(outcome, out_dir: Path) -> tuple[dict[str, Path], list[str]]:
-    """The downloadable files of a finished run in ``out_dir``; a format that failed (e.g. COLMAP on degenerate
-    cameras) becomes a note."""
+def offered_exports(run: ReconstructionRun, outcome: RunOutcome) -> tuple[dict[str, Path], list[str]]:
+    """The downloadable file of each offered format of a finished run: its one file, or a zip of its files (named
+    after the format); a format that failed (e.g. COLMAP on degenerate cameras) becomes a note."""
     files: dict[str, Path] = {}
     notes = [f"{name} export failed: {message}" for name, message in outcome.failures.items()]
-    written = [Path(path) for path in outcome.files]
-    for name, offered in EXPORT_FILES.items():
+    for name in OFFERED_FORMATS:
         if name in outcome.failures:
             continue
-        if name == "colmap":
-            colmap = [path for path in written if path.relative_to(out_dir).parts[0] == "colmap"]
-            files[name] = _zip(colmap, out_dir, out_dir.parent / offered)
-        elif name == "poses":
-            poses = [out_dir / POSES_FILENAME, out_dir / TUM_FILENAME]
-            files[name] = _zip(poses, out_dir, out_dir.parent / offered)
-        else:
-            files[name] = out_dir / offered
+        written = run.export.files_of(name)
+        if len(written) == 1:
+            files[name] = written[0]
+        elif written:
+            files[name] = _zip(written, run.out_dir, run.out_dir.parent / f"{name}.zip")
     return files, notes
 
 
@@ -239,7 +229,7 @@ def stream_reconstruction(
     target_size = check_input_size(model.config, options.input_size)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=options.mode, target_size=target_size)
     exports_dir = run_dir / "exports"
-    run = ReconstructionRun(exports_dir, list(EXPORT_FILES), options.conf_threshold)
+    run = ReconstructionRun(exports_dir, OFFERED_FORMATS, options.conf_threshold)
     run.open()
     session = run.begin(model, frames, **options.cache_options())
     cache = session.cache
@@ -317,7 +307,7 @@ def stream_reconstruction(
 
     scene = write_scene(done) if done % options.refresh_every else None
     outcome = run.finish()
-    exports, notes = offered_exports(outcome, exports_dir)
+    exports, notes = offered_exports(run, outcome)
     fps = done / max(elapsed, 1e-9)
     yield RunUpdate(
         frames_done=done,
@@ -338,7 +328,7 @@ def remove_run_dir(run_dir: str | os.PathLike[str]) -> None:
 
 
 __all__ = [
-    "EXPORT_FILES",
+    "OFFERED_FORMATS",
     "LAYER_TABLE_HEADERS",
     "RunOptions",
     "RunUpdate",

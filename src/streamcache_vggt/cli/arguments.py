@@ -104,4 +104,23 @@ def check_output_folder(path: str | os.PathLike[str], flag: str) -> Path:
     return folder
 
 
-__all__ = ["check_output_folder", "load_config_argument", "positive_int"]
+class LazyHelp(str):
+    """A help text rendered only when argparse prints it, by ``render()``.
+
+    argparse expands every help text with ``help % params`` when it prints it, so a help computed from a registry
+    (the export formats, plug-ins included) need not import that registry when the parser is built: ``--help`` of
+    the top-level command stays light (tests/test_import_hooks.py).
+    """
+
+    render: Any
+
+    def __new__(cls, placeholder: str, render: Any) -> "LazyHelp":
+        text = super().__new__(cls, placeholder)
+        text.render = render
+        return text
+
+    def __mod__(self, params: Any) -> str:
+        return self.render() % params
+
+
+__all__ = ["LazyHelp", "check_output_folder", "load_config_argument", "positive_int"]

@@ -19,7 +19,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from .arguments import add_device_arguments, positive_int
+from .arguments import LazyHelp, add_device_arguments, positive_int
 
 HELP = "stream a video / image folder through a (Stream)VGGT model and export point clouds, cameras and depth"
 DEFAULT_EXPORTS = "ply,poses"
@@ -45,6 +45,12 @@ RESUME_SETTINGS = (
     "max_points",
     "voxel_size",
 )
+
+
+def _export_help() -> str:
+    from ..exports import formats_help  # the registered formats, plug-ins included
+
+    return f"comma-separated formats among {formats_help()}, or 'all' (default {DEFAULT_EXPORTS})"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -78,7 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--export",
         default=DEFAULT_EXPORTS,
-        help=f"comma-separated formats among ply, glb, colmap, depth, poses, or 'all' (default {DEFAULT_EXPORTS})",
+        help=LazyHelp("comma-separated export formats", _export_help),
     )
     parser.add_argument(
         "--max-points",

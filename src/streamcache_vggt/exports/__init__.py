@@ -17,12 +17,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .colmap import write_colmap
-from .depth import write_depth
+from .colmap import COLMAP_DIRNAME, COLMAP_MODEL_FILES, COLMAP_SPARSE_DIR, write_colmap
+from .depth import DEPTH_DIRNAME, DEPTH_METADATA_FILENAME, write_depth
 from .frame_store import FrameStore, StoredReconstruction
-from .glb import write_glb
-from .ply import voxel_downsample, write_ply, write_ply_points
-from .poses import write_poses, write_tum_trajectory
+from .frame_writers import ColmapImageWriter, DepthFrameWriter, FrameWriter, TumFrameWriter
+from .glb import GLB_FILENAME, _import_trimesh, write_glb
+from .ply import PLY_FILENAME, voxel_downsample, write_ply, write_ply_points
+from .poses import POSES_FILENAME, TUM_FILENAME, write_poses, write_tum_trajectory
 from .reconstruction import (
     BaseReconstruction,
     Reconstruction,
@@ -40,36 +41,79 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Exporter:
-    """One export format.
+    """One export format, declared once with everything its users need: `export_reconstruction`, the streamed export
+    (`StreamingExport`), ``reconstruct --export`` (its help lists `EXPORTERS`) and the web demo (its labels).
 
     Attributes
     ----------
     name : str
         Format name, as given to `export_reconstruction` / ``--export``.
     write : callable
-        ``write(recon, out_dir, **options) -> list[Path]``.
+        ``write(recon, out_dir, **options) -> list[Path]``: the whole-scene product (also of a streamed run, from
+        the frames on disk, with ``frame_writer.finish_options``).
     description : str
         One line for help texts.
     uses_conf_threshold : bool
         Whether `write` takes ``conf_threshold`` (point-based formats, and the depth PNG mask).
+    label : str
+        What the web demo's download button says.
+    files : tuple of str
+        The whole-scene files it writes, relative to the output folder (a ``filename`` option adds its own); a
+        previous run's files are recognised (and cleaned) by these names.
+    points : bool
+        Whether the whole-scene product is a point selection (a streamed export then keeps the frames' points).
+    frame_writer : type of FrameWriter, optional
+        What it writes per frame while streaming (`frame_writers.py`); ``None``: whole scene only.
+    check : callable, optional
+        Called when an export is set up, to fail before streaming (e.g. an optional dependency is missing).
     """
 
     name: str
     write: Callable[..., list[Path]]
     description: str
     uses_conf_threshold: bool
+    label: str = ""
+    files: tuple[str, ...] = ()
+    points: bool = False
+    frame_writer: type[FrameWriter] | None = None
+    check: Callable[[], Any] | None = None
 
 
+_COLMAP_MODEL = tuple(f"{COLMAP_DIRNAME}/{COLMAP_SPARSE_DIR.as_posix()}/{name}" for name in COLMAP_MODEL_FILES)
+
+#: Every export format, by name (`register_exporter` adds one).
 EXPORTERS: dict[str, Exporter] = {
     exporter.name: exporter
     for exporter in (
-        Exporter("ply", write_ply, "coloured binary PLY point cloud (points.ply)", True),
-        Exporter("glb", write_glb, "GLB scene with points and camera frustums (scene.glb)", True),
-        Exporter("colmap", write_colmap, "COLMAP text model with frames (colmap/sparse/0, colmap/images)", True),
-        Exporter("depth", write_depth, "per-frame float depth (.npy/.npz) and 16-bit PNG (depth/)", True),
-        Exporter("poses", write_poses, "camera poses JSON and TUM trajectory (poses.json, trajectory_tum.txt)", False),
+        Exporter("ply", write_ply, "coloured binary PLY point cloud (points.ply)", True, label="Point cloud (PLY)",
+                 files=(PLY_FILENAME,), points=True),
+        Exporter("glb", write_glb, "GLB scene with points and camera frustums (scene.glb)", True,
+                 label="Scene with cameras (GLB)", files=(GLB_FILENAME,), points=True, check=_import_trimesh),
+        Exporter("colmap", write_colmap, "COLMAP text model with frames (colmap/sparse/0, colmap/images)", True,
+                 label="COLMAP model (zip)", files=_COLMAP_MODEL, points=True, frame_writer=ColmapImageWriter),
+        Exporter("depth", write_depth, "per-frame float depth (.npy/.npz) and 16-bit PNG (depth/)", True,
+                 label="Depth maps (zip)", files=(f"{DEPTH_DIRNAME}/{DEPTH_METADATA_FILENAME}",),
+                 frame_writer=DepthFrameWriter),
+        Exporter("poses", write_poses, "camera poses JSON and TUM trajectory (poses.json, trajectory_tum.txt)", False,
+                 label="Camera poses (JSON + TUM, zip)", files=(POSES_FILENAME, TUM_FILENAME),
+                 frame_writer=TumFrameWriter),
     )
 }
+
+
+def register_exporter(exporter: Exporter) -> Exporter:
+    """Add a format to `EXPORTERS` (a plug-in format: nothing else to edit); a name already taken is an error."""
+    if exporter.name in EXPORTERS and EXPORTERS[exporter.name] != exporter:
+        raise ValueError(f"export format {exporter.name!r} is already registered to {EXPORTERS[exporter.name]!r}")
+    if not exporter.name or "," in exporter.name or exporter.name != exporter.name.strip().lower():
+        raise ValueError(f"export format names are lower-case words without commas, got {exporter.name!r}")
+    EXPORTERS[exporter.name] = exporter
+    return exporter
+
+
+def formats_help() -> str:
+    """``"ply, glb, colmap, depth, poses"``: the registered format names, for help texts."""
+    return ", ".join(EXPORTERS)
 
 
 def parse_formats(formats: str | Iterable[str]) -> list[str]:
@@ -169,6 +213,7 @@ __all__ = [
     "ExportResult",
     "Exporter",
     "FrameStore",
+    "FrameWriter",
     "PointReservoir",
     "Reconstruction",
     "StoredReconstruction",
@@ -176,9 +221,11 @@ __all__ = [
     "check_output_dir",
     "confidence_mask",
     "export_reconstruction",
+    "formats_help",
     "images_to_uint8",
     "invert_extrinsics",
     "parse_formats",
+    "register_exporter",
     "quaternion_to_rotation_matrix",
     "resolve_conf_threshold",
     "rotation_matrix_to_quaternion",

@@ -6,12 +6,13 @@
 ...     export.add_frame(result)          # per-frame products, written now
 >>> outcome = export.finish()             # whole-scene products, built from what is on disk
 
-Per frame, as it arrives: the frame's chunk and record in the `frame_store.FrameStore` (``frames/``), the depth
-export's float maps (``depth/<frame>.npy``), the COLMAP export's image (``colmap/images/<frame>.png``) and one line
-appended to ``trajectory_tum.txt``. At the end, from the files: ``points.ply``, ``scene.glb``, the COLMAP model,
-the depth PNGs and ``depth.json`` (their scale and percentile need the whole sequence), ``poses.json`` (and the TUM
-file, rewritten from the records). Only the selected points (a capped `selection.PointReservoir`) and the cameras
-are held in memory at the end.
+Per frame, as it arrives: the frame's chunk and record in the `frame_store.FrameStore` (``frame_store/``) and what
+each format's `FrameWriter` writes per frame (the depth export's float maps ``depth/<frame>.npy``, the COLMAP
+export's image ``colmap/images/<frame>.png``, one line appended to ``trajectory_tum.txt``). At the end, from the
+files: each format's whole-scene product (``points.ply``, ``scene.glb``, the COLMAP model, the depth PNGs and
+``depth.json`` (their scale and percentile need the whole sequence), ``poses.json`` and the TUM file, rewritten
+from the records). Only the selected points (a capped `selection.PointReservoir`) and the cameras are held in memory
+at the end. Nothing here names a format: what a format needs is declared once, in its `Exporter` entry.
 
 A failing format does not stop the others: its error is recorded in the `ExportResult`, the other formats are
 written. Output folders are checked (creatable, writable, not a file) by `check_output_dir` before any frame.
@@ -20,7 +21,6 @@ written. Output folders are checked (creatable, writable, not a file) by `check_
 from __future__ import annotations
 
 import inspect
-import json
 import logging
 import os
 import tempfile
@@ -31,26 +31,21 @@ from typing import Any
 
 import numpy as np
 
-from .colmap import COLMAP_DIRNAME, COLMAP_IMAGES_DIRNAME, COLMAP_MODEL_FILES, COLMAP_SPARSE_DIR, write_colmap_image
-from .depth import DEPTH_DIRNAME, DEPTH_METADATA_FILENAME, FLOAT_FORMATS, depth_float_files, write_depth_floats
 from .frame_store import FrameStore
-from .glb import GLB_FILENAME, _import_trimesh
-from .ply import PLY_FILENAME
-from .poses import POSES_FILENAME, TUM_FILENAME, TumTrajectoryWriter
+from .frame_writers import FrameWriter
 from .reconstruction import frame_file_stem
 
 logger = logging.getLogger(__name__)
 
-#: Formats whose whole-scene product is a point selection, and so read point chunks.
-POINT_FORMATS = ("ply", "glb", "colmap")
 #: Files of the frame store folder (all the run's own: chunks, records, run state, session, unfinished writes).
 _STORE_SUFFIXES = (".npz", ".jsonl", ".json", ".safetensors", ".tmp")
 
 
-def _COLMAP_FOLDERS(out_dir: Path) -> list[Path]:
-    """COLMAP folders, deepest first (removed when a clean leaves them empty)."""
-    root = out_dir / COLMAP_DIRNAME
-    return [root / COLMAP_SPARSE_DIR, root / COLMAP_SPARSE_DIR.parent, root / COLMAP_IMAGES_DIRNAME, root]
+def point_formats() -> list[str]:
+    """Formats whose whole-scene product is a point selection, and so read point chunks (`Exporter.points`)."""
+    from . import EXPORTERS
+
+    return [name for name, exporter in EXPORTERS.items() if exporter.points]
 
 
 def check_output_dir(path: str | os.PathLike[str]) -> Path:
@@ -143,13 +138,21 @@ class StreamingExport:
             bad = sorted(set(kwargs) - accepted)
             if bad:
                 raise ValueError(f"Unknown option(s) {bad} for the {name} export; accepted: {sorted(accepted)}.")
-        if "glb" in self.formats:
-            _import_trimesh()  # fail before streaming, not after
-        depth_options = self.options.get("depth", {})
-        self.depth_format = depth_options.get("float_format", "npy") if "depth" in self.formats else None
-        if self.depth_format is not None and self.depth_format not in FLOAT_FORMATS:
-            raise ValueError(f"`float_format` must be one of {FLOAT_FORMATS}, got {self.depth_format!r}.")
-        sources = {self.options[name].get("source", "world_points") for name in self.formats if name in POINT_FORMATS}
+        for name in self.formats:
+            check = EXPORTERS[name].check
+            if check is not None:
+                check()  # fail before streaming, not after
+        self._writers: dict[str, FrameWriter] = {
+            name: writer(self.out_dir, self.options[name])
+            for name in self.formats
+            if (writer := EXPORTERS[name].frame_writer) is not None
+        }
+        self.depth_format = next(
+            (writer.float_depth_format for writer in self._writers.values() if writer.float_depth_format), None
+        )
+        sources = {
+            self.options[name].get("source", "world_points") for name in self.formats if EXPORTERS[name].points
+        }
         chunk_fields: list[str] = ["images"] if sources else []
         if "world_points" in sources:
             chunk_fields += ["world_points", "world_points_conf"]
@@ -159,50 +162,58 @@ class StreamingExport:
         self.failures: dict[str, str] = {}
         self.frames = 0
         self._stems: set[str] = set()
-        self._tum: TumTrajectoryWriter | None = None
 
     # ------------------------------------------------------------------ the output folder
 
-    def _our_files(self) -> list[Path]:
-        """Existing files of the output folder written by a streamed export or `export_reconstruction` (any format).
+    def _our_files(self, formats: Iterable[str] | None = None) -> list[Path]:
+        """Existing files of the output folder written by a streamed export or `export_reconstruction` (of any
+        format, or of ``formats`` only, without the frame store).
 
-        Only files known to be outputs: the top-level files, the frame store, and the per-frame files named by a
-        run's manifests (the frame store's records, ``depth/depth.json``, the COLMAP ``images.txt``); a file of
-        someone else in ``depth/`` or ``colmap/images/`` is never listed, whatever its name.
+        Only files known to be outputs: each format's declared files (`Exporter.files`), the frame store, and the
+        per-frame files named by a run's manifests (the frame store's records, and each `FrameWriter`'s own, such as
+        ``depth/depth.json`` or the COLMAP ``images.txt``); a file of someone else is never listed, whatever its name.
         """
+        from . import EXPORTERS
+
         out = self.out_dir
-        names = {PLY_FILENAME, GLB_FILENAME, POSES_FILENAME, TUM_FILENAME}
-        names.update(str(self.options.get(name, {}).get("filename", "")) for name in ("ply", "glb"))
-        files = {out / name for name in names if name}
+        exporters = list(EXPORTERS.values()) if formats is None else [EXPORTERS[name] for name in formats]
+        files = {out / name for exporter in exporters for name in exporter.files}
+        files.update(
+            out / str(self.options[exporter.name]["filename"])
+            for exporter in exporters
+            if self.options.get(exporter.name, {}).get("filename")
+        )
         stems: set[str] = set()
-        depth_dir, colmap_dir = out / DEPTH_DIRNAME, out / COLMAP_DIRNAME
         if self.store.directory.is_dir():
-            files.update(path for path in self.store.directory.iterdir() if path.suffix in _STORE_SUFFIXES)
+            if formats is None:
+                files.update(path for path in self.store.directory.iterdir() if path.suffix in _STORE_SUFFIXES)
             try:
                 stems.update(str(record["stem"]) for record in self.store.iter_records())
             except (ValueError, KeyError):
                 pass  # garbled records: the other manifests still name the files
-        image_names: set[str] = {f"{stem}.png" for stem in stems}
-        depth_names: set[str] = {f"{stem}.png" for stem in stems}
-        for layout in FLOAT_FORMATS:
-            depth_names.update(name for stem in stems for name in depth_float_files(stem, layout))
-        metadata = depth_dir / DEPTH_METADATA_FILENAME
-        if metadata.is_file():
-            files.add(metadata)
-            try:
-                for entry in json.loads(metadata.read_text()).get("frames", []):
-                    depth_names.update(str(entry[key]) for key in ("depth", "confidence", "png") if key in entry)
-            except (json.JSONDecodeError, AttributeError, TypeError):
-                pass
-        sparse = colmap_dir / COLMAP_SPARSE_DIR
-        files.update(sparse / name for name in COLMAP_MODEL_FILES)
-        if (sparse / "images.txt").is_file():
-            lines = [line.split() for line in (sparse / "images.txt").read_text().splitlines() if line[:1] != "#"]
-            image_names.update(fields[-1] for fields in lines[::2] if len(fields) >= 10)
-        files.update(path.with_name(path.name + ".tmp") for path in list(files))  # an unfinished write
-        files.update(depth_dir / Path(name).name for name in depth_names)
-        files.update(colmap_dir / COLMAP_IMAGES_DIRNAME / Path(name).name for name in image_names)
+        if formats is None:
+            files.update(path.with_name(path.name + ".tmp") for path in list(files))  # an unfinished write
+        for exporter in exporters:
+            if exporter.frame_writer is not None:
+                files.update(exporter.frame_writer.existing_files(out, stems))
         return sorted(path for path in files if path.is_file())
+
+    def files_of(self, name: str) -> list[Path]:
+        """The existing output files of the format ``name`` (e.g. to offer them for download), sorted."""
+        return self._our_files([name])
+
+    def _folders(self) -> list[Path]:
+        """The folders outputs live in (the frame store, each format's), deepest first."""
+        from . import EXPORTERS
+
+        out = self.out_dir
+        folders = {self.store.directory}
+        for exporter in EXPORTERS.values():
+            for name in exporter.files:
+                folders.update(parent for parent in (out / name).parents if out in parent.parents)
+            if exporter.frame_writer is not None:
+                folders.update(out / folder for folder in exporter.frame_writer.folders)
+        return sorted(folders, key=lambda folder: (-len(folder.parts), str(folder)))
 
     def existing_outputs(self) -> list[str]:
         """Names (top-level, relative) of the outputs of a previous run found in the output folder."""
@@ -214,7 +225,7 @@ class StreamingExport:
         files = self._our_files()
         for path in files:
             path.unlink()
-        for folder in (self.store.directory, self.out_dir / DEPTH_DIRNAME, *_COLMAP_FOLDERS(self.out_dir)):
+        for folder in self._folders():
             if folder.is_dir() and not any(folder.iterdir()):
                 folder.rmdir()
         return files
@@ -232,34 +243,19 @@ class StreamingExport:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         last, dropped = self.store.start(resume_frames)
         for record in dropped:
-            for path in self._frame_files(record["stem"]):
-                path.unlink(missing_ok=True)
-        if "depth" in self.formats:
-            (self.out_dir / DEPTH_DIRNAME).mkdir(exist_ok=True)
-        if "colmap" in self.formats:
-            (self.out_dir / COLMAP_DIRNAME).mkdir(exist_ok=True)
-        if "poses" in self.formats:
-            self._tum = TumTrajectoryWriter(self.out_dir / TUM_FILENAME)
+            for writer in self._writers.values():
+                for path in writer.frame_files(record["stem"]):
+                    path.unlink(missing_ok=True)
+        for writer in self._writers.values():
+            writer.start()
         self.frames = 0
         self._stems = set()
-        for record in self.store.iter_records():  # the kept frames: trajectory lines and file names
-            if self._tum is not None:
-                self._tum.append(self._pose_time(record), np.asarray(record["extrinsics"]))
+        for record in self.store.iter_records():  # the kept frames: appended files (trajectory) and file names
+            for writer in self._writers.values():
+                writer.keep(record)
             self._stems.add(record["stem"])
             self.frames += 1
         return last
-
-    def _frame_files(self, stem: str) -> list[Path]:
-        files = []
-        if self.depth_format is not None:
-            files += [self.out_dir / DEPTH_DIRNAME / name for name in depth_float_files(stem, self.depth_format)]
-            files.append(self.out_dir / DEPTH_DIRNAME / f"{stem}.png")
-        files.append(self.out_dir / COLMAP_DIRNAME / COLMAP_IMAGES_DIRNAME / f"{stem}.png")
-        return files
-
-    @staticmethod
-    def _pose_time(record: Mapping[str, Any]) -> float:
-        return float(record["index"] if record["timestamp"] is None else record["timestamp"])
 
     def add_frame(self, result: Mapping[str, Any]) -> None:
         """Write one frame's per-frame products, then commit its record.
@@ -305,17 +301,11 @@ class StreamingExport:
             "height": int(image.shape[0]),
             "width": int(image.shape[1]),
         }
-        for format_name in self.formats:
+        for format_name, writer in self._writers.items():
             if format_name in self.failures:
                 continue
             try:
-                if format_name == "depth":
-                    depth_dir, float_format = self.out_dir / DEPTH_DIRNAME, str(self.depth_format)
-                    write_depth_floats(depth_dir, stem, arrays["depth"], arrays["depth_conf"], float_format)
-                elif format_name == "colmap" and self.options["colmap"].get("write_images", True):
-                    write_colmap_image(self.out_dir, stem, image)
-                elif format_name == "poses" and self._tum is not None:
-                    self._tum.append(self._pose_time(record), extrinsics)
+                writer.add_frame(record, arrays)
             except Exception as error:  # one format failing must not stop the others
                 self._fail(format_name, error, f"at frame {index}")
         self.store.commit(record)
@@ -332,9 +322,8 @@ class StreamingExport:
         from . import EXPORTERS
 
         self.store.close()
-        if self._tum is not None:
-            self._tum.close()
-            self._tum = None
+        for writer in self._writers.values():
+            writer.close()
         frames = self.store.count_records()
         if frames:
             recon = self.store.reconstruction()
@@ -345,10 +334,8 @@ class StreamingExport:
                 kwargs = dict(self.options[name])
                 if exporter.uses_conf_threshold:
                     kwargs.setdefault("conf_threshold", self.conf_threshold)
-                if name == "depth":
-                    kwargs["write_floats"] = False  # written frame by frame
-                elif name == "colmap":
-                    kwargs["write_images"] = False
+                if exporter.frame_writer is not None:
+                    kwargs.update(exporter.frame_writer.finish_options)  # its per-frame files are written
                 try:
                     exporter.write(recon, self.out_dir, **kwargs)
                 except Exception as error:  # report it and build the other formats
@@ -356,4 +343,4 @@ class StreamingExport:
         return ExportResult(frames=frames, files=self._our_files(), failures=dict(self.failures))
 
 
-__all__ = ["POINT_FORMATS", "ExportResult", "StreamingExport", "check_output_dir"]
+__all__ = ["ExportResult", "StreamingExport", "check_output_dir", "point_formats"]
