@@ -9,6 +9,8 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
+from streamcache_vggt.cli.main import build_parser
+from streamcache_vggt.cli.train import rgbd_source
 from streamcache_vggt.eval.datasets import (
     BonnDataset,
     ETH3DDataset,
@@ -20,7 +22,14 @@ from streamcache_vggt.eval.datasets import (
     crop_resize,
     sample_indices,
 )
-from streamcache_vggt.eval.registry import DATASETS, build_dataset, get_dataset_class, get_metric
+from streamcache_vggt.eval.registry import (
+    DATASETS,
+    build_dataset,
+    dataset_names,
+    get_dataset_class,
+    get_metric,
+    training_datasets,
+)
 from streamcache_vggt.eval.scene_renderer import make_sequence, write_7scenes_layout, write_tum_layout
 
 
@@ -236,3 +245,32 @@ def test_registry(tmp_path: Path) -> None:
     assert callable(get_metric("ate"))
     with pytest.raises(ValueError, match="not a folder"):
         build_dataset("tum", str(tmp_path / "missing"))
+
+
+def test_datasets_are_declared_once(tmp_path: Path, monkeypatch, capsys) -> None:
+    # One table, keyed by each class's own name; training reads each class's own options from it.
+    assert all(name == cls.name for name, cls in DATASETS.items())
+    assert set(training_datasets()) == {"7scenes", "nrgbd", "eth3d", "bonn", "kitti", "tum"}  # synthetic: eval only
+    sequence = make_sequence(num_frames=4, height=48, width=64, seed=0)
+    write_7scenes_layout(sequence, tmp_path, scene="chess", sequence_name="seq-01")  # a training sequence
+    source = rgbd_source(f"7scenes:{tmp_path}")
+    assert isinstance(source, SevenScenesDataset) and source.sequence_names() == ["chess/seq-01"]  # split="all"
+    assert len(source.load_sequence("chess/seq-01").frame_ids) == 4  # stride 1: every frame
+
+    # A new dataset is its class plus one table entry: evaluation, training and the CLI help all see it.
+    class EveryOtherFrame(SevenScenesDataset):
+        name = "my7scenes"
+        training_options = {"stride": 2, "split": "all"}
+
+    monkeypatch.setitem(DATASETS, EveryOtherFrame.name, EveryOtherFrame)
+    assert get_dataset_class("my7scenes") is EveryOtherFrame
+    trained = rgbd_source(f"my7scenes:{tmp_path}")
+    assert type(trained) is EveryOtherFrame and len(trained.load_sequence("chess/seq-01").frame_ids) == 2
+    assert "my7scenes" in dataset_names()
+    for command, listed in (("train", "LAYOUT in 7scenes"), ("eval", "registry name: 7scenes")):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([command, "--help"])
+        help_text = " ".join(capsys.readouterr().out.split())
+        assert listed in help_text and "my7scenes" in help_text, command
+    with pytest.raises(ValueError, match=r"LAYOUT in \['7scenes', .*'my7scenes'"):
+        rgbd_source("scannet:/data")

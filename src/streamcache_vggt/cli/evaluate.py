@@ -11,9 +11,9 @@ import json
 import sys
 from typing import Any
 
-from .arguments import positive_int
+from .arguments import LazyHelp, positive_int
 
-HELP = "evaluate a model on a benchmark dataset (7scenes, nrgbd, eth3d, bonn, kitti, tum, synthetic)"
+HELP = "evaluate a model on a benchmark dataset (evaluate --help lists them)"
 
 def _resolution(value: str) -> tuple[int, int]:
     parts = value.lower().split("x")
@@ -37,10 +37,14 @@ def _key_value(value: str) -> tuple[str, Any]:
     return key.strip(), parsed
 
 
+def _dataset_help() -> str:
+    from ..eval.registry import dataset_names  # the one dataset table
+
+    return f"registry name: {dataset_names()}"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--dataset", required=True, help="registry name: 7scenes, nrgbd, eth3d, bonn, kitti, tum, synthetic"
-    )
+    parser.add_argument("--dataset", required=True, help=LazyHelp("registry name", _dataset_help))
     parser.add_argument("--root", help="dataset root folder (not needed for synthetic)")
     parser.add_argument(
         "--model", required=True, help="save_pretrained folder, Hub repo id or official checkpoint file"

@@ -16,11 +16,11 @@ import shlex
 import sys
 from pathlib import Path
 
+from .arguments import LazyHelp
+
 HELP = "train a model (synthetic scenes or an RGB-D dataset; ground truth or distillation) on transformers' Trainer"
 
 logger = logging.getLogger(__name__)
-
-DATA_LAYOUTS = ("synthetic", "7scenes", "nrgbd", "tum", "bonn", "eth3d", "kitti")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,8 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="freeze parameters by module name or glob (repeatable), e.g. aggregator.patch_embed")
     model.add_argument("--distill-from", help="frozen bidirectional teacher model: distil instead of using GT")
     data = parser.add_argument_group("data")
-    data.add_argument("--data", default="synthetic",
-                      help="'synthetic' or LAYOUT:ROOT with LAYOUT in 7scenes, nrgbd, tum, bonn, eth3d, kitti")
+    data.add_argument("--data", default="synthetic", help=LazyHelp("'synthetic' or LAYOUT:ROOT", _data_help))
     data.add_argument("--image-size", type=int, nargs=2, default=(70, 98), metavar=("H", "W"),
                       help="training image size (multiples of 14)")
     data.add_argument("--clip-frames", type=int, default=8, help="frames S per clip")
@@ -91,24 +90,24 @@ def _parse_overrides(text: str) -> dict:
     return overrides
 
 
+def _data_help() -> str:
+    from streamcache_vggt.eval.registry import training_datasets
+
+    return f"'synthetic' or LAYOUT:ROOT with LAYOUT in {', '.join(training_datasets())}"
+
+
 def rgbd_source(spec: str):
-    """The evaluation loader for ``LAYOUT:ROOT`` with every frame of every sequence (training, not the protocol's
-    sparse evaluation sampling). KITTI depth has no poses: use it for distillation only."""
-    from streamcache_vggt.eval import datasets as loaders
+    """The evaluation loader for ``LAYOUT:ROOT`` with its `training_options` (every frame of every sequence, not the
+    protocol's sparse evaluation sampling), looked up in the one dataset table (`eval.registry.DATASETS`). KITTI
+    depth has no poses: use it for distillation only."""
+    from streamcache_vggt.eval.registry import training_datasets
 
     layout, _, root = spec.partition(":")
-    classes: dict[str, tuple[type, dict]] = {
-        "7scenes": (loaders.SevenScenesDataset, {"stride": 1, "split": "all"}),
-        "nrgbd": (loaders.NRGBDDataset, {"stride": 1}),
-        "tum": (loaders.TUMRGBDDataset, {"stride": 1, "max_frames": None}),
-        "bonn": (loaders.BonnDataset, {"with_poses": True}),
-        "eth3d": (loaders.ETH3DDataset, {"stride": 1}),
-        "kitti": (loaders.KITTIDepthDataset, {}),
-    }
+    classes = training_datasets()
     if layout not in classes or not root:
         raise ValueError(f"--data must be 'synthetic' or LAYOUT:ROOT with LAYOUT in {sorted(classes)}, got {spec!r}")
-    cls, options = classes[layout]
-    return cls(root, **options)
+    cls = classes[layout]
+    return cls(root, **(cls.training_options or {}))
 
 
 def build_datasets(args):

@@ -31,17 +31,31 @@ from .metrics import (
     weighted_average,
 )
 
-__all__ = ["DATASETS", "METRICS", "METRIC_GROUPS", "build_dataset", "get_dataset_class", "get_metric"]
+__all__ = [
+    "DATASETS",
+    "METRICS",
+    "METRIC_GROUPS",
+    "build_dataset",
+    "dataset_names",
+    "get_dataset_class",
+    "get_metric",
+    "training_datasets",
+]
 
-#: Dataset name -> loader class.
+#: Dataset name -> loader class: the one table of datasets. Evaluation (``evaluate --dataset``), training (``train
+#: --data NAME:ROOT``, from each class's `training_options`) and the CLI help look datasets up here; each class
+#: carries its own name and options, so a new dataset is its loader plus one entry.
 DATASETS: dict[str, type[BaseSequenceDataset]] = {
-    "7scenes": SevenScenesDataset,
-    "nrgbd": NRGBDDataset,
-    "eth3d": ETH3DDataset,
-    "bonn": BonnDataset,
-    "kitti": KITTIDepthDataset,
-    "tum": TUMRGBDDataset,
-    "synthetic": SyntheticDataset,  # generated in memory: runner tests and smoke benchmarks without downloads
+    cls.name: cls
+    for cls in (
+        SevenScenesDataset,
+        NRGBDDataset,
+        ETH3DDataset,
+        BonnDataset,
+        KITTIDepthDataset,
+        TUMRGBDDataset,
+        SyntheticDataset,  # generated in memory: runner tests and smoke benchmarks without downloads
+    )
 }
 
 #: Metric name -> function. The first three are the runner's metric groups, computed once per sequence.
@@ -69,6 +83,16 @@ def _lookup(table: dict[str, Any], kind: str, name: str) -> Any:
 def get_dataset_class(name: str) -> type[BaseSequenceDataset]:
     """Loader class registered under ``name`` (case-insensitive)."""
     return _lookup(DATASETS, "dataset", name)
+
+
+def dataset_names() -> str:
+    """``"7scenes, nrgbd, ..."``: the registered dataset names, for help texts."""
+    return ", ".join(DATASETS)
+
+
+def training_datasets() -> dict[str, type[BaseSequenceDataset]]:
+    """The datasets that can be trained on (`BaseSequenceDataset.training_options` is set), by name."""
+    return {name: cls for name, cls in DATASETS.items() if cls.training_options is not None}
 
 
 def build_dataset(name: str, root: str, **kwargs: Any) -> BaseSequenceDataset:

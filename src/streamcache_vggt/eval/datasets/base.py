@@ -133,6 +133,9 @@ class BaseSequenceDataset(ABC):
         pose evaluate at GT size after the model-input resize of spec §3.1).
     max_depth, post_clip_max : float or None
         Video-depth validity range of the protocol.
+    training_options : dict or None
+        Constructor options for training on the dataset (``train --data NAME:ROOT``): every frame of every sequence,
+        not the protocol's sparse evaluation sampling; ``None``: not a training source.
     """
 
     name: ClassVar[str] = ""
@@ -144,6 +147,7 @@ class BaseSequenceDataset(ABC):
     default_aspect: ClassVar[float | None] = None
     max_depth: ClassVar[float | None] = None
     post_clip_max: ClassVar[float | None] = None
+    training_options: ClassVar[dict[str, Any] | None] = None
 
     def __init__(self, root: str | Path | None, resolution: tuple[int, int] | None = None) -> None:
         if root is None:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -53,6 +53,7 @@ class BonnDataset(BaseSequenceDataset):
     """
 
     name = "bonn"
+    training_options: ClassVar[dict[str, Any] | None] = {"with_poses": True}
     task = "video_depth"
     frame_options = ("max_frames",)
     default_metrics = ("depth",)

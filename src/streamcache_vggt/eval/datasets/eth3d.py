@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -153,6 +153,7 @@ class ETH3DDataset(BaseSequenceDataset):
     """
 
     name = "eth3d"
+    training_options: ClassVar[dict[str, Any] | None] = {"stride": 1}
     task = "mv_recon"
     default_metrics = ("recon",)
     default_crop_size = None  # Pi3 evaluates full images

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -51,6 +51,7 @@ class KITTIDepthDataset(BaseSequenceDataset):
     """
 
     name = "kitti"
+    training_options: ClassVar[dict[str, Any] | None] = {}  # depth only: distillation (no poses)
     task = "video_depth"
     frame_options = ("max_frames",)
     default_metrics = ("depth",)

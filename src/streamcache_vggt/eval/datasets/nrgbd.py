@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -76,6 +76,7 @@ class NRGBDDataset(BaseSequenceDataset):
     """
 
     name = "nrgbd"
+    training_options: ClassVar[dict[str, Any] | None] = {"stride": 1}
     task = "mv_recon"
     default_metrics = ("recon",)
     default_aspect = 3 / 4

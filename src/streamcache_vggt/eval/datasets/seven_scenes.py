@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -61,6 +61,7 @@ class SevenScenesDataset(BaseSequenceDataset):
     """
 
     name = "7scenes"
+    training_options: ClassVar[dict[str, Any] | None] = {"stride": 1, "split": "all"}
     task = "mv_recon"
     default_metrics = ("recon",)
     default_aspect = 3 / 4  # 518x392, the StreamVGGT / OVGGT setting

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -93,6 +93,7 @@ class TUMRGBDDataset(BaseSequenceDataset):
     """
 
     name = "tum"
+    training_options: ClassVar[dict[str, Any] | None] = {"stride": 1, "max_frames": None}
     task = "pose"
     default_metrics = ("pose",)
 
