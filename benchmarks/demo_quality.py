@@ -48,7 +48,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> int:
-    from streamcache_vggt.loading import load_model
+    from streamcache_vggt.hub.loading import load_model
     from streamcache_vggt.training.evaluation import (
         HELD_OUT_SEED_BASE,
         SequenceSpec,

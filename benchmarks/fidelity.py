@@ -55,7 +55,7 @@ def load(spec: str, device: str | None):
         spec = getattr(streamcache_vggt, "DEMO_MODEL", None)
         if spec is None:
             raise ValueError("this version of the package ships no demo model; pass --model PATH")
-    from streamcache_vggt.loading import load_model
+    from streamcache_vggt.hub.loading import load_model
 
     return load_model(spec, device or "cpu")
 

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel, open_frame_source
-from streamcache_vggt.loading import autocast_context, parse_dtype, resolve_device
+from streamcache_vggt.hub.loading import autocast_context, parse_dtype, resolve_device
 
 COMPRESSORS = ("none", "evict", "merge", "hybrid")
 

@@ -15,7 +15,7 @@ import argparse
 
 from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel
 from streamcache_vggt.exports import StreamingExport
-from streamcache_vggt.loading import resolve_device
+from streamcache_vggt.hub.loading import resolve_device
 
 
 def main(argv: list[str] | None = None) -> None:

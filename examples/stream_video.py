@@ -13,7 +13,7 @@ import time
 import torch
 
 from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel
-from streamcache_vggt.loading import autocast_context, parse_dtype, resolve_device
+from streamcache_vggt.hub.loading import autocast_context, parse_dtype, resolve_device
 
 
 def main(argv: list[str] | None = None) -> None:

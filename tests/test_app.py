@@ -30,8 +30,8 @@ from streamcache_vggt.app import BUSY_MESSAGE, RunGuard
 from streamcache_vggt.app.blocks import WAITING_MESSAGE
 from streamcache_vggt.app.figures import cache_chart, depth_image, enlarge, turbo
 from streamcache_vggt.cli.main import build_parser, main
+from streamcache_vggt.exports.visualization import render_triage_map
 from streamcache_vggt.frame_sources import open_frame_source
-from streamcache_vggt.visualization import render_triage_map
 
 # Gradio's queue (not this package) uses pandas options that pandas 3 deprecates.
 pytestmark = pytest.mark.filterwarnings("ignore::pandas.errors.Pandas4Warning")
@@ -567,7 +567,7 @@ def test_depth_image_colours_inverse_depth_with_turbo():
 def test_cli_defaults_to_the_demo_model_through_the_clis_model_loading(model, monkeypatch, capsys):
     import gradio as gr
 
-    from streamcache_vggt import loading as model_loading
+    from streamcache_vggt.hub import loading as model_loading
 
     args = build_parser().parse_args(["app"])
     assert (args.model, args.host, args.port, args.share, args.device) == ("demo", "127.0.0.1", 7860, False, "auto")
@@ -595,7 +595,7 @@ def test_write_space_app_builds_the_demo(model_dir, tmp_path, monkeypatch):
 
     monkeypatch.setenv("GRADIO_ANALYTICS_ENABLED", "False")  # app.py sets it (setdefault); keep the process clean
     monkeypatch.delenv("STREAMCACHE_VGGT_MODEL", raising=False)
-    from streamcache_vggt.hub_export import write_space_app
+    from streamcache_vggt.hub.export import write_space_app
 
     files = write_space_app(tmp_path / "space", str(model_dir), title="Tiny demo", license="cc-by-nc-sa-4.0")
     assert [path.name for path in files] == ["app.py", "requirements.txt", "README.md"]
@@ -622,7 +622,7 @@ def test_the_hub_core_does_not_import_the_app():
     import ast
 
     import streamcache_vggt
-    from streamcache_vggt.hub_export import hub_code_files
+    from streamcache_vggt.hub.export import hub_code_files
 
     package_dir = Path(streamcache_vggt.__file__).parent
     offenders = []

@@ -22,8 +22,9 @@ import torch
 from PIL import Image
 from safetensors.torch import save_file
 
-from streamcache_vggt import StreamVGGTConfig, convert_official_checkpoint, loading, stream_loop
+from streamcache_vggt import StreamVGGTConfig, convert_official_checkpoint, stream_loop
 from streamcache_vggt.cli.main import main
+from streamcache_vggt.hub import loading
 
 WIDTH, HEIGHT = 56, 42  # the tiny model's img_size is 56
 

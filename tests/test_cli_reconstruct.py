@@ -15,9 +15,10 @@ import torch
 import trimesh
 from safetensors.torch import save_file
 
-from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel, loading
+from streamcache_vggt import StreamingReconstructionPipeline, StreamVGGTModel
 from streamcache_vggt.cli.main import main
 from streamcache_vggt.exports import confidence_mask, invert_extrinsics, quaternion_to_rotation_matrix
+from streamcache_vggt.hub import loading
 
 NUM_FRAMES, WIDTH, HEIGHT = 6, 56, 42  # the tiny model's img_size is 56: crop mode keeps 56 x 42
 # The tiny fixture model's default compressor ("hybrid") may not be built yet; the tests stream unbounded.
@@ -237,12 +238,12 @@ def test_official_checkpoint_is_converted_once_and_cached(fixture_weights, tiny_
     converted = list((tmp_path / "cache" / "converted").iterdir())
     assert len(converted) == 1 and (converted[0] / "config.json").is_file()
 
-    import streamcache_vggt.conversion
+    import streamcache_vggt.hub.conversion
 
     def no_conversion(*args, **kwargs):
         raise AssertionError("the cached conversion should have been reused")
 
-    monkeypatch.setattr(streamcache_vggt.conversion, "convert_official_checkpoint", no_conversion)
+    monkeypatch.setattr(streamcache_vggt.hub.conversion, "convert_official_checkpoint", no_conversion)
     assert main([*argv, "--out", str(tmp_path / "b")]) == 0
     first = json.loads((tmp_path / "a" / "poses.json").read_text())
     second = json.loads((tmp_path / "b" / "poses.json").read_text())

@@ -20,9 +20,9 @@ from PIL import Image
 from safetensors import safe_open
 from test_cli_reconstruct import HEIGHT, WIDTH, with_fixed_field_of_view, write_video
 
-from streamcache_vggt import loading as model_loading
 from streamcache_vggt.cli.main import main
 from streamcache_vggt.exports import StreamingExport
+from streamcache_vggt.hub import loading as model_loading
 
 NUM_FRAMES = 12
 # A bounded cache, so that compression and dynamic anchors are part of what a resume must restore.

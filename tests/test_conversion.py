@@ -28,7 +28,7 @@ def test_converts_files_and_state_dicts_identically(parity_dir, tiny_config, fix
 def test_track_keys_are_ignored_with_one_log_line(fixture_weights, tiny_config, caplog):
     assert any(k.startswith("track_head.") for k in fixture_weights)
     config = type(tiny_config)(**{**tiny_config.to_dict(), "enable_track": False})
-    with caplog.at_level("INFO", logger="streamcache_vggt.conversion"):
+    with caplog.at_level("INFO", logger="streamcache_vggt.hub.conversion"):
         model = convert_official_checkpoint(fixture_weights, config=config)
     messages = [r.getMessage() for r in caplog.records if "track_head" in r.getMessage()]
     assert len(messages) == 1 and "enable_track=False" in messages[0]

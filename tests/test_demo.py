@@ -13,7 +13,7 @@ import pytest
 from PIL import Image
 
 import streamcache_vggt
-from streamcache_vggt.loading import resolve_model_source
+from streamcache_vggt.hub.loading import resolve_model_source
 
 DEMO = Path(streamcache_vggt.DEMO_MODEL)
 

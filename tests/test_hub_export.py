@@ -15,7 +15,7 @@ from safetensors.torch import load_file, save_file
 
 import streamcache_vggt
 from streamcache_vggt import StreamVGGTConfig, StreamVGGTImageProcessor, StreamVGGTModel
-from streamcache_vggt.hub_export import check_hub_code, export_for_hub, hub_code_files
+from streamcache_vggt.hub.export import check_hub_code, export_for_hub, hub_code_files
 
 PACKAGE_PARENT = Path(streamcache_vggt.__file__).resolve().parents[1]  # the folder that makes it importable
 

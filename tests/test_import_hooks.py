@@ -15,7 +15,7 @@ import textwrap
 import pytest
 
 import streamcache_vggt
-from streamcache_vggt.import_hooks import PostImportHooks
+from streamcache_vggt.hub.import_hooks import PostImportHooks
 
 # Modules that `import streamcache_vggt` and `streamcache-vggt --help` must not load (prefixes).
 HEAVY_PREFIXES = (
@@ -27,10 +27,10 @@ HEAVY_PREFIXES = (
     "streamcache_vggt.pipeline_streamvggt",
     "streamcache_vggt.image_processing_streamvggt",
     "streamcache_vggt.frame_sources",
-    "streamcache_vggt.conversion",
+    "streamcache_vggt.hub.conversion",
     "streamcache_vggt.eval",
     "streamcache_vggt.exports",
-    "streamcache_vggt.visualization",
+    "streamcache_vggt.exports.visualization",
     "av",
     "open3d",
     "pycolmap",

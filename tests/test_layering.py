@@ -1,20 +1,23 @@
 """The import layering of the package: the library never imports its command-line tools, the hub core stays flat.
 
-Layers, bottom to top: the flat hub core (what the registered classes import, copied to the Hub) < the library
-tools beside it (`checkpoints` < `conversion` < `loading`, `hub_export`, ...) < `exports/`, `eval/` < `cli/`.
-Nothing imports `cli/`.
+Layers, bottom to top: the flat hub core (the top level: what the registered classes import, copied to the Hub by
+``trust_remote_code`` export) < the tools on it in `hub/` (`checkpoints` < `conversion` < `loading`, `export`,
+`import_hooks`) < `exports/`, `eval/`, `training/`, `app/` < `cli/`. Nothing imports `cli/`; the top level holds the
+hub core and nothing else (besides the package's ``__init__.py``).
 """
 
 from __future__ import annotations
 
 import ast
+import importlib
 from pathlib import Path
 
 import streamcache_vggt
-from streamcache_vggt.hub_export import hub_code_files
+from streamcache_vggt.hub.export import hub_code_files
 
 PACKAGE_DIR = Path(streamcache_vggt.__file__).resolve().parent
 PACKAGE = "streamcache_vggt"
+SUBPACKAGES = ("app", "cli", "eval", "exports", "hub", "training")
 
 
 def imported_modules(path: Path, package_dir: Path = PACKAGE_DIR) -> set[str]:
@@ -61,14 +64,30 @@ def test_the_scan_sees_relative_and_absolute_cli_imports(tmp_path):
     }
 
 
-def test_loading_tools_are_not_hub_code():
+def test_the_top_level_is_exactly_the_hub_core():
     files = hub_code_files()
     assert "modeling_streamvggt.py" in files and "configuration_streamvggt.py" in files
-    assert not {"loading.py", "conversion.py", "checkpoints.py", "hub_export.py"} & set(files)
-    for name in files:  # and nothing the hub core imports reaches a loading tool or a sub-package
+    top_level = {path.name for path in PACKAGE_DIR.glob("*.py")} - {"__init__.py"}
+    # Literal: every top-level module ships with an exported model, and every shipped module is at the top level.
+    assert top_level == set(files), {"not hub code": sorted(top_level - set(files))}
+    assert set(SUBPACKAGES) == {path.parent.name for path in PACKAGE_DIR.glob("*/__init__.py")}
+    for name in files:  # and nothing the hub core imports reaches a tool or a sub-package
         imports = imported_modules(PACKAGE_DIR / name)
-        assert not {f"{PACKAGE}.loading", f"{PACKAGE}.conversion", f"{PACKAGE}.checkpoints"} & imports, name
-        assert not any(part in module.split(".") for module in imports for part in ("cli", "eval", "exports")), name
+        assert not any(part in module.split(".") for module in imports for part in SUBPACKAGES), name
+
+
+def test_the_tools_live_in_hub_and_their_documented_old_names_still_import():
+    hub_tools = {path.stem for path in (PACKAGE_DIR / "hub").glob("*.py")} - {"__init__"}
+    assert {"checkpoints", "conversion", "loading", "export", "import_hooks"} <= hub_tools
+    from streamcache_vggt.hub import conversion, export, loading
+    from streamcache_vggt.hub.import_hooks import MOVED_MODULES
+
+    old_loading = importlib.import_module("streamcache_vggt.loading")  # docs/api.md's import path
+    assert old_loading is loading and loading.__spec__.name == "streamcache_vggt.hub.loading"
+    assert importlib.import_module("streamcache_vggt.hub_export") is export
+    assert importlib.import_module("streamcache_vggt.conversion") is conversion
+    assert set(MOVED_MODULES.values()) <= {f"{PACKAGE}.hub.{name}" for name in hub_tools}
+    assert not any((PACKAGE_DIR / f"{old.split('.')[-1]}.py").exists() for old in MOVED_MODULES)  # no shim files
 
 
 def test_no_module_is_over_600_lines():

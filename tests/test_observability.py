@@ -8,7 +8,7 @@ import torch
 from streamcache_vggt.cache_streamvggt import StreamVGGTCache
 from streamcache_vggt.compress_base import EVICTED, MERGED, PROTECTED, RETAINED
 from streamcache_vggt.configuration_streamvggt import StreamCacheConfig
-from streamcache_vggt.visualization import render_triage_map
+from streamcache_vggt.exports.visualization import render_triage_map
 
 
 def test_stats_and_triage_maps_account_for_every_token(tiny_model, fixture_inputs, tmp_path):

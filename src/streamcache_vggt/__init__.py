@@ -11,6 +11,7 @@ after ``import streamcache_vggt``. Every other public name is imported on first 
 from __future__ import annotations
 
 import importlib
+import sys
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
@@ -18,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 from transformers import AutoConfig, AutoModel
 
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
-from .import_hooks import POST_IMPORT_HOOKS
+from .hub.import_hooks import MODULE_ALIASES, POST_IMPORT_HOOKS
 from .modeling_streamvggt import StreamVGGTModel
 
 __version__ = "0.1.0"
@@ -36,24 +37,24 @@ _LAZY_EXPORTS = {
     "StreamVGGTPreTrainedModel": "modeling_streamvggt",
     "StreamVGGTSession": "stream_session",
     "StreamingReconstructionPipeline": "pipeline_streamvggt",
-    "convert_official_checkpoint": "conversion",
+    "convert_official_checkpoint": "hub.conversion",
     "depth_to_world_points": "geometry",
     "extrinsics_intrinsics_to_pose_encoding": "geometry",
-    "load_state_dict_file": "checkpoints",
+    "load_state_dict_file": "hub.checkpoints",
     "open_frame_source": "frame_sources",
     "pose_encoding_to_extrinsics_intrinsics": "geometry",
 }
 
 if TYPE_CHECKING:
     from .cache_streamvggt import StreamVGGTCache
-    from .checkpoints import load_state_dict_file
-    from .conversion import convert_official_checkpoint
     from .frame_sources import open_frame_source
     from .geometry import (
         depth_to_world_points,
         extrinsics_intrinsics_to_pose_encoding,
         pose_encoding_to_extrinsics_intrinsics,
     )
+    from .hub.checkpoints import load_state_dict_file
+    from .hub.conversion import convert_official_checkpoint
     from .image_processing_streamvggt import StreamVGGTImageProcessor
     from .modeling_streamvggt import StreamVGGTPreTrainedModel
     from .outputs import StreamVGGTOutput
@@ -92,6 +93,8 @@ def _register_pipeline(module: ModuleType) -> None:
     )
 
 
+if MODULE_ALIASES not in sys.meta_path:  # the documented old names of the modules that moved to hub/
+    sys.meta_path.append(MODULE_ALIASES)
 AutoConfig.register(StreamVGGTConfig.model_type, StreamVGGTConfig, exist_ok=True)
 AutoConfig.register(StreamCacheConfig.model_type, StreamCacheConfig, exist_ok=True)
 AutoModel.register(StreamVGGTConfig, StreamVGGTModel, exist_ok=True)

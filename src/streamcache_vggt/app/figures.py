@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from ..visualization import TRIAGE_COLOURS
+from ..exports.visualization import TRIAGE_COLOURS
 
 # Google's polynomial approximation of the Turbo colormap (degree 5 per channel, input in [0, 1]).
 _TURBO = np.array(

@@ -27,7 +27,7 @@ from PIL import Image
 
 from ..cache_policies import COMPRESSORS
 from ..exports.run import ReconstructionRun, RunOutcome, format_bytes
-from ..visualization import render_triage_map
+from ..exports.visualization import render_triage_map
 from .figures import cache_chart, depth_image, enlarge, write_preview_glb
 from .inputs import InputError
 

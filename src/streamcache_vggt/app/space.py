@@ -7,7 +7,7 @@ from pathlib import Path
 
 SPACE_APP_TEMPLATE = '''"""Hugging Face Space: the streamcache-vggt web demo for {model_id}.
 
-Written by `streamcache_vggt.hub_export.write_space_app`.
+Written by `streamcache_vggt.hub.export.write_space_app`.
 """
 
 import os
@@ -87,7 +87,7 @@ def write_space_app(
         "---\n" + "\n".join(metadata) + "\n---\n\n"
         f"# {title}\n\nStreaming 3D reconstruction with `{model_id}` under a bounded KV cache: upload a video, "
         "watch the point cloud, the cameras and the cache grow, download PLY / GLB / COLMAP / poses. Written by "
-        "`streamcache_vggt.hub_export.write_space_app`.\n"
+        "`streamcache_vggt.hub.export.write_space_app`.\n"
     )
     files = {
         "app.py": SPACE_APP_TEMPLATE.format(model_id=model_id, title=title),

@@ -54,7 +54,7 @@ def _run(args: argparse.Namespace) -> int:
     # Gradio's usage statistics and update check would call out to the internet; the demo works offline.
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     from ..app.blocks import _import_gradio, build_app
-    from ..loading import load_model, parse_dtype, resolve_device
+    from ..hub.loading import load_model, parse_dtype, resolve_device
     from .convert import load_config_argument
 
     _import_gradio()  # fail before the (possibly long) model load

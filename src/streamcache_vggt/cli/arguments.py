@@ -53,7 +53,7 @@ def load_config_argument(value: str | None, flag: str = "--config") -> dict[str,
         For an unreadable file, malformed JSON (naming the file and the position), a JSON value that is not an
         object, unknown fields or invalid values (`conversion.check_config_fields`).
     """
-    from ..conversion import check_config_fields
+    from ..hub.conversion import check_config_fields
 
     if value is None:
         return None

@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def causal_choice(flag: bool | None, source: str) -> tuple[bool, str]:
     """The attention mode and the sentence explaining it: the flag when given, else the checkpoint's name."""
-    from ..conversion import default_causal
+    from ..hub.conversion import default_causal
 
     if flag is not None:
         return flag, "as --causal asked" if flag else "as --no-causal asked"
@@ -47,8 +47,8 @@ def causal_choice(flag: bool | None, source: str) -> tuple[bool, str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..checkpoints import resolve_checkpoint_file
-    from ..conversion import convert_official_checkpoint
+    from ..hub.checkpoints import resolve_checkpoint_file
+    from ..hub.conversion import convert_official_checkpoint
 
     # Everything that can be checked without the weights is checked first, so nothing is written on a bad input.
     out_dir = check_output_folder(args.out_dir, "OUT_DIR")

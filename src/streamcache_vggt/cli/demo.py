@@ -45,8 +45,8 @@ def _run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..exports import Reconstruction, export_reconstruction, parse_formats
+    from ..hub.loading import load_model, resolve_device
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
-    from ..loading import load_model, resolve_device
     from ..pipeline_streamvggt import StreamingReconstructionPipeline
     from ..training.demo_sheet import write_demo_sheet
     from ..training.evaluation import (

@@ -256,8 +256,8 @@ def _run(args: argparse.Namespace) -> int:
     from ..exports.run import ReconstructionRun, format_bytes
     from ..exports.selection import conf_threshold_from_text
     from ..frame_sources import open_frame_source
+    from ..hub.loading import load_model, parse_dtype, resolve_device
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
-    from ..loading import load_model, parse_dtype, resolve_device
     from .arguments import load_config_argument
 
     # Validate everything cheap (options, input, output folder, the run to resume) before loading the model.

@@ -144,7 +144,7 @@ def build_model(args):
 
     overrides = _parse_overrides(args.config_overrides)
     if args.init_from:
-        from streamcache_vggt.loading import load_model
+        from streamcache_vggt.hub.loading import load_model
 
         model = load_model(args.init_from)
         for key, value in {**overrides, "causal": args.causal}.items():
@@ -185,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
     frozen = freeze_modules(model, args.freeze) if args.freeze else []
     teacher = None
     if args.distill_from:
-        from streamcache_vggt.loading import load_model
+        from streamcache_vggt.hub.loading import load_model
 
         teacher = load_model(args.distill_from)
         teacher.config.causal = False

@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 import torch
 
-from ..loading import parse_dtype
+from ..hub.loading import parse_dtype
 from .registry import METRIC_GROUPS, get_dataset_class
 
 __all__ = ["EvaluationConfig"]

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from ..loading import load_model, resolve_device
+from ..hub.loading import load_model, resolve_device
 from .config import EvaluationConfig
 from .datasets.base import BaseSequenceDataset
 from .distributed import broadcast, gather, process_state
@@ -91,7 +91,7 @@ def run_evaluation(
     config : EvaluationConfig
         The run (dataset, protocol options, model, cache settings, output folder).
     model : StreamVGGTModel, optional
-        An already loaded model (moved to the run's device); default: `streamcache_vggt.loading.load_model` on
+        An already loaded model (moved to the run's device); default: `streamcache_vggt.hub.loading.load_model` on
         ``config.model``.
     state : accelerate.PartialState, optional
         The process state (default: ``PartialState()``, which also initialises the process group under

@@ -277,7 +277,7 @@ class ReconstructionRun:
         """
         import torch
 
-        from ..loading import autocast_context
+        from ..hub.loading import autocast_context
         from ..pipeline_streamvggt import StreamingReconstructionPipeline
 
         if self.model is None or self.session is None:

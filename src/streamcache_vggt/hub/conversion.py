@@ -21,9 +21,9 @@ from typing import Any
 import torch
 from transformers.configuration_utils import PreTrainedConfig
 
+from ..configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
+from ..modeling_streamvggt import StreamVGGTModel
 from .checkpoints import load_state_dict_file, resolve_checkpoint_file, unwrap_state_dict
-from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
-from .modeling_streamvggt import StreamVGGTModel
 
 logger = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ def save_converted(
     model config (`StreamVGGTImageProcessor.from_model_config`) writes ``preprocessor_config.json``, so that
     ``AutoImageProcessor.from_pretrained(directory)`` works too.
     """
-    from .image_processing_streamvggt import StreamVGGTImageProcessor
+    from ..image_processing_streamvggt import StreamVGGTImageProcessor
 
     model.save_pretrained(directory, max_shard_size=max_shard_size)
     StreamVGGTImageProcessor.from_model_config(model.config).save_pretrained(directory)
@@ -240,7 +240,7 @@ def convert_official_checkpoint(
 
 def _materialize_buffers(model: StreamVGGTModel) -> None:
     """Non-persistent buffers are not in checkpoints: recreate them after a meta-device build."""
-    from .model_aggregator import imagenet_normalisation
+    from ..model_aggregator import imagenet_normalisation
 
     aggregator = model.aggregator
     aggregator.image_mean, aggregator.image_std = imagenet_normalisation()

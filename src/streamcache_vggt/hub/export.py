@@ -32,7 +32,7 @@ HUB_ENTRY_MODULES = (
     "image_processing_streamvggt.py",
     "pipeline_streamvggt.py",
 )
-PACKAGE_DIR = Path(__file__).resolve().parent
+PACKAGE_DIR = Path(__file__).resolve().parents[1]  # the package: its top level is the hub core
 
 # Imports that transformers does not follow (or cannot resolve) in copied code.
 _PACKAGE_IMPORT = re.compile(r"^\s*(?:import|from)\s+streamcache_vggt\b", re.MULTILINE)
@@ -133,10 +133,10 @@ def export_for_hub(
     ValueError
         If the saved code would not load without the package (see `check_hub_code`); the message lists the imports.
     """
-    from .configuration_streamvggt import StreamVGGTConfig
-    from .image_processing_streamvggt import StreamVGGTImageProcessor
-    from .modeling_streamvggt import StreamVGGTModel
-    from .pipeline_streamvggt import STREAMING_RECONSTRUCTION_TASK, StreamingReconstructionPipeline
+    from ..configuration_streamvggt import StreamVGGTConfig
+    from ..image_processing_streamvggt import StreamVGGTImageProcessor
+    from ..modeling_streamvggt import StreamVGGTModel
+    from ..pipeline_streamvggt import STREAMING_RECONSTRUCTION_TASK, StreamingReconstructionPipeline
 
     out_dir = Path(out_dir)
     if processor is None:
@@ -252,7 +252,7 @@ def write_space_app(out_dir: str | os.PathLike[str], model_id: str, **options) -
     ``model_id`` (a model exported with `export_for_hub`); see `streamcache_vggt.app.space.write_space_app` for the
     options (``title``, ``requirement``, ``sdk_version``, ``license``).
     """
-    from .app.space import write_space_app as write
+    from ..app.space import write_space_app as write
 
     return write(out_dir, model_id, **options)
 

@@ -150,7 +150,7 @@ def autocast_context(device: torch.device, dtype: torch.dtype) -> contextlib.Abs
     """
     if dtype == torch.float32:
         return contextlib.nullcontext()
-    from .modeling_streamvggt import autocast_device_type
+    from ..modeling_streamvggt import autocast_device_type
 
     return torch.autocast(device_type=autocast_device_type(device), dtype=dtype)
 
@@ -166,7 +166,7 @@ def resolve_model_source(spec: str | os.PathLike[str], revision: str | None = No
     """Decide how to load ``spec`` (see the module docstring); touches the Hub only for unknown repo ids."""
     text = os.fspath(spec)
     if text == DEMO_MODEL_NAME:  # the small synthetic-scene model shipped inside the package
-        from . import DEMO_MODEL
+        from .. import DEMO_MODEL
 
         return ModelSource("pretrained", DEMO_MODEL, True)
     path = Path(text).expanduser()
@@ -302,7 +302,7 @@ def load_model(
     """
     from safetensors import SafetensorError
 
-    from .modeling_streamvggt import StreamVGGTModel
+    from ..modeling_streamvggt import StreamVGGTModel
 
     target_device = resolve_device(device)
     weights_dtype = parse_dtype(dtype)
