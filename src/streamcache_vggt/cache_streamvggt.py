@@ -16,7 +16,6 @@ Shape symbols: ``B`` streams, ``H`` heads, ``T`` stored tokens of a layer, ``D``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -24,64 +23,16 @@ from transformers.cache_utils import Cache
 
 from .cache_budget import BUDGET_ALLOCATORS, BudgetAllocator
 from .cache_camera import StreamCameraCache
-from .cache_layers import StreamCacheLayer, export_layer, import_layer
+from .cache_layers import StreamCacheLayer
+from .cache_persistence import export_cache_state, restore_cache_state
 from .cache_policies import COMPRESSORS, check_policy_names
+from .cache_statistics import LayerStats, StepStatistics
 from .cache_token_meta import TokenMeta
-from .compress_base import PROTECTED, RETAINED, Compressor, TriageResult
+from .compress_base import Compressor, TriageResult
 from .compress_evict import EvictCompressor
 from .configuration_streamvggt import DEFAULT_CAMERA_FRAMES, StreamCacheConfig, StreamVGGTConfig
 from .score_base import MIN_MASS
 from .score_ranking import TokenRanker
-
-
-@dataclass
-class LayerStats:
-    """What compression did to one global layer in the last step (counts summed over the streams).
-
-    Recorded at compression time, i.e. before the streaming loop's anchor decision for the frame: ``retained`` is
-    the number of stored unprotected tokens after the step (``retained + protected = stored``); ``merged`` and
-    ``evicted`` count the tokens that left the layer in this step; ``mean_score`` is the mean ranking score of the
-    unprotected tokens when the layer was compressed (NaN when it was within its budget).
-    """
-
-    layer: int
-    retained: int
-    merged: int
-    evicted: int
-    stored: int
-    budget: int | None
-    mean_score: float
-    bytes: int
-
-
-@dataclass
-class _StepRecord:
-    """One layer's statistics as the step left them: tensors stay on the device until `LayerStats` are read."""
-
-    layer: int
-    retained: torch.Tensor
-    merged: torch.Tensor | int
-    evicted: torch.Tensor | int
-    stored: torch.Tensor | int
-    budget: torch.Tensor | int | None
-    mean_score: torch.Tensor | float
-    bytes: int
-
-    def read(self) -> LayerStats:
-        def number(value: Any) -> Any:
-            return value.item() if isinstance(value, torch.Tensor) else value
-
-        mean = number(self.mean_score)
-        return LayerStats(
-            self.layer,
-            int(number(self.retained)),
-            int(number(self.merged)),
-            int(number(self.evicted)),
-            int(number(self.stored)),
-            None if self.budget is None else int(number(self.budget)),
-            float(mean),
-            self.bytes,
-        )
 
 
 class StreamVGGTCache(Cache):
@@ -137,11 +88,8 @@ class StreamVGGTCache(Cache):
         self._pending_image_size: tuple[int, int] | None = None
         self._step_meta: TokenMeta | None = None
         self._step_budgets: list[int] | torch.Tensor | None = None
-        self._records: list[_StepRecord] = []
-        #: Set to a global layer index to record that layer's triage map of the current frame's patches.
-        self.triage_layer: int | None = None
-        #: ``[B, S, h, w]`` int8 labels (0 retained, 1 merged, 2 evicted, 3 protected) of the last step.
-        self.last_triage_map: torch.Tensor | None = None
+        #: What the last step did (`last_stats`, the triage map of `triage_layer`): `cache_statistics.py`.
+        self.statistics = StepStatistics()
 
     def enable_static_shapes(self) -> None:
         """Switch to static shapes (`torch.compile`); a cache that already holds frames keeps its tokens and
@@ -218,8 +166,7 @@ class StreamVGGTCache(Cache):
             static = self.static_shapes and budget_tensor is not None
             self._step_budgets = budget_tensor if static else self.budgets.budgets
         self.ranker.begin_step(tokens_per_frame, (grid_height, grid_width), patch_start_idx)
-        self._records = []
-        self.last_triage_map = None
+        self.statistics.begin_step()
         self.grid_size = (grid_height, grid_width)
         self.patch_start_idx = patch_start_idx
         self._step_frames = num_frames
@@ -271,14 +218,14 @@ class StreamVGGTCache(Cache):
         layer = self.layers[layer_idx]
         budget = self.layer_budget(layer_idx) if self.compressor.bounded else None
         if raw_scores is None or budget is None:
-            self._record(layer_idx, layer, None, None, float("nan"))
+            self._record_step(layer_idx, layer, None, None, float("nan"))
             return
         smoothed = self.ranker.new_token_scores(layer_idx, raw_scores)
         layer.write_new_mass(smoothed.clamp_min(MIN_MASS))
         stored = layer.filled
         over = stored > budget  # a Python bool, or a device bool with static shapes
         if isinstance(over, bool) and not over:
-            self._record(layer_idx, layer, None, budget, float("nan"))
+            self._record_step(layer_idx, layer, None, budget, float("nan"))
             return
         extent = layer.extent
         protected = layer.meta.protected[:, :extent]
@@ -292,45 +239,32 @@ class StreamVGGTCache(Cache):
         self.budgets.observe(layer_idx, mean_score, over)
         result = self.compressor.compress(layer, ranking, budget)
         recorded = mean_score if isinstance(over, bool) else torch.where(over, mean_score, float("nan"))
-        self._record(layer_idx, layer, result, budget, recorded)
+        self._record_step(layer_idx, layer, result, budget, recorded)
 
-    def _record(
-        self,
-        layer_idx: int,
-        layer: StreamCacheLayer,
-        result: TriageResult | None,
-        budget: int | torch.Tensor | None,
-        mean_score: torch.Tensor | float,
-    ) -> None:
-        # `retained` counts every stored unprotected token after the step (so retained + protected = stored);
-        # `merged` / `evicted` count what left the layer in this step.
-        extent = layer.extent
-        unprotected = ~layer.meta.protected[:, :extent]
-        valid = layer.valid_slots()
-        retained = (unprotected if valid is None else unprotected & valid).sum()
-        merged: torch.Tensor | int = 0
-        evicted: torch.Tensor | int = 0
-        if result is not None:
-            merged, evicted = result.merged.sum(), result.evicted.sum()
-        stored = layer.filled
-        if isinstance(stored, torch.Tensor):
-            stored = stored.clone()  # the device count changes in place at the next step
-        record = _StepRecord(layer_idx, retained, merged, evicted, stored, budget, mean_score, layer.memory_bytes())
-        self._records.append(record)
-        if self.triage_layer == layer_idx and self.tokens_per_frame is not None:
-            if result is not None:
-                labels = layer.new_token_labels(result.labels)
-            else:
-                new_protected = layer.new_token_labels(layer.meta.protected[:, :extent])
-                labels = torch.where(new_protected, PROTECTED, RETAINED).to(torch.int8)
-            batch = labels.shape[0]
-            patches = labels.view(batch, -1, self.tokens_per_frame)[..., self.patch_start_idx :]
-            self.last_triage_map = patches.reshape(batch, -1, *self.grid_size)
+    def _record_step(self, layer_idx: int, layer: StreamCacheLayer, result: TriageResult | None, budget: Any,
+                     mean_score: torch.Tensor | float) -> None:
+        self.statistics.record(
+            layer_idx, layer, result, budget, mean_score, self.tokens_per_frame, self.patch_start_idx, self.grid_size
+        )
 
     @property
     def last_stats(self) -> list[LayerStats]:
         """Per-layer `LayerStats` of the last step (reading them synchronises with the device)."""
-        return [record.read() for record in self._records]
+        return self.statistics.last_stats
+
+    @property
+    def triage_layer(self) -> int | None:
+        """Set to a global layer index to record that layer's triage map of the current frame's patches."""
+        return self.statistics.triage_layer
+
+    @triage_layer.setter
+    def triage_layer(self, layer_idx: int | None) -> None:
+        self.statistics.triage_layer = layer_idx
+
+    @property
+    def last_triage_map(self) -> torch.Tensor | None:
+        """``[B, S, h, w]`` int8 labels (0 retained, 1 merged, 2 evicted, 3 protected) of the last step."""
+        return self.statistics.last_triage_map
 
     # -- protection (dynamic anchors, decided by the streaming loop) ----------------------------------------------
 
@@ -398,25 +332,13 @@ class StreamVGGTCache(Cache):
         self.step_frame_indices = None
         self._step_meta = None
         self._step_budgets = None
-        self._records = []
-        self.last_triage_map = None
+        self.statistics.reset()
 
-    # -- persistence (used by StreamVGGTSession) ----------------------------------------------------------------
-
-    _SCALARS = ("frames_seen", "num_streams", "frame_size", "tokens_per_frame")
+    # -- persistence (used by StreamVGGTSession): cache_persistence.py ---------------------------------------------
 
     def export_state(self) -> tuple[dict[str, torch.Tensor], dict]:
-        tensors: dict[str, torch.Tensor] = {}
-        metadata: dict[str, Any] = {name: getattr(self, name) for name in self._SCALARS}
-        metadata["budgets"] = self.budgets.state()
-        metadata["layers"] = []
-        for index, layer in enumerate(self.layers):
-            layer_tensors, layer_meta = export_layer(layer, f"global.{index}")
-            tensors.update(layer_tensors)
-            metadata["layers"].append(layer_meta)
-        camera_tensors, metadata["camera"] = export_layer(self.camera.storage, "camera")
-        tensors.update(camera_tensors)
-        return tensors, metadata
+        """The cache as tensors and JSON metadata (`cache_persistence.export_cache_state`)."""
+        return export_cache_state(self)
 
     @classmethod
     def from_state(
@@ -427,17 +349,8 @@ class StreamVGGTCache(Cache):
         metadata: dict,
         device: torch.device,
     ) -> "StreamVGGTCache":
-        cache = cls(config, cache_config)
-        if len(metadata["layers"]) != len(cache.layers):
-            raise ValueError("the saved session does not match this model (different number of cache layers)")
-        for name in cls._SCALARS:
-            value = metadata[name]
-            setattr(cache, name, tuple(value) if isinstance(value, list) else value)
-        cache.budgets.load_state(metadata["budgets"])
-        for index, (layer, layer_meta) in enumerate(zip(cache.layers, metadata["layers"])):
-            import_layer(layer, f"global.{index}", tensors, layer_meta, device)
-        import_layer(cache.camera.storage, "camera", tensors, metadata["camera"], device)
-        return cache
+        """A cache restored from `export_state`'s output on ``device`` (`cache_persistence.restore_cache_state`)."""
+        return restore_cache_state(cls(config, cache_config), tensors, metadata, device)
 
     def __repr__(self) -> str:
         return (
