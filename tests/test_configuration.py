@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import FIXTURES_DIR, require_fixture
+from conftest import REPO_ROOT, require_fixture
 
 import streamcache_vggt.configuration_streamvggt
 from streamcache_vggt import StreamCacheConfig, StreamVGGTCache, StreamVGGTConfig, StreamVGGTModel
 from streamcache_vggt.cache_policies import COMPRESSORS
 from streamcache_vggt.compress_evict import EvictCompressor
 
-SPEC_ARCHITECTURE = FIXTURES_DIR.parent / "spec" / "architecture.md"
+SPEC_ARCHITECTURE = REPO_ROOT / "docs" / "design" / "architecture.md"
 
 REQUIRED_FIELDS = (
     "img_size patch_size embed_dim depth num_heads mlp_ratio num_register_tokens qkv_bias proj_bias ffn_bias qk_norm "
@@ -153,7 +153,7 @@ def test_a_saved_config_naming_a_later_registered_policy_loads(tiny_model, tmp_p
 
 
 def _official_keys(include_track: bool) -> dict[str, tuple[int, ...]]:
-    """Expand Appendix A of the architecture spec into {key: shape}."""
+    """Expand Appendix A of docs/design/architecture.md into {key: shape}."""
     text = require_fixture(SPEC_ARCHITECTURE).read_text()
     block = text.split("## Appendix A")[1].split("```")[1]
     keys = {}
