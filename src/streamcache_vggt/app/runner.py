@@ -26,6 +26,7 @@ import torch
 from PIL import Image
 
 from ..cache_policies import COMPRESSORS
+from ..exports import StreamingExport
 from ..exports.run import ReconstructionRun, RunOutcome, format_bytes
 from ..exports.visualization import render_triage_map
 from .figures import cache_chart, depth_image, enlarge, write_preview_glb
@@ -229,7 +230,7 @@ def stream_reconstruction(
     target_size = check_input_size(model.config, options.input_size)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=options.mode, target_size=target_size)
     exports_dir = run_dir / "exports"
-    run = ReconstructionRun(exports_dir, OFFERED_FORMATS, options.conf_threshold)
+    run = ReconstructionRun(StreamingExport(exports_dir, OFFERED_FORMATS, options.conf_threshold))
     run.open()
     session = run.begin(model, frames, **options.cache_options())
     cache = session.cache

@@ -252,7 +252,7 @@ def _format_options(args: argparse.Namespace, formats: list[str]) -> dict[str, d
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..exports import parse_formats
+    from ..exports import StreamingExport, parse_formats
     from ..exports.run import ReconstructionRun, format_bytes
     from ..exports.selection import conf_threshold_from_text
     from ..frame_sources import open_frame_source
@@ -279,14 +279,8 @@ def _run(args: argparse.Namespace) -> int:
 
         require_rerun()  # fail before the (possibly long) model load
         check_output_dir(Path(os.path.abspath(args.rerun)).parent)
-    run = ReconstructionRun(
-        args.out,
-        formats,
-        conf_threshold,
-        options=_format_options(args, formats),
-        settings=run_settings(args, formats),
-        save_every=args.save_every,
-    )
+    export = StreamingExport(args.out, formats, conf_threshold, options=_format_options(args, formats))
+    run = ReconstructionRun(export, settings=run_settings(args, formats), save_every=args.save_every)
     run.open(resume=args.resume, overwrite=args.overwrite)
 
     model = load_model(args.model, device=device, config=load_config_argument(args.config), revision=args.revision)

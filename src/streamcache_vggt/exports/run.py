@@ -6,7 +6,7 @@ the streaming session (saved every ``save_every`` frames and when the run stops 
 the streamed exports (`StreamingExport`), the flush of an interrupted run and the peak cache bytes. Its callers only
 turn their arguments into a run and display what it yields.
 
->>> run = ReconstructionRun("out", formats="ply,poses", conf_threshold="50%", settings={"input": "video.mp4"})
+>>> run = ReconstructionRun(StreamingExport("out", "ply,poses", "50%"), settings={"input": "video.mp4"})
 >>> run.open(resume=False, overwrite=False)       # before the model loads: the folder and the saved run
 >>> session = run.begin(model, open_frame_source("video.mp4"), compressor="evict", budget=50_000)
 >>> for result in run.stream(processor):          # one pipeline result per frame, exported as it arrives
@@ -24,7 +24,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -99,14 +99,8 @@ class ReconstructionRun:
 
     Parameters
     ----------
-    out_dir : str or Path
-        Output folder (checked with `check_output_dir`).
-    formats : str or iterable of str
-        Export formats (`EXPORTERS` names, or ``"all"``).
-    conf_threshold : float, str or None
-        Confidence threshold of the exported points (see `confidence_mask`).
-    options : mapping, optional
-        Per-format options of the exporters, e.g. ``{"ply": {"max_points": 10**6}}``.
+    export : StreamingExport
+        The exports of the run, into its output folder (checked with `check_output_dir`).
     settings : mapping, optional
         What shapes the outputs (input, model, cache options, frame selection, formats, ...), JSON-serialisable:
         saved in the run state, and a resumed run must be started with the same settings.
@@ -115,18 +109,12 @@ class ReconstructionRun:
     """
 
     def __init__(
-        self,
-        out_dir: str | os.PathLike[str],
-        formats: str | Iterable[str] = "ply,poses",
-        conf_threshold: float | str | None = None,
-        options: Mapping[str, Mapping[str, Any]] | None = None,
-        settings: Mapping[str, Any] | None = None,
-        save_every: int = 0,
+        self, export: StreamingExport, settings: Mapping[str, Any] | None = None, save_every: int = 0
     ) -> None:
         if save_every < 0:
             raise ValueError(f"save_every must be >= 0 (0: only when the run stops early), got {save_every}")
-        self.out_dir = check_output_dir(out_dir)
-        self.export = StreamingExport(self.out_dir, formats, conf_threshold, options=options)
+        self.out_dir = check_output_dir(export.out_dir)
+        self.export = export
         self.settings = dict(settings or {})
         self.save_every = save_every
         self.state_path = self.export.store.directory / RUN_STATE_FILENAME

@@ -6,7 +6,7 @@ official checkpoints (VGGT-1B ``model.pt`` / ``model.safetensors``, VGGT-1B-Comm
 ``checkpoints.pth``) share one layout; they differ only in whether the network was trained frame-causal.
 
 Where a checkpoint is and reading it live in `checkpoints` (`resolve_checkpoint_file`, the one resolution that
-`convert_official_checkpoint` and `streamcache_vggt.loading.load_model` share). This module is not part of the hub
+`convert_official_checkpoint` and `streamcache_vggt.hub.loading.load_model` share). This module is not part of the hub
 core: nothing the registered classes import imports it.
 """
 
