@@ -104,6 +104,10 @@ class FrameSource:
         count = max(0, -(-(total - self.start) // self.stride))  # ceil((total - start) / stride), >= 0
         return count if self.max_frames is None else min(count, self.max_frames)
 
+    def request_stop(self) -> None:
+        """End an iteration that may be waiting for its next frame (a live source), from any thread or a signal
+        handler. A file source reads its next frame without waiting: the consumer's stop is enough, nothing to do."""
+
     def after(self, index: int, done: int) -> FrameSource | None:
         """The rest of this selection once ``done`` frames were taken, the last at source index ``index``.
 
@@ -125,6 +129,9 @@ class _FramesAfter(FrameSource):
         self.index = index
         self.done = done
         self.on_error = getattr(source, "on_error", "raise")
+
+    def request_stop(self) -> None:
+        self.source.request_stop()
 
     @property
     def num_frames(self) -> int | None:

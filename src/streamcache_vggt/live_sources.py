@@ -39,7 +39,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -482,6 +482,10 @@ class PushedFrameSource(FrameSource):
             self._queue.close()
             self._stop.set()
 
+    def request_stop(self) -> None:
+        """End the stream from any thread (the consumer stops): as `close`, ended by ``"stopped"``."""
+        self.close("stopped")
+
     def after(self, index: int, done: int) -> FrameSource | None:
         raise ValueError("a pushed frame source cannot be resumed")
 
@@ -565,11 +569,6 @@ def open_source(
     return open_frame_source(spec, stride=stride, start=start, max_frames=max_frames, on_error=on_error)
 
 
-def stop_callback(source: FrameSource) -> Callable[[], None] | None:
-    """What ends ``source`` early from a signal handler (live sources only)."""
-    return source.request_stop if isinstance(source, LiveFrameSource) else None
-
-
 __all__ = [
     "CAPTURE_FORMATS",
     "DEFAULT_START_TIMEOUT",
@@ -581,6 +580,5 @@ __all__ = [
     "is_live_source",
     "open_source",
     "progress_fields",
-    "stop_callback",
     "summary_line",
 ]

@@ -15,7 +15,7 @@ from typing import Any
 
 from .inputs import InputError, user_message
 from .live import LiveRun
-from .runner import EXPORT_FILES, LAYER_TABLE_HEADERS, RunOptions
+from .runner import LAYER_TABLE_HEADERS, OFFERED_FORMATS, RunOptions
 
 #: Seconds between two camera frames sent by the browser (10 frames per second at most).
 STREAM_EVERY = 0.1
@@ -60,7 +60,7 @@ def download_updates(gr, exports: dict) -> list:
     """The download buttons' updates for a finished run's exports (upload and live runs alike)."""
     return [
         gr.update(value=str(exports[name]), visible=True) if name in exports else gr.update(value=None, visible=False)
-        for name in EXPORT_FILES
+        for name in OFFERED_FORMATS
     ]
 
 

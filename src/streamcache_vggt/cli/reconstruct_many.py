@@ -12,18 +12,22 @@ from __future__ import annotations
 
 import argparse
 import copy
-import io
 import json
 import os
 import re
 import sys
 import time
 from collections.abc import Callable
-from contextlib import redirect_stderr
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..frame_sources import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, natural_sort_key
+
+if TYPE_CHECKING:
+    from ..exports.run import RunOutcome
+
+#: Reconstructs one input (``reconstruct._run``): its exit status and its run's outcome (frames, time, peak cache).
+RunOne = Callable[[argparse.Namespace], "tuple[int, RunOutcome]"]
 
 SUMMARY_JSON = "summary.json"
 SUMMARY_MARKDOWN = "summary.md"
@@ -103,59 +107,52 @@ def output_names(inputs: list[str]) -> list[str]:
     return names
 
 
-def _status(code: int, report: dict[str, Any]) -> str:
+def _status(code: int, error: str | None) -> str:
     if code == 0:
         return "ok"
     if code == EXIT_INTERRUPTED:
         return "interrupted"
-    return "failed: " + (report.get("error") or f"exit status {code}")
+    return "failed: " + (error or f"exit status {code}")
 
 
-def _run_one(args: argparse.Namespace, run_one: Callable[..., int], spec: str, out: Path, device: str) -> dict:
+def _outcome_error(outcome: RunOutcome) -> str | None:
+    """Why a finished run is not ok: its failed exports and the bad frame that ended it (``None``: nothing)."""
+    errors = [f"the {name} export failed: {message}" for name, message in outcome.failures.items()]
+    if outcome.error is not None:
+        errors.append(str(outcome.error))
+    return "; ".join(errors) or None
+
+
+def _run_one(args: argparse.Namespace, run_one: RunOne, spec: str, out: Path, device: str) -> dict[str, Any]:
     """One video as ``reconstruct SPEC --out OUT`` would run it; never raises (a failure is its status)."""
     video_args = copy.copy(args)
     video_args.input, video_args.more_inputs, video_args.out, video_args.device = spec, [], str(out), device
-    if args.resume and not (out / "frame_store" / "run.json").is_file():
+    from ..exports.frame_store import FRAMES_DIRNAME
+    from ..exports.run import RUN_STATE_FILENAME
+
+    if args.resume and not (out / FRAMES_DIRNAME / RUN_STATE_FILENAME).is_file():
         video_args.resume = False  # not started by the interrupted run: start it now
-    report: dict[str, Any] = {}
     started = time.perf_counter()
-    errors = io.StringIO()
     try:
-        with redirect_stderr(_Tee(errors, sys.stderr)):
-            code = run_one(video_args, report=report)
+        code, outcome = run_one(video_args)
     except (ValueError, OSError, ImportError, RuntimeError) as error:  # bad input, unreadable video, failed model
-        code, report["error"] = 2, str(error)
         print(f"streamcache-vggt reconstruct: error: {spec}: {error}", file=sys.stderr)
-    if code not in (0, EXIT_INTERRUPTED) and not report.get("error"):
-        lines = [line for line in errors.getvalue().splitlines() if "error:" in line]
-        report["error"] = lines[-1].split("error:", 1)[1].strip() if lines else None
+        frames, seconds, peak_cache_bytes = 0, time.perf_counter() - started, 0
+        status = _status(2, str(error))
+    else:
+        frames, seconds, peak_cache_bytes = outcome.frames, outcome.seconds, outcome.peak_cache_bytes
+        status = _status(code, _outcome_error(outcome))
     return {
         "input": spec,
         "output": out.name,
-        "frames": report.get("frames", 0),
-        "seconds": round(report.get("seconds", time.perf_counter() - started), 3),
-        "peak_cache_bytes": report.get("peak_cache_bytes", 0),
-        "status": _status(code, report),
+        "frames": frames,
+        "seconds": round(seconds, 3),
+        "peak_cache_bytes": peak_cache_bytes,
+        "status": status,
     }
 
 
-class _Tee(io.TextIOBase):
-    """Writes to two text streams (the error lines of a video are kept for its status and still printed)."""
-
-    def __init__(self, *streams: Any) -> None:
-        self.streams = streams
-
-    def write(self, text: str) -> int:
-        for stream in self.streams:
-            stream.write(text)
-        return len(text)
-
-    def flush(self) -> None:
-        for stream in self.streams:
-            stream.flush()
-
-
-def run_many(args: argparse.Namespace, inputs: list[str], run_one: Callable[..., int]) -> int:
+def run_many(args: argparse.Namespace, inputs: list[str], run_one: RunOne) -> int:
     """Reconstruct ``inputs`` (sharded over the launched processes) and write the summary; the exit status."""
     from ..eval.distributed import gather, process_state
 
