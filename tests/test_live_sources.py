@@ -25,8 +25,10 @@ from streamcache_vggt import StreamingReconstructionPipeline
 from streamcache_vggt.cli.main import main
 from streamcache_vggt.eval.scene_renderer import make_sequence
 from streamcache_vggt.eval.synthetic_stream import send_stream
+from streamcache_vggt.exports import StreamingExport
+from streamcache_vggt.exports.run import ReconstructionRun
 from streamcache_vggt.frame_sources import open_frame_source
-from streamcache_vggt.live_sources import LiveFrameSource, is_live_source, open_source
+from streamcache_vggt.live_sources import LiveFrameSource, PushedFrameSource, is_live_source, open_source
 
 NUM_FRAMES = 24
 FPS = 30.0
@@ -276,6 +278,30 @@ def test_request_stop_ends_the_iteration(frames, writers):
             source.request_stop()
     assert len(seen) < NUM_FRAMES and source.stats.ended_by == "stopped"
     assert seen[:3] == [0, 1, 2]
+
+
+def test_run_request_stop_ends_a_source_waiting_for_frames_and_keeps_the_run_resumable(
+    single_thread, tiny_model, frames, tmp_path
+):
+    # Two frames, then the camera sends nothing: the run waits in the source until its stop ends that wait (the
+    # stall timeout is only a safety net: it would end the run as "stalled", 20 s later).
+    source = PushedFrameSource(name="camera", realtime=False, queue_size=4, stall_timeout=20.0)
+    for image in frames[:2]:
+        source.push(Image.fromarray(image))
+    run = ReconstructionRun(StreamingExport(tmp_path / "out", "poses"))
+    run.open()
+    run.begin(tiny_model, source, compressor="none")
+    streamed = 0
+    for _ in run.stream():
+        streamed += 1
+        if streamed == 2:
+            stopped_at = time.perf_counter()
+            threading.Timer(0.3, run.request_stop).start()  # e.g. Ctrl-C while the run waits for frame 3
+    waited = time.perf_counter() - stopped_at
+    outcome = run.finish()
+    assert (outcome.frames, outcome.streamed, outcome.complete) == (2, 2, False)
+    assert source.stats.ended_by == "stopped" and waited < 10.0
+    assert json.loads((tmp_path / "out" / "frame_store" / "run.json").read_text())["complete"] is False
 
 
 def test_no_first_frame_is_a_clear_error():
