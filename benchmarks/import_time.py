@@ -1,10 +1,11 @@
-"""Import cost of ``import streamcache_vggt`` and ``streamcache-vggt --help``, against transformers' modeling code.
+"""Import cost of ``import streamcache_vggt`` and ``streamcache-vggt --help``, against ``import torch, transformers``.
 
 Each command runs ``--repeats`` times in a fresh interpreter, the commands interleaved (round robin) so that machine
 load hits them alike; the table gives the median and minimum wall time of the whole process (interpreter start-up
-included), its peak RSS, and the ratio of medians to ``import transformers.modeling_utils`` measured in the same
-run. ``--baseline-src DIR`` adds the same two package rows for another checkout's ``src`` folder (e.g. an older
-commit exported with ``git archive``), imported through ``PYTHONPATH``.
+included), its median CPU time (user + system, steadier than the wall clock on a busy machine), its peak RSS, and
+the ratio of CPU medians to ``import torch, transformers`` measured in the same run (issue 21 asks for <= 1.3).
+``--baseline-src DIR`` adds the same two package rows for another checkout's ``src`` folder (e.g. an older commit
+exported with ``git archive``), imported through ``PYTHONPATH``.
 
     python benchmarks/import_time.py --repeats 7 --baseline-src /tmp/base/src
 """
@@ -18,13 +19,18 @@ import subprocess
 import sys
 import time
 
-REPORT_RSS = "import resource, sys; sys.stdout.write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))"
+REPORT_USAGE = (
+    "import resource, sys; usage = resource.getrusage(resource.RUSAGE_SELF); "
+    "sys.stdout.write(f'{usage.ru_maxrss} {usage.ru_utime + usage.ru_stime}')"
+)
+REFERENCE = "import torch, transformers"
 HELP = "from streamcache_vggt.cli.main import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
 
 
 def commands(baseline_src: str | None) -> dict[str, tuple[str, dict[str, str]]]:
     """Row label -> (``python -c`` script, extra environment)."""
     table = {
+        REFERENCE: (REFERENCE, {}),
         "import transformers.modeling_utils": ("import transformers.modeling_utils", {}),
         "import streamcache_vggt": ("import streamcache_vggt", {}),
         "streamcache-vggt --help": (HELP, {}),
@@ -36,16 +42,16 @@ def commands(baseline_src: str | None) -> dict[str, tuple[str, dict[str, str]]]:
     return table
 
 
-def run_once(script: str, extra_env: dict[str, str]) -> tuple[float, int]:
-    """Wall seconds of one fresh interpreter running ``script``, and its peak RSS in bytes."""
+def run_once(script: str, extra_env: dict[str, str]) -> tuple[float, float, int]:
+    """Wall seconds and CPU seconds of one fresh interpreter running ``script``, and its peak RSS in bytes."""
     env = {**os.environ, **extra_env}
     start = time.perf_counter()
     result = subprocess.run(
-        [sys.executable, "-c", f"{script}\n{REPORT_RSS}"], env=env, capture_output=True, text=True, check=True
+        [sys.executable, "-c", f"{script}\n{REPORT_USAGE}"], env=env, capture_output=True, text=True, check=True
     )
     elapsed = time.perf_counter() - start
-    peak_kib = int(result.stdout.strip().splitlines()[-1])
-    return elapsed, peak_kib * 1024
+    peak_kib, cpu = result.stdout.strip().splitlines()[-1].split()
+    return elapsed, float(cpu), int(peak_kib) * 1024
 
 
 def main() -> None:
@@ -55,22 +61,24 @@ def main() -> None:
     args = parser.parse_args()
     table = commands(args.baseline_src)
     times: dict[str, list[float]] = {label: [] for label in table}
+    cpu_times: dict[str, list[float]] = {label: [] for label in table}
     peaks: dict[str, list[int]] = {label: [] for label in table}
     for _ in range(args.repeats):
         for label, (script, env) in table.items():
-            elapsed, peak = run_once(script, env)
+            elapsed, cpu, peak = run_once(script, env)
             times[label].append(elapsed)
+            cpu_times[label].append(cpu)
             peaks[label].append(peak)
-    reference = statistics.median(times["import transformers.modeling_utils"])
+    reference = statistics.median(cpu_times[REFERENCE])
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"{args.repeats} fresh processes per row, interleaved; load average {load:.1f}, {os.cpu_count()} CPUs\n")
-    print("| command | median s | min s | peak RSS MB | median / modeling_utils |")
-    print("|---|---:|---:|---:|---:|")
+    print("| command | median s | min s | CPU median s | peak RSS MB | CPU / `import torch, transformers` |")
+    print("|---|---:|---:|---:|---:|---:|")
     for label in table:
-        median = statistics.median(times[label])
+        cpu = statistics.median(cpu_times[label])
         print(
-            f"| `{label}` | {median:.2f} | {min(times[label]):.2f} | {statistics.median(peaks[label]) / 2**20:.0f} "
-            f"| {median / reference:.2f} |"
+            f"| `{label}` | {statistics.median(times[label]):.2f} | {min(times[label]):.2f} | {cpu:.2f} "
+            f"| {statistics.median(peaks[label]) / 2**20:.0f} | {cpu / reference:.2f} |"
         )
 
 

@@ -31,6 +31,13 @@ HEAVY_PREFIXES = (
     "streamcache_vggt.eval",
     "streamcache_vggt.exports",
     "streamcache_vggt.visualization",
+    # Only training, evaluation, exports or the model itself need these (issue 21: the import costs about what
+    # `import torch, transformers` costs); transformers' modeling code loads scipy through its losses.
+    "transformers.modeling_utils",
+    "streamcache_vggt.modeling_streamvggt",
+    "streamcache_vggt.loss_vggt",
+    "streamcache_vggt.training",
+    "scipy",
     "av",
     "open3d",
     "pycolmap",
@@ -48,12 +55,13 @@ CHECK_SCRIPT = textwrap.dedent(
     report = {}
     import streamcache_vggt
     report["after_import"] = loaded()
-    from transformers import AutoConfig, AutoModel
-    report["auto_config"] = AutoConfig.for_model("streamvggt").__class__.__name__
-    report["auto_model"] = AutoModel._model_mapping[streamcache_vggt.StreamVGGTConfig].__name__
     from streamcache_vggt.cli.main import build_parser
     build_parser().format_help()
     report["after_cli_help"] = loaded()
+    from transformers import AutoConfig, AutoModel
+    report["auto_config"] = AutoConfig.for_model("streamvggt").__class__.__name__
+    # Importing AutoModel imports the model (a post-import hook) and registers it.
+    report["auto_model"] = AutoModel._model_mapping[streamcache_vggt.StreamVGGTConfig].__name__
     # The pipeline module first: it imports transformers.pipelines itself, the registration waits for it.
     from streamcache_vggt.pipeline_streamvggt import StreamingReconstructionPipeline
     from transformers.pipelines import PIPELINE_REGISTRY

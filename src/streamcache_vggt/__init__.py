@@ -1,11 +1,12 @@
 """StreamCacheVGGT: streaming 3D reconstruction with VGGT / StreamVGGT under a constant-memory KV cache.
 
-Importing the package registers the config and the model with transformers' Auto classes, and arranges for the
-image processor (`AutoImageProcessor`) and the ``"streaming-3d-reconstruction"`` pipeline task (`pipeline(...)`) to
-be registered as soon as transformers' image-processing / pipeline modules are imported (see `import_hooks`): the
-import stays as cheap as transformers' modeling code, and ``pipeline("streaming-3d-reconstruction", ...)`` works
-after ``import streamcache_vggt``. Every other public name is imported on first use, from the module listed in
-`_LAZY_EXPORTS`.
+Importing the package registers the config with `AutoConfig`, and arranges for the model (`AutoModel`), the image
+processor (`AutoImageProcessor`) and the ``"streaming-3d-reconstruction"`` pipeline task (`pipeline(...)`) to be
+registered as soon as transformers' auto-modeling / image-processing / pipeline modules are imported (see
+`import_hooks`): the import costs about what ``import torch, transformers`` costs (transformers' modeling code,
+which loads scipy through its losses, is imported when a model is first used), and ``AutoModel.from_pretrained``
+and ``pipeline("streaming-3d-reconstruction", ...)`` work after ``import streamcache_vggt``. Every other public name
+(`StreamVGGTModel` included) is imported on first use, from the module listed in `_LAZY_EXPORTS`.
 """
 
 from __future__ import annotations
@@ -15,11 +16,10 @@ from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
-from transformers import AutoConfig, AutoModel
+from transformers import AutoConfig
 
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 from .import_hooks import POST_IMPORT_HOOKS
-from .modeling_streamvggt import StreamVGGTModel
 
 __version__ = "0.1.0"
 
@@ -32,6 +32,7 @@ _LAZY_EXPORTS = {
     "STREAMING_RECONSTRUCTION_TASK": "pipeline_streamvggt",
     "StreamVGGTCache": "cache_streamvggt",
     "StreamVGGTImageProcessor": "image_processing_streamvggt",
+    "StreamVGGTModel": "modeling_streamvggt",
     "StreamVGGTOutput": "outputs",
     "StreamVGGTPreTrainedModel": "modeling_streamvggt",
     "StreamVGGTSession": "stream_session",
@@ -55,7 +56,7 @@ if TYPE_CHECKING:
         pose_encoding_to_extrinsics_intrinsics,
     )
     from .image_processing_streamvggt import StreamVGGTImageProcessor
-    from .modeling_streamvggt import StreamVGGTPreTrainedModel
+    from .modeling_streamvggt import StreamVGGTModel, StreamVGGTPreTrainedModel
     from .outputs import StreamVGGTOutput
     from .pipeline_streamvggt import STREAMING_RECONSTRUCTION_TASK, StreamingReconstructionPipeline
     from .stream_session import StreamVGGTSession
@@ -74,6 +75,12 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY_EXPORTS))
 
 
+def _register_model(module: ModuleType) -> None:
+    from transformers import AutoModel
+
+    AutoModel.register(StreamVGGTConfig, module.StreamVGGTModel, exist_ok=True)
+
+
 def _register_image_processor(module: ModuleType) -> None:
     from transformers import AutoImageProcessor
 
@@ -85,16 +92,21 @@ def _register_image_processor(module: ModuleType) -> None:
 def _register_pipeline(module: ModuleType) -> None:
     # Import-time registration needs the package imported; `hub_export.export_for_hub` also writes
     # `custom_pipelines` into the saved config so that `pipeline(..., trust_remote_code=True)` works without it.
+    from transformers import AutoModel
     from transformers.pipelines import PIPELINE_REGISTRY
 
     PIPELINE_REGISTRY.register_pipeline(
-        module.STREAMING_RECONSTRUCTION_TASK, pipeline_class=module.StreamingReconstructionPipeline, pt_model=AutoModel
+        module.STREAMING_RECONSTRUCTION_TASK,
+        pipeline_class=module.StreamingReconstructionPipeline,
+        pt_model=AutoModel,
     )
 
 
 AutoConfig.register(StreamVGGTConfig.model_type, StreamVGGTConfig, exist_ok=True)
 AutoConfig.register(StreamCacheConfig.model_type, StreamCacheConfig, exist_ok=True)
-AutoModel.register(StreamVGGTConfig, StreamVGGTModel, exist_ok=True)
+POST_IMPORT_HOOKS.when_imported(
+    "transformers.models.auto.modeling_auto", f"{__name__}.modeling_streamvggt", _register_model
+)
 POST_IMPORT_HOOKS.when_imported(
     "transformers.models.auto.image_processing_auto",
     f"{__name__}.image_processing_streamvggt",
