@@ -11,7 +11,7 @@ import argparse
 import os
 import sys
 
-from .arguments import add_device_arguments
+from .arguments import add_device_arguments, add_threads_argument
 
 HELP = "serve the Gradio web demo (upload a video, watch the point cloud and the cache grow, download the exports)"
 DEFAULT_MODEL = "demo"
@@ -28,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=7860, help="port (default 7860)")
     parser.add_argument("--share", action="store_true", help="also open a public gradio.live link (needs internet)")
     add_device_arguments(parser)
+    add_threads_argument(parser)
     parser.add_argument("--max-frames", type=int, default=300, help="largest 'max frames' a user can choose (300)")
     parser.add_argument(
         "--max-concurrent-runs", type=int, default=1, help="runs using the model at once (default 1; others wait)"

@@ -37,6 +37,25 @@ def add_device_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_threads_argument(parser: argparse.ArgumentParser) -> None:
+    """``--threads N``: torch's intra-op CPU threads for the commands that run the model (`cli.main` applies it)."""
+    parser.add_argument(
+        "--threads",
+        type=positive_int,
+        help="CPU threads for torch's operators (default: torch's, one per core); on a busy machine 1 is often much "
+        "faster (docs/performance.md)",
+    )
+
+
+def apply_threads(args: argparse.Namespace) -> None:
+    """Set torch's intra-op threads from ``--threads`` (if the command has it and it was given)."""
+    threads = getattr(args, "threads", None)
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
 def load_config_argument(value: str | None, flag: str = "--config") -> dict[str, Any] | None:
     """The `StreamVGGTConfig` fields given as a JSON file or an inline JSON object, checked.
 

@@ -15,6 +15,8 @@ import sys
 import time
 from pathlib import Path
 
+from .arguments import add_threads_argument
+
 HELP = "render a held-out synthetic room, reconstruct it with the demo model (offline) and compare with GT"
 DEFAULT_EXPORTS = "ply,poses,depth"
 # The demo's default scene: a held-out seed (training scenes use seeds below `HELD_OUT_SEED_BASE`).
@@ -30,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget", type=int, help="cache budget in tokens (default: the model's)")
     parser.add_argument("--export", default=DEFAULT_EXPORTS, help=f"export formats (default {DEFAULT_EXPORTS})")
     parser.add_argument("--device", default="cpu", help="cpu (default), cuda:0, ...")
+    add_threads_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 

@@ -11,7 +11,7 @@ import json
 import sys
 from typing import Any
 
-from .arguments import positive_int
+from .arguments import add_threads_argument, positive_int
 
 HELP = "evaluate a model on a benchmark dataset (7scenes, nrgbd, eth3d, bonn, kitti, tum, synthetic)"
 
@@ -66,6 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--recon-backend", choices=("open3d", "numpy"), default="open3d", help="ICP / normals")
     parser.add_argument("--depth-alignment", choices=("scale", "scale&shift", "metric"), default="scale")
     parser.add_argument("--device", help="override the accelerate device (single-process runs)")
+    add_threads_argument(parser)
     parser.add_argument("--dtype", default="float32", help="weights dtype: float32, bfloat16, float16")
     parser.add_argument("--overwrite", action="store_true", help="re-evaluate sequences already in the output")
 

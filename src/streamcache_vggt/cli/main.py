@@ -12,6 +12,8 @@ import logging
 import sys
 import traceback
 
+from .arguments import apply_threads
+
 # subcommand -> module in this package exposing ``add_arguments(parser)`` and ``run(args) -> int``.
 SUBCOMMANDS = {
     "convert": "convert",
@@ -60,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     _configure_logging(args.verbose)
     try:
+        apply_threads(args)
         return int(args._run(args) or 0)
     except USER_ERRORS as error:
         if args.debug:

@@ -21,7 +21,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from .arguments import add_device_arguments, positive_int
+from .arguments import add_device_arguments, add_threads_argument, positive_int
 
 HELP = "stream a video / image folder through a (Stream)VGGT model and export point clouds, cameras and depth"
 DEFAULT_EXPORTS = "ply,poses"
@@ -74,6 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
     add_device_arguments(parser)
+    add_threads_argument(parser)
     parser.add_argument(
         "--conf-threshold",
         default="50%",

@@ -16,6 +16,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from .arguments import add_threads_argument
+
 HELP = "train a model (synthetic scenes or an RGB-D dataset; ground truth or distillation) on transformers' Trainer"
 
 logger = logging.getLogger(__name__)
@@ -78,6 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument("--save-total-limit", type=int, help="keep at most this many checkpoints")
     run.add_argument("--resume", action="store_true", help="resume from the last checkpoint in --out")
     run.add_argument("--device", help="cpu, cuda, ... (default: what accelerate picks)")
+    add_threads_argument(run)
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
