@@ -642,3 +642,28 @@ def test_the_hub_core_does_not_import_the_app():
                 or module.startswith((".app", "gradio", "streamcache_vggt.app"))
             ]
     assert "modeling_streamvggt.py" in hub_code_files() and offenders == []
+
+
+# -- defaults for a newcomer --------------------------------------------------------------------------------------------
+
+
+def _demo_checkbox_and_budget_info(model, tmp_path):
+    import gradio as gr
+
+    from streamcache_vggt.app import build_app
+
+    blocks = build_app(model, work_dir=tmp_path, delete_cache=None)
+    checkboxes = [block for block in blocks.blocks.values() if isinstance(block, gr.Checkbox)]
+    numbers = [block for block in blocks.blocks.values() if isinstance(block, gr.Number)]
+    assert len(checkboxes) == 1 and len(numbers) == 1
+    return checkboxes[0].value, numbers[0].value, numbers[0].info
+
+
+def test_the_demo_sequence_starts_ticked_with_the_demo_model_only(model, tmp_path):
+    from streamcache_vggt.loading import load_model
+
+    ticked, budget, info = _demo_checkbox_and_budget_info(load_model("demo"), tmp_path / "demo")
+    assert ticked is True and budget == 1280
+    assert "1,280 tokens, 320 per global layer" in info and "200,000" in info
+    ticked, budget, _ = _demo_checkbox_and_budget_info(model, tmp_path / "tiny")
+    assert ticked is False and budget == model.config.cache_config.budget

@@ -10,9 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 import streamcache_vggt
+from streamcache_vggt import StreamVGGTModel
 from streamcache_vggt.loading import resolve_model_source
 
 DEMO = Path(streamcache_vggt.DEMO_MODEL)
@@ -83,3 +85,27 @@ def test_demo_command_reports_bad_input(capsys) -> None:
 
     assert main(["demo", "--out", "unused", "--frames", "1"]) == 2
     assert "error: --frames must be >= 2" in capsys.readouterr().err
+
+
+def test_the_demo_models_default_budget_compresses_a_32_frame_stream():
+    """Issue 21: the shipped config carries a budget sized to the model, so the defaults show the compressor."""
+    model = StreamVGGTModel.from_pretrained(streamcache_vggt.DEMO_MODEL).eval()
+    cache_config = model.config.cache_config
+    assert (cache_config.budget, cache_config.compressor, cache_config.budget_allocation) == (1280, "hybrid", "dynamic")
+    frames = torch.rand(32, 1, 3, 70, 98, generator=torch.Generator().manual_seed(0))
+    merged = evicted = 0
+    with torch.no_grad():
+        for index, output in enumerate(model.stream(iter(frames))):
+            stats = output.cache.last_stats
+            merged += sum(layer.merged for layer in stats)
+            evicted += sum(layer.evicted for layer in stats)
+            stored = output.cache.stored_tokens()
+            if index < 8:  # 8 frames of 40 tokens fill the 320 tokens of a layer
+                assert stored == [40 * (index + 1)] * 4 and merged == evicted == 0
+    cache = output.cache
+    assert cache.tokens_per_frame == 40 and cache.frames_seen == 32
+    assert sum(cache.stored_tokens()) <= 1280 and min(cache.stored_tokens()) >= 89  # within budget, above the floor
+    # 4 layers x (32 - 8) frames x 40 tokens left the layers, 15 % of them merged (hybrid's merge_ratio), give or take
+    # the per-layer rounding and the dynamic split's moving budgets.
+    assert merged + evicted == 4 * 32 * 40 - sum(cache.stored_tokens())
+    assert 0.10 < merged / (merged + evicted) < 0.20

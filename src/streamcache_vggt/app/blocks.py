@@ -78,6 +78,17 @@ class RunGuard:
             return session in self._sessions
 
 
+def is_demo_model(model) -> bool:
+    """Whether ``model`` was loaded from the bundled demo model's folder (`streamcache_vggt.DEMO_MODEL`)."""
+    from .. import DEMO_MODEL
+
+    location = getattr(model, "name_or_path", "") or getattr(model.config, "_name_or_path", "")
+    try:
+        return bool(location) and Path(location).resolve() == Path(DEMO_MODEL).resolve()
+    except OSError:  # a Hub id or an unreadable path: not the bundled folder
+        return False
+
+
 def _parse_options(
     model_config,
     compressor: str | None,
@@ -124,6 +135,7 @@ def build_app(
     preview_max_points: int = 100_000,
     max_concurrent_runs: int = 1,
     demo_sequence: bool = True,
+    demo_sequence_selected: bool | None = None,
     work_dir: str | os.PathLike[str] | None = None,
     delete_cache: tuple[int, int] | None = (3600, 3600),
 ):
@@ -149,6 +161,9 @@ def build_app(
         Runs that may use the model at the same time (other sessions wait, with a message); one run per session.
     demo_sequence : bool
         Offer the bundled synthetic demo sequence (rendered on first use) as an input.
+    demo_sequence_selected : bool, optional
+        Whether the demo sequence starts ticked; default: when ``model`` is the bundled demo model (whose config
+        carries a budget sized for it, so Reconstruct at once shows the compressor at work).
     work_dir : str or Path, optional
         Where runs write their temporary files (one folder per run, removed when the run ends); default a new
         folder in the system's temporary directory, removed at exit. Gradio serves files from the temporary
@@ -174,6 +189,7 @@ def build_app(
         )
     config = model.config
     patch = int(config.patch_size)
+    demo_selected = is_demo_model(model) if demo_sequence_selected is None else demo_sequence_selected
     guard = RunGuard(max_concurrent_runs)
     if work_dir is None:
         work_root = Path(tempfile.mkdtemp(prefix="streamcache-vggt-app-"))
@@ -196,7 +212,7 @@ def build_app(
                 uploads = gr.File(label="Video or images", file_count="multiple")
                 use_demo = gr.Checkbox(
                     label=f"Use the demo sequence instead ({DEMO_SEQUENCE_FRAMES} rendered frames of a synthetic room)",
-                    value=False,
+                    value=demo_sequence and demo_selected,
                     visible=demo_sequence,
                 )
                 with gr.Group():
@@ -211,6 +227,10 @@ def build_app(
                         precision=0,
                         minimum=0,
                         label="Budget (tokens, summed over the global layers; 0: the model's)",
+                        info=f"the model's default is {config.cache_config.budget:,} tokens, "
+                        f"{config.cache_config.budget // max(int(config.depth), 1):,} per global layer; the stream "
+                        "is compressed once a layer holds more (the demo model's is a few frames, the big "
+                        "checkpoints keep the paper's 200,000, about 8 frames of 518x392 per layer)",
                     )
                     stride = gr.Slider(1, 30, value=1, step=1, label="Stride (use every N-th frame)")
                     max_frames = gr.Slider(1, max_frames_limit, value=default_max_frames, step=1, label="Max frames")
