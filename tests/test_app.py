@@ -644,7 +644,7 @@ def test_the_hub_core_does_not_import_the_app():
     assert "modeling_streamvggt.py" in hub_code_files() and offenders == []
 
 
-# -- defaults for a newcomer --------------------------------------------------------------------------------------------
+# -- defaults for a newcomer ------------------------------------------------------------------------------------------
 
 
 def _demo_checkbox_and_budget_info(model, tmp_path):

@@ -37,7 +37,7 @@ def add_device_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def add_threads_argument(parser: argparse.ArgumentParser) -> None:
+def add_threads_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
     """``--threads N``: torch's intra-op CPU threads for the commands that run the model (`cli.main` applies it)."""
     parser.add_argument(
         "--threads",
