@@ -714,14 +714,15 @@ def test_memory_stops_growing_once_the_budget_is_reached(tiny_model, compressor)
     assert first_full < case.frames - 10
     plateau = {rec.memory for rec in run.records[first_full:]}
     assert len(plateau) == 1, f"cache bytes kept changing after frame {first_full}: {sorted(plateau)}"
-    # Stronger since the buffers are exact-size (issue 14): allocated once on the first frame at B_l + P slots per
-    # layer and camera budget + 1 entries per camera cache, they never change at all.
-    assert {rec.memory for rec in run.records} == plateau
+    # The plateau is exact (issues 14 and 21): B_l + P slots per layer and camera budget + 1 entries per camera
+    # cache; before it the eager buffers grow toward it and never shrink (uniform budgets do not move).
     layer, camera = run.cache.layers[0], run.cache.camera.storage
     expected = L * (layer_budget + P) * layer.bytes_per_slot() + NUM_CAMERA_CACHES * (camera_budget + 1) * (
         camera.bytes_per_slot()
     )
-    assert run.records[0].memory == expected
+    assert plateau == {expected}
+    growth = [rec.memory for rec in run.records[: first_full + 1]]
+    assert growth == sorted(growth) and growth[0] < expected
 
 
 def test_streams_in_a_batch_are_independent_at_the_minimum_camera_budget(tiny_model, fixture_inputs):

@@ -1,5 +1,6 @@
-"""The cache side of performance (issue 14): exact-size buffers, a sync-free streaming step, static shapes under
-`torch.compile`, and reduced-precision K/V under autocast — on the fixture model.
+"""The cache side of performance (issues 14 and 21): buffers that hold what is stored (eager growth, static
+reservation), a sync-free streaming step, static shapes under `torch.compile`, and reduced-precision K/V under
+autocast — on the fixture model.
 
 Numbers: frames 42x56, P = 17 tokens per frame, 4 global layers of width 64 (fp32 K + V: 512 bytes per token),
 16 camera caches of width 128 (1024 bytes per token), 17 bytes of metadata per stored token (`TokenMeta`).
@@ -69,45 +70,87 @@ def largest_dynamic_share(budget: int, floor: int, beta: float = 0.5, temperatur
 
 
 # ------------------------------------------------------------------------------------------------------------------
-# 1. exact-size buffers
+# 1. buffer sizes: exact numbers for every compressor x allocation x eager / static (compiled)
 # ------------------------------------------------------------------------------------------------------------------
+
+
+def _capacity_records(model, stream, static: bool = False, **opts) -> list[tuple]:
+    """Per frame: (global capacities, camera capacity, bytes, stored tokens, budgets, buffer addresses)."""
+    session = model.new_session(**opts)
+    session.cache.static_shapes = static  # what compile=True selects, here without compiling
+    seen = []
+    for output in model.stream([stream[:, t] for t in range(FRAMES)], session=session):
+        cache = output.cache
+        buffers = [(layer.keys.data_ptr(), layer.values.data_ptr(), layer.meta.frame.data_ptr())
+                   for layer in [*cache.layers, cache.camera.storage]]
+        budgets = [s.budget for s in cache.last_stats]
+        seen.append((cache.capacity_tokens(), cache.camera.storage.capacity, cache.memory_bytes(),
+                     cache.stored_tokens(), budgets, buffers))
+    assert cache.stored_tokens() != [FRAMES * P] * L  # not vacuous: the budget was reached
+    return seen
+
+
+def _exact_bytes(capacities: list[int], camera_capacity: int) -> int:
+    """Keys, values and metadata of every slot (global layers, then the camera caches)."""
+    meta = TokenMeta.bytes_per_slot()
+    return sum(capacities) * (GLOBAL_KV_BYTES + meta) + NUM_CAMERA_CACHES * camera_capacity * (CAMERA_KV_BYTES + meta)
 
 
 @pytest.mark.parametrize("allocation", ["uniform", "dynamic"])
 @pytest.mark.parametrize("compressor", ["evict", "merge", "hybrid"])
-def test_bounded_buffers_are_allocated_once_at_their_final_capacity(tiny_model, stream, compressor, allocation):
+def test_static_buffers_are_allocated_once_at_their_final_capacity(tiny_model, stream, compressor, allocation):
+    """Compiled mode (static shapes): every buffer is allocated on the first frame at its largest size and never
+    changes, since no shape may depend on the frame index."""
     opts = options(compressor, allocation)
-    seen = []
-    for output in tiny_model.stream([stream[:, t] for t in range(FRAMES)], **opts):
-        cache = output.cache
-        buffers = [(layer.keys.data_ptr(), layer.values.data_ptr(), layer.meta.frame.data_ptr())
-                   for layer in [*cache.layers, cache.camera.storage]]
-        seen.append((cache.capacity_tokens(), cache.camera.storage.capacity, cache.memory_bytes(), buffers))
-    # allocated on the first frame, never grown or reallocated afterwards (same sizes, same memory)
-    assert all(record == seen[0] for record in seen), "a buffer changed after the first frame"
-    assert cache.stored_tokens() != [FRAMES * P] * L  # not vacuous: the budget was reached
-    floor = layer_floor(2)
+    seen = _capacity_records(tiny_model, stream, static=True, **opts)
+    frozen = [(capacities, camera, memory, buffers) for capacities, camera, memory, _, _, buffers in seen]
+    assert all(record == frozen[0] for record in frozen), "a buffer changed after the first frame"
     if allocation == "uniform":
-        expected_layer = opts["budget"] // L + P  # its budget plus one step of tokens
+        expected_layer = opts["budget"] // L + P  # its budget plus one step of tokens: 72
     else:
-        expected_layer = largest_dynamic_share(opts["budget"], floor) + P  # the largest possible share
-    expected_camera = opts["camera_budget"] // NUM_CAMERA_CACHES + 1
-    capacities, camera_capacity, memory, _ = seen[0]
-    assert capacities == [expected_layer] * L and camera_capacity == expected_camera
-    # the bytes are exactly the slots' keys, values and metadata ...
-    meta = TokenMeta.bytes_per_slot()
-    exact = L * expected_layer * (GLOBAL_KV_BYTES + meta) + NUM_CAMERA_CACHES * expected_camera * (
-        CAMERA_KV_BYTES + meta
-    )
-    assert memory == exact
-    # ... within 5% of the stored capacity times the key/value bytes per token
-    kv_only = L * expected_layer * GLOBAL_KV_BYTES + NUM_CAMERA_CACHES * expected_camera * CAMERA_KV_BYTES
-    assert memory <= 1.05 * kv_only
+        expected_layer = largest_dynamic_share(opts["budget"], layer_floor(2)) + P  # the largest possible share
+    assert expected_layer == {"uniform": 72, "dynamic": 88}[allocation]
+    capacities, camera_capacity, memory, _ = frozen[0]
+    assert capacities == [expected_layer] * L and camera_capacity == 6  # 5 entries per camera cache + one step
+    assert memory == _exact_bytes(capacities, camera_capacity)
+
+
+@pytest.mark.parametrize("compressor", ["evict", "merge", "hybrid"])
+def test_eager_uniform_buffers_grow_to_exactly_budget_plus_one_step(tiny_model, stream, compressor):
+    """Eager mode reserves what is used: 17 + 1 + 17 = 35 slots on the first frame (`grown_capacity`), then
+    51 + 5 + 17 = 73 capped at B_l + P = 72 on the third; camera caches 1 + 16 capped at 5 + 1 = 6. Exactly
+    budget + L * P slots in all, as before, but only from the third frame on."""
+    opts = options(compressor, "uniform")
+    seen = _capacity_records(tiny_model, stream, **opts)
+    assert [capacities for capacities, *_ in seen] == [[35] * L] * 2 + [[72] * L] * (FRAMES - 2)
+    assert {camera for _, camera, *_ in seen} == {6}
+    for capacities, camera, memory, *_ in seen:
+        assert memory == _exact_bytes(capacities, camera)
+    assert sum(seen[-1][0]) == opts["budget"] + L * P
+    # two allocations per global layer (frame 1, frame 3), never again: the addresses stay from frame 3 on
+    assert len({tuple(buffers) for *_, buffers in seen[2:]}) == 1
+
+
+@pytest.mark.parametrize("compressor", ["evict", "merge", "hybrid"])
+def test_eager_dynamic_buffers_stay_within_5_percent_of_budget_plus_one_step(tiny_model, stream, compressor):
+    """Eager mode, dynamic budgets: the layers share 5 % of budget + L * P as room for their moving budgets (a
+    layer whose budget fell keeps its buffer while the total fits, and is trimmed when it does not), so they hold
+    at most 1.05 x (budget + L * P) = 288 + 14 slots after every step — not the largest share the softmax could
+    give each layer (88 slots each, 352 in all here)."""
+    opts = options(compressor, "dynamic")
+    seen = _capacity_records(tiny_model, stream, **opts)
+    assert seen[0][0] == [35] * L  # the first frame: what it needs plus growth room
+    total = opts["budget"] + L * P
+    for frame, (capacities, camera, memory, stored, budgets, _) in enumerate(seen):
+        assert memory == _exact_bytes(capacities, camera) and camera == 6
+        assert all(tokens <= capacity <= 88 for tokens, capacity in zip(stored, capacities)), frame
+        assert sum(capacities) <= total + total // 20 == 302, (frame, capacities, budgets)
+    assert len({tuple(budgets) for *_, budgets, _ in seen}) > 2  # not vacuous: the budgets moved
 
 
 def test_exact_capacities_by_hand(tiny_model, stream):
-    """B_l = 55 plus one 17-token frame: 72 slots per layer (growing from two frames would have doubled 34 -> 68 ->
-    136), and 5 + 1 entries per camera cache (growth: 4 -> 8)."""
+    """B_l = 55 plus one 17-token frame: 72 slots per layer once three frames arrived, and 5 + 1 entries per camera
+    cache from the first frame on."""
     output = None
     for output in tiny_model.stream([stream[:, t] for t in range(FRAMES)], **options("hybrid")):
         pass
@@ -115,22 +158,36 @@ def test_exact_capacities_by_hand(tiny_model, stream):
     assert output.cache.capacity_tokens() == [55 + P] * L and output.cache.camera.storage.capacity == 6
 
 
-def test_unbounded_cache_keeps_geometric_growth(tiny_model, stream):
-    capacities = []
-    for output in tiny_model.stream([stream[:, t] for t in range(6)], compressor="none"):
-        capacities.append(output.cache.capacity_tokens()[0])
-        assert output.cache.stored_tokens() == [len(capacities) * P] * L
-    assert capacities == [2 * P, 2 * P, 4 * P, 4 * P, 8 * P, 8 * P]
+def test_unbounded_cache_grows_within_10_percent_of_its_tokens(tiny_model, stream):
+    """``compressor="none"``: a full buffer grows to needed + needed // 10 + P (17 -> 35, 51 -> 73, 85 -> 110, ...),
+    so the K/V bytes stay within 1.10 x the stored tokens' plus one frame, with a copy every few frames only."""
+    capacities, camera = [], []
+    frames = [stream[:, t % FRAMES] for t in range(30)]
+    for output in tiny_model.stream(frames, compressor="none"):
+        cache = output.cache
+        capacities.append(cache.capacity_tokens()[0])
+        camera.append(cache.camera.storage.capacity)
+        stored = len(capacities) * P
+        assert cache.stored_tokens() == [stored] * L
+        assert capacities[-1] <= 1.10 * stored + P
+    assert capacities[:6] == [35, 35, 73, 73, 110, 110]
+    # 30 frames: 11 allocations of each global layer (the first + 10 growth steps, every 2-4 frames), not 30
+    assert len(set(capacities)) == 11 and cache.layers[0].reallocations == 10
+    assert capacities[-4:] == [465, 540, 540, 540]  # frame 28 needs 476: 476 + 47 + 17
+    # camera caches: one entry per frame, grown by at least 16 entries (1 + 16 = 17, then 18 + 1 + 16 = 35)
+    assert camera[:18] == [17] * 17 + [35]
 
 
 def test_reset_sizes_the_next_stream_for_its_own_frames(tiny_model, stream):
     session = tiny_model.new_session(**options("evict"))
     with torch.no_grad():
         tiny_model(stream[:, :1], session=session)
-        first = session.cache.capacity_tokens()
+        first = [layer.reserve_tokens for layer in session.cache.layers]
         session.reset()
         tiny_model(stream[:, :2], session=session)  # a step of two frames: one more frame of room
-    assert session.cache.capacity_tokens() == [c + P for c in first]
+    assert [layer.reserve_tokens for layer in session.cache.layers] == [c + P for c in first] == [55 + 2 * P] * L
+    # the first allocation of a two-frame step: 34 + 3 + 34
+    assert session.cache.capacity_tokens() == [71] * L
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -242,7 +299,8 @@ def test_static_shapes_keep_the_stream_and_the_triage(tiny_model, stream, alloca
     """Fixed-capacity buffers with a validity mask attend to the same tokens as the exact prefix: the outputs agree
     to float rounding and the same tokens are kept."""
     def counts(cache) -> list[tuple]:
-        return [(s.retained, s.merged, s.evicted, s.stored, s.budget, s.bytes) for s in cache.last_stats]
+        # not the bytes: static shapes reserve the largest size at once, eager buffers grow (issue 21)
+        return [(s.retained, s.merged, s.evicted, s.stored, s.budget) for s in cache.last_stats]
 
     prefix, prefix_stats = [], []
     prefix_session = tiny_model.new_session(**options("hybrid", allocation))

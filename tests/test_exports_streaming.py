@@ -125,6 +125,36 @@ def test_reservoir_keeps_everything_below_the_cap_and_a_uniform_subset_above():
     assert abs(counts[:100].sum() - counts[100:].sum()) < 0.05 * counts.sum()  # early and late items alike
 
 
+def test_the_point_selection_holds_27_bytes_per_point(recon, monkeypatch):
+    """Issue 21: the capped reservoir of the point exports takes at most 32 bytes per point whatever the stream
+    length: float32 xyz (12), uint8 rgb (3), float32 confidence (4) and one int64 key (8) for the frame, the pixel
+    and the stream order."""
+    import streamcache_vggt.exports.reconstruction as reconstruction
+
+    made: list[PointReservoir] = []
+
+    class Recording(PointReservoir):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(reconstruction, "PointReservoir", Recording)
+    selected = recon.confident_points("35%", max_points=100)
+    (reservoir,) = made
+    assert reservoir.seen > 100 and len(selected["points"]) == 100
+    assert reservoir._handed_over and reservoir.nbytes() == 0  # the arrays were handed over to the result
+    fresh = PointReservoir(100)
+    fresh.add(order=np.arange(3), points=np.zeros((3, 3), np.float32), colors=np.zeros((3, 3), np.uint8),
+              confidence=np.zeros(3, np.float32))
+    assert fresh.nbytes() == 100 * 27
+    # frame and pixel come back from the key: the same as the map positions of the selected points
+    assert selected["frame"].dtype == np.int64 and selected["pixel"].shape == (100, 2)
+    assert np.all(np.diff(selected["frame"] * recon.height * recon.width + selected["pixel"][:, 1] * recon.width
+                          + selected["pixel"][:, 0]) > 0)
+    with pytest.raises(RuntimeError, match="once"):
+        reservoir.result()
+
+
 # ---------------------------------------------------------------------------------------------- streamed = in memory
 
 

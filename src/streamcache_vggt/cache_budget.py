@@ -48,6 +48,9 @@ class BudgetAllocator:
         Fraction of an anchor's patches it protects.
     """
 
+    #: Whether the per-layer budgets move between steps (eager layers then keep `MOVING_SLACK` of room to move).
+    moving: bool = True
+
     def __init__(self, budget: int, num_layers: int, anchor_max: int = 3, anchor_eta: float = 0.05):
         self.budget = budget
         self.num_layers = num_layers
@@ -168,6 +171,34 @@ class BudgetAllocator:
         self._budgets = list(state["budgets"])
 
 
+#: Eager layers together may hold this much more than budget + layers x one step when budgets move (1/20: at most
+#: 1.05 x (budget + L x P) slots, issue 21), so that budgets moving between layers rarely reallocate anything.
+MOVING_SLACK_DIVISOR = 20
+
+
+def capacity_slacks(
+    allocator: BudgetAllocator, targets: list[int], capacities: list[int], step_tokens: int
+) -> list[int]:
+    """Slots each eager layer may hold above its ``target`` (its budget + one step) this step.
+
+    Fixed budgets (``uniform``) get none: the layers end at exactly budget + L x P. Moving budgets share
+    ``floor((budget + L * step) / 20)`` plus what the split leaves unused: a layer whose budget fell keeps its
+    buffer as long as the total fits (scaled down when it does not: that layer is trimmed after its compression),
+    and what is left is split evenly as growth room for the others. So the layers never hold more than
+    ``1.05 x (budget + L x step)`` slots after a step, and a budget that comes back finds its buffer still there.
+    """
+    if not allocator.moving:
+        return [0] * len(targets)
+    total = allocator.budget + len(targets) * step_tokens
+    spare = total + total // MOVING_SLACK_DIVISOR - sum(targets)
+    excess = [max(0, capacity - target) for capacity, target in zip(capacities, targets)]
+    kept = sum(excess)
+    if kept > spare:  # the layers whose budgets fell give back part of their room, in proportion
+        return [value * spare // kept for value in excess]
+    room = (spare - kept) // len(targets)
+    return [value if value else room for value in excess]
+
+
 def _score_dtype(device: torch.device) -> torch.dtype:
     return torch.float32 if device.type == "mps" else torch.float64  # MPS has no float64
 
@@ -175,6 +206,8 @@ def _score_dtype(device: torch.device) -> torch.dtype:
 @BUDGET_ALLOCATORS.register("uniform")
 class UniformBudgetAllocator(BudgetAllocator):
     """``B_l = floor(B / L)`` for every layer; observations do not move it."""
+
+    moving = False
 
     def split(self, floor: int) -> list[int]:
         return [self.budget // self.num_layers] * self.num_layers
@@ -253,4 +286,5 @@ __all__ = [
     "DynamicBudgetAllocator",
     "UniformBudgetAllocator",
     "anchor_share",
+    "capacity_slacks",
 ]

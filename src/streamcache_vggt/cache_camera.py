@@ -65,7 +65,8 @@ class StreamCameraCache:
         return self.storage.length + self._pending[layer_idx]
 
     def reserve(self, budget: int, frames_per_step: int, static_shapes: bool) -> None:
-        """Bound every camera cache to ``budget`` entries plus one step's (allocated once, on the first update)."""
+        """Bound every camera cache to ``budget`` entries plus one step's (allocated at once with static shapes,
+        grown toward it otherwise)."""
         self.storage.reserve(budget + self.entries_per_frame * frames_per_step, budget, static_shapes)
 
     def begin_step(self, batch: int, frame_indices: torch.Tensor, device: torch.device) -> None:
@@ -83,7 +84,7 @@ class StreamCameraCache:
         storage = self.storage
         batch, heads, new_tokens, head_dim = key_states.shape
         if not storage.is_initialized:
-            capacity = storage.reserve_tokens if storage.bounded else 4 * new_tokens
+            capacity = storage.initial_capacity(new_tokens)
             # The camera head runs in float32 with autocast off, so the storage keeps the keys' dtype.
             storage.allocate(self.num_caches * batch, heads, head_dim, capacity, key_states)
         rows = slice(layer_idx * batch, (layer_idx + 1) * batch)

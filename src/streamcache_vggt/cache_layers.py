@@ -1,21 +1,28 @@
-"""Storage of one streaming cache layer: preallocated keys/values plus per-token metadata.
+"""Storage of one streaming cache layer: keys/values plus per-token metadata in buffers that grow as needed.
 
 A step writes its new tokens after the stored ones, the block attends, and the compressor then shrinks the stored
 set back to the layer's budget in place ("attend, then compress", `docs/cache.md`): survivors beyond the new count
 move into the freed slots before it, so a step moves at most the tokens that left (about one frame), never the whole
 cache.
 
-Two kinds of layers:
+How much is allocated (issue 21: memory is what is stored):
 
-* **bounded** (``reserve_tokens > 0``, a compressing cache): the buffers are allocated once, on the first update, at
-  exactly ``reserve_tokens`` slots — the layer's largest possible budget plus one step of tokens, set by the cache
-  when the frame size is known — and never grow;
-* **unbounded** (``reserve_tokens == 0``, ``compressor="none"``): the buffers grow geometrically.
+* **unbounded** (``reserve_tokens == 0``, ``compressor="none"``): a full buffer grows to
+  ``needed + needed // 10 + growth_step`` slots (`grown_capacity`), so it never holds more than 1.1x its tokens plus
+  one step, and each token is copied about ten times in its life (amortised, never a copy per frame);
+* **bounded, eager** (``reserve_tokens > 0``): the same growth, capped at the layer's *limit* — what the current
+  budget needs (budget + one step) plus the slack the cache allows (`bound_capacity`; none for fixed budgets; when
+  the dynamic split moves budgets, `cache_budget.capacity_slacks` shares 5 % of budget + layers x one step among
+  the layers); after a compression a layer holding more than its limit is reallocated to it (`trim`). So a short
+  stream holds what it stores, not the full budget, and the layers together hold at most 1.05 x (budget + layers
+  x one step);
+* **bounded, static shapes** (``static_shapes=True``, for `torch.compile`): allocated once, on the first update, at
+  ``reserve_tokens`` — the layer's largest possible budget plus one step — since no shape may change later. Its
+  stored count lives on the device (`count`), new tokens are written with ``index_copy_`` at device positions, and
+  attention and compression always span the whole capacity with a validity mask. Without static shapes the count
+  is a Python int (`length`) and attention spans exactly the filled prefix.
 
-A bounded layer can also run with **static shapes** (``static_shapes=True``, for `torch.compile`): its stored count
-lives on the device (`count`), new tokens are written with ``index_copy_`` at device positions, and attention and
-compression always span the whole capacity with a validity mask, so no shape depends on the frame index. Without
-static shapes the count is a Python int (`length`) and attention spans exactly the filled prefix.
+Every size decision reads Python ints only (lengths, budgets), so growing adds no host synchronisation.
 
 Keys and values are stored in the compute dtype: the autocast dtype when the first update runs under autocast (the
 global blocks under ``--dtype bfloat16``: half the bytes), otherwise the dtype of the keys.
@@ -28,6 +35,16 @@ from transformers.cache_utils import DynamicLayer
 
 from .cache_token_meta import TokenMeta
 from .model_masks import frame_causal_mask
+
+#: Growth of a full buffer: 10 % of what it must hold, plus one step (issue 21: within 1.10x of the stored tokens).
+GROWTH_DIVISOR = 10
+#: The smallest growth step (the camera caches add one entry per frame: do not regrow every other frame).
+MIN_GROWTH_STEP = 16
+
+
+def grown_capacity(needed: int, step: int) -> int:
+    """Slots a full buffer grows to when it must hold ``needed``: ``needed + needed // 10 + max(step, 16)``."""
+    return needed + needed // GROWTH_DIVISOR + max(step, MIN_GROWTH_STEP)
 
 
 def compute_dtype(tensor: torch.Tensor) -> torch.dtype:
@@ -45,9 +62,9 @@ class StreamCacheLayer(DynamicLayer):
     """Keys ``[B, H, C, D]`` (after k-norm and RoPE), values, and `TokenMeta` for one attention layer.
 
     Args:
-        reserve_tokens (`int`, defaults to 0): capacity ``C`` of a bounded layer, allocated on the first update and
-            never changed (the cache sets it to the largest budget plus one step of tokens); 0 for an unbounded layer,
-            whose buffers start at twice the first step's tokens and double when full.
+        reserve_tokens (`int`, defaults to 0): the largest capacity of a bounded layer (the cache sets it to the
+            largest budget plus one step of tokens): allocated at once with static shapes, approached by growth
+            otherwise; 0 for an unbounded layer, whose buffers grow by `grown_capacity` without a cap.
         static_shapes (`bool`, defaults to `False`): keep the stored count on the device and let attention and
             compression span the whole capacity with a validity mask (bounded layers; for `torch.compile`).
         min_budget (`int`, defaults to 0): the smallest budget the layer can be given (bounds the per-step work of
@@ -74,6 +91,11 @@ class StreamCacheLayer(DynamicLayer):
         self._step_start: int | torch.Tensor = 0
         self._step_tokens = 0
         self._step_frames = 1
+        #: Eager bounded layers: (budget + one step, slack) of the current step, set by the cache (`bound_capacity`).
+        self._target: int | None = None
+        self._slack = 0
+        #: How many times the buffers were reallocated (grown or trimmed) since the last reset.
+        self.reallocations = 0
         self._drop_buffers()
 
     def _drop_buffers(self) -> None:
@@ -89,11 +111,37 @@ class StreamCacheLayer(DynamicLayer):
         self.reserve_tokens, self.min_budget, self.static_shapes = capacity, min_budget, static_shapes
 
     def enable_static_shapes(self) -> None:
-        """Run with static shapes from now on; a bounded layer holding tokens keeps them (its count moves to the
-        device)."""
+        """Run with static shapes from now on; a bounded layer holding tokens keeps them (its buffers grow to the
+        full reservation once and its count moves to the device)."""
         self.static_shapes = True
+        self._target = None
         if self.is_initialized and self.bounded and self.count is None:
+            if self.capacity != self.reserve_tokens:
+                self._reallocate(max(self.reserve_tokens, self._length))
+                self.reserve_tokens = self.capacity
             self.count = torch.tensor(self._length, dtype=torch.long, device=self.keys.device)
+
+    def bound_capacity(self, target: int, slack: int) -> None:
+        """Eager bounded layers, once per step: this step needs at most ``target`` slots (budget + one step); the
+        buffers may hold up to ``target + slack`` (growth stops there, `trim` comes back below it)."""
+        self._target, self._slack = target, slack
+
+    @property
+    def capacity_limit(self) -> int | None:
+        """The most slots the buffers may grow to now (`None`: no cap, an unbounded layer)."""
+        if not self.bounded:
+            return None
+        if self._target is None:
+            return self.reserve_tokens
+        return min(self._target + self._slack, self.reserve_tokens)
+
+    def trim(self) -> None:
+        """After a compression (eager): reallocate buffers that hold more than the limit to it (a layer whose
+        dynamic budget fell while the others need the room); a copy of the stored tokens, not one per frame."""
+        limit = self.capacity_limit
+        if self.static or limit is None or self._target is None or self.capacity <= limit:
+            return
+        self._reallocate(max(self._length, limit))
 
     @property
     def bounded(self) -> bool:
@@ -106,9 +154,18 @@ class StreamCacheLayer(DynamicLayer):
 
     # -- storage --------------------------------------------------------------------------------------------------
 
+    def initial_capacity(self, new_tokens: int) -> int:
+        """Slots of the first allocation: the whole reservation with static shapes, else what the first step
+        needs plus growth room (capped at the limit)."""
+        if self.static:
+            return self.reserve_tokens
+        capacity = grown_capacity(new_tokens, new_tokens)
+        limit = self.capacity_limit
+        return capacity if limit is None else max(new_tokens, min(capacity, limit))
+
     def lazy_initialization(self, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
         batch, heads, new_tokens, head_dim = key_states.shape
-        capacity = self.reserve_tokens if self.bounded else 2 * new_tokens
+        capacity = self.initial_capacity(new_tokens)
         self.allocate(batch, heads, head_dim, capacity, key_states, dtype=compute_dtype(key_states))
 
     def allocate(
@@ -156,20 +213,30 @@ class StreamCacheLayer(DynamicLayer):
         """Slots a step's attention and compression span: the filled prefix, or the whole capacity (static)."""
         return self.capacity if self.static else self._length
 
-    def ensure_capacity(self, needed: int) -> None:
+    def ensure_capacity(self, needed: int, step: int | None = None) -> None:
+        """Grow the buffers (eager) so that they hold ``needed`` slots: to `grown_capacity`, capped at the limit."""
         if needed <= self.capacity:
             return
-        # A bounded layer only outgrows its reservation if a step has more frames than the first one.
-        capacity = max(needed, 2 * self.capacity)
-        length = self._length
+        capacity = grown_capacity(needed, needed - self._length if step is None else step)
+        limit = self.capacity_limit
+        if limit is not None:
+            capacity = max(needed, min(capacity, limit))
+        if self.bounded and needed > self.reserve_tokens:
+            # Only a step with more frames than the first one outgrows the reservation.
+            self.reserve_tokens = needed
+        self._reallocate(capacity)
+
+    def _reallocate(self, capacity: int) -> None:
+        """New buffers of ``capacity`` slots keeping the old contents (all of them when growing: a camera step may
+        have written entries of some caches beyond the stored count; the stored prefix when trimming)."""
+        kept = min(self.capacity, capacity) if capacity > self.capacity else self._length
         for name in ("keys", "values"):
             old = getattr(self, name)
             new = old.new_zeros(old.shape[0], old.shape[1], capacity, old.shape[3])
-            new[:, :, :length] = old[:, :, :length]
+            new[:, :, :kept] = old[:, :, :kept]
             setattr(self, name, new)
-        self.meta = self.meta.grown(capacity, length)
-        if self.bounded:
-            self.reserve_tokens = capacity
+        self.meta = self.meta.grown(capacity, kept)
+        self.reallocations += 1
 
     def update(
         self,
@@ -197,7 +264,7 @@ class StreamCacheLayer(DynamicLayer):
             self._step_start = first
             return self.keys, self.values
         start = self._length
-        self.ensure_capacity(start + new_tokens)
+        self.ensure_capacity(start + new_tokens, new_tokens)
         end = start + new_tokens
         self.keys[:, :, start:end] = key_states
         self.values[:, :, start:end] = value_states
@@ -353,6 +420,9 @@ class StreamCacheLayer(DynamicLayer):
         self._drop_buffers()
         self._length = 0
         self.cumulative_length = 0
+        self._target = None
+        self._slack = 0
+        self.reallocations = 0
 
     def batch_select_indices(self, indices: torch.Tensor) -> None:
         if self.is_initialized:
@@ -408,4 +478,4 @@ def import_layer(
         tensor[:, : meta["length"]] = tensors[f"{prefix}.meta.{name}"].to(device)
 
 
-__all__ = ["StreamCacheLayer", "compute_dtype", "export_layer", "import_layer"]
+__all__ = ["StreamCacheLayer", "compute_dtype", "export_layer", "grown_capacity", "import_layer"]

@@ -22,7 +22,7 @@ from typing import Any
 import torch
 from transformers.cache_utils import Cache
 
-from .cache_budget import BUDGET_ALLOCATORS, BudgetAllocator
+from .cache_budget import BUDGET_ALLOCATORS, BudgetAllocator, capacity_slacks
 from .cache_camera import StreamCameraCache
 from .cache_layers import StreamCacheLayer, export_layer, import_layer
 from .cache_policies import COMPRESSORS
@@ -215,7 +215,16 @@ class StreamVGGTCache(Cache):
             # the device once per step (the only host synchronisation of a step; uniform budgets are Python ints).
             budget_tensor = self.budgets.budget_tensor
             static = self.static_shapes and budget_tensor is not None
-            self._step_budgets = budget_tensor if static else self.budgets.budgets
+            python_budgets = None if static else self.budgets.budgets
+            self._step_budgets = budget_tensor if python_budgets is None else python_budgets
+            if python_budgets is not None and not self.static_shapes:
+                # Eager buffers follow the budgets: they grow toward them and are trimmed when they fall.
+                step_tokens = num_frames * tokens_per_frame
+                targets = [budget + step_tokens for budget in python_budgets]
+                capacities = [layer.capacity for layer in self.layers]
+                slacks = capacity_slacks(self.budgets, targets, capacities, step_tokens)
+                for layer, target, slack in zip(self.layers, targets, slacks):
+                    layer.bound_capacity(target, slack)
         self.ranker.begin_step(tokens_per_frame, (grid_height, grid_width), patch_start_idx)
         self._records = []
         self.last_triage_map = None
@@ -230,7 +239,8 @@ class StreamVGGTCache(Cache):
         self.tokens_per_frame = tokens_per_frame
 
     def _reserve(self, step_tokens: int, frames_per_step: int) -> None:
-        """Size every bounded buffer once: the largest budget plus one step (allocated by the first update)."""
+        """Set every bounded buffer's largest size: the largest budget plus one step (allocated by the first update
+        with static shapes; approached by growth in eager mode)."""
         capacity = self.budgets.max_layer_budget() + step_tokens
         minimum = self.budgets.min_layer_budget()
         for layer in self.layers:
@@ -277,6 +287,7 @@ class StreamVGGTCache(Cache):
         stored = layer.filled
         over = stored > budget  # a Python bool, or a device bool with static shapes
         if isinstance(over, bool) and not over:
+            layer.trim()
             self._record(layer_idx, layer, None, budget, float("nan"))
             return
         extent = layer.extent
@@ -290,6 +301,7 @@ class StreamVGGTCache(Cache):
         mean_score = torch.where(count > 0, total / count.clamp_min(1), 0.0)
         self.budgets.observe(layer_idx, mean_score, over)
         result = self.compressor.compress(layer, ranking, budget)
+        layer.trim()  # eager: a layer whose budget fell gives the memory back (no-op with static shapes)
         recorded = mean_score if isinstance(over, bool) else torch.where(over, mean_score, float("nan"))
         self._record(layer_idx, layer, result, budget, recorded)
 

@@ -93,7 +93,7 @@ class TokenMeta:
                 tensor[rows].index_copy_(1, positions, source.to(tensor.dtype))
 
     def grown(self, capacity: int, length: int) -> "TokenMeta":
-        """A copy with a larger capacity holding the first ``length`` slots (amortised growth, never per frame)."""
+        """A copy with ``capacity`` slots holding the first ``length`` (amortised growth or a trim, never per frame)."""
         batch, device = self.frame.shape[0], self.frame.device
         bigger = TokenMeta.empty(batch, capacity, device)
         for name, tensor in self.items():

@@ -66,9 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--budget-allocation",
         choices=("dynamic", "uniform"),
-        help="split of --budget over the global layers: dynamic (OVGGT's score-driven split; buffers sized for a "
-        "layer's largest share) or uniform (budget / layers each: the tightest memory and the tightest --compile "
-        "step); default: the model's",
+        help="split of --budget over the global layers: dynamic (OVGGT's score-driven split; --compile then sizes "
+        "every layer for its largest share) or uniform (budget / layers each: the tightest --compile step); "
+        "default: the model's",
     )
     parser.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")

@@ -257,7 +257,10 @@ class BaseReconstruction:
             (``u, v``) and ``confidence [N] float32``, ordered by frame, then row, then column.
         """
         value = self.conf_threshold_value(conf_threshold, source)
+        # 27 bytes per kept point (issue 21: at most 32): float32 xyz, uint8 rgb, float32 confidence, and one int64
+        # key, frame * pixels + pixel, that is both the point's origin and its place in the stream order.
         reservoir = PointReservoir(max_points, seed)
+        pixels = self.height * self.width
         for index, frame in enumerate(self.iter_point_maps(source, with_images=True)):
             points, confidence = frame["points"], frame["confidence"]
             mask = np.isfinite(confidence) & np.isfinite(points).all(axis=-1)
@@ -265,29 +268,28 @@ class BaseReconstruction:
                 mask &= confidence >= np.float64(value)
             flat = np.flatnonzero(mask)
             reservoir.add(
+                order=flat.astype(np.int64) + index * pixels,
                 points=points.reshape(-1, 3)[flat].astype(np.float32),
                 colors=frame["images"].reshape(-1, 3)[flat],
-                frame=np.full(flat.size, index, dtype=np.int32),
-                pixel=flat.astype(np.int64),
                 confidence=confidence.reshape(-1)[flat].astype(np.float32),
             )
         kept = reservoir.result(
             empty={
                 "points": ((3,), np.dtype(np.float32)),
                 "colors": ((3,), np.dtype(np.uint8)),
-                "frame": ((), np.dtype(np.int32)),
-                "pixel": ((), np.dtype(np.int64)),
                 "confidence": ((), np.dtype(np.float32)),
-            }
+            },
+            with_order=True,
         )
         if len(kept["points"]) == 0:
             logger.warning(f"No point passes the confidence threshold {conf_threshold!r} ({source}).")
-        rows, columns = np.divmod(kept["pixel"], self.width)
+        frames, pixel = np.divmod(kept.pop("order"), pixels)
+        rows, columns = np.divmod(pixel, self.width)
         return {
             "points": kept["points"],
             "colors": kept["colors"],
-            "frame": kept["frame"].astype(np.int64),
-            "pixel": np.stack([columns, rows], axis=-1).astype(np.int64),
+            "frame": frames,
+            "pixel": np.stack([columns, rows], axis=-1),
             "confidence": kept["confidence"],
         }
 

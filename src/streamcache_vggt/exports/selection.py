@@ -209,22 +209,32 @@ class PointReservoir:
         self.seen = 0
         self._rng = np.random.default_rng(seed)
         self._parts: list[dict[str, np.ndarray]] = []
+        self._part_orders: list[np.ndarray] = []
+        self._handed_over = False
         # Capped mode: one preallocated array per field, plus each kept item's position in the stream.
         self._store: dict[str, np.ndarray] = {}
         self._order = np.empty(0, dtype=np.int64)
 
-    def add(self, **fields: np.ndarray) -> None:
-        """Offer the items of one chunk (all fields with the same first dimension)."""
+    def add(self, order: np.ndarray | None = None, **fields: np.ndarray) -> None:
+        """Offer the items of one chunk (all fields with the same first dimension).
+
+        ``order`` (optional, int64, increasing along the stream) is each item's sort key in `result`; by default
+        the running item count. A caller whose items already carry such a key (``frame * pixels + pixel`` for the
+        point exports) passes it instead of a separate field, so the key is stored once (8 bytes per item).
+        """
         sizes = {len(array) for array in fields.values()}
-        if len(sizes) != 1:
+        if len(sizes) != 1 or (order is not None and len(order) not in sizes):
             raise ValueError(f"Reservoir fields must have one length, got {sorted(sizes)}.")
         (count,) = sizes
         if count == 0:
             return
         start = self.seen
         self.seen += count
+        if order is None:
+            order = np.arange(start, start + count, dtype=np.int64)
         if self.capacity is None:
             self._parts.append({name: np.array(array) for name, array in fields.items()})
+            self._part_orders.append(np.asarray(order, dtype=np.int64))
             return
         if not self._store:
             self._store = {
@@ -236,7 +246,7 @@ class PointReservoir:
         if fill:
             for name, array in fields.items():
                 self._store[name][stored : stored + fill] = array[:fill]
-            self._order[stored : stored + fill] = np.arange(start, start + fill)
+            self._order[stored : stored + fill] = order[:fill]
         if fill == count:
             return
         positions = np.arange(start + fill, start + count, dtype=np.int64)
@@ -250,22 +260,45 @@ class PointReservoir:
         winners = accepted[::-1][first_in_reversed]
         for name, array in fields.items():
             self._store[name][unique_slots] = array[fill:][winners]
-        self._order[unique_slots] = positions[winners]
+        self._order[unique_slots] = order[fill:][winners]
 
     def __len__(self) -> int:
         return self.seen if self.capacity is None else min(self.seen, self.capacity)
 
-    def result(self, empty: dict[str, tuple[tuple[int, ...], np.dtype]] | None = None) -> dict[str, np.ndarray]:
-        """The kept items, in the order they arrived. ``empty`` gives each field's item shape and dtype when no item
-        arrived (``{"points": ((3,), np.float32), ...}``)."""
+    def nbytes(self) -> int:
+        """Bytes the kept items take (capped: the preallocated arrays, whatever the stream length)."""
+        if self.capacity is None:
+            return sum(a.nbytes for part in self._parts for a in part.values()) + sum(
+                o.nbytes for o in self._part_orders
+            )
+        return sum(array.nbytes for array in self._store.values()) + self._order.nbytes
+
+    def result(
+        self, empty: dict[str, tuple[tuple[int, ...], np.dtype]] | None = None, with_order: bool = False
+    ) -> dict[str, np.ndarray]:
+        """The kept items, in the order they arrived (and their ``order`` keys as ``"order"`` if ``with_order``).
+        ``empty`` gives each field's item shape and dtype when no item arrived (``{"points": ((3,), np.float32),
+        ...}``). A capped reservoir hands its arrays over one field at a time: call it once, at the end."""
         if self.seen == 0:
-            return {name: np.empty((0, *shape), dtype=dtype) for name, (shape, dtype) in (empty or {}).items()}
+            result = {name: np.empty((0, *shape), dtype=dtype) for name, (shape, dtype) in (empty or {}).items()}
+            return {**result, "order": np.empty(0, dtype=np.int64)} if with_order else result
         if self.capacity is None:
             names = self._parts[0].keys()
-            return {name: np.concatenate([part[name] for part in self._parts]) for name in names}
+            result = {name: np.concatenate([part[name] for part in self._parts]) for name in names}
+            if with_order:
+                result["order"] = np.concatenate(self._part_orders)
+            return result
+        if self._handed_over:
+            raise RuntimeError("PointReservoir.result() hands the kept items over once; it was already called")
+        self._handed_over = True
         size = len(self)
-        order = np.argsort(self._order[:size], kind="stable")
-        return {name: array[:size][order] for name, array in self._store.items()}
+        permutation = np.argsort(self._order[:size], kind="stable")
+        result = {"order": self._order[:size][permutation]} if with_order else {}
+        self._order = np.empty(0, dtype=np.int64)
+        # One field at a time, dropping the stored copy as it goes: at most one field is held twice.
+        for name in list(self._store):
+            result[name] = self._store.pop(name)[:size][permutation]
+        return result
 
 
 __all__ = [
