@@ -62,7 +62,7 @@ def write_video(path: Path, num_frames: int) -> None:
 def measure(video: Path, model_dir: Path, out: Path, args) -> dict:
     """One ``reconstruct`` process: its exit status, wall time (start-up and model loading included), peak RSS."""
     command = [sys.executable, "-m", "streamcache_vggt.cli.main", "reconstruct", str(video)]
-    command += ["--model", str(model_dir), "--out", str(out), "--export", "all", "--no-progress"]
+    command += ["--model", str(model_dir), "--out", str(out), "--export", args.export, "--no-progress"]
     command += ["--compressor", args.compressor, "--budget", str(args.budget), "--max-points", str(args.max_points)]
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
     with tempfile.TemporaryFile("w+") as stdout, tempfile.TemporaryFile("w+") as stderr:
@@ -89,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget", type=int, default=2000, help="cache budget in tokens (about 29 frames per layer)")
     parser.add_argument("--max-points", type=int, default=100_000, help="PLY / GLB point cap passed to reconstruct")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--export", default="all", help="formats passed to reconstruct (default all)")
     parser.add_argument("--max-ratio", type=float, default=1.10, help="largest / smallest size peak-RSS ratio allowed")
     parser.add_argument("--workdir", help="keep the videos and outputs here (default: a temporary folder)")
     args = parser.parse_args(argv)
@@ -113,8 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     smallest_rss = rows[0][2]
     print()
     print(
-        f"reconstruct, tiny model, {WIDTH}x{HEIGHT} video, --export all, --compressor {args.compressor} --budget "
-        f"{args.budget}, --max-points {args.max_points}, {args.threads} thread(s), torch {torch.__version__}"
+        f"reconstruct, tiny model, {WIDTH}x{HEIGHT} video, --export {args.export}, --compressor {args.compressor} "
+        f"--budget {args.budget}, --max-points {args.max_points}, {args.threads} thread(s), torch {torch.__version__}"
     )
     print()
     print("| frames | wall time (s) | frames/s (overall) | peak RSS (MiB) | RSS / RSS at first size | output files |")
