@@ -327,3 +327,12 @@ def test_json_documents_are_written_frame_by_frame_as_json_dumps_would(tmp_path)
     with pytest.raises(OSError, match="disk full"):
         write_json_with_frames(tmp_path / "doc.json", head, failing())
     assert sorted(path.name for path in tmp_path.iterdir()) == ["doc.json"]  # the previous document, no leftovers
+
+
+def test_the_point_selection_without_origin_is_the_same_points(recon):
+    """PLY and GLB ask for no frame / pixel: the same points, colours and confidences, 24 bytes per point fewer."""
+    full = recon.confident_points("35%", max_points=100)
+    bare = recon.confident_points("35%", max_points=100, with_origin=False)
+    assert set(bare) == {"points", "colors", "confidence"}
+    for name in bare:
+        np.testing.assert_array_equal(bare[name], full[name])

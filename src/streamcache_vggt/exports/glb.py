@@ -100,7 +100,7 @@ def write_glb(
         The written file.
     """
     trimesh = _import_trimesh()
-    selection = recon.confident_points(conf_threshold, source=source, max_points=max_points)
+    selection = recon.confident_points(conf_threshold, source=source, max_points=max_points, with_origin=False)
     points = selection["points"].astype(np.float64)
 
     if frustum_scale is None:

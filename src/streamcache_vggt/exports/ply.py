@@ -116,7 +116,7 @@ def write_ply(
     list of Path
         The written file.
     """
-    selection = recon.confident_points(conf_threshold, source=source, max_points=max_points)
+    selection = recon.confident_points(conf_threshold, source=source, max_points=max_points, with_origin=False)
     points, colors = selection["points"], selection["colors"]
     if voxel_size is not None:
         count = len(points)

@@ -233,6 +233,7 @@ class BaseReconstruction:
         source: str = "world_points",
         max_points: int | None = None,
         seed: int = 0,
+        with_origin: bool = True,
     ) -> dict[str, np.ndarray]:
         """Confident, finite points with their colours and where they come from.
 
@@ -249,12 +250,16 @@ class BaseReconstruction:
             exports are reproducible); below the cap every point is kept.
         seed : int, default 0
             Seed of the subset.
+        with_origin : bool, default True
+            Also return ``frame`` and ``pixel`` (24 bytes per point more at the end; the PLY and GLB exports do not
+            need them).
 
         Returns
         -------
         dict
             ``points [N, 3] float32``, ``colors [N, 3] uint8``, ``frame [N] int64``, ``pixel [N, 2] int64``
-            (``u, v``) and ``confidence [N] float32``, ordered by frame, then row, then column.
+            (``u, v``; only ``with_origin``) and ``confidence [N] float32``, ordered by frame, then row, then
+            column.
         """
         value = self.conf_threshold_value(conf_threshold, source)
         # 27 bytes per kept point (issue 21: at most 32): float32 xyz, uint8 rgb, float32 confidence, and one int64
@@ -279,11 +284,15 @@ class BaseReconstruction:
                 "colors": ((3,), np.dtype(np.uint8)),
                 "confidence": ((), np.dtype(np.float32)),
             },
-            with_order=True,
+            with_order=with_origin,
         )
         if len(kept["points"]) == 0:
             logger.warning(f"No point passes the confidence threshold {conf_threshold!r} ({source}).")
-        frames, pixel = np.divmod(kept.pop("order"), pixels)
+        if not with_origin:
+            return {"points": kept["points"], "colors": kept["colors"], "confidence": kept["confidence"]}
+        order = kept.pop("order")
+        frames, pixel = np.divmod(order, pixels)
+        del order
         rows, columns = np.divmod(pixel, self.width)
         return {
             "points": kept["points"],
