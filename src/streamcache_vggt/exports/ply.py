@@ -79,7 +79,7 @@ def write_ply_points(path: str | os.PathLike[str], points: np.ndarray, colors: n
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as handle:
         handle.write((header + "\n").encode("ascii"))
-        handle.write(vertices.tobytes())
+        handle.write(vertices.data)  # the array's own buffer: no second copy of every vertex
     return path
 
 
