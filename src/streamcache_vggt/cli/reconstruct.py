@@ -19,7 +19,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from .arguments import LazyHelp, add_device_arguments, positive_int
+from .arguments import LazyHelp, add_device_arguments, add_threads_argument, positive_int
 
 HELP = "stream a video / image folder through a (Stream)VGGT model and export point clouds, cameras and depth"
 DEFAULT_EXPORTS = "ply,poses"
@@ -67,14 +67,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--budget-allocation",
         choices=("dynamic", "uniform"),
-        help="split of --budget over the global layers: dynamic (OVGGT's score-driven split; buffers sized for a "
-        "layer's largest share) or uniform (budget / layers each: the tightest memory and the tightest --compile "
-        "step); default: the model's",
+        help="split of --budget over the global layers: dynamic (OVGGT's score-driven split; --compile then sizes "
+        "every layer for its largest share) or uniform (budget / layers each: the tightest --compile step); "
+        "default: the model's",
     )
     parser.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
     add_device_arguments(parser)
+    add_threads_argument(parser)
     parser.add_argument(
         "--conf-threshold",
         default="50%",

@@ -16,7 +16,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from .arguments import LazyHelp
+from .arguments import LazyHelp, add_threads_argument
 
 HELP = "train a model (synthetic scenes or an RGB-D dataset; ground truth or distillation) on transformers' Trainer"
 
@@ -80,6 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument("--save-total-limit", type=int, help="keep at most this many checkpoints")
     run.add_argument("--resume", action="store_true", help="resume from the last checkpoint in --out")
     run.add_argument("--device", help="cpu, cuda, ... (default: what accelerate picks)")
+    add_threads_argument(run)
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
