@@ -21,7 +21,7 @@ from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .arguments import LazyHelp, add_device_arguments, positive_int
+from .arguments import LazyHelp, add_device_arguments, add_threads_argument, positive_int
 from .live_input import LIVE_INPUT_HELP, add_live_arguments, live_fields, live_summary, open_input
 
 if TYPE_CHECKING:
@@ -83,15 +83,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--budget-allocation",
         choices=("dynamic", "uniform"),
-        help="split of --budget over the global layers: dynamic (OVGGT's score-driven split; buffers sized for a "
-        "layer's largest share) or uniform (budget / layers each: the tightest memory and the tightest --compile "
-        "step); default: the model's",
+        help="split of --budget over the global layers: dynamic (OVGGT's score-driven split; --compile then sizes "
+        "every layer for its largest share) or uniform (budget / layers each: the tightest --compile step); "
+        "default: the model's",
     )
     parser.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
     add_live_arguments(parser)
     add_device_arguments(parser)
+    add_threads_argument(parser)
     parser.add_argument(
         "--conf-threshold",
         default="50%",

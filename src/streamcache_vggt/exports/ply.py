@@ -79,7 +79,7 @@ def write_ply_points(path: str | os.PathLike[str], points: np.ndarray, colors: n
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as handle:
         handle.write((header + "\n").encode("ascii"))
-        handle.write(vertices.tobytes())
+        handle.write(vertices.data)  # the array's own buffer: no second copy of every vertex
     return path
 
 
@@ -116,7 +116,7 @@ def write_ply(
     list of Path
         The written file.
     """
-    selection = recon.confident_points(conf_threshold, source=source, max_points=max_points)
+    selection = recon.confident_points(conf_threshold, source=source, max_points=max_points, with_origin=False)
     points, colors = selection["points"], selection["colors"]
     if voxel_size is not None:
         count = len(points)
