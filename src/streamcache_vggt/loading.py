@@ -268,6 +268,7 @@ def load_model(
     causal: bool | None = None,
     filename: str | None = None,
     revision: str | None = None,
+    strict: bool = True,
 ):
     """Load a `StreamVGGTModel` for inference from a converted folder, a Hub repo or an official checkpoint.
 
@@ -286,6 +287,10 @@ def load_model(
         Default attention mode of a converted official checkpoint (default: StreamVGGT -> causal, VGGT -> not).
     filename, revision : str, optional
         File inside a Hub repo and Hub revision.
+    strict : bool, default True
+        Refuse weights that do not fill the network the config describes (missing or unexpected names). Only a
+        training run started from a partial checkpoint passes ``False``: the missing weights are then initialised
+        (and named in a warning). Sizes that the weights contradict are refused either way.
 
     Returns
     -------
@@ -297,8 +302,9 @@ def load_model(
     ModelNotFoundError
         (a ``FileNotFoundError``) when the model is neither local nor reachable on the Hub, e.g. offline.
     ValueError
-        When the files exist but do not describe a StreamVGGT model, are damaged (`CheckpointError`), or the device
-        is not there (with the reason).
+        When the files exist but do not describe a StreamVGGT model, are damaged (`CheckpointError`), the config
+        and the weights do not belong together (`model_folder_checks`, checked before anything is allocated), or
+        the device is not there (with the reason).
     """
     from safetensors import SafetensorError
 
@@ -316,6 +322,7 @@ def load_model(
             raise ValueError(f"`config` applies to official checkpoints only; {source.location} has its own config.")
         location = source.location
     try:
+        missing = _check_before_loading(location, revision, strict)
         model = StreamVGGTModel.from_pretrained(location, revision=revision or "main", dtype=weights_dtype)
     except OSError as error:
         raise ModelNotFoundError(f"Cannot load model {os.fspath(spec)!r} from {location}: {error}") from None
@@ -325,8 +332,27 @@ def load_model(
             f"Cannot load model {os.fspath(spec)!r}: the weights in {location} are not a complete .safetensors file "
             f"({error}); the folder is probably truncated or damaged: {again}."
         ) from None
+    if missing:
+        logger.warning(f"{len(missing)} weight(s) missing from {location} were initialised: {', '.join(missing[:5])}")
     model.to(target_device)  # type: ignore[arg-type]  # transformers wraps `to` in an untyped decorator
     return model.eval()
+
+
+def _check_before_loading(location: str, revision: str | None, strict: bool) -> list[str]:
+    """`model_folder_checks` on the files `from_pretrained` is about to read (a Hub repo: its cached copies); returns
+    the missing weight names (non-strict only)."""
+    from .model_folder_checks import WEIGHTS_FILENAME, check_folder_before_loading
+    from .modeling_streamvggt import StreamVGGTModel
+
+    folder = Path(location)
+    if not folder.is_dir():  # a Hub repo in this package's format: the two files from_pretrained reads first
+        try:
+            hub_download(location, "config.json", revision)
+            folder = Path(hub_download(location, WEIGHTS_FILENAME, revision)).parent
+        except HubFileNotFoundError:  # sharded or .bin weights: from_pretrained reads and checks them
+            return []
+    missing, _ = check_folder_before_loading(folder, StreamVGGTModel, strict)
+    return missing
 
 
 __all__ = [
