@@ -312,6 +312,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..pipeline_streamvggt import StreamingReconstructionPipeline
     from ..stream_session import StreamVGGTSession
     from .arguments import load_config_argument
+    from .stream_checks import check_new_stream
 
     # Validate everything cheap (options, input, output folder) before loading the model.
     formats = parse_formats(args.export)
@@ -352,6 +353,8 @@ def _run(args: argparse.Namespace) -> int:
     size = input_size(args.size, model.config)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=args.mode, target_size=size)
     pipe = StreamingReconstructionPipeline(model=model, image_processor=processor, device=device)
+    if state is None:  # a new run's cache settings must fit the model and input before --overwrite deletes anything
+        check_new_stream(model, processor, source, cache_options)
 
     # A new run, or where the interrupted one stopped: its last saved session and the frames it had recorded.
     session = None

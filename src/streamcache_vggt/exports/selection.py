@@ -29,12 +29,17 @@ KEY_BATCH = 1 << 20
 def conf_threshold_from_text(value: str | None) -> float | str | None:
     """A user's ``--conf-threshold`` text (CLI, web demo).
 
-    ``"50%"`` stays a percentile string, ``"3"`` becomes ``3.0``, ``"none"`` keeps every point.
+    ``"50%"`` stays a percentile string, ``"3"`` becomes ``3.0``, ``"none"`` keeps every point. Checked in full here
+    (a percentile outside ``[0%, 100%]`` included), so that a bad value is refused before any frame is streamed.
     """
     if value is None or value.strip().lower() == "none":
         return None
     text = value.strip()
     if text.endswith("%"):
+        try:
+            parse_conf_threshold(text)
+        except ValueError as error:
+            raise ValueError(f"--conf-threshold {value!r}: {error}") from None
         return text
     try:
         return float(text)
