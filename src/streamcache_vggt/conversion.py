@@ -96,14 +96,7 @@ def check_config_fields(values: Mapping[str, Any], origin: str = "config") -> di
     ValueError
         Naming ``origin`` and the offending field (with the closest field name for a typo).
     """
-    fields = set(StreamVGGTConfig.__dataclass_fields__) - set(PreTrainedConfig.__dataclass_fields__)
-    _reject_unknown(values, fields | {"cache_config"}, _CONFIG_BOOKKEEPING, "StreamVGGTConfig", origin)
-    cache = values.get("cache_config")
-    if isinstance(cache, Mapping):
-        cache_fields = StreamCacheConfig.option_names()
-        _reject_unknown(cache, cache_fields, _CONFIG_BOOKKEEPING, "StreamCacheConfig", f"{origin} (cache_config)")
-    elif cache is not None:
-        raise ValueError(f"{origin}: `cache_config` must be a JSON object of StreamCacheConfig fields, got {cache!r}.")
+    fields = check_config_field_names(values, origin)
     options = {key: value for key, value in values.items() if key in fields or key == "cache_config"}
     try:
         StreamVGGTConfig(**options)
@@ -112,6 +105,21 @@ def check_config_fields(values: Mapping[str, Any], origin: str = "config") -> di
     except TypeError as error:  # a value of the wrong type (a string for a number, ...)
         raise ValueError(f"{origin}: a field has a value of the wrong type ({error}).") from None
     return options
+
+
+def check_config_field_names(values: Mapping[str, Any], origin: str = "config") -> set[str]:
+    """Refuse names in ``values`` that are no `StreamVGGTConfig` field (nor, inside ``cache_config``, a
+    `StreamCacheConfig` field), naming the closest field; the values themselves are not checked (`check_config_fields`
+    does both). Returns the `StreamVGGTConfig` field names."""
+    fields = set(StreamVGGTConfig.__dataclass_fields__) - set(PreTrainedConfig.__dataclass_fields__)
+    _reject_unknown(values, fields | {"cache_config"}, _CONFIG_BOOKKEEPING, "StreamVGGTConfig", origin)
+    cache = values.get("cache_config")
+    if isinstance(cache, Mapping):
+        cache_fields = StreamCacheConfig.option_names()
+        _reject_unknown(cache, cache_fields, _CONFIG_BOOKKEEPING, "StreamCacheConfig", f"{origin} (cache_config)")
+    elif cache is not None:
+        raise ValueError(f"{origin}: `cache_config` must be a JSON object of StreamCacheConfig fields, got {cache!r}.")
+    return fields
 
 
 def _reject_unknown(
@@ -249,4 +257,10 @@ def _materialize_buffers(model: StreamVGGTModel) -> None:
             raise RuntimeError(f"buffer {name} was not materialised after loading")
 
 
-__all__ = ["check_config_fields", "convert_official_checkpoint", "default_causal", "save_converted"]
+__all__ = [
+    "check_config_field_names",
+    "check_config_fields",
+    "convert_official_checkpoint",
+    "default_causal",
+    "save_converted",
+]

@@ -12,7 +12,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import shlex
+import shutil
 import sys
 from pathlib import Path
 
@@ -28,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model = parser.add_argument_group("model")
     model.add_argument("--preset", default="tiny", help="network size for training from scratch: tiny, small, test")
     model.add_argument("--init-from", help="start from this model (folder / Hub id / 'demo') instead of scratch")
+    model.add_argument("--init-partial", action="store_true",
+                       help="--init-from may lack weights of the network (they are initialised and named in a "
+                       "warning); without it a checkpoint that does not fill the network is refused")
     mode = model.add_mutually_exclusive_group()
     mode.add_argument("--causal", dest="causal", action="store_true", default=True,
                       help="train StreamVGGT's frame-causal model (default)")
@@ -76,19 +81,79 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument("--save-steps", type=int, default=500)
     run.add_argument("--eval-steps", type=int, default=500)
     run.add_argument("--save-total-limit", type=int, help="keep at most this many checkpoints")
-    run.add_argument("--resume", action="store_true", help="resume from the last checkpoint in --out")
+    reuse = run.add_mutually_exclusive_group()
+    reuse.add_argument("--resume", action="store_true", help="resume from the last checkpoint in --out")
+    reuse.add_argument("--overwrite", action="store_true",
+                       help="start over in an --out that holds checkpoints (they are deleted once the options are "
+                       "checked)")
     run.add_argument("--device", help="cpu, cuda, ... (default: what accelerate picks)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _parse_overrides(text: str) -> dict:
+    from streamcache_vggt.conversion import check_config_field_names
+
     try:
         overrides = json.loads(text)
     except json.JSONDecodeError as error:
         raise ValueError(f"--config-overrides must be a JSON object, got {text!r} ({error})") from None
     if not isinstance(overrides, dict):
         raise ValueError(f"--config-overrides must be a JSON object, got {text!r}")
+    check_config_field_names(overrides, "--config-overrides")  # a typo is an error naming the closest field
     return overrides
+
+
+#: ``(option, lowest value, whether the lowest is allowed)`` of the numeric options; upper bounds are checked below.
+_LOWER_BOUNDS = (
+    ("max_steps", 1, True), ("batch_size", 1, True), ("grad_accum", 1, True), ("clip_frames", 1, True),
+    ("num_clips", 1, True), ("path_frames", 1, True), ("eval_frames", 1, True), ("logging_steps", 1, True),
+    ("save_steps", 1, True), ("eval_steps", 1, True), ("save_total_limit", 1, True), ("workers", 0, True),
+    ("warmup_steps", 0, True), ("eval_seeds", 0, True), ("lr", 0, False), ("camera_lr_scale", 0, True),
+    ("min_lr_rate", 0, True), ("weight_decay", 0, True), ("max_grad_norm", 0, False), ("color_jitter", 0, True),
+    ("max_start", 0, True),
+)
+
+
+def check_options(args: argparse.Namespace) -> None:
+    """Every numeric option in its range (one `ValueError` naming the first that is not), before anything runs."""
+    for name, lowest, inclusive in _LOWER_BOUNDS:
+        value = getattr(args, name)
+        if value is None:
+            continue
+        flag = "--" + name.replace("_", "-")
+        if not math.isfinite(value) or value < lowest or (value == lowest and not inclusive):
+            raise ValueError(f"{flag} must be {'>=' if inclusive else '>'} {lowest}, got {value}")
+    for name, highest in (("min_lr_rate", 1), ("color_jitter", 1)):
+        if getattr(args, name) > highest:
+            raise ValueError(f"--{name.replace('_', '-')} must be <= {highest}, got {getattr(args, name)}")
+    height, width = args.image_size
+    if height < 14 or width < 14 or height % 14 or width % 14:
+        raise ValueError(f"--image-size must be positive multiples of the patch size 14, got {height} {width}")
+    low, high = args.stride
+    if not 1 <= low <= high:
+        raise ValueError(f"--stride must be 1 <= MIN <= MAX, got {low} {high}")
+    if args.aspect_range is not None:
+        low, high = args.aspect_range
+        if not (math.isfinite(low) and math.isfinite(high) and 0 < low <= high):
+            raise ValueError(f"--aspect-range must be 0 < LO <= HI, got {low} {high}")
+    if args.init_partial and not args.init_from:
+        raise ValueError("--init-partial applies to --init-from only")
+
+
+def check_out_folder(args: argparse.Namespace) -> Path:
+    """``--out`` writable, and not holding a run's checkpoints unless ``--resume`` or ``--overwrite`` says what to do
+    with them (as ``reconstruct`` refuses to replace a previous run silently)."""
+    from .arguments import check_output_folder
+
+    out = check_output_folder(args.out, "--out")
+    checkpoints = _checkpoints(out)
+    if checkpoints and not (args.resume or args.overwrite):
+        names = ", ".join(path.name for path in checkpoints[:3]) + (", ..." if len(checkpoints) > 3 else "")
+        raise ValueError(
+            f"--out {str(out)!r} already holds the checkpoints of a training run ({names}); pass --resume to continue "
+            "it, --overwrite to start over (deletes them), or choose another folder"
+        )
+    return out
 
 
 def rgbd_source(spec: str):
@@ -147,11 +212,9 @@ def build_model(args):
     if args.init_from:
         from streamcache_vggt.loading import load_model
 
-        model = load_model(args.init_from)
+        model = load_model(args.init_from, strict=not args.init_partial)
         for key, value in {**overrides, "causal": args.causal}.items():
-            if not hasattr(model.config, key):
-                raise ValueError(f"--config-overrides: StreamVGGTConfig has no field {key!r}")
-            setattr(model.config, key, value)
+            setattr(model.config, key, value)  # the names were checked by _parse_overrides
         return model
     height, width = args.image_size
     config = preset_config(args.preset, width, causal=args.causal, **overrides)
@@ -173,14 +236,10 @@ def run(args: argparse.Namespace) -> int:
         held_out_sequences,
     )
 
+    # Check every input before anything is written to --out (a refused run leaves no trace there).
+    check_options(args)
     height, width = args.image_size
-    if height % 14 or width % 14:
-        raise ValueError(f"--image-size must be multiples of the patch size 14, got {height} {width}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    command = "streamcache-vggt train " + " ".join(shlex.quote(a) for a in sys.argv[2:])
-    with (out / "command.txt").open("a") as handle:
-        handle.write(command + "\n")
+    out = check_out_folder(args)
     set_seed(args.seed)
     model = build_model(args)
     frozen = freeze_modules(model, args.freeze) if args.freeze else []
@@ -197,6 +256,13 @@ def run(args: argparse.Namespace) -> int:
     processor = StreamVGGTImageProcessor.from_model_config(model.config)
     use_cpu = args.device == "cpu" or (args.device is None and not torch.cuda.is_available())
     training_args = _training_arguments(TrainingArguments, args, out, use_cpu)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.overwrite:
+        for checkpoint in _checkpoints(out):
+            shutil.rmtree(checkpoint)
+    command = "streamcache-vggt train " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    with (out / "command.txt").open("a") as handle:
+        handle.write(command + "\n")
     trainer = StreamVGGTTrainer(
         model=model,
         args=training_args,
@@ -221,8 +287,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _checkpoints(folder: Path) -> list[Path]:
+    """The Trainer's ``checkpoint-N`` folders in ``folder``, by step."""
+    found = [path for path in folder.glob("checkpoint-*") if path.is_dir() and path.name[11:].isdigit()]
+    return sorted(found, key=lambda path: int(path.name[11:]))
+
+
 def _has_checkpoint(folder: Path) -> bool:
-    return any(path.is_dir() for path in folder.glob("checkpoint-*"))
+    return bool(_checkpoints(folder))
 
 
 def _training_arguments(cls, args, out: Path, use_cpu: bool):

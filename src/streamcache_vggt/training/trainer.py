@@ -189,13 +189,22 @@ class StreamVGGTTrainer(Trainer):
 # ------------------------------------------------------------------------------------------------ reports
 
 
+def _column_rank(key: str) -> tuple[int, str]:
+    """Where a log key goes in ``metrics.csv``: step, epoch, the training loss and its components, the optimiser's
+    numbers, the evaluation, the rest; by name within a group. Fixed by the names alone, because a resumed run's
+    history comes back from ``trainer_state.json`` with its keys in another order than they were logged."""
+    groups = (("step",), ("epoch",), ("loss",), ("loss_",), ("grad_norm", "learning_rate"), ("eval_loss",), ("eval_",))
+    for rank, names in enumerate(groups):
+        if key in names or any(name.endswith("_") and key.startswith(name) for name in names):
+            return rank, key
+    return len(groups), key
+
+
 def write_metrics_csv(log_history: list[dict[str, Any]], path: str | Path) -> Path:
-    """One row per log entry of ``Trainer.state.log_history`` (columns: the union of the keys, step first)."""
+    """One row per log entry of ``Trainer.state.log_history``; the columns are the union of the keys in a fixed
+    order (`_column_rank`: step first), the same for a run and its resumed continuation."""
     path = Path(path)
-    keys: list[str] = []
-    for entry in log_history:
-        keys.extend(key for key in entry if key not in keys)
-    ordered = ["step"] + [key for key in keys if key != "step"]
+    ordered = sorted({key for entry in log_history for key in entry} | {"step"}, key=_column_rank)
     with path.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=ordered)
         writer.writeheader()
