@@ -386,3 +386,111 @@ def test_streaming_a_non_causal_model_warns_once(tiny_model, tiny_config, fixtur
     with caplog.at_level(logging.WARNING, logger="streamcache_vggt.stream_loop"):
         list(causal.stream(frames, compressor="none"))
     assert not [record for record in caplog.records if "non-causal" in record.getMessage()]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# crafted model folders: sizes checked against the weights' header before anything is allocated; strict weights
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _demo_copy(folder: Path, **config_edits) -> Path:
+    """A copy of the shipped demo model with ``config_edits`` written into its config.json."""
+    from streamcache_vggt import DEMO_MODEL
+
+    shutil.copytree(DEMO_MODEL, folder)
+    config = json.loads((folder / "config.json").read_text())
+    config.update(config_edits)
+    (folder / "config.json").write_text(json.dumps(config))
+    return folder
+
+
+@pytest.mark.parametrize(
+    "edit, fragments",
+    [
+        # 1400 px is above the bound (8 x the 98 px position table: 784) yet small enough to run fast unchecked.
+        ({"img_size": 1400}, ["img_size 1400 is not a plausible input size", "at most 8x that, 784 px"]),
+        ({"embed_dim": 10_000_000}, ["embed_dim 10000000 does not match", "aggregator.camera_token has 64"]),
+        ({"depth": 6}, ["depth 6 does not match the weights", "holds 4 aggregator.frame_blocks blocks"]),
+        ({"patch_embed_img_size": 112}, ["patch_embed_img_size 112 does not match", "has 50 entries, not 1 + 8x8"]),
+    ],
+)
+def test_a_crafted_model_config_is_refused_before_loading(frames, tmp_path, capsys, monkeypatch, edit, fragments):
+    import streamcache_vggt.modeling_streamvggt as modeling
+
+    folder = _demo_copy(tmp_path / "crafted", **edit)
+    built = []
+    monkeypatch.setattr(modeling.StreamVGGTModel, "from_pretrained", lambda *a, **k: built.append(a) or None)
+    out = tmp_path / "out"
+    argv = ["reconstruct", str(frames), "--model", str(folder), "--out", str(out), "--max-frames", "1"]
+    assert main([*argv, "--no-progress"]) == 2
+    assert_one_error(capsys, str(folder / "config.json"), *fragments)
+    assert built == [] and not out.exists()  # refused before any network was built
+
+
+def _rewrite_weights(folder: Path, drop: str, add: str) -> None:
+    from safetensors.torch import load_file
+
+    weights = load_file(folder / "model.safetensors")
+    weights.pop(drop)
+    weights[add] = torch.zeros(3)
+    save_file(weights, folder / "model.safetensors")
+
+
+def test_inference_loading_refuses_missing_or_unexpected_weights(frames, tmp_path, capsys, caplog):
+    folder = _demo_copy(tmp_path / "partial")
+    _rewrite_weights(folder, drop="camera_head.embed_pose.bias", add="extra_head.weight")
+    out = tmp_path / "out"
+    argv = ["reconstruct", str(frames), "--model", str(folder), "--out", str(out), "--no-progress"]
+    assert main(argv) == 2
+    assert_one_error(
+        capsys, "does not fit its config", "1 weight(s) the config needs are missing (camera_head.embed_pose.bias)",
+        "1 weight(s) are not part of the model (extra_head.weight)", "--init-partial",
+    )
+    assert not out.exists()
+    with pytest.raises(ValueError, match="missing"):
+        loading.load_model(folder, device="cpu")
+    # A training run may start from the partial checkpoint: the missing weight is initialised and named.
+    with caplog.at_level(logging.WARNING, logger="streamcache_vggt.loading"):
+        model = loading.load_model(folder, device="cpu", strict=False)
+    assert model.camera_head.embed_pose.bias.shape == (128,)
+    assert any("camera_head.embed_pose.bias" in record.getMessage() for record in caplog.records)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# --overwrite: every option is checked before the previous run's outputs are deleted
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def previous_run(frames, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("previous") / "out"
+    assert main(["reconstruct", str(frames), "--model", "demo", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(path.relative_to(folder)): path.read_bytes() for path in sorted(folder.rglob("*")) if path.is_file()}
+
+
+@pytest.mark.parametrize(
+    "option, fragments",
+    [
+        ("--budget=300", ["cache budget 300 is too small for this stream", "budget >= 356"]),
+        ("--conf-threshold=150%", ["--conf-threshold '150%'", "must lie in [0, 100], got 150.0"]),
+        ("--conf-threshold=-5%", ["--conf-threshold '-5%'", "must lie in [0, 100], got -5.0"]),
+        ("--compressor=bogus", ["Invalid value for `compressor`: 'bogus'"]),
+    ],
+)
+def test_overwrite_with_a_bad_option_keeps_the_previous_run(previous_run, frames, tmp_path, capsys, option, fragments):
+    out = tmp_path / "out"
+    shutil.copytree(previous_run, out)
+    before = _snapshot(out)
+    assert {"points.ply", "poses.json"} <= set(before)
+    argv = ["reconstruct", str(frames), "--model", "demo", "--out", str(out), "--no-progress", "--overwrite", option]
+    capsys.readouterr()
+    assert main(argv) == 2
+    captured_out = capsys.readouterr()
+    assert "reconstructed" not in captured_out.out  # refused before streaming
+    line = [line for line in captured_out.err.splitlines() if "error" in line]
+    assert len(line) == 1 and all(fragment in line[0] for fragment in fragments), captured_out.err
+    assert _snapshot(out) == before  # nothing deleted, nothing written

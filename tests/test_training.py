@@ -342,3 +342,99 @@ def test_dpt_frame_chunks_bound_memory_without_changing_outputs() -> None:
     assert torch.allclose(reference.world_points, result.world_points, atol=1e-6)
     with pytest.raises(ValueError, match="dpt_frames_chunk_size"):
         preset_config("test", 42, dpt_frames_chunk_size=0)
+
+
+# ---------------------------------------------------------------------------------- the train command's inputs
+
+TRAIN_FAST = ["--preset", "test", "--image-size", "28", "42", "--clip-frames", "3", "--batch-size", "2",
+              "--num-clips", "8", "--logging-steps", "1", "--eval-steps", "1", "--eval-seeds", "1", "--eval-frames",
+              "2", "--workers", "0", "--no-progress", "--warmup-steps", "0"]
+
+
+def _train_error(capsys, argv) -> str:
+    from streamcache_vggt.cli.main import main
+
+    assert main(["train", *argv]) == 2
+    captured = capsys.readouterr()
+    lines = [line for line in captured.err.splitlines() if "error" in line]
+    assert len(lines) == 1 and "Traceback" not in captured.err, captured.err
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    "option, value, message",
+    [
+        ("--max-steps", "-5", "--max-steps must be >= 1, got -5"),
+        ("--batch-size", "0", "--batch-size must be >= 1, got 0"),
+        ("--lr", "-1e-3", "--lr must be > 0, got -0.001"),
+        ("--lr", "nan", "--lr must be > 0, got nan"),
+        ("--clip-frames", "0", "--clip-frames must be >= 1, got 0"),
+        ("--workers", "-1", "--workers must be >= 0, got -1"),
+        ("--min-lr-rate", "2", "--min-lr-rate must be <= 1, got 2.0"),
+    ],
+)
+def test_train_refuses_numeric_options_out_of_range(tmp_path, capsys, option, value, message) -> None:
+    out = tmp_path / "run"
+    line = _train_error(capsys, ["--out", str(out), *TRAIN_FAST, f"{option}={value}"])
+    assert line == f"streamcache-vggt train: error: {message}"
+    assert not out.exists()
+
+
+def test_train_refuses_a_negative_image_size(tmp_path, capsys) -> None:
+    line = _train_error(capsys, ["--out", str(tmp_path / "run"), *TRAIN_FAST, "--image-size", "-14", "42"])
+    assert "--image-size must be positive multiples of the patch size 14, got -14 42" in line
+
+
+def test_train_refuses_unknown_config_overrides_naming_the_closest_field(tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    argv = ["--out", str(out), *TRAIN_FAST, "--max-steps", "1", "--config-overrides", '{"loss_camera_weigt": 10}']
+    line = _train_error(capsys, argv)
+    assert "--config-overrides: unknown StreamVGGTConfig field 'loss_camera_weigt'" in line
+    assert "did you mean 'loss_camera_weight'?" in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [(["--preset", "huge"], "Unknown model preset 'huge'"), (["--freeze", "no.such.module"], "matches no parameter")],
+)
+def test_a_refused_train_run_writes_nothing_into_out(tmp_path, capsys, extra, message) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    assert message in _train_error(capsys, ["--out", str(out), *TRAIN_FAST, "--max-steps", "1", *extra])
+    assert list(out.iterdir()) == []  # no command.txt left behind
+
+
+def test_train_refuses_an_out_with_checkpoints_unless_resume_or_overwrite(tmp_path, capsys) -> None:
+    from streamcache_vggt.cli.main import main
+
+    out = tmp_path / "run"
+    (out / "checkpoint-7").mkdir(parents=True)
+    (out / "checkpoint-7" / "trainer_state.json").write_text("{}")
+    line = _train_error(capsys, ["--out", str(out), *TRAIN_FAST, "--max-steps", "1"])
+    assert "already holds the checkpoints of a training run (checkpoint-7)" in line
+    assert "--resume" in line and "--overwrite" in line
+    assert sorted(path.name for path in out.iterdir()) == ["checkpoint-7"]
+    # --overwrite starts over: the old checkpoints go, the new run's come.
+    assert main(["train", "--out", str(out), *TRAIN_FAST, "--max-steps", "1", "--save-steps", "1", "--overwrite"]) == 0
+    assert not (out / "checkpoint-7").exists() and (out / "checkpoint-1" / "model.safetensors").is_file()
+
+
+def test_metrics_csv_columns_do_not_depend_on_the_order_keys_were_logged(tmp_path) -> None:
+    from transformers import TrainerState
+
+    state = TrainerState()
+    state.log_history = [
+        {"loss": 3.2, "grad_norm": 14.1, "learning_rate": 0.0, "loss_T": 0.01, "loss_R": 0.2, "epoch": 0.05, "step": 1},
+        {"eval_loss": 3.7, "eval_abs_rel": 0.13, "epoch": 0.05, "step": 1},
+        {"train_runtime": 1.5, "total_flos": 0.0, "train_loss": 3.0, "epoch": 0.1, "step": 2},
+    ]
+    first = write_metrics_csv(state.log_history, tmp_path / "first.csv").read_text().splitlines()[0]
+    # A resumed run reads its history back from trainer_state.json, whose keys are sorted.
+    state.save_to_json(str(tmp_path / "trainer_state.json"))
+    resumed_history = TrainerState.load_from_json(str(tmp_path / "trainer_state.json")).log_history
+    assert list(resumed_history[0]) != list(state.log_history[0])
+    resumed = write_metrics_csv(resumed_history, tmp_path / "resumed.csv").read_text().splitlines()[0]
+    assert resumed == first
+    assert first.split(",") == ["step", "epoch", "loss", "loss_R", "loss_T", "grad_norm", "learning_rate", "eval_loss",
+                                "eval_abs_rel", "total_flos", "train_loss", "train_runtime"]
