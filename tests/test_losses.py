@@ -220,3 +220,28 @@ def test_bf16_autocast_training_step() -> None:
     assert torch.isfinite(output.loss)
     output.loss.backward()
     assert model.aggregator.frame_blocks[0].attn.qkv.weight.grad is not None
+
+
+@pytest.mark.parametrize(
+    "intrinsics",
+    [torch.zeros(3, 3), torch.tensor([[0.0, 0.0, 21.0], [0.0, 5.0, 14.0], [0.0, 0.0, 1.0]]),
+     torch.tensor([[5.0, 0.0, 21.0], [0.0, 5.0, 14.0], [0.0, 0.0, 0.0]])],
+    ids=["all zero", "zero fx", "singular"],
+)
+def test_degenerate_intrinsics_mask_the_frame_like_a_non_finite_camera(intrinsics) -> None:
+    model = _tiny_model(loss_point_weight=1.0)
+    batch = _batch(model)
+    degenerate = {key: value.clone() for key, value in batch["labels"].items()}
+    degenerate["intrinsics"][1, 2] = intrinsics
+    non_finite = {key: value.clone() for key, value in batch["labels"].items()}
+    non_finite["extrinsics"][1, 2, 0, 0] = float("nan")  # the documented way a frame's camera is dropped
+    gt = normalize_labels(degenerate)
+    assert not gt["valid_mask"][1, 2].any() and gt["valid_mask"][0].all()
+    for key, value in normalize_labels(non_finite).items():
+        assert torch.equal(gt[key], value), key
+    output = model(batch["pixel_values"], labels=degenerate)
+    assert all(torch.isfinite(value) for value in output.loss_dict.values())
+    expected = model(batch["pixel_values"], labels=non_finite)
+    assert output.loss.item() == pytest.approx(expected.loss.item(), rel=1e-6)
+    output.loss.backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)

@@ -7,7 +7,8 @@ What is computed (VGGT ``training/loss.py``, with the constants in `StreamVGGTCo
 1. **Normalisation** (`normalize_labels`): the world becomes the first frame's camera; points, depths and camera
    translations are divided by the mean distance of the valid points to that origin, so every clip has unit scale.
    Non-finite label values and non-positive depths are removed from the valid mask and replaced by zeros, so they
-   never reach a loss or a gradient.
+   never reach a loss or a gradient; so are frames whose camera is degenerate (`usable_cameras`: non-finite
+   extrinsics, non-finite or singular intrinsics such as an all-zero matrix).
 2. **Camera** (`camera_loss`): L1 between each refinement iteration's pose encoding and the GT encoding
    (translation, quaternion, field of view; the field of view weighted by ``loss_camera_fov_weight``), iteration
    ``k`` of ``K`` weighted ``gamma^(K-1-k)``, summed and divided by ``K``. Frames with fewer than
@@ -73,6 +74,23 @@ def depth_to_camera_points(depth: torch.Tensor, intrinsics: torch.Tensor) -> tor
     return torch.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], dim=-1)
 
 
+#: Smallest focal length (pixels) of a usable camera: below it the back-projection divides by (almost) zero.
+MIN_FOCAL_PIXELS = 1e-6
+
+
+def usable_cameras(extrinsics: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
+    """``[B, S]`` bool: the frame's camera can be used, i.e. finite extrinsics ``[B, S, 3, 4]`` and finite, invertible
+    intrinsics ``[B, S, 3, 3]`` (both focal lengths at least `MIN_FOCAL_PIXELS`, a non-zero determinant).
+
+    An all-zero (or otherwise singular) intrinsics matrix would make the depth back-projection divide by zero and
+    turn the whole clip's normalisation into NaN; such frames are masked out of every term like non-finite ones.
+    """
+    finite = torch.isfinite(extrinsics).flatten(2).all(-1) & torch.isfinite(intrinsics).flatten(2).all(-1)
+    safe = torch.where(finite[..., None, None], intrinsics, torch.eye(3).to(intrinsics))
+    focal = torch.minimum(safe[..., 0, 0].abs(), safe[..., 1, 1].abs())
+    return finite & (focal >= MIN_FOCAL_PIXELS) & (torch.linalg.det(safe.double()).abs() > 0)
+
+
 def normalize_labels(labels: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """GT in VGGT's training frame: world = first camera, unit mean point distance (see the module docstring).
 
@@ -104,10 +122,10 @@ def normalize_labels(labels: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]
     valid = torch.isfinite(depth) & (depth > 0)
     if labels.get("valid_mask") is not None:
         valid &= labels["valid_mask"].bool()
-    cameras_finite = torch.isfinite(extrinsics).flatten(2).all(-1) & torch.isfinite(intrinsics).flatten(2).all(-1)
-    valid &= cameras_finite[..., None, None]
-    extrinsics = torch.where(cameras_finite[..., None, None], extrinsics, torch.eye(3, 4).to(extrinsics))
-    intrinsics = torch.where(cameras_finite[..., None, None], intrinsics, torch.eye(3).to(intrinsics))
+    cameras_usable = usable_cameras(extrinsics, intrinsics)
+    valid &= cameras_usable[..., None, None]
+    extrinsics = torch.where(cameras_usable[..., None, None], extrinsics, torch.eye(3, 4).to(extrinsics))
+    intrinsics = torch.where(cameras_usable[..., None, None], intrinsics, torch.eye(3).to(intrinsics))
     depth = torch.where(valid, depth, torch.zeros_like(depth))
 
     # World = camera of frame 0: E_rel = E_i @ inv(E_0).
@@ -341,5 +359,6 @@ __all__ = [
     "gradient_loss_multi_scale",
     "normalize_labels",
     "regression_loss",
+    "usable_cameras",
     "vggt_loss",
 ]
