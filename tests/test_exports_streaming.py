@@ -297,3 +297,20 @@ def test_json_documents_are_written_frame_by_frame_as_json_dumps_would(tmp_path)
     with pytest.raises(OSError, match="disk full"):
         write_json_with_frames(tmp_path / "doc.json", head, failing())
     assert sorted(path.name for path in tmp_path.iterdir()) == ["doc.json"]  # the previous document, no leftovers
+
+
+def test_frame_names_that_are_unsafe_or_collide_get_distinct_safe_file_names(recon, tmp_path):
+    names = ["a\tb.png", "a\nb.png", "ab.png"]  # the first two only differ in a control character
+    renamed = dataclasses.replace(recon, frame_names=names)
+    export_reconstruction(renamed, tmp_path / "memory", formats="colmap,depth,poses", conf_threshold="35%")
+    _, outcome = stream_export(renamed, tmp_path / "stream", formats="colmap,depth,poses", conf_threshold="35%")
+    assert outcome.failures == {} and outcome.frames == 3
+    for out in (tmp_path / "memory", tmp_path / "stream"):
+        assert sorted(path.name for path in (out / "colmap" / "images").iterdir()) == ["a_b.png", "a_b_2.png", "ab.png"]
+        assert {"a_b.npy", "a_b_2.npy", "ab.npy"} <= {path.name for path in (out / "depth").iterdir()}
+        lines = [line for line in (out / "colmap" / "sparse" / "0" / "images.txt").read_text().splitlines()
+                 if not line.startswith("#")]
+        assert [line.split()[-1] for line in lines[::2]] == ["a_b.png", "a_b_2.png", "ab.png"]  # one line each
+        assert [frame["name"] for frame in json.loads((out / "poses.json").read_text())["frames"]] == names
+    memory, streamed = relative_files(tmp_path / "memory"), relative_files(tmp_path / "stream", exclude="frame_store/")
+    assert streamed == memory

@@ -253,3 +253,13 @@ def test_after_continues_the_selection(video_path: Path, image_folder: Path) -> 
     assert [frame.index for frame in rest.iter_frames()] == [7, 10]
     assert rest.num_frames == 2
     assert VideoFrameSource(video_path, max_frames=2).after(1, done=2) is None
+
+
+def test_hidden_image_files_are_skipped_with_a_warning_naming_them(
+    image_folder: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    Image.fromarray(_frame_pixels(5)).save(image_folder / "..png", format="PNG")
+    with caplog.at_level(logging.WARNING):
+        source = open_frame_source(image_folder)
+    assert source.num_frames == 5
+    assert "Skipping 2 hidden image file(s)" in caplog.text and "'..png', '.hidden.png'" in caplog.text

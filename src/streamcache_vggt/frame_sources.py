@@ -217,11 +217,15 @@ class ImageFilesFrameSource(FrameSource):
 
 
 def _image_files_in(folder: Path) -> list[Path]:
-    files = [
-        path
-        for path in folder.iterdir()
-        if path.is_file() and not path.name.startswith(".") and path.suffix.lower() in IMAGE_EXTENSIONS
-    ]
+    images = [path for path in folder.iterdir() if path.is_file() and path.suffix.lower() in IMAGE_EXTENSIONS]
+    hidden = sorted(path.name for path in images if path.name.startswith("."))
+    if hidden:  # hidden files are usually junk (macOS '._x.png' forks), but never skipped without a word
+        shown = ", ".join(repr(name) for name in hidden[:10]) + (", ..." if len(hidden) > 10 else "")
+        logger.warning(
+            f"Skipping {len(hidden)} hidden image file(s) in folder {str(folder)!r} (names starting with '.'): "
+            f"{shown}; rename them to use them."
+        )
+    files = [path for path in images if not path.name.startswith(".")]
     return sorted(files, key=lambda path: natural_sort_key(path.name))
 
 

@@ -219,8 +219,8 @@ class StoredReconstruction(BaseReconstruction):
         return self._size[1]
 
     def file_stems(self) -> list[str]:
-        if len(set(self._stems)) != len(self._stems):
-            raise ValueError("Frame names collide once their extensions are removed; pass unique `frame_names`.")
+        if len(set(self._stems)) != len(self._stems):  # the streamed export makes them unique: a damaged record
+            raise ValueError(f"{self.store.records_path}: two frames have the same file name; the records are damaged")
         return list(self._stems)
 
     def iter_frames(self, fields: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:

@@ -302,11 +302,11 @@ class BaseReconstruction:
         return largest
 
     def file_stems(self) -> list[str]:
-        """Frame names without a directory or image extension, safe to use as file names."""
-        stems = [frame_file_stem(name) for name in self.frame_names]
-        if len(set(stems)) != len(stems):
-            raise ValueError("Frame names collide once their extensions are removed; pass unique `frame_names`.")
-        return stems
+        """Frame names without a directory or image extension, safe to use as file names and one per frame
+        (`file_names.unique_file_stems`: unsafe characters replaced, later collisions numbered)."""
+        from .file_names import unique_file_stems
+
+        return unique_file_stems(frame_file_stem(name) for name in self.frame_names)
 
 
 @dataclass

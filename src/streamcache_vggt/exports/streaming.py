@@ -33,6 +33,7 @@ import numpy as np
 
 from .colmap import COLMAP_DIRNAME, COLMAP_IMAGES_DIRNAME, COLMAP_MODEL_FILES, COLMAP_SPARSE_DIR, write_colmap_image
 from .depth import DEPTH_DIRNAME, DEPTH_METADATA_FILENAME, FLOAT_FORMATS, depth_float_files, write_depth_floats
+from .file_names import safe_file_stem, unique_file_stem
 from .frame_store import FrameStore
 from .glb import GLB_FILENAME, _import_trimesh
 from .ply import PLY_FILENAME
@@ -279,9 +280,9 @@ class StreamingExport:
                 f"the model gives no {missing} output; streamed exports need the camera, depth and point heads"
             )
         name = result.get("name") or f"frame_{index:06d}"
-        stem = frame_file_stem(str(name))
-        if stem in self._stems:
-            raise ValueError(f"frame name {name!r} collides with an earlier frame's file name {stem!r}")
+        # A safe file name, distinct from every earlier frame's (names that only differ in unsafe characters or in
+        # their image extension would otherwise share one, and the later frame's files replace the earlier's).
+        stem = unique_file_stem(safe_file_stem(frame_file_stem(str(name))), self._stems)
         image = np.asarray(result["image"])
         arrays = {
             "images": image,
