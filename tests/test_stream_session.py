@@ -152,3 +152,37 @@ def test_a_file_without_signature_still_loads(tiny_model, images, saved, tmp_pat
     resumed = StreamVGGTSession.load(older, tiny_model)
     output = next(tiny_model.stream([images[:, 2]], session=resumed))
     assert torch.equal(output.depth, expected.depth)
+
+
+def _edited_session(path, target, edit) -> None:
+    """A copy of the session file at ``path`` with its metadata changed by ``edit`` (the tensors and their checksum
+    untouched, as a hand edit leaves them)."""
+    _, header = _header(path)
+    metadata = json.loads(header["__metadata__"]["streamvggt_session"])
+    edit(metadata)
+    header["__metadata__"]["streamvggt_session"] = json.dumps(metadata)
+    _write_with_header(path, target, header)
+
+
+@pytest.mark.parametrize(
+    "edit, fragment",
+    [
+        (lambda m: m["cache"].update(frames_seen=10**12), "cache frames_seen is 1000000000000, but cache layer 0"),
+        (lambda m: m["cache"].update(frames_seen=-5), "cache frames_seen is -5, expected an integer >= 0"),
+        (lambda m: m["cache"].update(frames_seen=1), "cache frames_seen is 1, but cache layer 0 was given 34 tokens"),
+        (lambda m: m["cache"].update(tokens_per_frame=16), "cache tokens_per_frame is 16, but 42x56 frames give 17"),
+        (lambda m: m["cache"].update(num_streams=2), "cache num_streams is 2 and the model has 2 heads"),
+        (lambda m: m["cache"]["layers"][1].update(length=5), "cache layer 1 length is 5, but global.1.keys has shape"),
+        (lambda m: m.update(cache="x"), "the session's 'cache' metadata is str, expected a JSON object"),
+        (lambda m: m.update(cache_config=[1]), "the session's 'cache_config' metadata is list"),
+    ],
+    ids=["frames_seen 1e12", "frames_seen -5", "frames_seen 1", "tokens_per_frame", "num_streams", "layer length",
+         "cache not an object", "cache_config not an object"],
+)
+def test_edited_session_metadata_is_refused_naming_the_file_and_field(tiny_model, saved, tmp_path, edit, fragment):
+    path, _ = saved
+    edited = tmp_path / "edited.safetensors"
+    _edited_session(path, edited, edit)
+    with pytest.raises(ValueError) as error:
+        StreamVGGTSession.load(edited, tiny_model)
+    assert str(edited) in str(error.value) and fragment in str(error.value)

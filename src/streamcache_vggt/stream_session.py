@@ -25,6 +25,7 @@ import torch
 from .cache_anchors import AnchorPolicy, AnchorState
 from .cache_streamvggt import StreamVGGTCache
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
+from .session_checks import check_cache_metadata, check_metadata_layout, inconsistent
 
 if TYPE_CHECKING:
     from .modeling_streamvggt import StreamVGGTModel
@@ -243,8 +244,10 @@ class StreamVGGTSession:
 
         Raises:
             FileNotFoundError: the file does not exist.
-            ValueError: the file is not a readable session (truncated, garbled, corrupt: the message names it), or
-                it was saved for a model with another signature (the message names the differing fields).
+            ValueError: the file is not a readable session (truncated, garbled, corrupt: the message names it), its
+                metadata does not fit its tensors or the model (`session_checks`: frame counter, tokens per frame,
+                streams, layer lengths; the message names the field), or it was saved for a model with another
+                signature (the message names the differing fields).
         """
         path = os.fspath(path)
         if not os.path.isfile(path):
@@ -252,15 +255,14 @@ class StreamVGGTSession:
         metadata, tensors = _read_session_file(path)
         if metadata.get("format_version") != SESSION_FORMAT_VERSION:
             raise ValueError(f"{path}: unsupported session format {metadata.get('format_version')}")
+        check_metadata_layout(path, metadata)
         expected_dtype = dtype if dtype is not None else getattr(model, "dtype", None)
         _check_signature(path, metadata, model.config, expected_dtype)
+        check_cache_metadata(path, metadata, tensors, model.config)  # hand-edited fields: before anything is restored
         try:
             session = cls._from_saved(path, metadata, tensors, model, device)
         except (KeyError, IndexError, TypeError, RuntimeError, ValueError) as error:
-            raise ValueError(
-                f"{path}: the session file is inconsistent ({type(error).__name__}: {error}); expected a file written "
-                "by StreamVGGTSession.save for this model"
-            ) from error
+            raise inconsistent(path, error) from error
         if compile:
             session.enable_compile(compile)
         return session
