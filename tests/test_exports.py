@@ -297,3 +297,34 @@ def test_colmap_rejects_degenerate_cameras(recon: Reconstruction, tmp_path: Path
     with pytest.raises(ValueError, match=r"frames \[1\] have degenerate predicted intrinsics"):
         EXPORTERS["colmap"].write(broken, tmp_path, max_points=10, write_images=False)
     assert not (tmp_path / "colmap" / "sparse" / "0" / "cameras.txt").exists()
+
+
+def test_a_failed_write_leaves_no_truncated_file_under_the_final_name(tmp_path):
+    """A full disk, for real: files may not grow past 10 kB while the whole-scene exports are built (RLIMIT_FSIZE;
+    Python ignores SIGXFSZ, so a write past the limit fails with EFBIG as a write to a full disk fails)."""
+    import resource
+
+    from test_exports_streaming import ALL_FORMATS, float32_cameras, pipeline_results
+
+    from streamcache_vggt.exports import StreamingExport
+
+    recon = float32_cameras(_synthetic_reconstruction())
+    out = tmp_path / "out"
+    export = StreamingExport(out, ALL_FORMATS, conf_threshold="35%")
+    export.start()
+    for result in pipeline_results(recon):
+        export.add_frame(result)
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (10_000, hard))
+    try:
+        outcome = export.finish()
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    # points.ply (34 kB), scene.glb (39 kB) and COLMAP's images.txt / points3D.txt do not fit; the rest does.
+    assert set(outcome.failures) == {"ply", "glb", "colmap"}
+    assert all("File too large" in message for message in outcome.failures.values()), outcome.failures
+    for name in ("points.ply", "scene.glb", "colmap/sparse/0/images.txt", "colmap/sparse/0/points3D.txt"):
+        assert not (out / name).exists(), name  # absent, never a truncated file under the final name
+    assert not list(out.rglob("*.tmp"))
+    assert {"points.ply", "scene.glb"}.isdisjoint(path.name for path in outcome.files)
+    assert json.loads((out / "poses.json").read_text())["frames"][2]["name"] == recon.frame_names[2]

@@ -15,14 +15,15 @@ Cameras describe the model's input frames (``W x H`` after preprocessing), which
 
 from __future__ import annotations
 
-import io
 import logging
 import os
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 from PIL import Image
 
+from .atomic import atomic_write, save_image_atomic
 from .reconstruction import BaseReconstruction, rotation_matrix_to_quaternion
 
 logger = logging.getLogger(__name__)
@@ -37,11 +38,11 @@ def write_colmap_image(out_dir: str | os.PathLike[str], stem: str, image: np.nda
     """Save one frame (``[H, W, 3]`` uint8) as ``out_dir/colmap/images/<stem>.png`` (a streamed run, per frame)."""
     path = Path(out_dir) / COLMAP_DIRNAME / COLMAP_IMAGES_DIRNAME / f"{stem}.png"
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(path)
+    save_image_atomic(path, Image.fromarray(np.asarray(image, dtype=np.uint8)))
     return path
 
 
-def _savetxt(handle: io.TextIOBase, rows: np.ndarray, fmt: str, newline: str = "\n") -> None:
+def _savetxt(handle: IO[str], rows: np.ndarray, fmt: str, newline: str = "\n") -> None:
     if len(rows):
         np.savetxt(handle, rows, fmt=fmt, newline=newline)
 
@@ -117,7 +118,7 @@ def write_colmap(
         ]
     )
     path = sparse / "cameras.txt"
-    with open(path, "w") as handle:
+    with atomic_write(path, "w") as handle:
         handle.write("# Camera list with one line of data per camera:\n")
         handle.write("#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n")
         handle.write(f"# Number of cameras: {len(camera_rows)}\n")
@@ -141,7 +142,7 @@ def write_colmap(
     quaternions = rotation_matrix_to_quaternion(recon.extrinsics[:, :, :3])  # world-to-camera, (w, x, y, z)
     path = sparse / "images.txt"
     frame_starts = np.searchsorted(frame, np.arange(num_frames + 1), side="left")
-    with open(path, "w") as handle:
+    with atomic_write(path, "w") as handle:
         handle.write("# Image list with two lines of data per image:\n")
         handle.write("#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n")
         handle.write("#   POINTS2D[] as (X, Y, POINT3D_ID)\n")
@@ -163,7 +164,7 @@ def write_colmap(
     if tracks:
         columns += [frame + 1, point2d_index]
         fmt += " %d %d"
-    with open(path, "w") as handle:
+    with atomic_write(path, "w") as handle:
         handle.write("# 3D point list with one line of data per point:\n")
         handle.write("#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n")
         mean_track_length = 1.0 if tracks and len(points) else 0.0

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from .atomic import atomic_write, save_image_atomic
 from .json_lists import write_json_with_frames
 from .reconstruction import BaseReconstruction
 
@@ -61,10 +62,12 @@ def write_depth_floats(
     names = depth_float_files(stem, float_format)
     depth, confidence = np.asarray(depth, dtype=np.float32), np.asarray(confidence, dtype=np.float32)
     if float_format == "npy":
-        np.save(depth_dir / names[0], depth)
-        np.save(depth_dir / names[1], confidence)
+        for name, array in zip(names, (depth, confidence)):
+            with atomic_write(depth_dir / name) as handle:
+                np.save(handle, array)
     else:
-        np.savez(depth_dir / names[0], depth=depth, confidence=confidence)
+        with atomic_write(depth_dir / names[0]) as handle:
+            np.savez(handle, depth=depth, confidence=confidence)
     return [depth_dir / name for name in names]
 
 
@@ -144,7 +147,8 @@ def write_depth(
                     valid &= confidence >= np.float64(conf_value)
                 scaled = np.round(np.where(valid, depth, 0.0).astype(np.float64) * scale)
                 clipped += int((scaled > _UINT16_MAX).sum())
-                Image.fromarray(np.clip(scaled, 0, _UINT16_MAX).astype(np.uint16)).save(depth_dir / f"{stem}.png")
+                png = Image.fromarray(np.clip(scaled, 0, _UINT16_MAX).astype(np.uint16))
+                save_image_atomic(depth_dir / f"{stem}.png", png)
                 written.append(depth_dir / f"{stem}.png")
                 entry["png"] = f"{stem}.png"
             yield entry

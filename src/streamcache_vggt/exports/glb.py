@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_bytes_atomic
 from .reconstruction import BaseReconstruction
 
 logger = logging.getLogger(__name__)
@@ -130,7 +131,7 @@ def write_glb(
 
     path = Path(out_dir) / filename
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(scene.export(file_type="glb"))
+    write_bytes_atomic(path, scene.export(file_type="glb"))  # never a 0-byte scene.glb
     return [path]
 
 

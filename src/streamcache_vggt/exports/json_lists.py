@@ -9,6 +9,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from .atomic import atomic_write
+
 _PLACEHOLDER = "__streamcache_frames__"
 
 
@@ -22,20 +24,14 @@ def write_json_with_frames(
     path = Path(path)
     text = json.dumps({**head, key: _PLACEHOLDER}, indent=2)
     before, after = text.split(json.dumps(_PLACEHOLDER), 1)
-    temporary = path.with_name(path.name + ".tmp")
-    try:
-        with open(temporary, "w") as handle:
-            handle.write(before)
-            empty = True
-            for frame in frames:
-                handle.write(("[\n" if empty else ",\n") + textwrap.indent(json.dumps(frame, indent=2), "    "))
-                empty = False
-            handle.write("[]" if empty else "\n  ]")
-            handle.write(after)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-    os.replace(temporary, path)  # never a half-written document
+    with atomic_write(path, "w") as handle:  # never a half-written document
+        handle.write(before)
+        empty = True
+        for frame in frames:
+            handle.write(("[\n" if empty else ",\n") + textwrap.indent(json.dumps(frame, indent=2), "    "))
+            empty = False
+        handle.write("[]" if empty else "\n  ]")
+        handle.write(after)
     return path
 
 

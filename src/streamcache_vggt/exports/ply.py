@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write
 from .reconstruction import BaseReconstruction
 
 logger = logging.getLogger(__name__)
@@ -77,7 +78,7 @@ def write_ply_points(path: str | os.PathLike[str], points: np.ndarray, colors: n
     )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as handle:
+    with atomic_write(path) as handle:  # a failed write never leaves a truncated points.ply
         handle.write((header + "\n").encode("ascii"))
         handle.write(vertices.tobytes())
     return path

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write
 from .json_lists import write_json_with_frames
 from .reconstruction import BaseReconstruction, invert_extrinsics, rotation_matrix_to_quaternion
 
@@ -38,7 +39,7 @@ def write_tum_trajectory(path: str | os.PathLike[str], timestamps: np.ndarray, c
     """Write ``[S]`` timestamps and ``[S, 4, 4]`` camera-to-world poses as a TUM trajectory file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as handle:
+    with atomic_write(path, "w") as handle:
         handle.write(TUM_HEADER)
         handle.writelines(tum_lines(np.asarray(timestamps, dtype=np.float64), camera_to_world))
     return path
