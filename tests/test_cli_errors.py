@@ -494,3 +494,22 @@ def test_overwrite_with_a_bad_option_keeps_the_previous_run(previous_run, frames
     line = [line for line in captured_out.err.splitlines() if "error" in line]
     assert len(line) == 1 and all(fragment in line[0] for fragment in fragments), captured_out.err
     assert _snapshot(out) == before  # nothing deleted, nothing written
+
+
+def test_an_unsafe_plain_pickle_is_refused_without_torch_warnings(tmp_path, capsys):
+    import pickle
+    import warnings
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, ("echo should never run",))
+
+    checkpoint = tmp_path / "raw.pt"
+    with checkpoint.open("wb") as handle:
+        pickle.dump({"weights": Payload()}, handle)  # pickle protocol 4: torch.load warns about it
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["convert", str(checkpoint), str(tmp_path / "out")]) == 2
+    assert [str(warning.message) for warning in caught] == []
+    line = assert_one_error(capsys, f"Refused to load {checkpoint} for safety")
+    assert "should never run" not in line

@@ -10,6 +10,7 @@ import logging
 import os
 import pickle
 import re
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -249,7 +250,11 @@ _UNSAFE_GLOBAL = re.compile(r"GLOBAL ([\w.]+)")
 
 def _read_pickle(path: str) -> object:
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            # torch warns about any pickle protocol above 2 before it knows whether the file loads; for a refused
+            # file that would be two lines of noise above the one-line refusal, for a good one a false alarm.
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
         if "Weights only load failed" not in str(error):
             raise _damaged(path, error) from None
