@@ -642,3 +642,36 @@ def test_the_hub_core_does_not_import_the_app():
                 or module.startswith((".app", "gradio", "streamcache_vggt.app"))
             ]
     assert "modeling_streamvggt.py" in hub_code_files() and offenders == []
+
+
+@pytest.mark.slow  # a real process (Gradio's import and start-up): SIGTERM's default action skips atexit
+def test_sigterm_stops_the_app_and_removes_its_temporary_folder(model_dir, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    temporary = tmp_path / "tmp"
+    temporary.mkdir()
+    port = free_port()
+    env = dict(os.environ, TMPDIR=str(temporary), GRADIO_ANALYTICS_ENABLED="False")
+    command = [sys.executable, "-m", "streamcache_vggt.cli.main", "app", "--model", str(model_dir), "--port", str(port)]
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and process.poll() is None:
+            with socket.socket() as probe:
+                if probe.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.2)
+        assert process.poll() is None, process.communicate()[0]
+        assert [path.name for path in temporary.glob("streamcache-vggt-app-*")]  # the app's folder while it runs
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 128 + signal.SIGTERM, output
+    assert "Traceback" not in output
+    assert list(temporary.glob("streamcache-vggt-app-*")) == []

@@ -9,12 +9,17 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import threading
+from typing import Any
 
 from .arguments import add_device_arguments
 
 HELP = "serve the Gradio web demo (upload a video, watch the point cloud and the cache grow, download the exports)"
 DEFAULT_MODEL = "demo"
+#: Exit status after SIGTERM (128 + its number, as a shell reports a process it terminated).
+EXIT_TERMINATED = 128 + signal.SIGTERM
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -67,6 +72,34 @@ def _run(args: argparse.Namespace) -> int:
         max_frames_limit=args.max_frames,
         max_concurrent_runs=args.max_concurrent_runs,
     )
-    print(f"serving {args.model} on {device.type}, {args.dtype} (Ctrl+C to stop)")
-    blocks.queue().launch(server_name=args.host, server_port=args.port, share=args.share)
-    return 0
+    print(f"serving {args.model} on {device.type}, {args.dtype} (Ctrl+C to stop)", flush=True)
+    with StopOnTerminate() as stop:
+        try:
+            blocks.queue().launch(server_name=args.host, server_port=args.port, share=args.share)
+        except KeyboardInterrupt:  # a signal before Gradio's own loop took over
+            pass
+    return EXIT_TERMINATED if stop.received else 0
+
+
+class StopOnTerminate:
+    """While active, SIGTERM stops the server as Ctrl+C does (Gradio closes it and `launch` returns), so that the
+    interpreter exits normally and the app's temporary folder is removed (its ``atexit`` clean-up never runs when
+    SIGTERM's default action kills the process)."""
+
+    def __init__(self) -> None:
+        self.received = False
+        self._previous: Any = None
+
+    def __enter__(self) -> StopOnTerminate:
+        if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
+            self._previous = signal.signal(signal.SIGTERM, self._handle)
+        return self
+
+    def _handle(self, number: int, frame: Any) -> None:
+        self.received = True
+        raise KeyboardInterrupt
+
+    def __exit__(self, *exc_info: Any) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+            self._previous = None
