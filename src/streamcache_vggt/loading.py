@@ -341,8 +341,8 @@ def load_model(
 def _check_before_loading(location: str, revision: str | None, strict: bool) -> list[str]:
     """`model_folder_checks` on the files `from_pretrained` is about to read (a Hub repo: its cached copies); returns
     the missing weight names (non-strict only)."""
-    from .model_folder_checks import WEIGHTS_FILENAME, check_folder_before_loading
-    from .modeling_streamvggt import StreamVGGTModel
+    from streamcache_vggt.model_folder_checks import WEIGHTS_FILENAME, check_folder_before_loading
+    from streamcache_vggt.modeling_streamvggt import StreamVGGTModel
 
     folder = Path(location)
     if not folder.is_dir():  # a Hub repo in this package's format: the two files from_pretrained reads first

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from .configuration_streamvggt import StreamVGGTConfig
+    from streamcache_vggt.configuration_streamvggt import StreamVGGTConfig
 
 WEIGHTS_FILENAME = "model.safetensors"
 WEIGHTS_INDEX_FILENAME = "model.safetensors.index.json"
@@ -196,7 +196,7 @@ def check_folder_before_loading(
 ) -> tuple[list[str], list[str]]:
     """`check_model_folder` then `check_weight_names` for a ``save_pretrained`` folder; nothing to check (and
     ``([], [])``) when it has no safetensors weights. Returns the missing and unexpected weight names."""
-    from .configuration_streamvggt import StreamVGGTConfig
+    from streamcache_vggt.configuration_streamvggt import StreamVGGTConfig
 
     folder = Path(folder)
     config_file = folder / "config.json"
