@@ -45,8 +45,8 @@ def _run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..exports import Reconstruction, export_reconstruction, parse_formats
+    from ..hub.loading import load_model, resolve_device
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
-    from ..loading import load_model, resolve_device
     from ..pipeline_streamvggt import StreamingReconstructionPipeline
     from ..training.demo_sheet import write_demo_sheet
     from ..training.evaluation import (
@@ -84,7 +84,9 @@ def _run(args: argparse.Namespace) -> int:
         bar = tqdm(total=len(sequence), unit="frame", desc="demo", dynamic_ncols=True)
     started = time.perf_counter()
     try:
-        for result in pipe(list(sequence.images), **cache_options):
+        # An iterator, not a list: the pipeline returns a list for a list input (transformers' rule) only once every
+        # frame is done, and the bar would then jump from 0 to the end. An iterator yields each frame as it is done.
+        for result in pipe(iter(sequence.images), **cache_options):
             for name in collected:
                 collected[name].append(result[name])
             if bar is not None:
