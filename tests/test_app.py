@@ -660,10 +660,43 @@ def _demo_checkbox_and_budget_info(model, tmp_path):
 
 
 def test_the_demo_sequence_starts_ticked_with_the_demo_model_only(model, tmp_path):
-    from streamcache_vggt.loading import load_model
+    from streamcache_vggt.hub.loading import load_model
 
     ticked, budget, info = _demo_checkbox_and_budget_info(load_model("demo"), tmp_path / "demo")
     assert ticked is True and budget == 1280
     assert "1,280 tokens, 320 per global layer" in info and "200,000" in info
     ticked, budget, _ = _demo_checkbox_and_budget_info(model, tmp_path / "tiny")
     assert ticked is False and budget == model.config.cache_config.budget
+
+
+@pytest.mark.slow  # a real process (Gradio's import and start-up): SIGTERM's default action skips atexit
+def test_sigterm_stops_the_app_and_removes_its_temporary_folder(model_dir, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    temporary = tmp_path / "tmp"
+    temporary.mkdir()
+    port = free_port()
+    env = dict(os.environ, TMPDIR=str(temporary), GRADIO_ANALYTICS_ENABLED="False")
+    command = [sys.executable, "-m", "streamcache_vggt.cli.main", "app", "--model", str(model_dir), "--port", str(port)]
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and process.poll() is None:
+            with socket.socket() as probe:
+                if probe.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.2)
+        assert process.poll() is None, process.communicate()[0]
+        assert [path.name for path in temporary.glob("streamcache-vggt-app-*")]  # the app's folder while it runs
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 128 + signal.SIGTERM, output
+    assert "Traceback" not in output
+    assert list(temporary.glob("streamcache-vggt-app-*")) == []

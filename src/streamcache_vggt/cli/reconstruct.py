@@ -282,6 +282,7 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     from ..hub.loading import load_model, parse_dtype, resolve_device
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
     from .arguments import load_config_argument
+    from .stream_checks import check_new_stream
 
     # Validate everything cheap (options, input, output folder, the run to resume) before loading the model.
     formats = parse_formats(args.export)
@@ -307,6 +308,8 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     model = load_model(args.model, device=device, config=load_config_argument(args.config), revision=args.revision)
     size = input_size(args.size, model.config)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=args.mode, target_size=size)
+    if not args.resume:  # a new run's cache settings must fit the model and input before --overwrite deletes anything
+        check_new_stream(model, processor, source, cache_options)
     session = run.begin(model, source, compile=args.compile, **cache_options)
 
     recorder = None

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from .file_names import safe_file_stem, unique_file_stem
 from .frame_store import FrameStore
 from .frame_writers import FrameWriter
 from .reconstruction import frame_file_stem
@@ -275,9 +276,9 @@ class StreamingExport:
                 f"the model gives no {missing} output; streamed exports need the camera, depth and point heads"
             )
         name = result.get("name") or f"frame_{index:06d}"
-        stem = frame_file_stem(str(name))
-        if stem in self._stems:
-            raise ValueError(f"frame name {name!r} collides with an earlier frame's file name {stem!r}")
+        # A safe file name, distinct from every earlier frame's (names that only differ in unsafe characters or in
+        # their image extension would otherwise share one, and the later frame's files replace the earlier's).
+        stem = unique_file_stem(safe_file_stem(frame_file_stem(str(name))), self._stems)
         image = np.asarray(result["image"])
         arrays = {
             "images": image,
