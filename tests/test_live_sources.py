@@ -196,6 +196,23 @@ def test_reconstruct_ends_cleanly_when_the_stream_stalls(
     assert state["complete"] is True
 
 
+def test_a_stalled_pipe_ends_the_run_with_every_frame_that_arrived(
+    single_thread, model_dir, frames, writers, tmp_path, monkeypatch, capsys
+):
+    # The pipe reader's own timeout ends the read, so the demuxer hands over the frame its parser still held.
+    writer = writers("-", frames, fps=1000.0, stall_after=5, hold=120.0)
+    monkeypatch.setattr(sys, "stdin", os.fdopen(os.dup(writer.read_fd), "rb"))
+    out = tmp_path / "out"
+    started = time.perf_counter()
+    # A bounded cache here (the other tests run "none"): 40 tokens per layer hold 2 of the 5 frames of 17 tokens.
+    argv = ["reconstruct", "-", "--model", str(model_dir), "--out", str(out), "--compressor", "hybrid", "--budget",
+            "160", "--no-progress", "--export", "poses", "--stall-timeout", "1"]
+    assert main(argv) == 0
+    assert time.perf_counter() - started < 100
+    assert _summary(capsys.readouterr().out) == (5, 5, None, "stalled")
+    assert [frame["name"] for frame in _poses(out)] == [f"stdin_{index:06d}" for index in range(5)]
+
+
 def test_ctrl_c_stops_a_live_run_and_keeps_it_resumable(
     single_thread, model_dir, frames, writers, tmp_path, monkeypatch, capsys
 ):

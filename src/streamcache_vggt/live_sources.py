@@ -11,8 +11,13 @@ through a small bounded queue. Two ways to read it:
   oldest waiting frame is dropped so that the model always gets the newest one. Dropped frames are counted
   (`LiveStats.dropped`), live and at the end.
 
-A source that stalls (no frame for ``stall_timeout`` seconds; ``start_timeout`` for the first one) or ends (end of
-stream, closed pipe) ends the iteration cleanly: the consumer finishes and writes its outputs. `request_stop` ends it
+A source that stalls (no data for ``stall_timeout`` seconds; ``start_timeout`` before the first) or ends (end of
+stream, closed pipe) ends the iteration cleanly: the consumer finishes and writes its outputs. The stall is seen by
+the decoding thread itself where it can be (FFmpeg's read timeout on network streams, the pipe reader's own on
+standard input): the read that times out is an end of stream for the demuxer, which then hands over the frames it
+still held (an MPEG-TS demuxer holds the last frame until the next one starts, when the sender omits video PES
+lengths, as FFmpeg does by default), so every frame that arrived before the stall is processed. The consumer's own
+clock is the safety net, later by a grace period, for reads nothing interrupts (capture devices). `request_stop` ends it
 from another thread (Ctrl-C in `reconstruct`).
 
 Accepted specs (`is_live_source`):
@@ -62,6 +67,10 @@ _POLL_SECONDS = 0.05
 # Demuxer options that make FFmpeg start on the first frames instead of analysing seconds of a live stream
 # (not `fflags=nobuffer`: it discards the frames read while probing).
 _LOW_LATENCY_OPTIONS = {"probesize": "32768", "analyzeduration": "1"}
+# How much later than the decoder's own timeout the consumer's clock ends a stream whose reads time out by
+# themselves (network, standard input): the decoder's timeout flushes the demuxer's last frames, the consumer's would
+# race it and lose them. At least this many seconds, at most one more timeout.
+_CONSUMER_GRACE_SECONDS = 2.0
 
 
 def is_live_source(spec: Any) -> bool:
@@ -174,19 +183,34 @@ class _FrameQueue:
 
 
 class _PipeReader:
-    """Standard input as a file object for PyAV that gives up when asked to stop (a bare ``read`` would block)."""
+    """Standard input as a file object for PyAV that gives up when asked to stop or when the pipe stalls.
 
-    def __init__(self, fd: int, stop: threading.Event) -> None:
+    A bare ``read`` would block for ever. Here no data for ``start_timeout`` seconds (before the first byte) or
+    ``stall_timeout`` (after it) is an end of stream for the demuxer (``timed_out`` says which it was), so that it
+    hands over the frames it still holds, as FFmpeg's own read timeout does for network streams.
+    """
+
+    def __init__(self, fd: int, stop: threading.Event, start_timeout: float, stall_timeout: float) -> None:
         self.fd = fd
         self.stop = stop
+        self.start_timeout = start_timeout
+        self.stall_timeout = stall_timeout
+        self.timed_out = False
+        self._got_data = False
 
     def read(self, size: int) -> bytes:
+        if os.name == "nt":  # no select() on Windows pipes: a blocking read (stops once the writer closes)
+            return b"" if self.stop.is_set() else os.read(self.fd, size)
+        deadline = time.perf_counter() + (self.stall_timeout if self._got_data else self.start_timeout)
         while not self.stop.is_set():
-            if os.name == "nt":  # no select() on Windows pipes: a blocking read (stops once the writer closes)
-                return os.read(self.fd, size)
             ready, _, _ = select.select([self.fd], [], [], _POLL_SECONDS)
             if ready:
-                return os.read(self.fd, size)
+                data = os.read(self.fd, size)
+                self._got_data = self._got_data or bool(data)
+                return data
+            if time.perf_counter() > deadline:
+                self.timed_out = True
+                break
         return b""  # end of stream for the demuxer
 
 
@@ -265,6 +289,7 @@ class LiveFrameSource(FrameSource):
         self.options = dict(options or {})
         self.stats = LiveStats()
         self._stop = threading.Event()
+        self._pipe: _PipeReader | None = None
         self.on_error = "raise"
 
     @property
@@ -293,7 +318,8 @@ class LiveFrameSource(FrameSource):
     def _open(self, av: Any) -> Any:
         options = {**_LOW_LATENCY_OPTIONS, **self.options}
         if self.spec == STDIN_SPEC:
-            return av.open(_PipeReader(_stdin_fd(), self._stop), format=self.format, container_options=options)
+            self._pipe = _PipeReader(_stdin_fd(), self._stop, self.start_timeout, self.stall_timeout)
+            return av.open(self._pipe, format=self.format, container_options=options)
         scheme, _, rest = self.spec.partition(":")
         scheme = scheme.lower()
         if self.spec.startswith("/dev/video"):
@@ -327,6 +353,9 @@ class LiveFrameSource(FrameSource):
                 if not container.streams.video:
                     raise ValueError(f"live source {self.spec!r} has no video stream")
                 stream = container.streams.video[0]
+                # Slice threads, not frame threads: a frame-threaded decoder holds back one frame per thread (15
+                # frames of latency on 16 cores, and the frames before a stall until the stream ends).
+                stream.thread_type = "SLICE"
                 for index, video_frame in enumerate(container.decode(stream)):
                     if self._stop.is_set():
                         self.stats.ended_by = self.stats.ended_by or "stopped"
@@ -349,6 +378,11 @@ class LiveFrameSource(FrameSource):
                         self.stats.ended_by = "max frames"
                         break
                 else:
+                    if self._pipe is not None and self._pipe.timed_out and not self._stop.is_set():
+                        if selected == 0:
+                            error = ValueError(self._no_frame_message())
+                        else:
+                            self._log_stall()
                     self.stats.ended_by = self.stats.ended_by or ("stopped" if self._stop.is_set() else "end of stream")
         except (av.error.FFmpegError, OSError, ValueError) as decode_error:
             if self._stop.is_set():
@@ -383,9 +417,23 @@ class LiveFrameSource(FrameSource):
 
     # -- the consumer side ----------------------------------------------------------------------------------------
 
+    @property
+    def _decoder_times_out(self) -> bool:
+        """Whether the decoding thread's reads end by themselves after the timeouts (network, standard input)."""
+        return self.spec == STDIN_SPEC or self.spec.partition(":")[0].lower() in NETWORK_SCHEMES
+
+    def _consumer_timeout(self, timeout: float) -> float:
+        """When the consumer's clock gives up: at ``timeout`` where only it can, later where the decoder's does."""
+        if not self._decoder_times_out:
+            return timeout
+        return timeout + max(_CONSUMER_GRACE_SECONDS, min(timeout, 4 * _CONSUMER_GRACE_SECONDS))
+
     def iter_frames(self) -> Iterator[Frame]:
         self._stop.clear()
         self.stats = LiveStats()
+        self._pipe = None
+        start_timeout = self._consumer_timeout(self.start_timeout)
+        stall_timeout = self._consumer_timeout(self.stall_timeout)
         queue = _FrameQueue(self.queue_size)
         decoder = threading.Thread(target=self._decode, args=(queue,), name="live-source-decoder", daemon=True)
         waiting_since = time.perf_counter()
@@ -406,10 +454,10 @@ class LiveFrameSource(FrameSource):
                     self.stats.ended_by = self.stats.ended_by or "stopped"
                     return
                 last = self.stats.last_frame_at
-                if last is None and time.perf_counter() - waiting_since > self.start_timeout:
+                if last is None and time.perf_counter() - waiting_since > start_timeout:
                     self.stats.ended_by = "no frame"
                     raise ValueError(self._no_frame_message())
-                if last is not None and time.perf_counter() - last > self.stall_timeout:
+                if last is not None and time.perf_counter() - last > stall_timeout:
                     self._log_stall()
                     return
         finally:

@@ -29,6 +29,11 @@ from .scene_renderer import make_sequence
 
 CODEC = "mpeg4"  # MPEG-4 part 2: in every FFmpeg build, any frame rate; intra-only frames survive lost datagrams
 CONNECT_RETRY_SECONDS = 0.1
+#: A packet leaves as soon as it is muxed, and video PES packets carry their length, so that a reader's demuxer can
+#: hand a PES over as soon as it has arrived (without the length it waits for the next one to start). FFmpeg's video
+#: parser still holds the newest frame until the next start code: the last frame before a stall reaches the reader
+#: when its read times out (`live_sources`).
+MUXER_OPTIONS = {"flush_packets": "1", "omit_video_pes_length": "0"}
 
 
 def render_frames(num_frames: int, width: int, height: int, seed: int = 0) -> np.ndarray:
@@ -57,9 +62,9 @@ def _open_output(av, target: str, connect_timeout: float) -> tuple[Any, Any]:
         connection = _connect(address.hostname, address.port, connect_timeout)
         # Unbuffered, and the muxer flushes every packet: each frame leaves when it is encoded (a stall is a stall).
         output = connection.makefile("wb", buffering=0)
-        return av.open(output, mode="w", format="mpegts", container_options={"flush_packets": "1"}), connection
+        return av.open(output, mode="w", format="mpegts", container_options=MUXER_OPTIONS), connection
     url, options = ("pipe:1", {}) if target == "-" else (target, {"pkt_size": "1316"})
-    return av.open(url, mode="w", format="mpegts", container_options={**options, "flush_packets": "1"}), None
+    return av.open(url, mode="w", format="mpegts", container_options={**options, **MUXER_OPTIONS}), None
 
 
 def send_stream(
