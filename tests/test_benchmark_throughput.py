@@ -99,7 +99,11 @@ def test_static_mode_runs_the_static_shape_cache_eagerly_and_compiled_none_is_sk
     assert record["budget_allocation"] == "uniform"
     eager, static = (record["per_frame"][name] for name in ("eager / evict", "static / evict"))
     assert static["stored_tokens"] == eager["stored_tokens"]  # the same tokens kept
-    assert static["cache_bytes"] == eager["cache_bytes"]  # the same exact-size buffers
+    # Static shapes reserve their final capacity on frame 1; eager buffers grow toward it (issue 21: reserve what
+    # is used), so eager bytes start below and never pass the static reservation.
+    assert len(set(static["cache_bytes"])) == 1
+    assert eager["cache_bytes"] == sorted(eager["cache_bytes"]) and eager["cache_bytes"][0] < static["cache_bytes"][0]
+    assert max(eager["cache_bytes"]) <= static["cache_bytes"][0]
     assert "static / none: not run" in (tmp_path / "throughput_tiny.md").read_text()
 
 

@@ -306,3 +306,20 @@ def test_rank_by_diversity_protects_with_infinity():
     ranking = TokenRanker.rank_by_diversity(keys, protected)
     torch.testing.assert_close(ranking[0, :2], key_diversity(keys, ~protected)[0, :2], rtol=0, atol=0)
     assert math.isinf(ranking[0, 2].item())
+
+
+def test_the_smoothing_kernel_is_real_data_when_first_imported_under_a_meta_device():
+    """The package imports its scoring modules lazily, possibly first inside transformers' meta-device model
+    construction: a module-level tensor created there would have no data (seen: "Cannot copy out of meta tensor")."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch\n"
+        "with torch.device('meta'):\n"
+        "    from streamcache_vggt.score_base import BINOMIAL_KERNEL\n"
+        "assert BINOMIAL_KERNEL.device.type == 'cpu', BINOMIAL_KERNEL.device\n"
+        "assert BINOMIAL_KERNEL.sum().item() == 1.0\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr

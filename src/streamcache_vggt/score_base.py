@@ -70,7 +70,9 @@ def normalised_ranks(scores: torch.Tensor) -> torch.Tensor:
     return ranks / max(tokens - 1, 1)
 
 
-BINOMIAL_KERNEL = torch.tensor([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]]) / 16.0
+# An explicit device: this module is imported lazily, possibly first while transformers builds a model under a
+# `torch.device("meta")` context, which would otherwise make the constant a data-less meta tensor.
+BINOMIAL_KERNEL = torch.tensor([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]], device="cpu") / 16.0
 
 
 def smooth_patch_scores(
