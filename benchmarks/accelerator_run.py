@@ -1,10 +1,14 @@
 """One prepared accelerator run: device tests, the VGGT-1B throughput table, a pose-capable demo model trained for a
 fixed time, its held-out quality, and the fidelity benchmark when the model earns it — in under nine minutes.
 
-Every stage runs in a child process of its own (forked from this one, which has imported torch, transformers and
-the package once, but never touches the device) under its own time limit; a stage that overruns is killed with
-everything it started and costs only itself. After every stage the results so far are written to the output
-folder (``--out``, else ``$OUT``, else ``outputs/accelerator_run``), which holds at most these files:
+Every stage runs in a child process of its own under its own time limit; a stage that overruns is killed with
+everything it started and costs only itself. The children are forked from a fork server: a fresh interpreter that
+has imported torch, transformers and the package once and run nothing, so a stage starts in a fraction of a second,
+and forking stays safe when the caller (pytest, a notebook) has already used OpenMP or CUDA, where a child forked
+from the caller itself can hang in its first parallel region.
+
+After every stage the results so far are written to the output folder (``--out``, else ``$OUT``, else
+``outputs/accelerator_run``), which holds at most these files:
 
     summary.json  summary.md  run.log  results.tar.gz  model/config.json  model/model.safetensors
     model/preprocessor_config.json
@@ -217,8 +221,16 @@ def stage_demo_quality(ctx: Context, folder: Path, limit: float) -> dict:
     }  # fmt: skip
 
 
-def throughput_stage(modes: str, compressors: str, allocation: str) -> Callable[[Context, Path, float], dict]:
-    def stage(ctx: Context, folder: Path, limit: float) -> dict:
+@dataclass(frozen=True)
+class ThroughputStage:
+    """A throughput.py stage (a class, not a closure: a stage travels to its process by pickle)."""
+
+    modes: str
+    compressors: str
+    allocation: str
+
+    def __call__(self, ctx: Context, folder: Path, limit: float) -> dict:
+        modes, compressors, allocation = self.modes, self.compressors, self.allocation
         throughput = load_script("throughput")
         if ctx.dry_run:  # no compiler on the CPU dry run: "static" runs the compiled step's static-shape cache
             argv = DRY_THROUGHPUT + ["--modes", modes.replace("compiled", "static")]
@@ -237,8 +249,6 @@ def throughput_stage(modes: str, compressors: str, allocation: str) -> Callable[
                 "timing": record["timing"], "device_name": record["device_name"], "compile": record["compile"],
                 "budget_allocation": record["budget_allocation"], "skipped": record["skipped"], "rows": rows,
                 "table": (folder / record_path.name.replace(".json", ".md")).name}
-
-    return stage
 
 
 def stage_fidelity(ctx: Context, folder: Path, limit: float) -> dict:
@@ -267,14 +277,14 @@ STAGES = [
     Stage("device_tests", 60, 60, stage_device_tests, "pytest -m device tests/test_device.py"),
     Stage("train", 200, 90, stage_train, "streamcache-vggt train for --train-seconds"),
     Stage("demo_quality", 30, 60, stage_demo_quality, "benchmarks/demo_quality.py on held-out rooms"),
-    Stage("throughput_eager_dynamic", 55, 30, throughput_stage("eager", "none,hybrid", "dynamic"),
+    Stage("throughput_eager_dynamic", 55, 30, ThroughputStage("eager", "none,hybrid", "dynamic"),
           "VGGT-1B eager none + hybrid, dynamic allocation"),
-    Stage("throughput_eager_uniform", 30, 30, throughput_stage("eager", "hybrid", "uniform"),
+    Stage("throughput_eager_uniform", 30, 30, ThroughputStage("eager", "hybrid", "uniform"),
           "VGGT-1B eager hybrid, uniform allocation"),
-    Stage("throughput_compiled_uniform", 130, 30, throughput_stage("compiled", "hybrid", "uniform"),
+    Stage("throughput_compiled_uniform", 130, 30, ThroughputStage("compiled", "hybrid", "uniform"),
           "VGGT-1B compiled hybrid, uniform allocation"),
     Stage("fidelity", math.inf, 90, stage_fidelity, "benchmarks/fidelity.py on the trained model"),
-    Stage("throughput_compiled_dynamic", 130, 30, throughput_stage("compiled", "hybrid", "dynamic"),
+    Stage("throughput_compiled_dynamic", 130, 30, ThroughputStage("compiled", "hybrid", "dynamic"),
           "VGGT-1B compiled hybrid, dynamic allocation (what time is left)"),
 ]
 STAGE_NAMES = tuple(stage.name for stage in STAGES)
@@ -444,6 +454,26 @@ def install_wheelhouse(wheelhouse: Path, log: Callable[[str], None]) -> Path:
 # --- running stages ------------------------------------------------------------------------------------------------
 
 
+# What the fork server imports before it forks the first stage (a failed import here is only slower, not fatal).
+FORK_SERVER_PRELOAD = ["torch", "transformers", "streamcache_vggt", "streamcache_vggt.cli.main",
+                       "streamcache_vggt.training"]
+
+
+def stage_processes() -> multiprocessing.context.BaseContext:
+    """Where the stage processes come from: a fork server where the platform has one, else fresh interpreters.
+
+    Not a fork of this process: a child forked after the parent ran an OpenMP region (any torch op on the CPU, as
+    pytest does before it calls ``main``) hangs in its own first one (GNU libgomp is not fork-safe), and one forked
+    after CUDA was initialised cannot use the device."""
+    if str(BENCHMARKS) not in sys.path:  # a child imports this module by name to unpickle its stage
+        sys.path.insert(0, str(BENCHMARKS))
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        processes = multiprocessing.get_context("forkserver")
+        processes.set_forkserver_preload(FORK_SERVER_PRELOAD)
+        return processes
+    return multiprocessing.get_context("spawn")
+
+
 def _child(stage: Stage, ctx: Context, folder: Path, limit: float) -> None:
     """The stage's process: its own process group (so a timeout kills what it started too), its output in
     ``log.txt``, its summary in ``result.json``; leaves with os._exit so nothing of the parent runs again."""
@@ -483,7 +513,7 @@ def run_stage(stage: Stage, ctx: Context, log: Callable[[str], None]) -> dict:
         return {**record, "status": "skipped", "reason": f"only {max(0.0, ctx.remaining()):.0f} s left"}
     log(f"stage {stage.name}: started, limit {limit:.0f} s")
     started = time.monotonic()
-    process = multiprocessing.get_context("fork").Process(target=_child, args=(stage, ctx, folder, limit))
+    process = stage_processes().Process(target=_child, args=(stage, ctx, folder, limit))
     process.start()
     process.join(limit)
     timed_out = process.is_alive()
@@ -667,7 +697,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def use_this_checkout() -> None:
     """Import the package from this checkout's ``src`` (the accelerator machine has it uninstalled), and make CUDA's
-    availability check go through NVML: the stages are forked from this process, which must not initialise CUDA."""
+    availability check go through NVML: the process that runs the stages has no reason to initialise CUDA."""
     source = str(REPO_ROOT / "src")
     if (REPO_ROOT / "src" / "streamcache_vggt").is_dir() and source not in sys.path:
         sys.path.insert(0, source)
@@ -711,7 +741,7 @@ def main(argv: list[str] | None = None) -> int:
             summary["problems"].append(f"installing the wheels of {args.wheelhouse} failed: {error}")
             log(summary["problems"][-1])  # go on: the packages already there may do
     summary["problems"] += requirement_problems()
-    try:  # import once here, so that every forked stage starts with it loaded
+    try:  # fail in seconds, with a clear message, when the package does not import (the stages import it again)
         import torch  # noqa: F401
         import transformers  # noqa: F401
 
@@ -728,11 +758,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     for problem in summary["problems"]:
         log(f"requirement: {problem}")
-    import torch
-
-    if torch.cuda.is_initialized():  # something initialised CUDA before the forks: the stages could not use it
-        summary["problems"].append("CUDA was initialised in the parent process before the stages were forked")
-        log(summary["problems"][-1])
 
     ctx = Context(dry_run=args.dry_run, work=work, train_seconds=args.train_seconds,
                   train_extra=shlex.split(args.train_extra), fidelity=args.fidelity,
