@@ -1,9 +1,10 @@
 """The web demo's live-camera mode: `LiveRun` directly, and the page in a real headless Chromium with a fake camera.
 
-The browser test needs no system package and no browser download: tests/browser/package.json installs puppeteer-core
-and @sparticuz/chromium (a Chromium build shipped inside its npm tarball) from the npm registry, with ``npm ci``
-(run here when tests/browser/node_modules is missing, and by .ci/run). Chromium's fake camera plays a .y4m file of
-rendered synthetic frames; the page is the app served by this process on 127.0.0.1.
+The browser test needs no system package and no browser download: tests/browser/package.json pins puppeteer-core
+and @sparticuz/chromium (a Chromium build shipped inside its npm tarball), which the README's set-up installs from
+the npm registry (``npm ci --prefix tests/browser``); the test itself never goes to the network and fails, saying
+so, when they are missing. Chromium's fake camera plays a .y4m file of rendered synthetic frames; the page is the
+app served by this process on 127.0.0.1.
 """
 
 from __future__ import annotations
@@ -75,16 +76,16 @@ def test_live_run_ends_by_itself_at_max_frames(single_thread, model, frames, tmp
 
 
 def _node_modules() -> Path:
-    """tests/browser/node_modules, installed from the npm registry with ``npm ci`` when missing."""
-    node, npm = shutil.which("node"), shutil.which("npm")
-    if node is None or npm is None:
-        pytest.fail("The browser test needs Node.js and npm (node >= 20) on the PATH.", pytrace=False)
+    """tests/browser/node_modules, as the README's set-up installs it (a missing one fails, never skips)."""
+    if shutil.which("node") is None:
+        pytest.fail("The browser test needs Node.js (>= 20) on the PATH.", pytrace=False)
     modules = BROWSER_DIR / "node_modules"
     if not (modules / "@sparticuz" / "chromium").is_dir() or not (modules / "puppeteer-core").is_dir():
-        completed = subprocess.run(
-            [npm, "ci", "--no-audit", "--no-fund"], cwd=BROWSER_DIR, capture_output=True, text=True, timeout=600
+        pytest.fail(
+            f"{modules} is missing puppeteer-core or @sparticuz/chromium: run the README's set-up (its last step is "
+            "`npm ci --prefix tests/browser`).",
+            pytrace=False,
         )
-        assert completed.returncode == 0, "npm ci in tests/browser failed:\n" + completed.stderr[-3000:]
     return modules
 
 
