@@ -129,6 +129,7 @@ def test_webcam_mode_in_headless_chromium_with_a_fake_camera(model, frames, tmp_
     assert cache and int(cache.group(1)) >= 4  # the cache panel follows the stream
     # After "Finish and export": the run's exports are offered, and the PLY downloads from the page.
     assert "Done:" in result["final_status"] and "ended (finished)" in result["final_readout"]
+    assert result["status_after_wait"] == result["final_status"]  # no late refresh of the panels hid it
     assert {"Point cloud (PLY)", "Scene with cameras (GLB)", "COLMAP model (zip)"} <= set(result["downloads"])
     ply = Path(result["ply"]).read_bytes()
     assert ply.startswith(b"ply\n") and b"element vertex" in ply

@@ -83,44 +83,49 @@ try {
   result.cache_summary = await cacheSummary();
   await page.screenshot({ path: path.join(outDir, "live.png") });
 
-  // Finish and export; pressed again (what a person would do) if the page shows nothing for 45 s: finishing a
-  // finished run returns its exports again.
-  result.finish_clicks = 0;
-  for (let attempt = 0; attempt < 4 && !result.final_status; attempt++) {
-    await page.click("#live-finish");
-    result.finish_clicks += 1;
-    result.final_status = await waitFor(
-      "the exports",
-      async () => {
-        const status = await text(page, "#status");
-        return status.includes("Done:") ? status : null;
-      },
-      45,
-    ).catch((error) => (attempt === 3 ? Promise.reject(error) : null));
-  }
+  // Finish and export: pressed once, as a person would (a queued refresh of the panels must not hide the result).
+  await page.click("#live-finish");
+  result.final_status = await waitFor(
+    "the exports",
+    async () => {
+      const status = await text(page, "#status");
+      return status.includes("Done:") ? status : null;
+    },
+    90,
+  );
+  // Still there a moment later: no refresh queued before the finish overwrote it.
+  await sleep(2500);
+  result.status_after_wait = await text(page, "#status");
   result.final_readout = await text(page, "#live-readout");
-  result.downloads = await page.$$eval("button", (buttons) =>
-    buttons.filter((button) => button.offsetParent !== null).map((button) => button.textContent.trim()),
+  // The download buttons are shown by an update of their own, which can come after the status line's.
+  const visibleButtons = () =>
+    page.$$eval("button", (buttons) =>
+      buttons.filter((button) => button.offsetParent !== null).map((button) => button.textContent.trim()),
+    );
+  result.downloads = await waitFor(
+    "the download buttons",
+    async () => {
+      const labels = await visibleButtons();
+      return labels.includes("Point cloud (PLY)") ? labels : null;
+    },
+    45,
   );
   // Download the point cloud through the page's button, into OUT_DIR.
   const cdp = await page.createCDPSession();
   await cdp.send("Browser.setDownloadBehavior", { behavior: "allow", downloadPath: outDir });
-  // Clicked again if no file arrived after 20 s (the headless browser's download of a click can get lost).
-  result.download_clicks = 0;
-  for (let attempt = 0; attempt < 3 && !result.ply; attempt++) {
-    await page.evaluate(() =>
-      [...document.querySelectorAll("button")].find((button) => button.textContent.includes("Point cloud (PLY)")).click(),
-    );
-    result.download_clicks += 1;
-    result.ply = await waitFor(
-      "the PLY download",
-      async () => {
-        const names = fs.readdirSync(outDir).filter((name) => name.endsWith(".ply"));
-        return names.length ? path.join(outDir, names[0]) : null;
-      },
-      20,
-    ).catch((error) => (attempt === 2 ? Promise.reject(error) : null));
-  }
+  await page.evaluate(() =>
+    [...document.querySelectorAll("button")]
+      .find((button) => button.offsetParent !== null && button.textContent.includes("Point cloud (PLY)"))
+      .click(),
+  );
+  result.ply = await waitFor(
+    "the PLY download",
+    async () => {
+      const names = fs.readdirSync(outDir).filter((name) => name.endsWith(".ply"));
+      return names.length ? path.join(outDir, names[0]) : null;
+    },
+    60,
+  );
   await page.screenshot({ path: path.join(outDir, "done.png") });
 } catch (error) {
   result.error = String(error && error.stack ? error.stack : error);

@@ -77,6 +77,8 @@ class _PageRun:
         self.guard, self.session = guard, session
         self.shown_frames = 0
         self.shown_scene: Path | None = None
+        #: The final update (status, scene, downloads) went to the page: the timer must not overwrite it.
+        self.final_shown = False
         self._released = False
         self.live = LiveRun(model, options, self.run_dir)
 
@@ -155,6 +157,8 @@ def wire_live(
     def refresh(run: Any):
         if not isinstance(run, _PageRun):
             return (IDLE_READOUT, run, gr.Timer(active=False), *skip_panels)
+        if run.final_shown:  # a tick queued before the finish: showing the last frame would hide the downloads
+            return (run.live.readout(), run, gr.Timer(active=False), *skip_panels)
         readout = run.live.readout()
         if run.live.finished and run.live.error is None:
             readout += " — press *Finish and export* for the downloads"
@@ -195,8 +199,10 @@ def wire_live(
         scene = str(final.scene) if final.scene is not None else gr.skip()
         status = final.status + "".join(f"\n\n- {note}" for note in final.notes)
         panels = (status, scene, *[gr.skip() for _ in range(5)], *buttons)
+        run.final_shown = True
+        # The run's folder stays until the run is discarded (the next Start, the end of the session, the app's exit):
+        # pressing Finish again offers the same files.
         yield (run.live.readout(), run, gr.Timer(active=False), *panels)
-        shutil.rmtree(run.run_dir, ignore_errors=True)  # Gradio has its own copies of the files it was sent
 
     live.start.click(
         start, inputs=[live.state, *controls], outputs=panel_outputs, api_visibility="private", concurrency_limit=None
