@@ -104,6 +104,10 @@ class FrameSource:
         count = max(0, -(-(total - self.start) // self.stride))  # ceil((total - start) / stride), >= 0
         return count if self.max_frames is None else min(count, self.max_frames)
 
+    def request_stop(self) -> None:
+        """End an iteration that may be waiting for its next frame (a live source), from any thread or a signal
+        handler. A file source reads its next frame without waiting: the consumer's stop is enough, nothing to do."""
+
     def after(self, index: int, done: int) -> FrameSource | None:
         """The rest of this selection once ``done`` frames were taken, the last at source index ``index``.
 
@@ -125,6 +129,9 @@ class _FramesAfter(FrameSource):
         self.index = index
         self.done = done
         self.on_error = getattr(source, "on_error", "raise")
+
+    def request_stop(self) -> None:
+        self.source.request_stop()
 
     @property
     def num_frames(self) -> int | None:
@@ -403,6 +410,8 @@ def open_frame_source(
         - a file with a video extension (`VIDEO_EXTENSIONS`): `VideoFrameSource`;
         - another file: a single image;
         - a list/tuple of paths: `ImageFilesFrameSource`, in the given order;
+        - ``"-"``, a stream URL or a capture device: `live_sources.LiveFrameSource` (every frame, default stall
+          timeout; build one yourself for real-time dropping);
         - a `FrameSource`: returned as is (the selection arguments must then be left at their defaults).
     stride, start, max_frames : int
         Frame selection (see the module docstring).
@@ -431,6 +440,10 @@ def open_frame_source(
             f"Unsupported frame source of type {type(source).__name__}; expected a path, a glob pattern, a list "
             "of paths or a FrameSource."
         )
+    from .live_sources import LiveFrameSource, is_live_source  # it builds on this module
+
+    if is_live_source(source):
+        return LiveFrameSource(str(source), stride, start, max_frames)
     path = Path(source)
     if path.is_dir():
         return ImageFolderFrameSource(path, stride, start, max_frames, on_error)

@@ -22,6 +22,7 @@ import torch
 from ..cache_policies import COMPRESSORS
 from ..exports import EXPORTERS
 from .inputs import DEMO_SEQUENCE_FRAMES, InputError, open_demo_sequence, open_uploads, user_message
+from .live_blocks import add_live_inputs, download_updates, wire_live
 from .runner import LAYER_TABLE_HEADERS, OFFERED_FORMATS, RunOptions, check_input_size, stream_reconstruction
 
 logger = logging.getLogger(__name__)
@@ -197,20 +198,28 @@ def build_app(
     with gr.Blocks(title=title, analytics_enabled=False, delete_cache=delete_cache) as blocks:
         gr.Markdown(
             f"## {title}\n"
-            "Upload a video or a set of images: frames stream one at a time through the model, the point cloud "
+            "Upload a video or a set of images, or stream your camera (*Live camera*): frames stream one at a time "
+            "through the model, the point cloud "
             "and the cameras grow in the 3D view, and the cache panel shows what the bounded KV cache keeps: "
             "stored tokens per global layer against the budget, and the current frame's triage map "
             "(green retained, orange merged, red evicted, blue protected)."
         )
         with gr.Row():
             with gr.Column(scale=1, min_width=300):
-                # No `file_types` filter: every upload is checked by `open_uploads`, with the CLI's messages.
-                uploads = gr.File(label="Video or images", file_count="multiple")
-                use_demo = gr.Checkbox(
-                    label=f"Use the demo sequence instead ({DEMO_SEQUENCE_FRAMES} rendered frames of a synthetic room)",
-                    value=demo_sequence and demo_selected,
-                    visible=demo_sequence,
-                )
+                with gr.Tab("Upload"):
+                    # No `file_types` filter: every upload is checked by `open_uploads`, with the CLI's messages.
+                    uploads = gr.File(label="Video or images", file_count="multiple")
+                    use_demo = gr.Checkbox(
+                        label=f"Use the demo sequence instead ({DEMO_SEQUENCE_FRAMES} rendered frames of a synthetic "
+                        "room)",
+                        value=demo_sequence and demo_selected,
+                        visible=demo_sequence,
+                    )
+                    with gr.Row():
+                        run_button = gr.Button("Reconstruct", variant="primary")
+                        stop_button = gr.Button("Stop", variant="stop")
+                with gr.Tab("Live camera", elem_id="live-tab"):
+                    live = add_live_inputs(gr)
                 with gr.Group():
                     compressor = gr.Dropdown(
                         [MODEL_DEFAULT, *COMPRESSORS.names()],
@@ -242,9 +251,6 @@ def build_app(
                         label="Confidence threshold",
                         info="a percentile like 50% or an absolute value like 3.0 (none keeps every point)",
                     )
-                with gr.Row():
-                    run_button = gr.Button("Reconstruct", variant="primary")
-                    stop_button = gr.Button("Stop", variant="stop")
                 status = gr.Markdown("Ready.", elem_id="status")
                 with gr.Row():
                     downloads = {
@@ -277,6 +283,22 @@ def build_app(
                     table = gr.Dataframe(headers=LAYER_TABLE_HEADERS, datatype="number", interactive=False)
 
         outputs = [status, scene, depth, triage, chart, table, cache_summary, *downloads.values()]
+
+        def parse_controls(compressor_name, budget_value, stride_value, max_frames_value, input_size_value, conf_value):
+            """The run options of the controls' values (upload and live runs alike)."""
+            return _parse_options(
+                config,
+                compressor_name,
+                budget_value,
+                stride_value,
+                max_frames_value,
+                input_size_value,
+                conf_value,
+                dtype,
+                refresh_every,
+                preview_max_points,
+            )
+
         hidden = [gr.update(value=None, visible=False) for _ in downloads]
 
         def run(
@@ -298,17 +320,8 @@ def build_app(
             unchanged = [gr.skip() for _ in outputs[1:]]
             try:
                 try:
-                    options = _parse_options(
-                        config,
-                        compressor_name,
-                        budget_value,
-                        stride_value,
-                        max_frames_value,
-                        input_size_value,
-                        conf_value,
-                        dtype,
-                        refresh_every,
-                        preview_max_points,
+                    options = parse_controls(
+                        compressor_name, budget_value, stride_value, max_frames_value, input_size_value, conf_value
                     )
                     yield ("Starting...", None, None, None, None, None, "", *hidden)
                     while not guard.slots.acquire(timeout=0.5):
@@ -351,12 +364,7 @@ def build_app(
                 if update.done:
                     progress(1.0, desc="exports written")
                     status_text = update.status + "".join(f"\n\n- {note}" for note in [*notes, *update.notes])
-                    buttons = [
-                        gr.update(value=str(update.exports[name]), visible=True)
-                        if name in update.exports
-                        else gr.update(value=None, visible=False)
-                        for name in OFFERED_FORMATS
-                    ]
+                    buttons = download_updates(gr, update.exports)
                     scene_value = str(update.scene) if update.scene is not None else gr.skip()
                     yield (status_text, scene_value, *[gr.skip() for _ in range(5)], *buttons)
                     continue
@@ -382,6 +390,19 @@ def build_app(
             concurrency_limit=None,  # the guard limits runs per session and on the model
         )
         stop_button.click(None, cancels=[run_event], api_visibility="private")
+
+        wire_live(
+            gr,
+            live,
+            model=model,
+            controls=[compressor, budget, stride, max_frames, input_size, conf_threshold],
+            parse_options=parse_controls,
+            guard=guard,
+            work_root=work_root,
+            outputs=outputs,
+            downloads=downloads,
+            busy_message=BUSY_MESSAGE,
+        )
     return blocks
 
 

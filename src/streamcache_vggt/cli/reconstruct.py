@@ -1,4 +1,4 @@
-"""Reconstruct a video, an image folder or a glob of images frame by frame and export the result.
+"""Reconstruct a video, an image folder, a glob of images or a live stream frame by frame and export the result.
 
 Example: ``streamcache-vggt reconstruct video.mp4 --model lch01/StreamVGGT --out out/ --export ply,poses``.
 Frames are decoded lazily and streamed through the ``streaming-3d-reconstruction`` pipeline with a bounded KV cache
@@ -6,6 +6,8 @@ Frames are decoded lazily and streamed through the ``streaming-3d-reconstruction
 frames arrive; whole-scene outputs (PLY, GLB, COLMAP, depth PNGs, poses.json) are built from them at the end, so
 host memory does not grow with the video. Ctrl-C (or SIGTERM) stops after the current frame, writes the outputs of
 the frames done and exits with status 130; ``--resume`` continues such a run from its last saved session.
+Live inputs (standard input, a stream URL, a camera) are opened by `live_input.open_input`; several inputs go to
+`reconstruct_many.run_many`, one `_run` per input.
 """
 
 from __future__ import annotations
@@ -17,9 +19,13 @@ import sys
 import threading
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .arguments import LazyHelp, add_device_arguments, add_threads_argument, positive_int
+from .live_input import LIVE_INPUT_HELP, add_live_arguments, live_fields, live_summary, open_input
+
+if TYPE_CHECKING:
+    from ..exports.run import RunOutcome
 
 HELP = "stream a video / image folder through a (Stream)VGGT model and export point clouds, cameras and depth"
 DEFAULT_EXPORTS = "ply,poses"
@@ -54,7 +60,17 @@ def _export_help() -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("input", help="a video file, an image folder, or a quoted glob pattern of images")
+    parser.add_argument(
+        "input", help=f"a video file, an image folder, a quoted glob pattern of images, or {LIVE_INPUT_HELP}"
+    )
+    parser.add_argument(
+        "more_inputs",
+        nargs="*",
+        metavar="INPUT",
+        help="more inputs: with several inputs, a folder of videos or a .txt list of paths / URLs, each video goes "
+        "to its own folder OUT/<name> (sharded over the processes of accelerate launch / torchrun) and OUT/summary.md "
+        "sums them up",
+    )
     parser.add_argument(
         "--model",
         required=True,
@@ -74,6 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    add_live_arguments(parser)
     add_device_arguments(parser)
     add_threads_argument(parser)
     parser.add_argument(
@@ -193,8 +210,13 @@ class StopSignals:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .reconstruct_many import expand_inputs, run_many
+
     try:
-        return _run(args)
+        inputs = expand_inputs([args.input, *getattr(args, "more_inputs", [])])
+        if inputs is not None:
+            return run_many(args, inputs, _run)
+        return _run(args)[0]
     except ImportError as error:  # an optional dependency (PyAV, trimesh, pycolmap, rerun-sdk) is missing
         print(f"streamcache-vggt reconstruct: error: {error}", file=sys.stderr)
         return 2
@@ -252,11 +274,11 @@ def _format_options(args: argparse.Namespace, formats: list[str]) -> dict[str, d
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def _run(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
+    """One input into ``--out``: the exit status and the run's outcome (what `run_many` sums up per input)."""
     from ..exports import StreamingExport, parse_formats
     from ..exports.run import ReconstructionRun, format_bytes
     from ..exports.selection import conf_threshold_from_text
-    from ..frame_sources import open_frame_source
     from ..hub.loading import load_model, parse_dtype, resolve_device
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
     from .arguments import load_config_argument
@@ -267,9 +289,7 @@ def _run(args: argparse.Namespace) -> int:
     conf_threshold = conf_threshold_from_text(args.conf_threshold)
     _check_numbers(args)
     device, dtype = resolve_device(args.device), parse_dtype(args.dtype)
-    source = open_frame_source(
-        args.input, stride=args.stride, start=args.start, max_frames=args.max_frames, on_error=args.on_error
-    )
+    source = open_input(args)
     cache_options = {
         name: getattr(args, name)
         for name in ("compressor", "budget", "budget_allocation")
@@ -309,7 +329,8 @@ def _run(args: argparse.Namespace) -> int:
                     recorder.log_frame(result)
                 if bar is not None:
                     bar.update(1)
-                    bar.set_postfix(cache=format_bytes(session.cache.memory_bytes()), refresh=False)
+                    cache = format_bytes(session.cache.memory_bytes())
+                    bar.set_postfix(cache=cache, **live_fields(run.remaining), refresh=False)
         finally:
             if bar is not None:
                 bar.close()
@@ -323,6 +344,9 @@ def _run(args: argparse.Namespace) -> int:
         f"({outcome.streamed / max(outcome.seconds, 1e-9):.2f} frames/s mean) on {device.type}, {args.dtype}, "
         f"compressor {outcome.compressor or '-'}"
     )
+    live_line = live_summary(run.remaining)
+    if live_line is not None:
+        print(live_line)
     if stop.received:
         print(
             f"interrupted ({stop.received}) after {outcome.frames} frames: the outputs hold them; continue with "
@@ -341,5 +365,5 @@ def _run(args: argparse.Namespace) -> int:
     if outcome.error is not None:
         print(f"streamcache-vggt reconstruct: error: {outcome.error}", file=sys.stderr)
     if stop.received:
-        return EXIT_INTERRUPTED
-    return 2 if outcome.failures or outcome.error is not None else 0
+        return EXIT_INTERRUPTED, outcome
+    return (2 if outcome.failures or outcome.error is not None else 0), outcome

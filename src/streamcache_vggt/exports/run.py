@@ -308,7 +308,9 @@ class ReconstructionRun:
     def request_stop(self) -> None:
         """Stop after the current frame (e.g. on Ctrl-C): the stream ends, `finish` flushes the frames done and the run
         stays resumable, even when the source happened to end at the same time. Safe to call from a signal handler."""
-        self.stop_requested = True
+        self.stop_requested = True  # first: the source ending now must not read as a complete run
+        if isinstance(self.remaining, FrameSource):
+            self.remaining.request_stop()  # a live source waiting for its next frame ends now
 
     def _save_session(self) -> None:
         if self.session is None:
