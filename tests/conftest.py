@@ -7,6 +7,7 @@ fail loudly (they never skip).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -20,6 +21,17 @@ FIXTURES_DIR = REPO_ROOT / "tests" / "fixtures"
 PARITY_DIR = FIXTURES_DIR / "parity_tiny"
 
 torch.use_deterministic_algorithms(True, warn_only=True)
+
+
+def pytest_configure(config):
+    """Under pytest-xdist (the README's test command runs one worker per core), each worker gets its share of the
+    cores: torch's default of one intra-op thread per core in every worker would oversubscribe them, and busy-waiting
+    OpenMP threads then make everything many times slower. A test's own subprocesses get the same share."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers:
+        threads = max(1, (os.cpu_count() or 1) // int(workers))
+        torch.set_num_threads(threads)
+        os.environ["OMP_NUM_THREADS"] = str(threads)  # and the processes the tests start (fresh-process checks)
 
 
 @pytest.fixture(scope="module")

@@ -321,6 +321,13 @@ def test_static_shapes_keep_the_stream_and_the_triage(tiny_model, stream, alloca
     assert static_session.cache.stored_tokens() == prefix_session.cache.stored_tokens()
 
 
+# Which backend the compile tests use. Graph breaks, recompilations and the static-shape cache are Dynamo's and ours,
+# not the backend's, so most tests capture with "eager" (Dynamo only: half the time of "aot_eager" on this model);
+# one parametrisation keeps "aot_eager" (AOTAutograd's functionalisation of the in-place cache writes), and the
+# inductor test covers that and the generated kernels.
+CAPTURE = "eager"
+
+
 def _compile_counter(backend: str):
     from torch._dynamo.testing import CompileCounterWithBackend
 
@@ -329,10 +336,12 @@ def _compile_counter(backend: str):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("compressor,allocation", [("hybrid", "uniform"), ("merge", "dynamic")])
-def test_compiled_step_has_no_graph_breaks_and_no_recompilation(fresh_model, stream, compressor, allocation):
+@pytest.mark.parametrize(
+    "compressor,allocation,backend", [("hybrid", "uniform", "aot_eager"), ("merge", "dynamic", CAPTURE)]
+)
+def test_compiled_step_has_no_graph_breaks_and_no_recompilation(fresh_model, stream, compressor, allocation, backend):
     """``fullgraph=True`` makes any graph break an error; one graph serves every step after the first."""
-    counter = _compile_counter("aot_eager")
+    counter = _compile_counter(backend)
     reference, _ = _run(fresh_model, stream, **options(compressor, allocation))
     graphs: list[int] = []
     session = fresh_model.new_session(compile={"backend": counter}, **options(compressor, allocation))
@@ -347,15 +356,20 @@ def test_compiled_step_has_no_graph_breaks_and_no_recompilation(fresh_model, str
 
 @pytest.mark.slow
 def test_inductor_compiled_step_matches_eager_within_1e_5(fixture_config, fixture_weights, stream):
-    """The default backend (inductor, C++ kernels on the CPU). Without the point and track heads, to keep the C++
-    compilation of this test within a few minutes; the aggregator, its cache and the camera and depth heads run."""
-    config = config_from_fixture(fixture_config, enable_point=False, enable_track=False)
-    weights = {k: v for k, v in fixture_weights.items() if not k.startswith(("point_head.", "track_head."))}
-    model = load_tiny_model(config, weights)
+    """The default backend (inductor, C++ kernels on the CPU) on the aggregator, its caches and the camera head: the
+    part the cache is in. The C++ compilation costs about 1.5 s of a 2-core CPU per kernel, so the DPT heads stay
+    out (Dynamo captures them in the other compile tests, the device tests compile them on an accelerator) and the
+    kernels are scalar: 130 kernels, about 3 minutes here; with the depth head and vectorised kernels, 5."""
+    import torch._inductor.config as inductor_config
+
+    config = config_from_fixture(fixture_config, enable_depth=False, enable_point=False, enable_track=False)
+    heads = ("depth_head.", "point_head.", "track_head.")
+    model = load_tiny_model(config, {k: v for k, v in fixture_weights.items() if not k.startswith(heads)})
     counter = _compile_counter("inductor")
-    frames, names = stream[:, :5], ("pose_enc", "depth", "depth_conf")
+    frames, names = stream[:, :5], ("pose_enc",)
     reference, _ = _run(model, frames, names, **options("hybrid"))
-    compiled, _ = _run(model, frames, names, compile={"backend": counter}, **options("hybrid"))
+    with inductor_config.patch({"cpp.vec_isa_ok": False}):
+        compiled, _ = _run(model, frames, names, compile={"backend": counter}, **options("hybrid"))
     assert counter.frame_count == 1
     _assert_close(compiled, reference, 1e-5, "inductor vs eager")
 
@@ -385,7 +399,7 @@ def test_a_resumed_session_continues_compiled(fresh_model, stream, tmp_path):
         pass
     capacities = session.cache.capacity_tokens()
     session.save(tmp_path / "session.safetensors")
-    counter = _compile_counter("aot_eager")
+    counter = _compile_counter(CAPTURE)
     resumed = StreamVGGTSession.load(tmp_path / "session.safetensors", fresh_model, compile={"backend": counter})
     assert resumed.compile and resumed.cache.static_shapes and resumed.cache.capacity_tokens() == capacities
     assert resumed.cache.stored_tokens() == session.cache.stored_tokens()
@@ -404,7 +418,7 @@ def test_pipeline_compile_gives_the_eager_results(fresh_model, stream):
     frames = [stream[0, t] for t in range(6)]
     names = ("depth", "depth_conf", "world_points", "extrinsics", "intrinsics")
     eager = list(pipe(frames, return_tensors="pt", **options("hybrid")))
-    counter = _compile_counter("aot_eager")
+    counter = _compile_counter(CAPTURE)
     compiled = list(pipe(frames, return_tensors="pt", compile={"backend": counter}, **options("hybrid")))
     assert counter.frame_count == 1 and pipe.session.compile and pipe.session.cache.static_shapes
     _assert_close([{n: r[n] for n in names} for r in compiled], [{n: r[n] for n in names} for r in eager], 1e-5,

@@ -311,7 +311,8 @@ def test_compile_streams_compiled_steps_and_resumes_compiled(model_dir, video, u
 
     def counting_compile(function, **options):
         compiled_with.append(options)
-        counters.append(CompileCounterWithBackend("aot_eager"))  # the default inductor backend takes minutes here
+        # Dynamo's capture only: the inductor backend takes minutes here (tests/test_cache_performance.py has it)
+        counters.append(CompileCounterWithBackend("eager"))
         return original(function, **{**options, "backend": counters[-1]})
 
     monkeypatch.setattr(torch, "compile", counting_compile)

@@ -91,6 +91,7 @@ def test_fresh_process_without_the_package_reproduces_the_model(exported, tiny_m
         from safetensors.torch import load_file, save_file
         from transformers import AutoImageProcessor, AutoModel, pipeline
 
+        torch.set_num_threads({torch.get_num_threads()})  # same reduction order as this test's process
         folder = {str(folder)!r}
         images = load_file("images.safetensors")["images"]
         model = AutoModel.from_pretrained(folder, trust_remote_code=True)

@@ -43,12 +43,11 @@ import select
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Any
 
 from .frame_sources import Frame, FrameSource, _import_av
+from .live_queue import POLL_SECONDS, FrameQueue, LiveStats
 
 logger = logging.getLogger(__name__)
 
@@ -63,7 +62,7 @@ DEFAULT_QUEUE_SIZE = 8
 #: Frames waiting for the model in real-time mode: the newest only, so the model never works on stale frames.
 DEFAULT_REALTIME_QUEUE_SIZE = 1
 # How often a waiting consumer or decoder looks at the stop flag and the stall clock (seconds).
-_POLL_SECONDS = 0.05
+_POLL_SECONDS = POLL_SECONDS
 # Demuxer options that make FFmpeg start on the first frames instead of analysing seconds of a live stream
 # (not `fflags=nobuffer`: it discards the frames read while probing).
 _LOW_LATENCY_OPTIONS = {"probesize": "32768", "analyzeduration": "1"}
@@ -84,102 +83,6 @@ def is_live_source(spec: Any) -> bool:
         return False
     scheme = scheme.lower()
     return (scheme in NETWORK_SCHEMES and rest.startswith("//")) or scheme in CAPTURE_FORMATS
-
-
-@dataclass
-class LiveStats:
-    """What a live source did so far (updated while it runs).
-
-    Attributes
-    ----------
-    received : int
-        Frames decoded and selected (``stride`` / ``start`` / ``max_frames``).
-    delivered : int
-        Frames handed to the consumer.
-    dropped : int
-        Frames discarded in real-time mode because the consumer was busy (``received - delivered`` at the end of a
-        stream that was read to its end).
-    ended_by : str or None
-        Why the stream ended: ``"end of stream"``, ``"stalled"``, ``"stopped"``, ``"max frames"`` or
-        ``"error: ..."`` (``None`` while running).
-    first_frame_at, last_frame_at : float or None
-        `time.perf_counter` times of the first and the last received frame.
-    finished_at : float or None
-        When the consumer came back for a frame after the last one it processed (the end of its work).
-    """
-
-    received: int = 0
-    delivered: int = 0
-    dropped: int = 0
-    ended_by: str | None = None
-    first_frame_at: float | None = None
-    last_frame_at: float | None = None
-    finished_at: float | None = None
-
-    @property
-    def source_fps(self) -> float | None:
-        """Frames per second at which the source delivered frames (``None`` before the second frame)."""
-        if self.first_frame_at is None or self.last_frame_at is None or self.received < 2:
-            return None
-        return (self.received - 1) / max(self.last_frame_at - self.first_frame_at, 1e-9)
-
-    @property
-    def processed_fps(self) -> float | None:
-        """Frames per second the consumer processed, from the first frame's arrival to its last frame's end."""
-        if self.first_frame_at is None or self.finished_at is None or self.delivered < 1:
-            return None
-        return self.delivered / max(self.finished_at - self.first_frame_at, 1e-9)
-
-
-class _FrameQueue:
-    """A bounded queue between the decoding thread and the consumer, which can drop its oldest frame.
-
-    Closing is a flag, not an item, so the consumer still gets every frame queued before the end.
-    """
-
-    def __init__(self, capacity: int) -> None:
-        self.capacity = capacity
-        self._frames: deque[Frame] = deque()
-        self._condition = threading.Condition()
-        self.closed = False
-        self.error: BaseException | None = None
-
-    def put(self, frame: Frame, drop_oldest: bool, stop: threading.Event) -> int:
-        """Queue ``frame``; returns the number of frames dropped for it (``drop_oldest``) or waits for room."""
-        with self._condition:
-            dropped = 0
-            while len(self._frames) >= self.capacity:
-                if drop_oldest:
-                    self._frames.popleft()
-                    dropped += 1
-                elif stop.is_set():
-                    return 0
-                else:
-                    self._condition.wait(_POLL_SECONDS)
-            self._frames.append(frame)
-            self._condition.notify_all()
-            return dropped
-
-    def get(self, timeout: float) -> Frame | None:
-        """The oldest queued frame; ``None`` after ``timeout`` seconds without one, or when closed and empty."""
-        with self._condition:
-            if not self._frames and not self.closed:
-                self._condition.wait(timeout)
-            if not self._frames:
-                return None
-            frame = self._frames.popleft()
-            self._condition.notify_all()
-            return frame
-
-    def close(self, error: BaseException | None = None) -> None:
-        with self._condition:
-            self.closed = True
-            self.error = error
-            self._condition.notify_all()
-
-    def __len__(self) -> int:
-        with self._condition:
-            return len(self._frames)
 
 
 class _PipeReader:
@@ -334,7 +237,7 @@ class LiveFrameSource(FrameSource):
             self.spec, format=self.format, container_options=options, timeout=(self.start_timeout, self.stall_timeout)
         )
 
-    def _decode(self, queue: _FrameQueue) -> None:
+    def _decode(self, queue: FrameQueue) -> None:
         av = _import_av()
         selected = 0
         error: BaseException | None = None
@@ -434,7 +337,7 @@ class LiveFrameSource(FrameSource):
         self._pipe = None
         start_timeout = self._consumer_timeout(self.start_timeout)
         stall_timeout = self._consumer_timeout(self.stall_timeout)
-        queue = _FrameQueue(self.queue_size)
+        queue = FrameQueue(self.queue_size)
         decoder = threading.Thread(target=self._decode, args=(queue,), name="live-source-decoder", daemon=True)
         waiting_since = time.perf_counter()
         decoder.start()
@@ -504,7 +407,7 @@ class PushedFrameSource(FrameSource):
         self.realtime = realtime
         self.stall_timeout = stall_timeout
         self.stats = LiveStats()
-        self._queue = _FrameQueue(queue_size)
+        self._queue = FrameQueue(queue_size)
         self._stop = threading.Event()
 
     @property

@@ -1,0 +1,116 @@
+"""What every live source shares: the bounded queue between the thread that produces frames and the consumer, and
+the counters of a live iteration (`LiveStats`: received, delivered, dropped, why it ended).
+
+`live_sources.LiveFrameSource` (a decoding thread) and `live_sources.PushedFrameSource` (frames pushed by a caller,
+e.g. the web page's camera) fill a `FrameQueue`; the pipeline or `reconstruct` takes frames from it.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass
+
+from .frame_sources import Frame
+
+#: How often a waiting producer looks at the stop flag (seconds).
+POLL_SECONDS = 0.05
+
+
+@dataclass
+class LiveStats:
+    """What a live source did so far (updated while it runs).
+
+    Attributes
+    ----------
+    received : int
+        Frames decoded and selected (``stride`` / ``start`` / ``max_frames``).
+    delivered : int
+        Frames handed to the consumer.
+    dropped : int
+        Frames discarded in real-time mode because the consumer was busy (``received - delivered`` at the end of a
+        stream that was read to its end).
+    ended_by : str or None
+        Why the stream ended: ``"end of stream"``, ``"stalled"``, ``"stopped"``, ``"max frames"`` or
+        ``"error: ..."`` (``None`` while running).
+    first_frame_at, last_frame_at : float or None
+        `time.perf_counter` times of the first and the last received frame.
+    finished_at : float or None
+        When the consumer came back for a frame after the last one it processed (the end of its work).
+    """
+
+    received: int = 0
+    delivered: int = 0
+    dropped: int = 0
+    ended_by: str | None = None
+    first_frame_at: float | None = None
+    last_frame_at: float | None = None
+    finished_at: float | None = None
+
+    @property
+    def source_fps(self) -> float | None:
+        """Frames per second at which the source delivered frames (``None`` before the second frame)."""
+        if self.first_frame_at is None or self.last_frame_at is None or self.received < 2:
+            return None
+        return (self.received - 1) / max(self.last_frame_at - self.first_frame_at, 1e-9)
+
+    @property
+    def processed_fps(self) -> float | None:
+        """Frames per second the consumer processed, from the first frame's arrival to its last frame's end."""
+        if self.first_frame_at is None or self.finished_at is None or self.delivered < 1:
+            return None
+        return self.delivered / max(self.finished_at - self.first_frame_at, 1e-9)
+
+
+class FrameQueue:
+    """A bounded queue between the decoding thread and the consumer, which can drop its oldest frame.
+
+    Closing is a flag, not an item, so the consumer still gets every frame queued before the end.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._frames: deque[Frame] = deque()
+        self._condition = threading.Condition()
+        self.closed = False
+        self.error: BaseException | None = None
+
+    def put(self, frame: Frame, drop_oldest: bool, stop: threading.Event) -> int:
+        """Queue ``frame``; returns the number of frames dropped for it (``drop_oldest``) or waits for room."""
+        with self._condition:
+            dropped = 0
+            while len(self._frames) >= self.capacity:
+                if drop_oldest:
+                    self._frames.popleft()
+                    dropped += 1
+                elif stop.is_set():
+                    return 0
+                else:
+                    self._condition.wait(POLL_SECONDS)
+            self._frames.append(frame)
+            self._condition.notify_all()
+            return dropped
+
+    def get(self, timeout: float) -> Frame | None:
+        """The oldest queued frame; ``None`` after ``timeout`` seconds without one, or when closed and empty."""
+        with self._condition:
+            if not self._frames and not self.closed:
+                self._condition.wait(timeout)
+            if not self._frames:
+                return None
+            frame = self._frames.popleft()
+            self._condition.notify_all()
+            return frame
+
+    def close(self, error: BaseException | None = None) -> None:
+        with self._condition:
+            self.closed = True
+            self.error = error
+            self._condition.notify_all()
+
+    def __len__(self) -> int:
+        with self._condition:
+            return len(self._frames)
+
+
+__all__ = ["POLL_SECONDS", "FrameQueue", "LiveStats"]
