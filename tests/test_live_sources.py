@@ -28,6 +28,7 @@ from streamcache_vggt.eval.synthetic_stream import send_stream
 from streamcache_vggt.exports import StreamingExport
 from streamcache_vggt.exports.run import ReconstructionRun
 from streamcache_vggt.frame_sources import open_frame_source
+from streamcache_vggt.live_queue import LiveStats
 from streamcache_vggt.live_sources import LiveFrameSource, PushedFrameSource, is_live_source, open_source
 
 NUM_FRAMES = 24
@@ -156,8 +157,10 @@ def test_reconstruct_realtime_drops_frames_for_a_slow_model_over_tcp(
     out = tmp_path / "out"
     argv = ["reconstruct", f"tcp://127.0.0.1:{port}?listen=1", "--model", str(model_dir), "--out", str(out)]
     assert main([*argv, *BASE_OPTIONS, "--realtime"]) == 0
-    received, processed, dropped, ended_by = _summary(capsys.readouterr().out)
+    printed = capsys.readouterr().out
+    received, processed, dropped, ended_by = _summary(printed)
     assert received == NUM_FRAMES  # TCP loses nothing
+    assert f"received {NUM_FRAMES} frames (30.0 frames/s)" in printed  # the stream's own rate, however busy we are
     assert dropped is not None and dropped > 0
     assert processed + dropped == received
     assert ended_by == "end of stream"
@@ -282,6 +285,18 @@ def test_udp_realtime_source_counts_received_processed_and_dropped(frames, write
     assert stats.dropped > 0
     assert processed == sorted(processed)
     assert stats.ended_by == "stalled"  # UDP has no end of stream: the stall timeout ends it
+
+
+def test_the_source_rate_comes_from_the_stream_timestamps_where_it_has_them():
+    stats = LiveStats()
+    for index in range(10):
+        stats.count_received(100.0 + index / 30, index / 30)
+    stats.count_received(100.0 + 9 / 30 + 3.0, 10 / 30)  # the last frame, handed over when the read timed out
+    assert stats.received == 11 and stats.source_fps == pytest.approx(30.0)
+    untimed = LiveStats()
+    for index in range(5):
+        untimed.count_received(10.0 + index * 0.1, None)  # no timestamps (e.g. a page's camera): arrival times
+    assert untimed.source_fps == pytest.approx(10.0)
 
 
 def test_request_stop_ends_the_iteration(frames, writers):

@@ -35,6 +35,8 @@ class LiveStats:
         ``"error: ..."`` (``None`` while running).
     first_frame_at, last_frame_at : float or None
         `time.perf_counter` times of the first and the last received frame.
+    first_stream_time, last_stream_time : float or None
+        The stream's own timestamps (seconds) of those frames, where it has them.
     finished_at : float or None
         When the consumer came back for a frame after the last one it processed (the end of its work).
     """
@@ -45,13 +47,33 @@ class LiveStats:
     ended_by: str | None = None
     first_frame_at: float | None = None
     last_frame_at: float | None = None
+    first_stream_time: float | None = None
+    last_stream_time: float | None = None
     finished_at: float | None = None
+
+    def count_received(self, now: float, stream_time: float | None) -> None:
+        """One more frame received at `time.perf_counter` ``now`` (``stream_time``: its timestamp, if any)."""
+        self.received += 1
+        self.first_frame_at = self.first_frame_at or now
+        self.last_frame_at = now
+        if stream_time is not None:
+            self.first_stream_time = stream_time if self.first_stream_time is None else self.first_stream_time
+            self.last_stream_time = stream_time
 
     @property
     def source_fps(self) -> float | None:
-        """Frames per second at which the source delivered frames (``None`` before the second frame)."""
+        """Frames per second of the source (``None`` before the second frame).
+
+        From the stream's own timestamps where they advance, else from the arrival times. Arrival times understate
+        the rate of a stream that stalls or ends: the demuxer hands over its last frame only when the read that
+        waits for more times out (a 300-frame UDP stream at 30 fps read "23 frames/s" with a 3 s stall timeout).
+        """
         if self.first_frame_at is None or self.last_frame_at is None or self.received < 2:
             return None
+        if self.first_stream_time is not None and self.last_stream_time is not None:
+            span = self.last_stream_time - self.first_stream_time
+            if span > 0:
+                return (self.received - 1) / span
         return (self.received - 1) / max(self.last_frame_at - self.first_frame_at, 1e-9)
 
     @property

@@ -271,10 +271,7 @@ class LiveFrameSource(FrameSource):
                         name=f"{self.label}_{index:06d}",
                         timestamp=None if video_frame.time is None else float(video_frame.time),
                     )
-                    now = time.perf_counter()
-                    self.stats.received += 1
-                    self.stats.first_frame_at = self.stats.first_frame_at or now
-                    self.stats.last_frame_at = now
+                    self.stats.count_received(time.perf_counter(), frame.timestamp)
                     self.stats.dropped += queue.put(frame, drop_oldest=self.realtime, stop=self._stop)
                     selected += 1
                     if self.max_frames is not None and selected >= self.max_frames:
@@ -419,10 +416,7 @@ class PushedFrameSource(FrameSource):
         if self._queue.closed:
             return
         index = self.stats.received
-        now = time.perf_counter()
-        self.stats.received += 1
-        self.stats.first_frame_at = self.stats.first_frame_at or now
-        self.stats.last_frame_at = now
+        self.stats.count_received(time.perf_counter(), timestamp)
         frame = Frame(image=image, index=index, name=f"{self.name}_{index:06d}", timestamp=timestamp)
         self.stats.dropped += self._queue.put(frame, drop_oldest=self.realtime, stop=self._stop)
 
