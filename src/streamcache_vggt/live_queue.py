@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from .frame_sources import Frame
 
-#: How often a waiting producer looks at the stop flag (seconds).
+#: How often a waiting thread (producer, decoder or consumer) looks at the stop flag and the stall clock (seconds).
 POLL_SECONDS = 0.05
 
 

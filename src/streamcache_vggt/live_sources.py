@@ -61,8 +61,6 @@ DEFAULT_START_TIMEOUT = 60.0
 DEFAULT_QUEUE_SIZE = 8
 #: Frames waiting for the model in real-time mode: the newest only, so the model never works on stale frames.
 DEFAULT_REALTIME_QUEUE_SIZE = 1
-# How often a waiting consumer or decoder looks at the stop flag and the stall clock (seconds).
-_POLL_SECONDS = POLL_SECONDS
 # Demuxer options that make FFmpeg start on the first frames instead of analysing seconds of a live stream
 # (not `fflags=nobuffer`: it discards the frames read while probing).
 _LOW_LATENCY_OPTIONS = {"probesize": "32768", "analyzeduration": "1"}
@@ -106,7 +104,7 @@ class _PipeReader:
             return b"" if self.stop.is_set() else os.read(self.fd, size)
         deadline = time.perf_counter() + (self.stall_timeout if self._got_data else self.start_timeout)
         while not self.stop.is_set():
-            ready, _, _ = select.select([self.fd], [], [], _POLL_SECONDS)
+            ready, _, _ = select.select([self.fd], [], [], POLL_SECONDS)
             if ready:
                 data = os.read(self.fd, size)
                 self._got_data = self._got_data or bool(data)
@@ -200,7 +198,11 @@ class LiveFrameSource(FrameSource):
         """A short name for frame names and messages: ``stdin``, ``stream`` or ``camera``."""
         if self.spec == STDIN_SPEC:
             return "stdin"
-        return "stream" if self.spec.partition(":")[0].lower() in NETWORK_SCHEMES else "camera"
+        return "stream" if self._is_network else "camera"
+
+    @property
+    def _is_network(self) -> bool:
+        return self.spec.partition(":")[0].lower() in NETWORK_SCHEMES
 
     def after(self, index: int, done: int) -> FrameSource | None:
         """A live source cannot be rewound: resuming continues with the frames arriving from now on."""
@@ -279,19 +281,13 @@ class LiveFrameSource(FrameSource):
                         break
                 else:
                     if self._pipe is not None and self._pipe.timed_out and not self._stop.is_set():
-                        if selected == 0:
-                            error = ValueError(self._no_frame_message())
-                        else:
-                            self._log_stall()
+                        error = self._read_timed_out(selected)
                     self.stats.ended_by = self.stats.ended_by or ("stopped" if self._stop.is_set() else "end of stream")
         except (av.error.FFmpegError, OSError, ValueError) as decode_error:
             if self._stop.is_set():
                 self.stats.ended_by = self.stats.ended_by or "stopped"
             elif isinstance(decode_error, av.error.ExitError):  # PyAV's read timeout: no data for stall_timeout
-                if selected == 0:
-                    error = ValueError(self._no_frame_message())
-                else:
-                    self._log_stall()
+                error = self._read_timed_out(selected)
             elif selected == 0:
                 error = ValueError(f"Cannot read live source {self.spec!r}: {decode_error}")
             else:
@@ -299,6 +295,13 @@ class LiveFrameSource(FrameSource):
                 self.stats.ended_by = f"error: {decode_error}"
                 logger.warning(f"live source {self.spec!r}: {decode_error}; ending the stream after {selected} frames")
         queue.close(error)
+
+    def _read_timed_out(self, selected: int) -> BaseException | None:
+        """A read that timed out (FFmpeg's, or the pipe reader's): no first frame is an error, later ones a stall."""
+        if selected == 0:
+            return ValueError(self._no_frame_message())
+        self._log_stall()
+        return None
 
     def _log_stall(self) -> None:
         if self.stats.ended_by == "stalled":  # the decoder's read timeout and the consumer's clock both see it
@@ -320,7 +323,7 @@ class LiveFrameSource(FrameSource):
     @property
     def _decoder_times_out(self) -> bool:
         """Whether the decoding thread's reads end by themselves after the timeouts (network, standard input)."""
-        return self.spec == STDIN_SPEC or self.spec.partition(":")[0].lower() in NETWORK_SCHEMES
+        return self.spec == STDIN_SPEC or self._is_network
 
     def _consumer_timeout(self, timeout: float) -> float:
         """When the consumer's clock gives up: at ``timeout`` where only it can, later where the decoder's does."""
@@ -340,7 +343,7 @@ class LiveFrameSource(FrameSource):
         decoder.start()
         try:
             while True:
-                frame = queue.get(_POLL_SECONDS)
+                frame = queue.get(POLL_SECONDS)
                 if frame is not None:
                     self.stats.delivered += 1
                     yield frame
@@ -440,7 +443,7 @@ class PushedFrameSource(FrameSource):
                 if self.max_frames is not None and self.stats.delivered >= self.max_frames:
                     self.close("max frames")
                     return
-                frame = self._queue.get(_POLL_SECONDS)
+                frame = self._queue.get(POLL_SECONDS)
                 if frame is not None:
                     self.stats.delivered += 1
                     yield frame
