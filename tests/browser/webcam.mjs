@@ -53,7 +53,18 @@ try {
   await page.click('#live-camera div[title="grant webcam access"] button');
   const record = '#live-camera button[aria-label="capture photo"]';
   await page.waitForSelector(record, { visible: true, timeout: 60000 });
+  // Press Record once the camera shows a picture, as a person would: on a loaded machine the button is there before
+  // the camera stream plays, and a press then is lost (the page stays at 0 camera frames).
+  await waitFor(
+    "the camera picture",
+    () => page.evaluate(() => {
+      const video = document.querySelector("#live-camera video");
+      return Boolean(video && video.readyState >= 2 && video.videoWidth > 0);
+    }),
+    60,
+  );
   await page.click(record); // starts streaming the camera to the server
+  await waitFor("the recording to start", async () => (await text(page, "#live-camera")).includes("Stop"), 30);
   const live = await waitFor(
     `${minFrames} reconstructed frames`,
     async () => {
