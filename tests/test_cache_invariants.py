@@ -714,10 +714,11 @@ def test_memory_stops_growing_once_the_budget_is_reached(tiny_model, compressor)
     assert first_full < case.frames - 10
     plateau = {rec.memory for rec in run.records[first_full:]}
     assert len(plateau) == 1, f"cache bytes kept changing after frame {first_full}: {sorted(plateau)}"
-    # The plateau is exact (issues 14 and 21): B_l + P slots per layer and camera budget + 1 entries per camera
-    # cache; before it the eager buffers grow toward it and never shrink (uniform budgets do not move).
+    # The plateau is exact (issues 14 and 21): the layers' shared pool holds L x B_l + one frame of P slots (uniform
+    # budgets move nothing, so no slack), each camera cache budget + 1 entries; before it the pool grows toward it
+    # and never shrinks.
     layer, camera = run.cache.layers[0], run.cache.camera.storage
-    expected = L * (layer_budget + P) * layer.bytes_per_slot() + NUM_CAMERA_CACHES * (camera_budget + 1) * (
+    expected = (L * layer_budget + P) * layer.bytes_per_slot() + NUM_CAMERA_CACHES * (camera_budget + 1) * (
         camera.bytes_per_slot()
     )
     assert plateau == {expected}

@@ -81,8 +81,10 @@ def _capacity_records(model, stream, static: bool = False, **opts) -> list[tuple
     seen = []
     for output in model.stream([stream[:, t] for t in range(FRAMES)], session=session):
         cache = output.cache
-        buffers = [(layer.keys.data_ptr(), layer.values.data_ptr(), layer.meta.frame.data_ptr())
-                   for layer in [*cache.layers, cache.camera.storage]]
+        own = [cache.camera.storage] + ([] if cache.pool is not None else cache.layers)
+        buffers = [(layer.keys.data_ptr(), layer.values.data_ptr(), layer.meta.frame.data_ptr()) for layer in own]
+        if cache.pool is not None:  # eager: the global layers' shared pool (its segments move, the buffers do not)
+            buffers.append((cache.pool.keys.data_ptr(), cache.pool.values.data_ptr(), cache.pool.meta.frame.data_ptr()))
         budgets = [s.budget for s in cache.last_stats]
         seen.append((cache.capacity_tokens(), cache.camera.storage.capacity, cache.memory_bytes(),
                      cache.stored_tokens(), budgets, buffers))
@@ -116,46 +118,54 @@ def test_static_buffers_are_allocated_once_at_their_final_capacity(tiny_model, s
 
 
 @pytest.mark.parametrize("compressor", ["evict", "merge", "hybrid"])
-def test_eager_uniform_buffers_grow_to_exactly_budget_plus_one_step(tiny_model, stream, compressor):
-    """Eager mode reserves what is used: 17 + 1 + 17 = 35 slots on the first frame (`grown_capacity`), then
-    51 + 5 + 17 = 73 capped at B_l + P = 72 on the third; camera caches 1 + 16 capped at 5 + 1 = 6. Exactly
-    budget + L * P slots in all, as before, but only from the third frame on."""
+def test_eager_uniform_pool_grows_to_exactly_budget_plus_one_step(tiny_model, stream, compressor):
+    """Eager mode reserves what is used, in one pool for the global layers (issue 21): on the first frame each
+    layer gets growth room for 17 + 1 + 17 = 35 tokens (`grown_capacity`) and the pool one flowing frame more,
+    4 x 35 + 17 = 157 slots; on the third frame the layers would outgrow it and it is repacked to its cap,
+    budget + P = 220 + 17 = 237 slots (uniform budgets move nothing: no slack) — one frame of room for all layers,
+    not one per layer (220 + 4 x 17 = 288 with buffers of their own). Camera caches 1 + 16 capped at 5 + 1 = 6."""
     opts = options(compressor, "uniform")
     seen = _capacity_records(tiny_model, stream, **opts)
-    assert [capacities for capacities, *_ in seen] == [[35] * L] * 2 + [[72] * L] * (FRAMES - 2)
+    assert [sum(capacities) for capacities, *_ in seen] == [157] * 2 + [237] * (FRAMES - 2)
     assert {camera for _, camera, *_ in seen} == {6}
-    for capacities, camera, memory, *_ in seen:
+    for capacities, camera, memory, stored, *_ in seen:
         assert memory == _exact_bytes(capacities, camera)
-    assert sum(seen[-1][0]) == opts["budget"] + L * P
-    # two allocations per global layer (frame 1, frame 3), never again: the addresses stay from frame 3 on
+        assert all(tokens <= slots for tokens, slots in zip(stored, capacities))
+    assert sum(seen[-1][0]) == opts["budget"] + P
+    # two allocations of the pool (frames 1 and 3), never again: the addresses stay from frame 3 on
     assert len({tuple(buffers) for *_, buffers in seen[2:]}) == 1
 
 
 @pytest.mark.parametrize("compressor", ["evict", "merge", "hybrid"])
-def test_eager_dynamic_buffers_stay_within_5_percent_of_budget_plus_one_step(tiny_model, stream, compressor):
-    """Eager mode, dynamic budgets: the layers share 5 % of budget + L * P as room for their moving budgets (a
-    layer whose budget fell keeps its buffer while the total fits, and is trimmed when it does not), so they hold
-    at most 1.05 x (budget + L * P) = 288 + 14 slots after every step — not the largest share the softmax could
-    give each layer (88 slots each, 352 in all here)."""
+def test_eager_dynamic_pool_holds_budget_plus_one_step_plus_slack(tiny_model, stream, compressor):
+    """Eager mode, dynamic budgets: the pool adds (budget + P) // 40 = 5 slots of slack for budgets that move
+    between layers (a layer whose budget rose takes them from the flowing frame), so it holds 4 x 35 + 17 + 5 = 162
+    slots on the first frame and budget + P + 5 = 242 from the third on — within issue 21's bound of
+    1.05 x (budget + L * P) = 302 at every step, and not the largest share the softmax could give each layer
+    (88 slots each, 352 in all here)."""
     opts = options(compressor, "dynamic")
     seen = _capacity_records(tiny_model, stream, **opts)
-    assert seen[0][0] == [35] * L  # the first frame: what it needs plus growth room
+    assert [sum(capacities) for capacities, *_ in seen] == [162] * 2 + [242] * (FRAMES - 2)
     total = opts["budget"] + L * P
     for frame, (capacities, camera, memory, stored, budgets, _) in enumerate(seen):
         assert memory == _exact_bytes(capacities, camera) and camera == 6
-        assert all(tokens <= capacity <= 88 for tokens, capacity in zip(stored, capacities)), frame
+        assert all(tokens <= capacity for tokens, capacity in zip(stored, capacities)), frame
         assert sum(capacities) <= total + total // 20 == 302, (frame, capacities, budgets)
     assert len({tuple(budgets) for *_, budgets, _ in seen}) > 2  # not vacuous: the budgets moved
 
 
 def test_exact_capacities_by_hand(tiny_model, stream):
-    """B_l = 55 plus one 17-token frame: 72 slots per layer once three frames arrived, and 5 + 1 entries per camera
-    cache from the first frame on."""
+    """B_l = 55 per layer plus one 17-token frame for all of them: a pool of 4 x 55 + 17 = 237 slots once three
+    frames arrived (each layer's share is its 55 tokens plus the free room after it: the flowing frame sits after
+    one of them), and 5 + 1 entries per camera cache from the first frame on."""
     output = None
     for output in tiny_model.stream([stream[:, t] for t in range(FRAMES)], **options("hybrid")):
         pass
     assert output is not None
-    assert output.cache.capacity_tokens() == [55 + P] * L and output.cache.camera.storage.capacity == 6
+    cache = output.cache
+    assert cache.pool is not None and cache.pool.capacity == sum(cache.capacity_tokens()) == 4 * 55 + P
+    assert sorted(cache.capacity_tokens()) == [55, 55, 55, 55 + P] and cache.stored_tokens() == [55] * L
+    assert cache.camera.storage.capacity == 6
 
 
 def test_unbounded_cache_grows_within_10_percent_of_its_tokens(tiny_model, stream):
@@ -186,8 +196,8 @@ def test_reset_sizes_the_next_stream_for_its_own_frames(tiny_model, stream):
         session.reset()
         tiny_model(stream[:, :2], session=session)  # a step of two frames: one more frame of room
     assert [layer.reserve_tokens for layer in session.cache.layers] == [c + P for c in first] == [55 + 2 * P] * L
-    # the first allocation of a two-frame step: 34 + 3 + 34
-    assert session.cache.capacity_tokens() == [71] * L
+    # the first pool of a two-frame step: growth room min(B_l = 55, 34 + 3 + 34) per layer, plus the flowing step
+    assert session.cache.pool.capacity == sum(session.cache.capacity_tokens()) == 4 * 55 + 2 * P
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -388,8 +398,9 @@ def test_compile_refuses_an_unbounded_cache(tiny_model, stream):
 
 @pytest.mark.slow
 def test_a_resumed_session_continues_compiled(fresh_model, stream, tmp_path):
-    """``StreamVGGTSession.load(..., compile=...)``: the restored cache switches to static shapes (same tokens, same
-    capacities) and the remaining steps run as one compiled graph, matching the uninterrupted eager stream."""
+    """``StreamVGGTSession.load(..., compile=...)``: the restored cache switches to static shapes (same tokens; the
+    eager pool becomes one buffer per layer at its static reservation, the largest budget + one step) and the
+    remaining steps run as one compiled graph, matching the uninterrupted eager stream."""
     from streamcache_vggt import StreamVGGTSession
 
     frames = [stream[:, t] for t in range(FRAMES)]
@@ -397,11 +408,12 @@ def test_a_resumed_session_continues_compiled(fresh_model, stream, tmp_path):
     session = fresh_model.new_session(**options("hybrid"))
     for _ in fresh_model.stream(frames[:5], session=session):
         pass
-    capacities = session.cache.capacity_tokens()
+    reservations = [layer.reserve_tokens for layer in session.cache.layers]
     session.save(tmp_path / "session.safetensors")
     counter = _compile_counter(CAPTURE)
     resumed = StreamVGGTSession.load(tmp_path / "session.safetensors", fresh_model, compile={"backend": counter})
-    assert resumed.compile and resumed.cache.static_shapes and resumed.cache.capacity_tokens() == capacities
+    assert resumed.compile and resumed.cache.static_shapes and resumed.cache.pool is None
+    assert resumed.cache.capacity_tokens() == reservations == [55 + P] * L
     assert resumed.cache.stored_tokens() == session.cache.stored_tokens()
     continued = []
     for output in fresh_model.stream(frames[5:], session=resumed):

@@ -210,20 +210,22 @@ def test_bfloat16_stores_the_global_keys_and_values_in_half_the_bytes(model_dir,
     token metadata keep their float32 / integer sizes, so the whole cache shrinks by exactly half the global K/V."""
     peaks = peak_bytes_by_value(model_dir, video, tmp_path, capsys, "--dtype", ("float32", "bfloat16"))
     cache = bounded_pipeline_cache(model_dir, video)
-    global_kv = sum(layer.keys.numel() * layer.keys.element_size() * 2 for layer in cache.layers)
-    assert all(layer.keys.dtype == torch.float32 for layer in cache.layers)
+    pool = cache.pool  # eager bounded: the global layers' keys and values live in one shared pool
+    global_kv = pool.keys.numel() * pool.keys.element_size() * 2
+    assert pool.dtype == torch.float32 and all(layer.keys.dtype == torch.float32 for layer in cache.layers)
     assert peaks["float32"] == cache.memory_bytes()
     assert peaks["float32"] - peaks["bfloat16"] == global_kv // 2
 
 
 def test_uniform_budget_allocation_sizes_the_cache_tighter_than_dynamic(model_dir, video, tmp_path, capsys):
-    """``--budget-allocation`` reaches the cache: uniform buffers hold budget / layers + one frame each, dynamic ones
-    a layer's largest possible share, so the same budget takes fewer bytes under uniform."""
+    """``--budget-allocation`` reaches the cache: under uniform budgets the layers' pool holds budget + one frame,
+    under dynamic ones a little slack more for the budgets that move, so the same budget takes fewer bytes under
+    uniform."""
     peaks = peak_bytes_by_value(model_dir, video, tmp_path, capsys, "--budget-allocation", ("dynamic", "uniform"))
     cache = bounded_pipeline_cache(model_dir, video, budget_allocation="uniform")
     assert peaks["uniform"] == cache.memory_bytes() < peaks["dynamic"]
     layers = cache.layers
-    assert [layer.capacity for layer in layers] == [200 // len(layers) + cache.tokens_per_frame] * len(layers)
+    assert sum(layer.capacity for layer in layers) == cache.pool.capacity == 200 + cache.tokens_per_frame
 
 
 def test_official_checkpoint_is_converted_once_and_cached(fixture_weights, tiny_config, video, tmp_path, monkeypatch):

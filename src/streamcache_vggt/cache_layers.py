@@ -10,12 +10,14 @@ How much is allocated (issue 21: memory is what is stored):
 * **unbounded** (``reserve_tokens == 0``, ``compressor="none"``): a full buffer grows to
   ``needed + needed // 10 + growth_step`` slots (`grown_capacity`), so it never holds more than 1.1x its tokens plus
   one step, and each token is copied about ten times in its life (amortised, never a copy per frame);
-* **bounded, eager** (``reserve_tokens > 0``): the same growth, capped at the layer's *limit* — what the current
-  budget needs (budget + one step) plus the slack the cache allows (`bound_capacity`; none for fixed budgets; when
-  the dynamic split moves budgets, `cache_budget.capacity_slacks` shares 5 % of budget + layers x one step among
-  the layers); after a compression a layer holding more than its limit is reallocated to it (`trim`). So a short
-  stream holds what it stores, not the full budget, and the layers together hold at most 1.05 x (budget + layers
-  x one step);
+* **bounded, eager, global layers** (the cache attaches a `cache_pool.SharedKVPool`): the layers' tokens are
+  segments of one pool holding budget + *one* step + a little slack for all layers together, grown as the stream
+  fills; a step attends over a view ``[stored | new]`` of the pool and the compressor keeps the survivors at the
+  *end* of it (suffix compaction), which hands the freed slots to the next layer (`cache_pool`);
+* **bounded, eager, own buffers** (``reserve_tokens > 0`` without a pool: the camera caches, or a session saved
+  before the pool): the same growth as an unbounded buffer, capped at the layer's *limit* — its budget + one step
+  plus the slack the cache allows (`bound_capacity`); after a compression a layer holding more than its limit is
+  reallocated to it (`trim`);
 * **bounded, static shapes** (``static_shapes=True``, for `torch.compile`): allocated once, on the first update, at
   ``reserve_tokens`` — the layer's largest possible budget plus one step — since no shape may change later. Its
   stored count lives on the device (`count`), new tokens are written with ``index_copy_`` at device positions, and
@@ -30,11 +32,16 @@ global blocks under ``--dtype bfloat16``: half the bytes), otherwise the dtype o
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from transformers.cache_utils import DynamicLayer
 
 from .cache_token_meta import TokenMeta
 from .model_masks import frame_causal_mask
+
+if TYPE_CHECKING:
+    from .cache_pool import SharedKVPool
 
 #: Growth of a full buffer: 10 % of what it must hold, plus one step (issue 21: within 1.10x of the stored tokens).
 GROWTH_DIVISOR = 10
@@ -75,11 +82,13 @@ class StreamCacheLayer(DynamicLayer):
 
     is_croppable = False  # eviction and merging cannot be undone
     is_compileable = False
-    keys: torch.Tensor
-    values: torch.Tensor
-    meta: TokenMeta
 
     def __init__(self, reserve_tokens: int = 0, static_shapes: bool = False, min_budget: int = 0):
+        #: The shared pool holding this layer's tokens (eager bounded global layers), and the layer's index in it.
+        self.pool: SharedKVPool | None = None
+        self.pool_index = 0
+        self._keys = self._values = torch.empty(0)
+        self._meta = TokenMeta.empty(0, 0, "cpu")
         super().__init__()
         self.reserve_tokens = reserve_tokens
         self.static_shapes = static_shapes
@@ -104,6 +113,76 @@ class StreamCacheLayer(DynamicLayer):
         self.count = None
         self.is_initialized = False
 
+    # Keys / values / metadata: the layer's own buffers, or (pooled) what the pool holds for it — the working
+    # ``[stored | new]`` buffers during its step, its segment between steps (a copy when the segment wraps around
+    # the end of the pool: write between steps through `meta_pieces`).
+
+    @property
+    def keys(self) -> torch.Tensor:
+        pooled = self._pooled_tensors()
+        return pooled[0] if pooled is not None else self._keys
+
+    @keys.setter
+    def keys(self, value: torch.Tensor | None) -> None:
+        self._keys = value if value is not None else torch.empty(0)
+
+    @property
+    def values(self) -> torch.Tensor:
+        pooled = self._pooled_tensors()
+        return pooled[1] if pooled is not None else self._values
+
+    @values.setter
+    def values(self, value: torch.Tensor | None) -> None:
+        self._values = value if value is not None else torch.empty(0)
+
+    @property
+    def meta(self) -> TokenMeta:
+        pooled = self._pooled_tensors()
+        return pooled[2] if pooled is not None else self._meta
+
+    @meta.setter
+    def meta(self, value: TokenMeta) -> None:
+        self._meta = value
+
+    def _pooled_tensors(self) -> tuple[torch.Tensor, torch.Tensor, TokenMeta] | None:
+        pool = self.pool
+        if pool is None or not self.is_initialized or not pool.is_allocated:
+            return None
+        return pool.tensors(self.pool_index)
+
+    def attach_pool(self, pool: SharedKVPool, index: int) -> None:
+        """Keep this layer's tokens in ``pool`` as segment ``index`` (before its first update)."""
+        if self.is_initialized:
+            raise RuntimeError("StreamCacheLayer.attach_pool must be called before the layer's first update")
+        self.pool, self.pool_index = pool, index
+
+    def detach_pool(self) -> None:
+        """Move the stored tokens into buffers of the layer's own (``reserve_tokens`` slots: static shapes)."""
+        pool = self.pool
+        if pool is None:
+            return
+        if not self.is_initialized or not pool.is_allocated:
+            self.pool = None
+            return
+        keys, values, meta = pool.gather(self.pool_index)
+        length = keys.shape[2]
+        self.pool = None
+        batch, heads, _, head_dim = keys.shape
+        self.allocate(batch, heads, head_dim, max(self.reserve_tokens, length), keys)
+        self.length = length
+        self.keys[:, :, :length] = keys
+        self.values[:, :, :length] = values
+        for name, tensor in self.meta.items():
+            tensor[:, :length] = getattr(meta, name)
+
+    def meta_pieces(self) -> list[TokenMeta]:
+        """Views of the stored tokens' metadata for in-place updates: one, or two for a segment that wraps around
+        the end of the pool (with static shapes: the whole capacity)."""
+        if self.pool is not None and self.is_initialized and not self._pool_open:
+            return self.pool.meta_pieces(self.pool_index)
+        extent = self.extent
+        return [TokenMeta(**{name: tensor[:, :extent] for name, tensor in self.meta.items()})]
+
     def reserve(self, capacity: int, min_budget: int, static_shapes: bool) -> None:
         """Make the layer bounded with ``capacity`` slots (before its first update)."""
         if self.is_initialized:
@@ -115,6 +194,7 @@ class StreamCacheLayer(DynamicLayer):
         full reservation once and its count moves to the device)."""
         self.static_shapes = True
         self._target = None
+        self.detach_pool()
         if self.is_initialized and self.bounded and self.count is None:
             if self.capacity != self.reserve_tokens:
                 self._reallocate(max(self.reserve_tokens, self._length))
@@ -134,6 +214,15 @@ class StreamCacheLayer(DynamicLayer):
         if self._target is None:
             return self.reserve_tokens
         return min(self._target + self._slack, self.reserve_tokens)
+
+    def finish_step(self) -> None:
+        """After the layer's compression (or when nothing had to leave): hand a pooled layer's survivors back to the
+        pool, or `trim` the layer's own buffers."""
+        if self.pool is not None:
+            if self.pool.working is not None and self.pool.working.layer == self.pool_index:
+                self.pool.close(self.pool_index, self._length)
+            return
+        self.trim()
 
     def trim(self) -> None:
         """After a compression (eager): reallocate buffers that hold more than the limit to it (a layer whose
@@ -188,13 +277,22 @@ class StreamCacheLayer(DynamicLayer):
 
     @property
     def capacity(self) -> int:
-        return self.keys.shape[2] if self.is_initialized else 0
+        """Allocated slots (pooled: the layer's share of the pool, its segment plus the free room after it)."""
+        if self.pool is not None:
+            return self.pool.slots(self.pool_index) if self.is_initialized else 0
+        return self._keys.shape[2] if self.is_initialized else 0
+
+    @property
+    def _pool_open(self) -> bool:
+        return self.pool is not None and self.pool.working is not None and self.pool.working.layer == self.pool_index
 
     @property
     def length(self) -> int:
         """Filled slots (with static shapes this reads the device count: a host synchronisation)."""
         if self.count is not None:
             return int(self.count)
+        if self.pool is not None and self.is_initialized and not self._pool_open:
+            return self.pool.lengths[self.pool_index]
         return self._length
 
     @length.setter
@@ -250,9 +348,11 @@ class StreamCacheLayer(DynamicLayer):
         keys/values to attend to (see `attention_mask` for which of them are valid)."""
         if token_meta is None:
             raise ValueError("StreamCacheLayer.update needs the new tokens' metadata (use StreamVGGTCache.update)")
+        new_tokens = key_states.shape[2]
+        if self.pool is not None:
+            return self._pooled_update(key_states, value_states, token_meta, new_tokens, num_frames)
         if not self.is_initialized:
             self.lazy_initialization(key_states, value_states)
-        new_tokens = key_states.shape[2]
         self._step_tokens, self._step_frames = new_tokens, num_frames
         if self.count is not None:
             first = self.count.clone()
@@ -273,6 +373,26 @@ class StreamCacheLayer(DynamicLayer):
         self.cumulative_length += new_tokens
         self._step_start = start
         return self.keys[:, :, :end], self.values[:, :, :end]
+
+    def _pooled_update(
+        self, key_states: torch.Tensor, value_states: torch.Tensor, token_meta: TokenMeta, new_tokens: int,
+        num_frames: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`update` of a pooled layer: the pool's ``[stored | new]`` working buffers, the new part written here."""
+        assert self.pool is not None
+        if not self.is_initialized:
+            self.device, self.dtype = key_states.device, compute_dtype(key_states)
+        working = self.pool.open(self.pool_index, new_tokens, key_states, self.dtype)
+        self.is_initialized = True
+        self._step_tokens, self._step_frames = new_tokens, num_frames
+        start, end = working.stored, working.stored + new_tokens
+        working.keys[:, :, start:end] = key_states
+        working.values[:, :, start:end] = value_states
+        working.meta.write(start, token_meta)
+        self._length = end
+        self.cumulative_length += new_tokens
+        self._step_start = start
+        return working.keys, working.values
 
     def attention_mask(self) -> torch.Tensor | None:
         """Boolean mask (True = attend) of the last update's queries over the returned keys, or `None` for all.
@@ -348,6 +468,9 @@ class StreamCacheLayer(DynamicLayer):
         """
         if new_count is None:
             new_count = int(keep[0].sum())  # a host synchronisation; the compressors pass the count they know
+        if self.pool is not None:
+            self._keep_slots_at_end(keep, int(new_count))
+            return
         if max_movers is None:
             max_movers = self.extent - new_count if isinstance(new_count, int) else self.extent
         batch, extent = keep.shape
@@ -377,6 +500,28 @@ class StreamCacheLayer(DynamicLayer):
         else:
             self.count.fill_(new_count)
 
+    def _keep_slots_at_end(self, keep: torch.Tensor, new_count: int) -> None:
+        """Pooled `keep_slots`: the kept slots end up in the *last* ``new_count`` slots of the working buffers (the
+        i-th kept slot before them moves into the i-th freed slot among them), and the pool learns where they are:
+        the freed slots at the start are the next layer's room."""
+        batch, extent = keep.shape
+        first = extent - new_count
+        if first > 0:
+            device = keep.device
+            window = torch.arange(first, device=device).expand(batch, -1)
+            movers = keep[:, :first]
+            holes = ~keep[:, first:]
+            destination = first + torch.searchsorted(holes.cumsum(1), movers.cumsum(1), side="left")
+            destination = torch.where(movers, destination.clamp_max(extent - 1), window)
+            streams = torch.arange(batch, device=device).unsqueeze(1)
+            keys, values, meta = self.keys, self.values, self.meta
+            keys[streams, :, destination] = keys[streams, :, window]
+            values[streams, :, destination] = values[streams, :, window]
+            meta.move(streams, destination, window)
+        self._length = new_count
+        assert self.pool is not None
+        self.pool.close(self.pool_index, new_count)
+
     # -- introspection ----------------------------------------------------------------------------------------------
 
     def get_seq_length(self) -> int:
@@ -403,13 +548,19 @@ class StreamCacheLayer(DynamicLayer):
         """Bytes one slot of one stream holds: its key and value (all heads) plus its metadata."""
         if not self.is_initialized:
             return 0
-        heads, head_dim = self.keys.shape[1], self.keys.shape[3]
-        return 2 * heads * head_dim * self.keys.element_size() + TokenMeta.bytes_per_slot()
+        keys = self.pool.keys if self.pool is not None and self.pool.keys is not None else self._keys
+        heads, head_dim = keys.shape[1], keys.shape[3]
+        return 2 * heads * head_dim * keys.element_size() + TokenMeta.bytes_per_slot()
 
     def memory_bytes(self) -> int:
-        """Bytes held by this layer's buffers (allocated capacity, not only the filled part)."""
+        """Bytes held by this layer's buffers (allocated capacity, not only the filled part). Pooled: the slots of
+        its stored tokens — the pool's free room moves between the layers within a step, and the cache counts it
+        once (`StreamVGGTCache.memory_bytes`)."""
         if not self.is_initialized:
             return 0
+        if self.pool is not None:
+            batch = self.pool.keys.shape[0] if self.pool.keys is not None else 0
+            return self.length * batch * self.bytes_per_slot()
         return (
             self.keys.numel() * self.keys.element_size()
             + self.values.numel() * self.values.element_size()
@@ -418,6 +569,7 @@ class StreamCacheLayer(DynamicLayer):
 
     def reset(self) -> None:
         self._drop_buffers()
+        self.pool = None  # the cache attaches a new pool for the next stream
         self._length = 0
         self.cumulative_length = 0
         self._target = None
@@ -425,6 +577,7 @@ class StreamCacheLayer(DynamicLayer):
         self.reallocations = 0
 
     def batch_select_indices(self, indices: torch.Tensor) -> None:
+        self.detach_pool()
         if self.is_initialized:
             self.keys, self.values = self.keys[indices], self.values[indices]
             for name, tensor in self.meta.items():
@@ -437,45 +590,4 @@ class StreamCacheLayer(DynamicLayer):
         raise NotImplementedError("StreamCacheLayer cannot be cropped: compressed tokens cannot be restored")
 
 
-def export_layer(layer: StreamCacheLayer, prefix: str) -> tuple[dict[str, torch.Tensor], dict]:
-    """Tensors (filled part only) and metadata of a layer, for saving a session."""
-    length = layer.length
-    meta = {
-        "length": length,
-        "cumulative_length": layer.cumulative_length,
-        "capacity": layer.capacity,
-        "reserve_tokens": layer.reserve_tokens,
-        "min_budget": layer.min_budget,
-    }
-    if not layer.is_initialized:
-        return {}, meta
-    tensors = {
-        f"{prefix}.keys": layer.keys[:, :, :length].contiguous().cpu(),
-        f"{prefix}.values": layer.values[:, :, :length].contiguous().cpu(),
-    }
-    for name, tensor in layer.meta.items():
-        tensors[f"{prefix}.meta.{name}"] = tensor[:, :length].contiguous().cpu()
-    return tensors, meta
-
-
-def import_layer(
-    layer: StreamCacheLayer, prefix: str, tensors: dict[str, torch.Tensor], meta: dict, device: torch.device
-) -> None:
-    """Restore a layer saved by `export_layer` with the same capacity (so resumed attention is bit-identical)."""
-    layer.reserve_tokens = meta.get("reserve_tokens", 0)
-    layer.min_budget = meta.get("min_budget", 0)
-    layer.cumulative_length = meta["cumulative_length"]
-    if f"{prefix}.keys" not in tensors:
-        layer._length = meta["length"]
-        return
-    keys, values = tensors[f"{prefix}.keys"].to(device), tensors[f"{prefix}.values"].to(device)
-    batch, heads, _, head_dim = keys.shape
-    layer.allocate(batch, heads, head_dim, meta["capacity"], keys)
-    layer.length = meta["length"]
-    layer.keys[:, :, : meta["length"]] = keys
-    layer.values[:, :, : meta["length"]] = values
-    for name, tensor in layer.meta.items():
-        tensor[:, : meta["length"]] = tensors[f"{prefix}.meta.{name}"].to(device)
-
-
-__all__ = ["StreamCacheLayer", "compute_dtype", "export_layer", "grown_capacity", "import_layer"]
+__all__ = ["StreamCacheLayer", "compute_dtype", "grown_capacity"]

@@ -101,10 +101,12 @@ class StepStatistics:
         """Record what compressing global layer ``layer_idx`` did (``result``: ``None`` when nothing left it)."""
         # `retained` counts every stored unprotected token after the step (so retained + protected = stored);
         # `merged` / `evicted` count what left the layer in this step.
-        extent = layer.extent
-        unprotected = ~layer.meta.protected[:, :extent]
         valid = layer.valid_slots()
-        retained = (unprotected if valid is None else unprotected & valid).sum()
+        pieces = layer.meta_pieces()  # a pooled segment may wrap around the pool's end: read it where it lies
+        if valid is None:
+            retained = torch.stack([(~piece.protected).sum() for piece in pieces]).sum()
+        else:
+            retained = (~pieces[0].protected & valid).sum()
         merged: torch.Tensor | int = 0
         evicted: torch.Tensor | int = 0
         if result is not None:
@@ -118,7 +120,7 @@ class StepStatistics:
             if result is not None:
                 labels = layer.new_token_labels(result.labels)
             else:
-                new_protected = layer.new_token_labels(layer.meta.protected[:, :extent])
+                new_protected = layer.new_token_labels(layer.meta.protected[:, : layer.extent])
                 labels = torch.where(new_protected, PROTECTED, RETAINED).to(torch.int8)
             batch = labels.shape[0]
             patches = labels.view(batch, -1, tokens_per_frame)[..., patch_start_idx:]

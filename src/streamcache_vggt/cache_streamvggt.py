@@ -6,10 +6,11 @@ sees iteration ``j`` of frames ``0..t`` — exactly the batch frame-causal camer
 cache per trunk block shared by all iterations, as upstream StreamVGGT's streaming code does. Frame blocks, the
 backbone and the DPT heads are per-frame and keep nothing.
 
-A bounded cache allocates every layer once, on the first frame, at its final capacity (largest budget plus one
-step of tokens), and its streaming path never synchronises with the host: counts and statistics stay on the device
-until someone reads them (`last_stats`, `stored_tokens()`). With ``static_shapes=True`` (`torch.compile`) no shape
-of a step depends on the frame index either.
+A bounded eager cache keeps its global layers in one `SharedKVPool` (budget + one step of room shared by all layers,
+grown as the stream fills: `cache_pool`); with ``static_shapes=True`` (`torch.compile`) every layer has its own
+buffer, allocated once on the first frame at its largest capacity (largest budget plus one step), its counts and
+statistics stay on the device until someone reads them (`last_stats`, `stored_tokens()`) and no shape of a step
+depends on the frame index.
 
 Shape symbols: ``B`` streams, ``H`` heads, ``T`` stored tokens of a layer, ``D`` head dim, ``P`` tokens per frame.
 """
@@ -26,6 +27,7 @@ from .cache_camera import StreamCameraCache
 from .cache_layers import StreamCacheLayer
 from .cache_persistence import export_cache_state, restore_cache_state
 from .cache_policies import COMPRESSORS, check_policy_names
+from .cache_pool import SharedKVPool
 from .cache_statistics import LayerStats, StepStatistics
 from .cache_token_meta import TokenMeta
 from .compress_base import Compressor, TriageResult
@@ -74,6 +76,8 @@ class StreamVGGTCache(Cache):
             self.cache_config.budget_allocation, self.cache_config, config.depth
         )
         self.static_shapes = static_shapes
+        #: The global layers' shared storage (eager bounded caches, from the first frame on).
+        self.pool: SharedKVPool | None = None
         self._camera_compressor = EvictCompressor()
         self.frames_seen = 0
         self.num_streams: int | None = None
@@ -97,6 +101,7 @@ class StreamVGGTCache(Cache):
         self.static_shapes = True
         for layer in [*self.layers, self.camera.storage]:
             layer.enable_static_shapes()
+        self.pool = None  # every layer now holds its tokens in buffers of its own
 
     @property
     def needs_scores(self) -> bool:
@@ -166,7 +171,11 @@ class StreamVGGTCache(Cache):
             static = self.static_shapes and budget_tensor is not None
             python_budgets = None if static else self.budgets.budgets
             self._step_budgets = budget_tensor if python_budgets is None else python_budgets
-            if python_budgets is not None and not self.static_shapes:
+            if self.pool is not None and python_budgets is not None:
+                self.pool.begin_step(
+                    python_budgets, num_frames * tokens_per_frame, self.budgets.budget, self.budgets.moving
+                )
+            elif python_budgets is not None and not self.static_shapes:
                 # Eager buffers follow the budgets: they grow toward them and are trimmed when they fall.
                 step_tokens = num_frames * tokens_per_frame
                 targets = [budget + step_tokens for budget in python_budgets]
@@ -193,6 +202,10 @@ class StreamVGGTCache(Cache):
         minimum = self.budgets.min_layer_budget()
         for layer in self.layers:
             layer.reserve(capacity, minimum, self.static_shapes)
+        if not self.static_shapes:
+            self.pool = SharedKVPool(len(self.layers))
+            for index, layer in enumerate(self.layers):
+                layer.attach_pool(self.pool, index)
         self.camera.reserve(self.camera_layer_budget, frames_per_step, self.static_shapes)
 
     def update(
@@ -228,6 +241,7 @@ class StreamVGGTCache(Cache):
         layer = self.layers[layer_idx]
         budget = self.layer_budget(layer_idx) if self.compressor.bounded else None
         if raw_scores is None or budget is None:
+            layer.finish_step()
             self._record_step(layer_idx, layer, None, None, float("nan"))
             return
         smoothed = self.ranker.new_token_scores(layer_idx, raw_scores)
@@ -235,7 +249,7 @@ class StreamVGGTCache(Cache):
         stored = layer.filled
         over = stored > budget  # a Python bool, or a device bool with static shapes
         if isinstance(over, bool) and not over:
-            layer.trim()
+            layer.finish_step()
             self._record_step(layer_idx, layer, None, budget, float("nan"))
             return
         extent = layer.extent
@@ -249,7 +263,7 @@ class StreamVGGTCache(Cache):
         mean_score = torch.where(count > 0, total / count.clamp_min(1), 0.0)
         self.budgets.observe(layer_idx, mean_score, over)
         result = self.compressor.compress(layer, ranking, budget)
-        layer.trim()  # eager: a layer whose budget fell gives the memory back (no-op with static shapes)
+        layer.finish_step()  # eager: the pool learns where the survivors are, or an own buffer is trimmed
         recorded = mean_score if isinstance(over, bool) else torch.where(over, mean_score, float("nan"))
         self._record_step(layer_idx, layer, result, budget, recorded)
 
@@ -308,6 +322,8 @@ class StreamVGGTCache(Cache):
         for layer in self.layers:
             if layer.count is not None:  # static shapes: the host counter is kept here, outside the compiled step
                 layer.cumulative_length += layer._step_tokens
+        if self.pool is not None:
+            self.pool.shrink_if_oversized()
         self.ranker.end_step()
         self.frames_seen += frames
         self.num_streams, self.frame_size = self._pending_batch, self._pending_image_size
@@ -328,14 +344,18 @@ class StreamVGGTCache(Cache):
         return [layer.capacity for layer in self.layers]
 
     def memory_bytes(self) -> int:
-        """Bytes held by all buffers: global layers and camera caches, keys, values and metadata."""
-        return sum(layer.memory_bytes() for layer in self.layers) + self.camera.memory_bytes()
+        """Bytes held by all buffers: global layers (their own buffers, or the shared pool) and camera caches, keys,
+        values and metadata."""
+        own = sum(layer.memory_bytes() for layer in self.layers if layer.pool is None)
+        pooled = self.pool.nbytes() if self.pool is not None else 0
+        return own + pooled + self.camera.memory_bytes()
 
     def reset(self) -> None:
         for layer in self.layers:
             layer.reset()
             layer.reserve_tokens = 0  # the next stream sizes its buffers for its own frames
         self.camera.reset()
+        self.pool = None
         self.budgets.reset()
         self.frames_seen = 0
         self.num_streams = None
@@ -379,14 +399,13 @@ def _set_protection(layer: StreamCacheLayer, frames: torch.Tensor, token_mask: t
     """
     if not layer.is_initialized:
         return
-    extent = layer.extent
-    meta = layer.meta
-    frames = frames.to(meta.frame.device)
-    token_mask = token_mask.to(meta.frame.device)
-    in_frame = meta.frame[:, :extent] == frames.unsqueeze(1)
-    selected = in_frame & token_mask.gather(1, meta.token[:, :extent].long().clamp_max(token_mask.shape[1] - 1))
-    selected &= meta.frame[:, :extent] != 0  # frame 0 is protected forever
-    meta.protected[:, :extent] = torch.where(selected, value, meta.protected[:, :extent])
+    for meta in layer.meta_pieces():  # one view, or two for a pooled segment wrapping around the pool's end
+        frames = frames.to(meta.frame.device)
+        token_mask = token_mask.to(meta.frame.device)
+        in_frame = meta.frame == frames.unsqueeze(1)
+        selected = in_frame & token_mask.gather(1, meta.token.long().clamp_max(token_mask.shape[1] - 1))
+        selected &= meta.frame != 0  # frame 0 is protected forever
+        meta.protected.copy_(torch.where(selected, value, meta.protected))
 
 
 __all__ = ["LayerStats", "StreamVGGTCache"]

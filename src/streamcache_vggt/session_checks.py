@@ -91,7 +91,27 @@ def _check_cache(cache: dict[str, Any], tensors: dict[str, torch.Tensor], config
                 f"{cumulative / tokens_per_frame:g} frames of {tokens_per_frame} tokens"
             )
         _check_stored(layer, f"global.{index}", tensors, name, frames_seen, num_streams, config)
+    if cache.get("pool") is not None:
+        _check_pool_layout(cache["pool"], [_count(layer["length"], "cache layer length") for layer in layers])
     _check_stored(cache["camera"], "camera", tensors, "cache camera layer", frames_seen, None, config)
+
+
+def _check_pool_layout(pool: Any, lengths: list[int]) -> None:
+    """The shared pool's capacity and segment starts: every layer's segment inside the pool, none overlapping."""
+    if not isinstance(pool, dict) or not isinstance(pool.get("starts"), list) or len(pool["starts"]) != len(lengths):
+        raise ValueError(f"cache pool is {pool!r}, expected {{'capacity': slots, 'starts': one slot per layer}}")
+    capacity = _count(pool.get("capacity"), "cache pool capacity")
+    if sum(lengths) > capacity:
+        raise ValueError(f"cache pool capacity {capacity} is smaller than the {sum(lengths)} tokens its layers hold")
+    pieces = []  # [start, stop) slot ranges; a segment wrapping around the pool's end is two
+    for index, (start, length) in enumerate(zip(pool["starts"], lengths)):
+        start = _count(start, f"cache pool start of layer {index}")
+        if length and start >= capacity:
+            raise ValueError(f"cache pool start {start} of layer {index} lies outside its {capacity} slots")
+        pieces += [(start, min(start + length, capacity)), (0, max(0, start + length - capacity))]
+    pieces = sorted(piece for piece in pieces if piece[1] > piece[0])
+    if any(stop > start for (_, stop), (start, _) in zip(pieces, pieces[1:])):
+        raise ValueError("cache pool segments overlap: the saved layout is inconsistent")
 
 
 def _check_stored(

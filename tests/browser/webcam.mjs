@@ -12,6 +12,9 @@ const [url, y4m, outDir, minFramesText] = process.argv.slice(2);
 const minFrames = Number(minFramesText || 3);
 const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 const text = (page, selector) => page.$eval(selector, (element) => element.textContent.trim());
+// Gradio prefixes a component's text with its progress overlay ("processing | 0.2/0.2s") while an event that
+// outputs to it runs (e.g. a timer tick queued before Finish, which leaves the value as it is).
+const PENDING = /processing \|/;
 
 let page;
 async function waitFor(what, check, seconds) {
@@ -100,13 +103,20 @@ try {
     "the exports",
     async () => {
       const status = await text(page, "#status");
-      return status.includes("Done:") ? status : null;
+      return status.includes("Done:") && !PENDING.test(status) ? status : null;
     },
     90,
   );
-  // Still there a moment later: no refresh queued before the finish overwrote it.
+  // Still there a moment later: no refresh queued before the finish overwrote it (read once no event is pending).
   await sleep(2500);
-  result.status_after_wait = await text(page, "#status");
+  result.status_after_wait = await waitFor(
+    "the status line without a pending event",
+    async () => {
+      const status = await text(page, "#status");
+      return PENDING.test(status) ? null : status;
+    },
+    30,
+  );
   result.final_readout = await text(page, "#live-readout");
   // The download buttons are shown by an update of their own, which can come after the status line's.
   const visibleButtons = () =>

@@ -1,0 +1,319 @@
+"""`SharedKVPool`: one buffer holding the keys, values and metadata of every global layer of an eager bounded cache.
+
+Why (issue 21): a layer attends over its stored tokens *and* the new frame before compressing back to its budget,
+so it needs ``budget_l + P`` contiguous slots while its block runs — but only one layer runs at a time. Per-layer
+buffers therefore hold ``L`` frames of room where one is ever used; the pool holds one frame of room for all layers
+(plus a little slack when the dynamic split moves budgets between layers): ``budget + P + slack`` slots in all.
+
+Layout. The layers' *segments* (runs of slots) lie in the pool in the order ``L-1, ..., 1, 0`` from left to right,
+and the pool is circular (after the end comes slot 0). A step of layer ``l`` writes its new tokens into the free
+slots right after its segment and attends over ``[stored | new]`` — a view of the pool, no copy. The compressor
+then keeps the survivors at the *end* of that region (`StreamCacheLayer.keep_slots` with suffix compaction: at most
+the tokens that left move), so the slots it freed are right after the segment of layer ``l + 1``, which runs next.
+The free frame travels from layer to layer and is back after layer 0's segment for the next frame; every segment
+moves ``P`` slots to the right per frame.
+
+Two cases take a one-layer detour (`detours`) instead of the view, never a whole-cache copy:
+
+* the region would wrap around the end of the pool (about one layer per frame);
+* the free room after the segment is shorter than the new frame (its budget rose by more than what flowed to it).
+
+The layer then works in a transient ``[stored | new]`` buffer (its stored tokens copied in, as upstream's per-frame
+``torch.cat`` does for every layer) and its survivors are written back, in up to two pieces, at the far end of the
+free space around its segment, so that all of that free space keeps flowing to the next layer. Only when even that
+does not fit — while the stream fills, or when budgets moved by more than the slack — is the pool *repacked*
+(`repacks`): reallocated with room after every segment that still grows (the amortised growth of `grown_capacity`,
+capped at ``budget + P + slack``), a copy of everything but rare: a few times while the stream fills.
+
+The tokens a layer attends to are always ``[stored | new]`` in the same order, wherever they lie in the pool, so
+where a segment sits never changes what the model computes (`tests/test_cache_pool.py` checks that layouts that
+detour, wrap and repack at different frames give the same outputs).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .cache_layers import grown_capacity
+from .cache_token_meta import META_FIELDS, TokenMeta
+
+#: Moving budgets (the ``dynamic`` split) get ``(budget + P) // 40`` slots of slack (2.5 %): the sum of the layers
+#: whose budget rose before layer ``l`` runs is what that layer finds missing; past the slack it detours, and only
+#: past slack + one frame does the pool grow.
+SLACK_DIVISOR = 40
+
+
+@dataclass
+class Working:
+    """What layer ``layer`` attends over during its step: ``[stored | new]`` keys/values/metadata.
+
+    ``transient`` is set when they are a separate buffer (a detour) rather than a view of the pool.
+    """
+
+    layer: int
+    stored: int
+    new_tokens: int
+    keys: torch.Tensor
+    values: torch.Tensor
+    meta: TokenMeta
+    transient: bool
+
+
+class SharedKVPool:
+    """The global layers' keys ``[B, H, N, D]``, values and `TokenMeta` ``[B, N]``, in per-layer segments.
+
+    Args:
+        num_layers (`int`): the global layers sharing the pool.
+
+    The cache calls `begin_step` with the step's budgets; layer ``l``'s update calls `open` (the working buffers),
+    its compression keeps the survivors at the end of them, and `close` records where they now lie. Between steps
+    a segment is read with `pieces` / `gather` (one piece, or two when it wraps around the end of the pool).
+    """
+
+    def __init__(self, num_layers: int):
+        self.num_layers = num_layers
+        self.starts = [0] * num_layers
+        self.lengths = [0] * num_layers
+        self.keys: torch.Tensor | None = None
+        self.values: torch.Tensor | None = None
+        self.meta: TokenMeta | None = None
+        self.budgets = [0] * num_layers
+        self.step_tokens = 0
+        self.slack = 0
+        #: The capacity the pool may grow to by amortised growth: budget + one step + slack.
+        self.limit = 0
+        self.working: Working | None = None
+        #: Repacks (reallocations of the whole pool) and detours (steps in a transient buffer) since the start.
+        self.repacks = 0
+        self.detours = 0
+
+    # -- geometry ---------------------------------------------------------------------------------------------------
+
+    @property
+    def capacity(self) -> int:
+        return self.keys.shape[2] if self.keys is not None else 0
+
+    @property
+    def is_allocated(self) -> bool:
+        return self.keys is not None
+
+    @property
+    def dtype(self) -> torch.dtype | None:
+        return self.keys.dtype if self.keys is not None else None
+
+    def _next(self, layer: int) -> int:
+        """The layer whose segment lies physically after ``layer``'s (its free room ends there)."""
+        return (layer - 1) % self.num_layers
+
+    def free_after(self, layer: int) -> int:
+        """Free slots between the end of ``layer``'s segment and the next segment."""
+        if self.num_layers == 1:
+            return self.capacity - self.lengths[0]
+        end = self.starts[layer] + self.lengths[layer]
+        return (self.starts[self._next(layer)] - end) % self.capacity
+
+    def free_before(self, layer: int) -> int:
+        return self.free_after((layer + 1) % self.num_layers) if self.num_layers > 1 else 0
+
+    def slots(self, layer: int) -> int:
+        """The layer's share of the pool: its segment plus the free room after it (the shares add up to N)."""
+        return self.lengths[layer] + self.free_after(layer) if self.is_allocated else 0
+
+    def pieces(self, layer: int) -> list[tuple[int, int]]:
+        """The ``[start, stop)`` slot ranges of ``layer``'s segment: one, or two when it wraps around the end."""
+        start, length, capacity = self.starts[layer], self.lengths[layer], self.capacity
+        if start + length <= capacity:
+            return [(start, start + length)]
+        return [(start, capacity), (0, start + length - capacity)]
+
+    # -- reading and writing a segment ----------------------------------------------------------------------------
+
+    def tensors(self, layer: int) -> tuple[torch.Tensor, torch.Tensor, TokenMeta]:
+        """Keys, values and metadata of ``layer``: the working buffers during its step; otherwise views of its
+        segment, or copies when it wraps (so only reading them is meaningful: write through `meta_pieces`)."""
+        working = self.working
+        if working is not None and working.layer == layer:
+            return working.keys, working.values, working.meta
+        if self.keys is None or self.values is None or self.meta is None:
+            raise RuntimeError("the shared KV pool is not allocated yet")
+        parts = self.pieces(layer)
+        if len(parts) == 1:
+            (start, stop), = parts
+            return self.keys[:, :, start:stop], self.values[:, :, start:stop], _meta_slice(self.meta, start, stop)
+        return self.gather(layer)
+
+    def gather(self, layer: int) -> tuple[torch.Tensor, torch.Tensor, TokenMeta]:
+        """Contiguous copies of ``layer``'s keys, values and metadata, in stored order."""
+        assert self.keys is not None and self.values is not None and self.meta is not None
+        parts = self.pieces(layer)
+        keys = torch.cat([self.keys[:, :, a:b] for a, b in parts], dim=2)
+        values = torch.cat([self.values[:, :, a:b] for a, b in parts], dim=2)
+        meta = TokenMeta(**{name: torch.cat([t[:, a:b] for a, b in parts], dim=1) for name, t in self.meta.items()})
+        return keys, values, meta
+
+    def meta_pieces(self, layer: int) -> list[TokenMeta]:
+        """Views of ``layer``'s metadata, one per piece of its segment (for in-place updates between steps)."""
+        assert self.meta is not None
+        return [_meta_slice(self.meta, a, b) for a, b in self.pieces(layer)]
+
+    def write(self, layer: int, start: int, keys: torch.Tensor, values: torch.Tensor, meta: TokenMeta) -> None:
+        """Make ``layer``'s segment the ``n`` tokens ``keys [B, H, n, D]`` etc., starting at slot ``start``."""
+        assert self.keys is not None and self.values is not None and self.meta is not None
+        self.starts[layer], self.lengths[layer] = start % max(self.capacity, 1), keys.shape[2]
+        offset = 0
+        for a, b in self.pieces(layer):
+            n = b - a
+            self.keys[:, :, a:b] = keys[:, :, offset : offset + n]
+            self.values[:, :, a:b] = values[:, :, offset : offset + n]
+            for name in META_FIELDS:
+                getattr(self.meta, name)[:, a:b] = getattr(meta, name)[:, offset : offset + n]
+            offset += n
+
+    # -- a step -----------------------------------------------------------------------------------------------------
+
+    def begin_step(self, budgets: list[int], step_tokens: int, budget: int, moving: bool) -> None:
+        """This step's per-layer budgets and new tokens per layer; ``moving``: whether budgets move (slack)."""
+        self.budgets = list(budgets)
+        self.step_tokens = step_tokens
+        self.slack = (budget + step_tokens) // SLACK_DIVISOR if moving else 0
+        self.limit = budget + step_tokens + self.slack
+
+    def open(self, layer: int, new_tokens: int, like: torch.Tensor, dtype: torch.dtype) -> Working:
+        """The buffers layer ``layer`` attends over this step: ``[stored | new]`` with the new part unwritten."""
+        # A step that failed after an update (never compressed) leaves its layer open; the pool itself is intact
+        # (new tokens go to free slots or a transient), so the next step just drops it.
+        self.working = None
+        if self.keys is None:
+            batch, heads, _, head_dim = like.shape
+            self.allocate(batch, heads, head_dim, 0, like.device, dtype)
+            self.repack(layer, new_tokens)
+        stored = self.lengths[layer]
+        kept = min(stored + new_tokens, self.budgets[layer])
+        if not self._fits_view(layer, new_tokens) and self._room_around(layer) < kept:
+            self.repack(layer, new_tokens)
+        assert self.keys is not None and self.values is not None and self.meta is not None
+        if self._fits_view(layer, new_tokens):
+            start, stop = self.starts[layer], self.starts[layer] + stored + new_tokens
+            keys, values = self.keys[:, :, start:stop], self.values[:, :, start:stop]
+            meta, transient = _meta_slice(self.meta, start, stop), False
+        else:  # the stored tokens copied into [0, stored); the update writes the new ones after them
+            batch, heads, _, head_dim = self.keys.shape
+            keys = self.keys.new_empty(batch, heads, stored + new_tokens, head_dim)
+            values = self.values.new_empty(batch, heads, stored + new_tokens, head_dim)
+            meta = TokenMeta(**{name: t.new_empty(batch, stored + new_tokens) for name, t in self.meta.items()})
+            offset = 0
+            for a, b in self.pieces(layer):
+                keys[:, :, offset : offset + b - a] = self.keys[:, :, a:b]
+                values[:, :, offset : offset + b - a] = self.values[:, :, a:b]
+                for name, tensor in self.meta.items():
+                    getattr(meta, name)[:, offset : offset + b - a] = tensor[:, a:b]
+                offset += b - a
+            transient = True
+            self.detours += 1
+        self.working = Working(layer, stored, new_tokens, keys, values, meta, transient)
+        return self.working
+
+    def close(self, layer: int, kept: int) -> None:
+        """After layer ``layer``'s step: its survivors are the last ``kept`` slots of the working buffers."""
+        working = self.working
+        if working is None or working.layer != layer:
+            raise RuntimeError(f"layer {layer} of the shared KV pool is not open")
+        self.working = None
+        total = working.stored + working.new_tokens
+        if not working.transient:
+            self.starts[layer] = (self.starts[layer] + total - kept) % self.capacity
+            self.lengths[layer] = kept
+            return
+        # Written back at the far end of the free space around the segment: all of it then lies before the segment,
+        # right after the next layer's, and keeps flowing.
+        end = 0 + kept if self.num_layers == 1 else self.starts[self._next(layer)]
+        survivors = slice(total - kept, total)
+        meta = TokenMeta(**{name: t[:, survivors] for name, t in working.meta.items()})
+        self.write(layer, end - kept, working.keys[:, :, survivors], working.values[:, :, survivors], meta)
+
+    def shrink_if_oversized(self, next_layer: int = 0) -> None:
+        """Between steps: a pool that grew past its limit + slack (budgets that jumped) goes back to the limit once
+        the stored tokens fit it again."""
+        if self.keys is None or self.capacity <= self.limit + self.slack:
+            return
+        if sum(self.lengths) + self.step_tokens + self.slack <= self.limit:
+            self.repack(next_layer, self.step_tokens, capacity=self.limit)
+
+    # -- allocation -------------------------------------------------------------------------------------------------
+
+    def _fits_view(self, layer: int, new_tokens: int) -> bool:
+        start, stored = self.starts[layer], self.lengths[layer]
+        return start + stored + new_tokens <= self.capacity and self.free_after(layer) >= new_tokens
+
+    def _room_around(self, layer: int) -> int:
+        if self.num_layers == 1:
+            return self.capacity
+        return self.free_before(layer) + self.lengths[layer] + self.free_after(layer)
+
+    def allocate(
+        self, batch: int, heads: int, head_dim: int, capacity: int, device: torch.device, dtype: torch.dtype
+    ) -> None:
+        """Zero-filled buffers of ``capacity`` slots (a restored session's pool; a new one starts empty)."""
+        self.keys = torch.zeros(batch, heads, capacity, head_dim, dtype=dtype, device=device)
+        self.values = torch.zeros(batch, heads, capacity, head_dim, dtype=dtype, device=device)
+        self.meta = TokenMeta.empty(batch, capacity, device)
+
+    def repack(self, first: int, new_tokens: int, capacity: int | None = None) -> None:
+        """Reallocate the pool with the segments in order from layer ``first`` (whose step comes next) and room:
+        the flowing frame plus slack after ``first``, growth room after every layer still below its budget."""
+        assert self.keys is not None and self.values is not None and self.meta is not None
+        lengths = self.lengths
+        flowing = new_tokens + self.slack
+        growth = [
+            min(max(0, budget - length), grown_capacity(length + new_tokens, new_tokens) - length)
+            for budget, length in zip(self.budgets, lengths)
+        ]
+        stored = sum(lengths)
+        if capacity is None:
+            capacity = max(stored + flowing, min(stored + sum(growth) + flowing, max(self.limit, self.capacity)))
+        spare = capacity - stored - flowing
+        order = [(first - step) % self.num_layers for step in range(self.num_layers)]  # physical order from `first`
+        rooms = dict.fromkeys(order, 0)
+        for index in order:  # growth room in the order the layers run, as far as the capacity goes
+            rooms[index] = min(growth[index], max(spare, 0))
+            spare -= rooms[index]
+        rooms[first] += flowing + max(spare, 0)
+        old = [self.gather(index) for index in range(self.num_layers)]
+        batch, heads, _, head_dim = self.keys.shape
+        self.keys = self.keys.new_zeros(batch, heads, capacity, head_dim)
+        self.values = self.values.new_zeros(batch, heads, capacity, head_dim)
+        self.meta = TokenMeta.empty(batch, capacity, self.keys.device)
+        position = 0
+        for index in order:
+            keys, values, meta = old[index]
+            self.write(index, position, keys, values, meta)
+            position += lengths[index] + rooms[index]
+        self.repacks += 1
+
+    def nbytes(self) -> int:
+        if self.keys is None or self.values is None or self.meta is None:
+            return 0
+        return (
+            self.keys.numel() * self.keys.element_size()
+            + self.values.numel() * self.values.element_size()
+            + self.meta.nbytes()
+        )
+
+    def reset(self) -> None:
+        self.__init__(self.num_layers)  # type: ignore[misc]
+
+
+def _meta_slice(meta: TokenMeta, start: int, stop: int) -> TokenMeta:
+    """Views of slots ``[start, stop)`` of every metadata field."""
+    return TokenMeta(
+        frame=meta.frame[:, start:stop],
+        token=meta.token[:, start:stop],
+        mass=meta.mass[:, start:stop],
+        merged=meta.merged[:, start:stop],
+        protected=meta.protected[:, start:stop],
+    )
+
+
+__all__ = ["SLACK_DIVISOR", "SharedKVPool", "Working"]
