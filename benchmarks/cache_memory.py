@@ -3,10 +3,11 @@
 For each setting the script streams a synthetic moving texture through a random-weight model (`throughput.py`'s
 sizes, one thread, CPU) and prints what the cache holds at the last frame: ``cache.memory_bytes()`` (every
 allocated slot's keys, values and metadata, global layers and camera caches), the bytes of the tokens actually
-stored (keys and values only: what upstream's per-frame ``torch.cat`` holds, exactly), the allocated slots, and
-the reallocations. The upstream column quotes issue 21's measurements of StreamVGGT (full cache) and OVGGT
-(bounded) on the same settings; ``--compare-src DIR`` adds the same rows for another checkout's package (e.g. the
-commit before a change, exported with ``git archive``).
+stored (keys and values only: what upstream's per-frame ``torch.cat`` holds, exactly), the allocated slots, the
+reallocations (of the global layers' buffers; for the shared pool of an eager bounded cache, its repacks) and the
+pool's detours (steps of one layer through a transient buffer, `cache_pool`). The upstream column quotes issue 21's
+measurements of StreamVGGT (full cache) and OVGGT (bounded) on the same settings; ``--compare-src DIR`` adds the
+same rows for another checkout's package (e.g. the commit before a change, exported with ``git archive``).
 
     OMP_NUM_THREADS=1 python benchmarks/cache_memory.py --compare-src /tmp/before/src
 """
@@ -58,6 +59,7 @@ def measure(package, setting: Setting, seed: int) -> dict:
         for output in model.stream(moving_texture(setting.frames, height, width), session=session):
             pass
     cache = output.cache
+    pool = getattr(cache, "pool", None)
     layers = [*cache.layers, cache.camera.storage]
     stored_kv = sum(
         layer.keys[:, :, : layer.length].numel() * 2 * layer.keys.element_size() for layer in layers if layer.capacity
@@ -67,7 +69,10 @@ def measure(package, setting: Setting, seed: int) -> dict:
         "stored_kv": stored_kv,
         "slots": sum(cache.capacity_tokens()),
         "stored": sum(cache.stored_tokens()),
-        "reallocations": sum(getattr(layer, "reallocations", 0) for layer in cache.layers),
+        # The global layers' shared pool (eager bounded, issue 21) counts its repacks and one-layer detours itself.
+        "reallocations": pool.repacks if pool is not None else sum(getattr(layer, "reallocations", 0)
+                                                                  for layer in cache.layers),
+        "detours": pool.detours if pool is not None else "-",
         "cpu_s": time.process_time() - start,
     }
 
@@ -86,8 +91,8 @@ def main() -> None:
         packages.append(("before", import_package_copy(args.compare_src)))
     rows = [s for i, s in enumerate(SETTINGS, 1) if not args.only or str(i) in args.only.split(",")]
     print("| setting | code | upstream MB (issue 21) | MB | / upstream | stored K/V MB | / stored | slots | stored "
-          "tokens | reallocations | CPU s |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "tokens | reallocations | detours | CPU s |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for setting in rows:
         for name, package in packages:
             result = measure(package, setting, args.seed)
@@ -97,7 +102,7 @@ def main() -> None:
             print(
                 f"| {setting.label} | {name} | {upstream if upstream else '-'} | {mb:.2f} | {versus} | "
                 f"{stored_mb:.2f} | {mb / stored_mb:.2f} | {result['slots']:,} | {result['stored']:,} | "
-                f"{result['reallocations']} | {result['cpu_s']:.1f} |",
+                f"{result['reallocations']} | {result['detours']} | {result['cpu_s']:.1f} |",
                 flush=True,
             )
 

@@ -138,14 +138,16 @@ def test_eager_uniform_pool_grows_to_exactly_budget_plus_one_step(tiny_model, st
 
 @pytest.mark.parametrize("compressor", ["evict", "merge", "hybrid"])
 def test_eager_dynamic_pool_holds_budget_plus_one_step_plus_slack(tiny_model, stream, compressor):
-    """Eager mode, dynamic budgets: the pool adds (budget + P) // 40 = 5 slots of slack for budgets that move
-    between layers (a layer whose budget rose takes them from the flowing frame), so it holds 4 x 35 + 17 + 5 = 162
-    slots on the first frame and budget + P + 5 = 242 from the third on — within issue 21's bound of
-    1.05 x (budget + L * P) = 302 at every step, and not the largest share the softmax could give each layer
-    (88 slots each, 352 in all here)."""
+    """Eager mode, dynamic budgets: the flowing frame carries a slack for budgets that move between layers (a layer
+    whose budget rose takes it), (stored + P) // 40 slots at a repack, at most (budget + P) // 40 = 5. The pool holds
+    4 x 35 + 17 = 157 slots on the first frame (nothing stored: no slack) and is repacked on the third, when layer
+    1 outgrows its room (layers hold 51, 34, 34, 34 tokens): 153 stored + growth room up to each budget
+    (4 + 3 x 21) + the flowing frame 17 + (153 + 17) // 40 = 4 = 241 slots, below the cap budget + P + 5 = 242 —
+    within issue 21's bound of 1.05 x (budget + L * P) = 302 at every step, and not the largest share the softmax
+    could give each layer (88 slots each, 352 in all here)."""
     opts = options(compressor, "dynamic")
     seen = _capacity_records(tiny_model, stream, **opts)
-    assert [sum(capacities) for capacities, *_ in seen] == [162] * 2 + [242] * (FRAMES - 2)
+    assert [sum(capacities) for capacities, *_ in seen] == [157] * 2 + [241] * (FRAMES - 2)
     total = opts["budget"] + L * P
     for frame, (capacities, camera, memory, stored, budgets, _) in enumerate(seen):
         assert memory == _exact_bytes(capacities, camera) and camera == 6

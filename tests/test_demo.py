@@ -109,3 +109,7 @@ def test_the_demo_models_default_budget_compresses_a_32_frame_stream():
     # the per-layer rounding and the dynamic split's moving budgets.
     assert merged + evicted == 4 * 32 * 40 - sum(cache.stored_tokens())
     assert 0.10 < merged / (merged + evicted) < 0.20
+    # Memory that is what is stored: the global layers' pool holds the budget, one frame of room for all layers and a
+    # slack for the moving dynamic budgets of at most (1,280 + 40) // 40 = 33 slots (29: sized when it was last
+    # repacked, from what the layers held then).
+    assert cache.pool is not None and cache.pool.capacity == 1280 + 40 + 29

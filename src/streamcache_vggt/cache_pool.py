@@ -37,19 +37,69 @@ from dataclasses import dataclass
 import torch
 
 from .cache_layers import grown_capacity
-from .cache_token_meta import META_FIELDS, TokenMeta
+from .cache_token_meta import TokenMeta
 
-#: Moving budgets (the ``dynamic`` split) get ``(budget + P) // 40`` slots of slack (2.5 %): the sum of the layers
-#: whose budget rose before layer ``l`` runs is what that layer finds missing; past the slack it detours, and only
-#: past slack + one frame does the pool grow.
+#: Moving budgets (the ``dynamic`` split) get a slack of ``(stored + P) // 40`` slots at a repack, at most
+#: ``(budget + P) // 40`` (2.5 %): what the layers whose budget rose before layer ``l`` took is what that layer finds
+#: missing; past the slack it detours, and only past slack + one frame does the pool grow.
 SLACK_DIVISOR = 40
+
+
+@dataclass
+class PackedSlots:
+    """Keys and values ``[2, B, H, T, D]`` and metadata of ``T`` slots, packed so that copying a run of slots is three
+    tensor copies, not seven: ``ints [4, B, T]`` int32 holds frame, token, the float32 mass's bits and the merged
+    count, ``protected [B, T]`` the flags. `views` gives them as keys, values and a `TokenMeta` of views."""
+
+    kv: torch.Tensor
+    ints: torch.Tensor
+    protected: torch.Tensor
+
+    @classmethod
+    def empty(
+        cls, batch: int, heads: int, slots: int, head_dim: int, dtype: torch.dtype, device: torch.device,
+        zero: bool = True,
+    ) -> "PackedSlots":
+        make = torch.zeros if zero else torch.empty
+        return cls(
+            kv=make(2, batch, heads, slots, head_dim, dtype=dtype, device=device),
+            ints=make(4, batch, slots, dtype=torch.int32, device=device),
+            protected=torch.zeros(batch, slots, dtype=torch.bool, device=device) if zero
+            else torch.empty(batch, slots, dtype=torch.bool, device=device),
+        )
+
+    @classmethod
+    def from_tensors(cls, keys: torch.Tensor, values: torch.Tensor, meta: TokenMeta) -> "PackedSlots":
+        ints = torch.stack([meta.frame.to(torch.int32), meta.token.to(torch.int32),
+                            meta.mass.to(torch.float32).view(torch.int32), meta.merged.to(torch.int32)])
+        return cls(kv=torch.stack([keys, values]), ints=ints, protected=meta.protected.to(torch.bool).clone())
+
+    @property
+    def slots(self) -> int:
+        return self.kv.shape[3]
+
+    def views(self) -> tuple[torch.Tensor, torch.Tensor, TokenMeta]:
+        ints = self.ints
+        meta = TokenMeta(frame=ints[0], token=ints[1], mass=ints[2].view(torch.float32), merged=ints[3],
+                         protected=self.protected)
+        return self.kv[0], self.kv[1], meta
+
+    def copy_from(self, offset: int, source: "PackedSlots", start: int, stop: int) -> None:
+        """Slots ``[offset, offset + stop - start)`` take ``source``'s slots ``[start, stop)``."""
+        end = offset + stop - start
+        self.kv[:, :, :, offset:end] = source.kv[:, :, :, start:stop]
+        self.ints[:, :, offset:end] = source.ints[:, :, start:stop]
+        self.protected[:, offset:end] = source.protected[:, start:stop]
+
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.kv, self.ints, self.protected))
 
 
 @dataclass
 class Working:
     """What layer ``layer`` attends over during its step: ``[stored | new]`` keys/values/metadata.
 
-    ``transient`` is set when they are a separate buffer (a detour) rather than a view of the pool.
+    ``transient`` holds them when they are a separate buffer (a detour) rather than a view of the pool.
     """
 
     layer: int
@@ -58,7 +108,7 @@ class Working:
     keys: torch.Tensor
     values: torch.Tensor
     meta: TokenMeta
-    transient: bool
+    transient: PackedSlots | None
 
 
 class SharedKVPool:
@@ -76,6 +126,8 @@ class SharedKVPool:
         self.num_layers = num_layers
         self.starts = [0] * num_layers
         self.lengths = [0] * num_layers
+        self.storage: PackedSlots | None = None
+        #: Views of `storage` (set whenever it is allocated).
         self.keys: torch.Tensor | None = None
         self.values: torch.Tensor | None = None
         self.meta: TokenMeta | None = None
@@ -93,11 +145,11 @@ class SharedKVPool:
 
     @property
     def capacity(self) -> int:
-        return self.keys.shape[2] if self.keys is not None else 0
+        return self.storage.slots if self.storage is not None else 0
 
     @property
     def is_allocated(self) -> bool:
-        return self.keys is not None
+        return self.storage is not None
 
     @property
     def dtype(self) -> torch.dtype | None:
@@ -146,12 +198,20 @@ class SharedKVPool:
 
     def gather(self, layer: int) -> tuple[torch.Tensor, torch.Tensor, TokenMeta]:
         """Contiguous copies of ``layer``'s keys, values and metadata, in stored order."""
-        assert self.keys is not None and self.values is not None and self.meta is not None
-        parts = self.pieces(layer)
-        keys = torch.cat([self.keys[:, :, a:b] for a, b in parts], dim=2)
-        values = torch.cat([self.values[:, :, a:b] for a, b in parts], dim=2)
-        meta = TokenMeta(**{name: torch.cat([t[:, a:b] for a, b in parts], dim=1) for name, t in self.meta.items()})
-        return keys, values, meta
+        return self._gather(layer, 0).views()
+
+    def _gather(self, layer: int, extra: int) -> PackedSlots:
+        """``layer``'s slots copied, in stored order, into a new buffer with ``extra`` unwritten slots after them."""
+        storage = self.storage
+        assert storage is not None
+        _, batch, heads, _, head_dim = storage.kv.shape
+        out = PackedSlots.empty(batch, heads, self.lengths[layer] + extra, head_dim, storage.kv.dtype,
+                                storage.kv.device, zero=False)
+        offset = 0
+        for a, b in self.pieces(layer):
+            out.copy_from(offset, storage, a, b)
+            offset += b - a
+        return out
 
     def meta_pieces(self, layer: int) -> list[TokenMeta]:
         """Views of ``layer``'s metadata, one per piece of its segment (for in-place updates between steps)."""
@@ -160,16 +220,18 @@ class SharedKVPool:
 
     def write(self, layer: int, start: int, keys: torch.Tensor, values: torch.Tensor, meta: TokenMeta) -> None:
         """Make ``layer``'s segment the ``n`` tokens ``keys [B, H, n, D]`` etc., starting at slot ``start``."""
-        assert self.keys is not None and self.values is not None and self.meta is not None
-        self.starts[layer], self.lengths[layer] = start % max(self.capacity, 1), keys.shape[2]
-        offset = 0
+        source = PackedSlots.from_tensors(keys, values, meta)
+        self._write(layer, start, source, 0, source.slots)
+
+    def _write(self, layer: int, start: int, source: PackedSlots, first: int, stop: int) -> None:
+        """Make ``layer``'s segment ``source``'s slots ``[first, stop)``, starting at pool slot ``start``."""
+        storage = self.storage
+        assert storage is not None
+        self.starts[layer], self.lengths[layer] = start % max(self.capacity, 1), stop - first
+        offset = first
         for a, b in self.pieces(layer):
-            n = b - a
-            self.keys[:, :, a:b] = keys[:, :, offset : offset + n]
-            self.values[:, :, a:b] = values[:, :, offset : offset + n]
-            for name in META_FIELDS:
-                getattr(self.meta, name)[:, a:b] = getattr(meta, name)[:, offset : offset + n]
-            offset += n
+            storage.copy_from(a, source, offset, offset + b - a)
+            offset += b - a
 
     # -- a step -----------------------------------------------------------------------------------------------------
 
@@ -197,20 +259,10 @@ class SharedKVPool:
         if self._fits_view(layer, new_tokens):
             start, stop = self.starts[layer], self.starts[layer] + stored + new_tokens
             keys, values = self.keys[:, :, start:stop], self.values[:, :, start:stop]
-            meta, transient = _meta_slice(self.meta, start, stop), False
+            meta, transient = _meta_slice(self.meta, start, stop), None
         else:  # the stored tokens copied into [0, stored); the update writes the new ones after them
-            batch, heads, _, head_dim = self.keys.shape
-            keys = self.keys.new_empty(batch, heads, stored + new_tokens, head_dim)
-            values = self.values.new_empty(batch, heads, stored + new_tokens, head_dim)
-            meta = TokenMeta(**{name: t.new_empty(batch, stored + new_tokens) for name, t in self.meta.items()})
-            offset = 0
-            for a, b in self.pieces(layer):
-                keys[:, :, offset : offset + b - a] = self.keys[:, :, a:b]
-                values[:, :, offset : offset + b - a] = self.values[:, :, a:b]
-                for name, tensor in self.meta.items():
-                    getattr(meta, name)[:, offset : offset + b - a] = tensor[:, a:b]
-                offset += b - a
-            transient = True
+            transient = self._gather(layer, new_tokens)
+            keys, values, meta = transient.views()
             self.detours += 1
         self.working = Working(layer, stored, new_tokens, keys, values, meta, transient)
         return self.working
@@ -222,21 +274,19 @@ class SharedKVPool:
             raise RuntimeError(f"layer {layer} of the shared KV pool is not open")
         self.working = None
         total = working.stored + working.new_tokens
-        if not working.transient:
+        if working.transient is None:
             self.starts[layer] = (self.starts[layer] + total - kept) % self.capacity
             self.lengths[layer] = kept
             return
         # Written back at the far end of the free space around the segment: all of it then lies before the segment,
         # right after the next layer's, and keeps flowing.
         end = 0 + kept if self.num_layers == 1 else self.starts[self._next(layer)]
-        survivors = slice(total - kept, total)
-        meta = TokenMeta(**{name: t[:, survivors] for name, t in working.meta.items()})
-        self.write(layer, end - kept, working.keys[:, :, survivors], working.values[:, :, survivors], meta)
+        self._write(layer, end - kept, working.transient, total - kept, total)
 
     def shrink_if_oversized(self, next_layer: int = 0) -> None:
         """Between steps: a pool that grew past its limit + slack (budgets that jumped) goes back to the limit once
         the stored tokens fit it again."""
-        if self.keys is None or self.capacity <= self.limit + self.slack:
+        if self.storage is None or self.capacity <= self.limit + self.slack:
             return
         if sum(self.lengths) + self.step_tokens + self.slack <= self.limit:
             self.repack(next_layer, self.step_tokens, capacity=self.limit)
@@ -256,21 +306,26 @@ class SharedKVPool:
         self, batch: int, heads: int, head_dim: int, capacity: int, device: torch.device, dtype: torch.dtype
     ) -> None:
         """Zero-filled buffers of ``capacity`` slots (a restored session's pool; a new one starts empty)."""
-        self.keys = torch.zeros(batch, heads, capacity, head_dim, dtype=dtype, device=device)
-        self.values = torch.zeros(batch, heads, capacity, head_dim, dtype=dtype, device=device)
-        self.meta = TokenMeta.empty(batch, capacity, device)
+        self._use(PackedSlots.empty(batch, heads, capacity, head_dim, dtype, device))
+
+    def _use(self, storage: PackedSlots) -> None:
+        self.storage = storage
+        self.keys, self.values, self.meta = storage.views()
 
     def repack(self, first: int, new_tokens: int, capacity: int | None = None) -> None:
         """Reallocate the pool with the segments in order from layer ``first`` (whose step comes next) and room:
         the flowing frame plus slack after ``first``, growth room after every layer still below its budget."""
-        assert self.keys is not None and self.values is not None and self.meta is not None
+        storage = self.storage
+        assert storage is not None
         lengths = self.lengths
-        flowing = new_tokens + self.slack
+        stored = sum(lengths)
+        # The slack is for budgets moving between full layers: a stream still far below its budget gets the same
+        # share of what it holds (so a short stream at a large budget holds what it stores, not 2.5 % of the budget).
+        flowing = new_tokens + min(self.slack, (stored + new_tokens) // SLACK_DIVISOR)
         growth = [
             min(max(0, budget - length), grown_capacity(length + new_tokens, new_tokens) - length)
             for budget, length in zip(self.budgets, lengths)
         ]
-        stored = sum(lengths)
         if capacity is None:
             capacity = max(stored + flowing, min(stored + sum(growth) + flowing, max(self.limit, self.capacity)))
         spare = capacity - stored - flowing
@@ -280,26 +335,17 @@ class SharedKVPool:
             rooms[index] = min(growth[index], max(spare, 0))
             spare -= rooms[index]
         rooms[first] += flowing + max(spare, 0)
-        old = [self.gather(index) for index in range(self.num_layers)]
-        batch, heads, _, head_dim = self.keys.shape
-        self.keys = self.keys.new_zeros(batch, heads, capacity, head_dim)
-        self.values = self.values.new_zeros(batch, heads, capacity, head_dim)
-        self.meta = TokenMeta.empty(batch, capacity, self.keys.device)
+        old = [self._gather(index, 0) for index in range(self.num_layers)]
+        _, batch, heads, _, head_dim = storage.kv.shape
+        self._use(PackedSlots.empty(batch, heads, capacity, head_dim, storage.kv.dtype, storage.kv.device))
         position = 0
         for index in order:
-            keys, values, meta = old[index]
-            self.write(index, position, keys, values, meta)
+            self._write(index, position, old[index], 0, old[index].slots)
             position += lengths[index] + rooms[index]
         self.repacks += 1
 
     def nbytes(self) -> int:
-        if self.keys is None or self.values is None or self.meta is None:
-            return 0
-        return (
-            self.keys.numel() * self.keys.element_size()
-            + self.values.numel() * self.values.element_size()
-            + self.meta.nbytes()
-        )
+        return self.storage.nbytes() if self.storage is not None else 0
 
     def reset(self) -> None:
         self.__init__(self.num_layers)  # type: ignore[misc]
@@ -316,4 +362,4 @@ def _meta_slice(meta: TokenMeta, start: int, stop: int) -> TokenMeta:
     )
 
 
-__all__ = ["SLACK_DIVISOR", "SharedKVPool", "Working"]
+__all__ = ["SLACK_DIVISOR", "PackedSlots", "SharedKVPool", "Working"]

@@ -340,7 +340,8 @@ class StreamVGGTCache(Cache):
         return [layer.length for layer in self.layers]
 
     def capacity_tokens(self) -> list[int]:
-        """Allocated slots per global layer (a bounded layer's never change after the first frame)."""
+        """Allocated slots per global layer: its buffer's, or (shared pool) its share — its segment plus the free room
+        after it; the shares add up to the pool's capacity."""
         return [layer.capacity for layer in self.layers]
 
     def memory_bytes(self) -> int:
