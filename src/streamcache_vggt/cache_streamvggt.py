@@ -176,7 +176,8 @@ class StreamVGGTCache(Cache):
                     python_budgets, num_frames * tokens_per_frame, self.budgets.budget, self.budgets.moving
                 )
             elif python_budgets is not None and not self.static_shapes:
-                # Eager buffers follow the budgets: they grow toward them and are trimmed when they fall.
+                # Layers with buffers of their own (a session saved before the shared pool): they grow toward
+                # their budgets and are trimmed when they fall.
                 step_tokens = num_frames * tokens_per_frame
                 targets = [budget + step_tokens for budget in python_budgets]
                 capacities = [layer.capacity for layer in self.layers]
