@@ -243,3 +243,32 @@ def test_a_session_saved_before_the_pool_continues_with_buffers_of_its_own(tiny_
             torch.testing.assert_close(a[name], b[name], rtol=1e-5, atol=1e-5)
     budget = options["budget"]
     assert sum(resumed.cache.capacity_tokens()) <= (budget + L * P) * 21 // 20
+
+
+def test_a_layer_on_another_device_keeps_buffers_of_its_own(tiny_model, stream, monkeypatch, tmp_path):
+    """With a device_map the global blocks may run on different devices: a layer whose keys are not on the pool's
+    device leaves it at its first update and keeps bounded buffers of its own (simulated here by a pool that refuses
+    layer 2); the others keep flowing, the results are the pooled ones to float rounding, and a saved session
+    restores the split."""
+    options = _options("hybrid", "dynamic")
+    reference, _ = _run(tiny_model, stream, **options)
+    accepts = SharedKVPool.accepts
+    refused = {"calls": 0}
+
+    def refuse_layer_2(self, keys):  # the layers' first updates come in order 0, 1, 2, 3
+        refused["calls"] += 1
+        return accepts(self, keys) and refused["calls"] != 3
+
+    monkeypatch.setattr(SharedKVPool, "accepts", refuse_layer_2)
+    split, session = _run(tiny_model, stream, **options)
+    cache = session.cache
+    assert cache.pool.members == [0, 1, 3] and cache.layers[2].pool is None
+    assert cache.pool.lengths[2] == 0 and cache.layers[2].length == cache.stored_tokens()[2] > 0
+    for a, b in zip(split, reference):
+        for name in OUTPUTS:
+            torch.testing.assert_close(a[name], b[name], rtol=1e-5, atol=1e-5)
+    assert cache.memory_bytes() == cache.pool.nbytes() + cache.layers[2].memory_bytes() + cache.camera.memory_bytes()
+    session.save(tmp_path / "split.safetensors")
+    resumed = StreamVGGTSession.load(tmp_path / "split.safetensors", tiny_model)
+    assert resumed.cache.pool.members == [0, 1, 3] and resumed.cache.layers[2].pool is None
+    assert resumed.cache.stored_tokens() == cache.stored_tokens()

@@ -380,6 +380,11 @@ class StreamCacheLayer(DynamicLayer):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """`update` of a pooled layer: the pool's ``[stored | new]`` working buffers, the new part written here."""
         assert self.pool is not None
+        if not self.is_initialized and not self.pool.accepts(key_states):
+            # Its block runs on another device than the pool's (a device_map): the layer keeps buffers of its own.
+            self.pool.exclude(self.pool_index)
+            self.pool = None
+            return self.update(key_states, value_states, token_meta, num_frames)
         if not self.is_initialized:
             self.device, self.dtype = key_states.device, compute_dtype(key_states)
         working = self.pool.open(self.pool_index, new_tokens, key_states, self.dtype)

@@ -34,7 +34,8 @@ def export_cache_state(cache: StreamVGGTCache) -> tuple[dict[str, torch.Tensor],
         tensors.update(layer_tensors)
         metadata["layers"].append(layer_meta)
     if cache.pool is not None and cache.pool.is_allocated:
-        metadata["pool"] = {"capacity": cache.pool.capacity, "starts": list(cache.pool.starts)}
+        pool = cache.pool
+        metadata["pool"] = {"capacity": pool.capacity, "starts": list(pool.starts), "members": list(pool.members)}
     camera_tensors, metadata["camera"] = export_layer(cache.camera.storage, "camera")
     tensors.update(camera_tensors)
     return tensors, metadata
@@ -51,10 +52,15 @@ def restore_cache_state(
         setattr(cache, name, tuple(value) if isinstance(value, list) else value)
     cache.budgets.load_state(metadata["budgets"])
     pool_layout = metadata.get("pool")
+    members = range(len(cache.layers))
     if pool_layout is not None:
         cache.pool = SharedKVPool(len(cache.layers))
+        members = pool_layout.get("members", members)
+        for index in range(len(cache.layers)):
+            if index not in members:  # it kept buffers of its own (its block ran on another device)
+                cache.pool.exclude(index)
     for index, (layer, layer_meta) in enumerate(zip(cache.layers, metadata["layers"])):
-        if cache.pool is not None and pool_layout is not None:
+        if cache.pool is not None and pool_layout is not None and index in members:
             layer.attach_pool(cache.pool, index)
             import_pooled_layer(layer, f"global.{index}", tensors, layer_meta, device, pool_layout)
         else:

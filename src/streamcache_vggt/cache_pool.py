@@ -132,6 +132,8 @@ class SharedKVPool:
         self.values: torch.Tensor | None = None
         self.meta: TokenMeta | None = None
         self.budgets = [0] * num_layers
+        #: Layers whose tokens live here (a layer on another device than the pool keeps buffers of its own).
+        self.members = list(range(num_layers))
         self.step_tokens = 0
         self.slack = 0
         #: The capacity the pool may grow to by amortised growth: budget + one step + slack.
@@ -156,22 +158,42 @@ class SharedKVPool:
         return self.keys.dtype if self.keys is not None else None
 
     def _next(self, layer: int) -> int:
-        """The layer whose segment lies physically after ``layer``'s (its free room ends there)."""
-        return (layer - 1) % self.num_layers
+        """The member whose segment lies physically after ``layer``'s (its free room ends there): the next lower
+        member index, cyclically."""
+        members = self.members
+        return members[(members.index(layer) - 1) % len(members)]
+
+    def _previous(self, layer: int) -> int:
+        members = self.members
+        return members[(members.index(layer) + 1) % len(members)]
 
     def free_after(self, layer: int) -> int:
         """Free slots between the end of ``layer``'s segment and the next segment."""
-        if self.num_layers == 1:
-            return self.capacity - self.lengths[0]
+        if len(self.members) == 1:
+            return self.capacity - self.lengths[layer]
         end = self.starts[layer] + self.lengths[layer]
         return (self.starts[self._next(layer)] - end) % self.capacity
 
     def free_before(self, layer: int) -> int:
-        return self.free_after((layer + 1) % self.num_layers) if self.num_layers > 1 else 0
+        return self.free_after(self._previous(layer)) if len(self.members) > 1 else 0
 
     def slots(self, layer: int) -> int:
         """The layer's share of the pool: its segment plus the free room after it (the shares add up to N)."""
-        return self.lengths[layer] + self.free_after(layer) if self.is_allocated else 0
+        if not self.is_allocated or layer not in self.members:
+            return 0
+        return self.lengths[layer] + self.free_after(layer)
+
+    def accepts(self, keys: torch.Tensor) -> bool:
+        """Whether a layer whose keys are ``keys`` can live here: the pool is not allocated yet or on their device
+        (with a ``device_map`` the blocks, and so their caches, may be spread over devices)."""
+        return self.storage is None or self.storage.kv.device == keys.device
+
+    def exclude(self, layer: int) -> None:
+        """Take ``layer`` (which holds nothing here) out of the pool: it keeps buffers of its own."""
+        if self.lengths[layer]:
+            raise RuntimeError(f"layer {layer} holds tokens in the shared KV pool and cannot leave it")
+        if layer in self.members and len(self.members) > 1:
+            self.members.remove(layer)
 
     def pieces(self, layer: int) -> list[tuple[int, int]]:
         """The ``[start, stop)`` slot ranges of ``layer``'s segment: one, or two when it wraps around the end."""
@@ -280,7 +302,7 @@ class SharedKVPool:
             return
         # Written back at the far end of the free space around the segment: all of it then lies before the segment,
         # right after the next layer's, and keeps flowing.
-        end = 0 + kept if self.num_layers == 1 else self.starts[self._next(layer)]
+        end = 0 + kept if len(self.members) == 1 else self.starts[self._next(layer)]
         self._write(layer, end - kept, working.transient, total - kept, total)
 
     def shrink_if_oversized(self, next_layer: int = 0) -> None:
@@ -298,7 +320,7 @@ class SharedKVPool:
         return start + stored + new_tokens <= self.capacity and self.free_after(layer) >= new_tokens
 
     def _room_around(self, layer: int) -> int:
-        if self.num_layers == 1:
+        if len(self.members) == 1:
             return self.capacity
         return self.free_before(layer) + self.lengths[layer] + self.free_after(layer)
 
@@ -324,18 +346,21 @@ class SharedKVPool:
         flowing = new_tokens + min(self.slack, (stored + new_tokens) // SLACK_DIVISOR)
         growth = [
             min(max(0, budget - length), grown_capacity(length + new_tokens, new_tokens) - length)
-            for budget, length in zip(self.budgets, lengths)
+            if index in self.members else 0
+            for index, (budget, length) in enumerate(zip(self.budgets, lengths))
         ]
         if capacity is None:
             capacity = max(stored + flowing, min(stored + sum(growth) + flowing, max(self.limit, self.capacity)))
         spare = capacity - stored - flowing
-        order = [(first - step) % self.num_layers for step in range(self.num_layers)]  # physical order from `first`
+        members = self.members
+        position_of_first = members.index(first)
+        order = [members[(position_of_first - step) % len(members)] for step in range(len(members))]  # from `first`
         rooms = dict.fromkeys(order, 0)
         for index in order:  # growth room in the order the layers run, as far as the capacity goes
             rooms[index] = min(growth[index], max(spare, 0))
             spare -= rooms[index]
         rooms[first] += flowing + max(spare, 0)
-        old = [self._gather(index, 0) for index in range(self.num_layers)]
+        old = {index: self._gather(index, 0) for index in members}
         _, batch, heads, _, head_dim = storage.kv.shape
         self._use(PackedSlots.empty(batch, heads, capacity, head_dim, storage.kv.dtype, storage.kv.device))
         position = 0

@@ -172,9 +172,11 @@ class StreamVGGTCache(Cache):
             python_budgets = None if static else self.budgets.budgets
             self._step_budgets = budget_tensor if python_budgets is None else python_budgets
             if self.pool is not None and python_budgets is not None:
-                self.pool.begin_step(
-                    python_budgets, num_frames * tokens_per_frame, self.budgets.budget, self.budgets.moving
-                )
+                step_tokens = num_frames * tokens_per_frame
+                self.pool.begin_step(python_budgets, step_tokens, self.budgets.budget, self.budgets.moving)
+                for layer, budget in zip(self.layers, python_budgets):
+                    if layer.pool is None:  # it left the pool (its block runs on another device): its own buffers
+                        layer.bound_capacity(budget + step_tokens, (budget + step_tokens) // 20)
             elif python_budgets is not None and not self.static_shapes:
                 # Layers with buffers of their own (a session saved before the shared pool): they grow toward
                 # their budgets and are trimmed when they fall.

@@ -92,7 +92,12 @@ def _check_cache(cache: dict[str, Any], tensors: dict[str, torch.Tensor], config
             )
         _check_stored(layer, f"global.{index}", tensors, name, frames_seen, num_streams, config)
     if cache.get("pool") is not None:
-        _check_pool_layout(cache["pool"], [_count(layer["length"], "cache layer length") for layer in layers])
+        lengths = [_count(layer["length"], "cache layer length") for layer in layers]
+        pool = cache["pool"]
+        members = pool.get("members", list(range(len(layers)))) if isinstance(pool, dict) else list(range(len(layers)))
+        if not isinstance(members, list) or not members or not all(m in range(len(layers)) for m in members):
+            raise ValueError(f"cache pool members are {members!r}, expected a list of global layer indices")
+        _check_pool_layout(pool, [length if i in members else 0 for i, length in enumerate(lengths)])
     _check_stored(cache["camera"], "camera", tensors, "cache camera layer", frames_seen, None, config)
 
 
