@@ -219,7 +219,7 @@ class StreamCacheLayer(DynamicLayer):
         """After the layer's compression (or when nothing had to leave): hand a pooled layer's survivors back to the
         pool, or `trim` the layer's own buffers."""
         if self.pool is not None:
-            if self.pool.working is not None and self.pool.working.layer == self.pool_index:
+            if self._pool_open:
                 self.pool.close(self.pool_index, self._length)
             return
         self.trim()
@@ -380,12 +380,12 @@ class StreamCacheLayer(DynamicLayer):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """`update` of a pooled layer: the pool's ``[stored | new]`` working buffers, the new part written here."""
         assert self.pool is not None
-        if not self.is_initialized and not self.pool.accepts(key_states):
-            # Its block runs on another device than the pool's (a device_map): the layer keeps buffers of its own.
-            self.pool.exclude(self.pool_index)
-            self.pool = None
-            return self.update(key_states, value_states, token_meta, num_frames)
         if not self.is_initialized:
+            if not self.pool.accepts(key_states):
+                # Its block runs on another device than the pool's (a device_map): it keeps buffers of its own.
+                self.pool.exclude(self.pool_index)
+                self.pool = None
+                return self.update(key_states, value_states, token_meta, num_frames)
             self.device, self.dtype = key_states.device, compute_dtype(key_states)
         working = self.pool.open(self.pool_index, new_tokens, key_states, self.dtype)
         self.is_initialized = True
@@ -491,13 +491,7 @@ class StreamCacheLayer(DynamicLayer):
                 window = window.clamp_max(extent - 1).unsqueeze(0).expand(batch, -1)
                 movers = keep.gather(1, window) & in_range  # [B, W]
                 holes = ~keep & (torch.arange(extent, device=device) < new_count)  # [B, extent]
-            # The k-th mover goes to the k-th hole: the first slot where the running hole count reaches k.
-            destination = torch.searchsorted(holes.cumsum(1), movers.cumsum(1), side="left")
-            destination = torch.where(movers, destination.clamp_max(extent - 1), window)
-            streams = torch.arange(batch, device=device).unsqueeze(1)
-            self.keys[streams, :, destination] = self.keys[streams, :, window]
-            self.values[streams, :, destination] = self.values[streams, :, window]
-            self.meta.move(streams, destination, window)
+            self._move_into_holes(window, movers, holes, 0, extent)
         if self.count is None:
             self._length = int(new_count)
         elif isinstance(new_count, torch.Tensor):
@@ -512,20 +506,25 @@ class StreamCacheLayer(DynamicLayer):
         batch, extent = keep.shape
         first = extent - new_count
         if first > 0:
-            device = keep.device
-            window = torch.arange(first, device=device).expand(batch, -1)
-            movers = keep[:, :first]
-            holes = ~keep[:, first:]
-            destination = first + torch.searchsorted(holes.cumsum(1), movers.cumsum(1), side="left")
-            destination = torch.where(movers, destination.clamp_max(extent - 1), window)
-            streams = torch.arange(batch, device=device).unsqueeze(1)
-            keys, values, meta = self.keys, self.values, self.meta
-            keys[streams, :, destination] = keys[streams, :, window]
-            values[streams, :, destination] = values[streams, :, window]
-            meta.move(streams, destination, window)
+            window = torch.arange(first, device=keep.device).expand(batch, -1)
+            self._move_into_holes(window, keep[:, :first], ~keep[:, first:], first, extent)
         self._length = new_count
         assert self.pool is not None
         self.pool.close(self.pool_index, new_count)
+
+    def _move_into_holes(
+        self, window: torch.Tensor, movers: torch.Tensor, holes: torch.Tensor, hole_offset: int, extent: int
+    ) -> None:
+        """The k-th mover of ``window [B, W]`` (where ``movers`` is set) moves into the k-th hole (``holes [B, n]``
+        covers slots ``hole_offset ..``): the first slot where the running hole count reaches k. Slots of the window
+        that do not move are written onto themselves."""
+        destination = hole_offset + torch.searchsorted(holes.cumsum(1), movers.cumsum(1), side="left")
+        destination = torch.where(movers, destination.clamp_max(extent - 1), window)
+        streams = torch.arange(window.shape[0], device=window.device).unsqueeze(1)
+        keys, values = self.keys, self.values  # one read each (pooled: the working buffers)
+        keys[streams, :, destination] = keys[streams, :, window]
+        values[streams, :, destination] = values[streams, :, window]
+        self.meta.move(streams, destination, window)
 
     # -- introspection ----------------------------------------------------------------------------------------------
 

@@ -90,13 +90,18 @@ def export_layer(layer: StreamCacheLayer, prefix: str) -> tuple[dict[str, torch.
     return tensors, meta
 
 
+def _restore_scalars(layer: StreamCacheLayer, meta: dict) -> None:
+    """The layer's bounds and token counter, as `export_layer` saved them."""
+    layer.reserve_tokens = meta.get("reserve_tokens", 0)
+    layer.min_budget = meta.get("min_budget", 0)
+    layer.cumulative_length = meta["cumulative_length"]
+
+
 def import_layer(
     layer: StreamCacheLayer, prefix: str, tensors: dict[str, torch.Tensor], meta: dict, device: torch.device
 ) -> None:
     """Restore a layer saved by `export_layer` with the same capacity (so resumed attention is bit-identical)."""
-    layer.reserve_tokens = meta.get("reserve_tokens", 0)
-    layer.min_budget = meta.get("min_budget", 0)
-    layer.cumulative_length = meta["cumulative_length"]
+    _restore_scalars(layer, meta)
     if f"{prefix}.keys" not in tensors:
         layer._length = meta["length"]
         return
@@ -118,9 +123,7 @@ def import_pooled_layer(
     saved capacity) at its saved start slot."""
     pool = layer.pool
     assert pool is not None
-    layer.reserve_tokens = meta.get("reserve_tokens", 0)
-    layer.min_budget = meta.get("min_budget", 0)
-    layer.cumulative_length = meta["cumulative_length"]
+    _restore_scalars(layer, meta)
     if f"{prefix}.keys" not in tensors:
         return
     keys, values = tensors[f"{prefix}.keys"].to(device), tensors[f"{prefix}.values"].to(device)

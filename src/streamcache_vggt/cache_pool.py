@@ -372,9 +372,6 @@ class SharedKVPool:
     def nbytes(self) -> int:
         return self.storage.nbytes() if self.storage is not None else 0
 
-    def reset(self) -> None:
-        self.__init__(self.num_layers)  # type: ignore[misc]
-
 
 def _meta_slice(meta: TokenMeta, start: int, stop: int) -> TokenMeta:
     """Views of slots ``[start, stop)`` of every metadata field."""

@@ -22,7 +22,7 @@ from typing import Any
 import torch
 from transformers.cache_utils import Cache
 
-from .cache_budget import BUDGET_ALLOCATORS, BudgetAllocator, capacity_slacks
+from .cache_budget import BUDGET_ALLOCATORS, MOVING_SLACK_DIVISOR, BudgetAllocator, capacity_slacks
 from .cache_camera import StreamCameraCache
 from .cache_layers import StreamCacheLayer
 from .cache_persistence import export_cache_state, restore_cache_state
@@ -171,16 +171,16 @@ class StreamVGGTCache(Cache):
             static = self.static_shapes and budget_tensor is not None
             python_budgets = None if static else self.budgets.budgets
             self._step_budgets = budget_tensor if python_budgets is None else python_budgets
+            step_tokens = num_frames * tokens_per_frame
             if self.pool is not None and python_budgets is not None:
-                step_tokens = num_frames * tokens_per_frame
                 self.pool.begin_step(python_budgets, step_tokens, self.budgets.budget, self.budgets.moving)
                 for layer, budget in zip(self.layers, python_budgets):
                     if layer.pool is None:  # it left the pool (its block runs on another device): its own buffers
-                        layer.bound_capacity(budget + step_tokens, (budget + step_tokens) // 20)
+                        target = budget + step_tokens
+                        layer.bound_capacity(target, target // MOVING_SLACK_DIVISOR)
             elif python_budgets is not None and not self.static_shapes:
                 # Layers with buffers of their own (a session saved before the shared pool): they grow toward
                 # their budgets and are trimmed when they fall.
-                step_tokens = num_frames * tokens_per_frame
                 targets = [budget + step_tokens for budget in python_budgets]
                 capacities = [layer.capacity for layer in self.layers]
                 slacks = capacity_slacks(self.budgets, targets, capacities, step_tokens)
