@@ -275,10 +275,12 @@ class SharedKVPool:
             self.repack(layer, new_tokens)
         stored = self.lengths[layer]
         kept = min(stored + new_tokens, self.budgets[layer])
-        if not self._fits_view(layer, new_tokens) and self._room_around(layer) < kept:
-            self.repack(layer, new_tokens)
+        fits = self._fits_view(layer, new_tokens)
+        if not fits and self._room_around(layer) < kept:
+            self.repack(layer, new_tokens)  # it leaves the flowing room right after this layer's segment
+            fits = self._fits_view(layer, new_tokens)
         assert self.keys is not None and self.values is not None and self.meta is not None
-        if self._fits_view(layer, new_tokens):
+        if fits:
             start, stop = self.starts[layer], self.starts[layer] + stored + new_tokens
             keys, values = self.keys[:, :, start:stop], self.values[:, :, start:stop]
             meta, transient = _meta_slice(self.meta, start, stop), None
