@@ -451,7 +451,7 @@ def test_inference_loading_refuses_missing_or_unexpected_weights(frames, tmp_pat
     with pytest.raises(ValueError, match="missing"):
         loading.load_model(folder, device="cpu")
     # A training run may start from the partial checkpoint: the missing weight is initialised and named.
-    with caplog.at_level(logging.WARNING, logger="streamcache_vggt.loading"):
+    with caplog.at_level(logging.WARNING, logger="streamcache_vggt.hub.loading"):
         model = loading.load_model(folder, device="cpu", strict=False)
     assert model.camera_head.embed_pose.bias.shape == (128,)
     assert any("camera_head.embed_pose.bias" in record.getMessage() for record in caplog.records)

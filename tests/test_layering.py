@@ -12,6 +12,8 @@ import ast
 import importlib
 from pathlib import Path
 
+import pytest
+
 import streamcache_vggt
 from streamcache_vggt.hub.export import hub_code_files
 
@@ -76,18 +78,13 @@ def test_the_top_level_is_exactly_the_hub_core():
         assert not any(part in module.split(".") for module in imports for part in SUBPACKAGES), name
 
 
-def test_the_tools_live_in_hub_and_their_documented_old_names_still_import():
+def test_the_tools_live_in_hub_and_no_old_module_name_imports():
     hub_tools = {path.stem for path in (PACKAGE_DIR / "hub").glob("*.py")} - {"__init__"}
     assert {"checkpoints", "conversion", "loading", "export", "import_hooks"} <= hub_tools
-    from streamcache_vggt.hub import conversion, export, loading
-    from streamcache_vggt.hub.import_hooks import MOVED_MODULES
-
-    old_loading = importlib.import_module("streamcache_vggt.loading")  # docs/api.md's import path
-    assert old_loading is loading and loading.__spec__.name == "streamcache_vggt.hub.loading"
-    assert importlib.import_module("streamcache_vggt.hub_export") is export
-    assert importlib.import_module("streamcache_vggt.conversion") is conversion
-    assert set(MOVED_MODULES.values()) <= {f"{PACKAGE}.hub.{name}" for name in hub_tools}
-    assert not any((PACKAGE_DIR / f"{old.split('.')[-1]}.py").exists() for old in MOVED_MODULES)  # no shim files
+    # The package was never released under the old top-level names: no alias finder keeps them importing.
+    for old in ("loading", "hub_export", "conversion", "checkpoints"):
+        with pytest.raises(ModuleNotFoundError):
+            importlib.import_module(f"{PACKAGE}.{old}")
 
 
 def test_no_module_is_over_600_lines():

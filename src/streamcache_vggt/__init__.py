@@ -12,7 +12,6 @@ and ``pipeline("streaming-3d-reconstruction", ...)`` work after ``import streamc
 from __future__ import annotations
 
 import importlib
-import sys
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
@@ -20,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 from transformers import AutoConfig
 
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
-from .hub.import_hooks import MODULE_ALIASES, POST_IMPORT_HOOKS
+from .hub.import_hooks import POST_IMPORT_HOOKS
 
 __version__ = "0.1.0"
 
@@ -103,8 +102,6 @@ def _register_pipeline(module: ModuleType) -> None:
     )
 
 
-if MODULE_ALIASES not in sys.meta_path:  # the documented old names of the modules that moved to hub/
-    sys.meta_path.append(MODULE_ALIASES)
 AutoConfig.register(StreamVGGTConfig.model_type, StreamVGGTConfig, exist_ok=True)
 AutoConfig.register(StreamCacheConfig.model_type, StreamCacheConfig, exist_ok=True)
 POST_IMPORT_HOOKS.when_imported(

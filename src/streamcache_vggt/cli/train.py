@@ -94,7 +94,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _parse_overrides(text: str) -> dict:
-    from streamcache_vggt.conversion import check_config_field_names
+    from streamcache_vggt.hub.conversion import check_config_field_names
 
     try:
         overrides = json.loads(text)

@@ -123,46 +123,4 @@ class PostImportHooks(importlib.abc.MetaPathFinder):
 
 POST_IMPORT_HOOKS = PostImportHooks()
 
-
-# -- modules that moved: their documented old names keep importing ----------------------------------------------------
-
-#: Old (documented, docs/api.md) module name -> where the module lives now. The top level of the package is the hub
-#: core, so the tools that are not hub code moved to `hub/`; ``import streamcache_vggt.loading`` still works.
-MOVED_MODULES = {
-    "streamcache_vggt.checkpoints": "streamcache_vggt.hub.checkpoints",
-    "streamcache_vggt.conversion": "streamcache_vggt.hub.conversion",
-    "streamcache_vggt.hub_export": "streamcache_vggt.hub.export",
-    "streamcache_vggt.loading": "streamcache_vggt.hub.loading",
-}
-
-
-class _AliasLoader(importlib.abc.Loader):
-    """Loads an old module name as the module itself (one module object under both names)."""
-
-    def __init__(self, target: str) -> None:
-        self.target = target
-        self._spec: importlib.machinery.ModuleSpec | None = None
-
-    def create_module(self, spec: importlib.machinery.ModuleSpec) -> ModuleType:
-        module = importlib.import_module(self.target)
-        self._spec = module.__spec__
-        return module
-
-    def exec_module(self, module: ModuleType) -> None:
-        module.__spec__ = self._spec  # the import system set the alias's spec on it: the module keeps its own
-
-
-class ModuleAliases(importlib.abc.MetaPathFinder):
-    """A `sys.meta_path` finder that resolves the old names of moved modules (`MOVED_MODULES`), nothing else."""
-
-    def __init__(self, aliases: dict[str, str]) -> None:
-        self.aliases = dict(aliases)
-
-    def find_spec(self, name: str, path: Any = None, target: Any = None) -> importlib.machinery.ModuleSpec | None:
-        new = self.aliases.get(name)
-        return None if new is None else importlib.machinery.ModuleSpec(name, _AliasLoader(new))
-
-
-MODULE_ALIASES = ModuleAliases(MOVED_MODULES)
-
-__all__ = ["MODULE_ALIASES", "MOVED_MODULES", "POST_IMPORT_HOOKS", "ModuleAliases", "PostImportHooks"]
+__all__ = ["POST_IMPORT_HOOKS", "PostImportHooks"]
