@@ -32,6 +32,7 @@ from default_compressors import (
     synthetic_stream,
 )
 
+from streamcache_vggt.cache_layer_growing import GrowingLayer
 from streamcache_vggt.cache_layers import StreamCacheLayer
 from streamcache_vggt.cache_token_meta import TokenMeta
 from streamcache_vggt.compress_base import EVICTED, MERGED, PROTECTED, RETAINED, merge_into_targets
@@ -469,7 +470,7 @@ def build_layer(keys, values, mass, merged=None, protected=None) -> StreamCacheL
         merged=(torch.ones(batch, tokens, dtype=torch.long) if merged is None else torch.as_tensor(merged)),
         protected=(torch.zeros(batch, tokens, dtype=torch.bool) if protected is None else torch.as_tensor(protected)),
     )
-    layer = StreamCacheLayer()
+    layer = GrowingLayer()  # own buffers holding exactly these tokens
     layer.update(keys.float(), values.float(), token_meta=meta)
     return layer
 

@@ -106,11 +106,11 @@ def test_every_layer_keeps_exactly_its_tokens_through_views_detours_and_repacks(
 
 def test_a_wrapped_segment_reads_and_protects_in_two_pieces():
     pool = SharedKVPool(2)
-    pool.allocate(1, 1, 1, 10, torch.device("cpu"), torch.float32)
     keys = torch.arange(1, 5, dtype=torch.float32).view(1, 1, 4, 1)
     meta = TokenMeta.empty(1, 4, "cpu")
     meta.token[:] = torch.arange(1, 5)
-    pool.write(0, 8, keys, keys.clone(), meta)  # slots 8, 9, 0, 1
+    pool.prepare_restore({"capacity": 10, "starts": [8, 0], "members": [0, 1]}, [4, 0], keys)
+    pool.fill(0, keys, keys.clone(), meta)  # slots 8, 9, 0, 1
     assert pool.pieces(0) == [(8, 10), (0, 2)]
     assert _ids(pool, 0) == [1, 2, 3, 4]
     for piece in pool.meta_pieces(0):
@@ -214,35 +214,6 @@ def test_a_saved_session_restores_the_pool_slot_for_slot(tiny_model, stream, tmp
     for a, b in zip(continued, reference[9:]):
         for name in OUTPUTS:
             assert torch.equal(a[name], b[name]), name
-
-
-def test_a_session_saved_before_the_pool_continues_with_buffers_of_its_own(tiny_model, stream, tmp_path):
-    """A session file without a pool layout (written before the pool) loads into per-layer buffers, which keep
-    growing and trimming as before; the continued stream matches the uninterrupted one to float rounding (the
-    survivors' order differs: prefix instead of suffix compaction)."""
-    import json
-
-    from safetensors import safe_open
-    from safetensors.torch import save_file
-
-    options = _options("hybrid", "dynamic")
-    reference, _ = _run(tiny_model, stream, **options)
-    _, session = _run(tiny_model, stream, frames=range(9), **options)
-    session.save(tmp_path / "session.safetensors")
-    with safe_open(tmp_path / "session.safetensors", "pt") as handle:
-        header = json.loads(handle.metadata()["streamvggt_session"])
-        tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118 (safetensors API)
-    del header["cache"]["pool"]
-    save_file(tensors, tmp_path / "old.safetensors", metadata={"streamvggt_session": json.dumps(header)})
-    resumed = StreamVGGTSession.load(tmp_path / "old.safetensors", tiny_model)
-    assert resumed.cache.pool is None and all(layer.pool is None for layer in resumed.cache.layers)
-    assert resumed.cache.stored_tokens() == session.cache.stored_tokens()
-    continued, _ = _run(tiny_model, stream, session=resumed, frames=range(9, stream.shape[1]))
-    for a, b in zip(continued, reference[9:]):
-        for name in OUTPUTS:
-            torch.testing.assert_close(a[name], b[name], rtol=1e-5, atol=1e-5)
-    budget = options["budget"]
-    assert sum(resumed.cache.capacity_tokens()) <= (budget + L * P) * 21 // 20
 
 
 def test_a_layer_on_another_device_keeps_buffers_of_its_own(tiny_model, stream, monkeypatch, tmp_path):

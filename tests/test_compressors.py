@@ -18,6 +18,7 @@ from default_compressors import (
 )
 
 from streamcache_vggt import StreamCacheConfig
+from streamcache_vggt.cache_layer_growing import GrowingLayer
 from streamcache_vggt.cache_layers import StreamCacheLayer
 from streamcache_vggt.cache_policies import COMPRESSORS
 from streamcache_vggt.cache_token_meta import TokenMeta
@@ -56,7 +57,7 @@ def build_layer(keys, values=None, mass=None, merged=None, protected=None, frame
         merged=field(merged, 1, torch.long),
         protected=field(protected, False, torch.bool),
     )
-    layer = StreamCacheLayer()
+    layer = GrowingLayer()  # own buffers holding exactly these tokens
     layer.update(keys, values, token_meta=meta)
     return layer
 
@@ -279,7 +280,7 @@ def test_default_compressors_hold_their_budgets_and_stay_finite(tiny_model, smok
         if not bounded:
             assert stored == [(t + 1) * P] * L
             continue
-        budgets = [cache.budgets.layer_budget(layer) for layer in range(L)]
+        budgets = cache.budgets.budgets
         assert all(s <= b for s, b in zip(stored, budgets)), (t, stored, budgets)
         assert sum(stored) <= options["budget"] and sum(budgets) <= options["budget"]
         assert all(c <= per_camera_cache for c in cache.camera.stored_tokens())

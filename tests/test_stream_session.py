@@ -11,6 +11,7 @@ from conftest import config_from_fixture
 from default_compressors import synthetic_stream
 
 from streamcache_vggt import StreamVGGTModel
+from streamcache_vggt.session_checks import session_checksum
 from streamcache_vggt.stream_session import SIGNATURE_FIELDS, StreamVGGTSession, model_signature
 
 OUTPUTS = ("pose_enc", "depth", "world_points")
@@ -131,8 +132,8 @@ def test_an_inconsistent_file_is_a_value_error_not_a_key_error(tiny_model, saved
     path, _ = saved
     _, header = _header(path)
     metadata = json.loads(header["__metadata__"]["streamvggt_session"])
-    metadata.pop("checksum")  # as a file from before checksums
     metadata["cache"]["layers"] = metadata["cache"]["layers"][:-1] + [{"length": 3}]  # no cumulative_length
+    _sign(metadata, path)
     header["__metadata__"]["streamvggt_session"] = json.dumps(metadata)
     broken = tmp_path / "inconsistent.safetensors"
     _write_with_header(path, broken, header)
@@ -141,26 +142,21 @@ def test_an_inconsistent_file_is_a_value_error_not_a_key_error(tiny_model, saved
     assert str(broken) in str(error.value) and isinstance(error.value.__cause__, KeyError)
 
 
-def test_a_file_without_signature_still_loads(tiny_model, images, saved, tmp_path):
-    path, expected = saved
-    _, header = _header(path)
-    metadata = json.loads(header["__metadata__"]["streamvggt_session"])
-    metadata.pop("model_signature")
-    header["__metadata__"]["streamvggt_session"] = json.dumps(metadata)
-    older = tmp_path / "older.safetensors"
-    _write_with_header(path, older, header)
-    assert StreamVGGTSession.saved_signature(older) is None
-    resumed = StreamVGGTSession.load(older, tiny_model)
-    output = next(tiny_model.stream([images[:, 2]], session=resumed))
-    assert torch.equal(output.depth, expected.depth)
+def _sign(metadata: dict, path) -> None:
+    """Give ``metadata`` the checksum of itself and the tensors of the file at ``path`` (a consistent edit: what a
+    crafted file would carry, so that the checks behind the checksum are what refuses it)."""
+    from safetensors.torch import load_file
+
+    metadata["checksum"] = {"crc32": session_checksum(metadata, load_file(path))}
 
 
 def _edited_session(path, target, edit) -> None:
-    """A copy of the session file at ``path`` with its metadata changed by ``edit`` (the tensors and their checksum
-    untouched, as a hand edit leaves them)."""
+    """A copy of the session file at ``path`` with its metadata changed by ``edit`` and signed again (a hand edit
+    that kept the checksum is refused by it, `tests/test_session_sizes.py`)."""
     _, header = _header(path)
     metadata = json.loads(header["__metadata__"]["streamvggt_session"])
     edit(metadata)
+    _sign(metadata, path)
     header["__metadata__"]["streamvggt_session"] = json.dumps(metadata)
     _write_with_header(path, target, header)
 

@@ -48,7 +48,8 @@ class BudgetAllocator:
         Fraction of an anchor's patches it protects.
     """
 
-    #: Whether the per-layer budgets move between steps (eager layers then keep `MOVING_SLACK` of room to move).
+    #: Whether the per-layer budgets move between steps (the storage then keeps a slack of room for them to move:
+    #: `cache_sizing.pool_slack`).
     moving: bool = True
 
     def __init__(self, budget: int, num_layers: int, anchor_max: int = 3, anchor_eta: float = 0.05):
@@ -113,9 +114,6 @@ class BudgetAllocator:
         """The current budgets when they live on the device (``[L]`` int64), else `None`."""
         return self._budgets if isinstance(self._budgets, torch.Tensor) else None
 
-    def layer_budget(self, layer_idx: int) -> int:
-        return self.budgets[layer_idx]
-
     def prepare(self, device: torch.device) -> None:
         """Keep the observed scores on ``device`` from now on, creating them (none observed) if needed.
 
@@ -169,34 +167,6 @@ class BudgetAllocator:
             if score is not None:
                 self.observe(layer_idx, float(score))
         self._budgets = list(state["budgets"])
-
-
-#: Eager layers together may hold this much more than budget + layers x one step when budgets move (1/20: at most
-#: 1.05 x (budget + L x P) slots, issue 21), so that budgets moving between layers rarely reallocate anything.
-MOVING_SLACK_DIVISOR = 20
-
-
-def capacity_slacks(
-    allocator: BudgetAllocator, targets: list[int], capacities: list[int], step_tokens: int
-) -> list[int]:
-    """Slots each eager layer may hold above its ``target`` (its budget + one step) this step.
-
-    Fixed budgets (``uniform``) get none: the layers end at exactly budget + L x P. Moving budgets share
-    ``floor((budget + L * step) / 20)`` plus what the split leaves unused: a layer whose budget fell keeps its
-    buffer as long as the total fits (scaled down when it does not: that layer is trimmed after its compression),
-    and what is left is split evenly as growth room for the others. So the layers never hold more than
-    ``1.05 x (budget + L x step)`` slots after a step, and a budget that comes back finds its buffer still there.
-    """
-    if not allocator.moving:
-        return [0] * len(targets)
-    total = allocator.budget + len(targets) * step_tokens
-    spare = total + total // MOVING_SLACK_DIVISOR - sum(targets)
-    excess = [max(0, capacity - target) for capacity, target in zip(capacities, targets)]
-    kept = sum(excess)
-    if kept > spare:  # the layers whose budgets fell give back part of their room, in proportion
-        return [value * spare // kept for value in excess]
-    room = (spare - kept) // len(targets)
-    return [value if value else room for value in excess]
 
 
 def _score_dtype(device: torch.device) -> torch.dtype:
@@ -286,5 +256,4 @@ __all__ = [
     "DynamicBudgetAllocator",
     "UniformBudgetAllocator",
     "anchor_share",
-    "capacity_slacks",
 ]

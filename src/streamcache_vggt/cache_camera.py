@@ -3,23 +3,22 @@
 In the default ``"exact"`` mode there is one cache per (refinement iteration, trunk block), so that iteration ``j``
 of frame ``t`` sees iteration ``j`` of frames ``0..t`` — exactly the batch frame-causal camera head; in
 ``"reference"`` mode one cache per trunk block is shared by all iterations, as upstream StreamVGGT's streaming code
-does. All caches always hold the same number of tokens, so they live in one `StreamCacheLayer` whose batch dim is
+does. All caches always hold the same number of tokens, so they live in one storage layer whose batch dim is
 ``num_caches x B`` (cache ``c`` of stream ``b`` is row ``c * B + b``): a step compresses every camera cache with one
-call instead of one per cache.
+call instead of one per cache. The storage is a `GrowingLayer` (eager) or, with static shapes, a `StaticWindowLayer`
+(`reserve` chooses it once).
 """
 
 from __future__ import annotations
 
 import torch
 
-from .cache_layers import StreamCacheLayer
+from .cache_layer_growing import GrowingLayer
+from .cache_layer_static import StaticWindowLayer
 from .cache_token_meta import TokenMeta
 from .compress_base import Compressor
 from .configuration_streamvggt import CAMERA_CACHE_MODES
-from .model_masks import frame_causal_mask
 from .score_ranking import TokenRanker
-
-#: ``camera_cache_mode`` values (`StreamCacheConfig`).
 
 
 class StreamCameraCache:
@@ -46,7 +45,7 @@ class StreamCameraCache:
         self.trunk_depth = trunk_depth
         self.iterations = iterations
         self.num_caches = trunk_depth * iterations if mode == "exact" else trunk_depth
-        self.storage = StreamCacheLayer()
+        self.storage: GrowingLayer | StaticWindowLayer = GrowingLayer()
         self._pending = [0] * self.num_caches
         self._masks: list[torch.Tensor | None] = [None] * self.num_caches
         self._step_meta: TokenMeta | None = None
@@ -59,15 +58,27 @@ class StreamCameraCache:
         """Tokens a frame adds to one camera cache (every iteration appends to a shared cache)."""
         return 1 if self.mode == "exact" else self.iterations
 
-    def stored_length(self, layer_idx: int) -> int:
-        """Entries cache ``layer_idx`` holds now (committed + this step's); with static shapes this reads the
-        device count."""
-        return self.storage.length + self._pending[layer_idx]
-
     def reserve(self, budget: int, frames_per_step: int, static_shapes: bool) -> None:
         """Bound every camera cache to ``budget`` entries plus one step's (allocated at once with static shapes,
         grown toward it otherwise)."""
-        self.storage.reserve(budget + self.entries_per_frame * frames_per_step, budget, static_shapes)
+        self.use_storage(budget + self.entries_per_frame * frames_per_step, budget, static_shapes)
+
+    def use_storage(self, reserve_tokens: int, min_budget: int, static_shapes: bool) -> None:
+        """The bounded storage (before its first entry): a static window, or a buffer growing toward the reservation."""
+        kind = StaticWindowLayer if static_shapes else GrowingLayer
+        self.storage = kind(reserve_tokens, min_budget)
+
+    def enable_static_shapes(self) -> None:
+        """Hold the stored entries in a static window from now on (a bounded storage only)."""
+        storage = self.storage
+        if isinstance(storage, StaticWindowLayer) or not storage.bounded:
+            return
+        window = StaticWindowLayer(storage.reserve_tokens, storage.min_budget)
+        window.cumulative_length = storage.cumulative_length
+        held = storage.export_tokens()
+        if held is not None:
+            window.load_tokens(*held, capacity=storage.reserve_tokens)
+        self.storage = window
 
     def begin_step(self, batch: int, frame_indices: torch.Tensor, device: torch.device) -> None:
         self._step_meta = TokenMeta.for_new_tokens(batch, frame_indices, 1, device)
@@ -81,33 +92,15 @@ class StreamCameraCache:
         which of them this call's entries see: the committed ones, then causally this step's)."""
         if self._step_meta is None:
             raise RuntimeError("StreamCameraCache.update called outside a step (the model calls begin_step first)")
-        storage = self.storage
-        batch, heads, new_tokens, head_dim = key_states.shape
-        if not storage.is_initialized:
-            capacity = storage.initial_capacity(new_tokens)
-            # The camera head runs in float32 with autocast off, so the storage keeps the keys' dtype.
-            storage.allocate(self.num_caches * batch, heads, head_dim, capacity, key_states)
+        batch, new_tokens = key_states.shape[0], key_states.shape[2]
         rows = slice(layer_idx * batch, (layer_idx + 1) * batch)
         pending = self._pending[layer_idx]
         meta = self._step_meta.to(key_states.device)
+        keys, values, self._masks[layer_idx] = self.storage.append_rows(
+            rows, self.num_caches * batch, pending, key_states, value_states, meta
+        )
         self._pending[layer_idx] = pending + new_tokens
-        if storage.count is not None:  # static shapes: device positions, the whole capacity with a mask
-            first = storage.count + pending
-            positions = first + torch.arange(new_tokens, device=key_states.device)
-            storage.keys[rows].index_copy_(2, positions, key_states.to(storage.dtype))
-            storage.values[rows].index_copy_(2, positions, value_states.to(storage.dtype))
-            storage.meta.write(first, meta, rows=rows)
-            slots = torch.arange(storage.capacity, device=key_states.device)
-            limits = positions + 1  # entry i sees the committed entries and this step's entries up to itself
-            self._masks[layer_idx] = (slots.unsqueeze(0) < limits.unsqueeze(1)).view(1, 1, new_tokens, -1)
-            return storage.keys[rows], storage.values[rows]
-        start = storage.length + pending
-        storage.ensure_capacity(start + new_tokens)
-        storage.keys[rows, :, start : start + new_tokens] = key_states
-        storage.values[rows, :, start : start + new_tokens] = value_states
-        storage.meta.write(start, meta, rows=rows)
-        self._masks[layer_idx] = frame_causal_mask(new_tokens, 1, start, key_states.device)
-        return storage.keys[rows, :, : start + new_tokens], storage.values[rows, :, : start + new_tokens]
+        return keys, values
 
     def attention_mask(self, layer_idx: int) -> torch.Tensor | None:
         """The mask (True = attend) of the last `update` of cache ``layer_idx``, or `None` for all."""
@@ -116,12 +109,7 @@ class StreamCameraCache:
     def commit(self) -> None:
         if len(set(self._pending)) > 1:
             raise RuntimeError(f"camera caches received unequal numbers of entries this step: {self._pending}")
-        storage, entries = self.storage, self._pending[0]
-        if storage.count is not None:
-            storage.count.add_(entries)
-        else:
-            storage.length += entries
-        storage.cumulative_length += entries
+        self.storage.commit(self._pending[0])
         self._pending = [0] * self.num_caches
         self._masks = [None] * self.num_caches
         self._step_meta = None
@@ -129,7 +117,8 @@ class StreamCameraCache:
     def compress(self, budget: int, compressor: Compressor) -> None:
         """Evict by key diversity down to ``budget`` tokens per cache (frame 0 and anchors protected)."""
         storage = self.storage
-        if storage.count is None and storage.length <= budget:
+        stored = storage.filled
+        if isinstance(stored, int) and stored <= budget:  # a device count (static shapes) always compresses
             return
         extent = storage.extent
         valid = storage.valid_slots()
@@ -145,8 +134,7 @@ class StreamCameraCache:
         return self.storage.memory_bytes()
 
     def reset(self) -> None:
-        self.storage.reset()
-        self.storage.reserve_tokens = 0
+        self.storage = GrowingLayer()  # the next stream sizes its storage for its own frames
         self._pending = [0] * self.num_caches
         self._masks = [None] * self.num_caches
         self._step_meta = None

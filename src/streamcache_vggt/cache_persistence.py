@@ -1,147 +1,115 @@
 """Saving and restoring a `StreamVGGTCache` (for `StreamVGGTSession.save` / `load`): tensors plus JSON metadata.
 
-Every global layer and the camera caches are exported with `cache_layers.export_layer` under a name prefix
-(``global.<index>``, ``camera``); the metadata holds the stream's scalars and the budget allocator's state. An eager
-bounded cache's shared pool (`cache_pool`) is saved as its layout — capacity and where each layer's segment
-starts — and restored slot for slot, so a resumed stream places, detours and repacks exactly as the uninterrupted one.
+Everything goes through the storage's public surface. Each global layer and the camera storage save their *stored
+tokens* (`StreamCacheLayer.export_tokens`: keys, values, metadata) under a name prefix (``global.<index>``,
+``camera``) with their counter and sizes; the metadata also holds the stream's scalars and the budget allocator's
+state. An eager bounded cache's shared pool saves its layout (`SharedKVPool.layout`: capacity, where each segment
+starts, its members) and is restored slot for slot, so a resumed stream places, detours and repacks exactly as the
+uninterrupted one (`docs/cache.md`, "Sessions", gives the measurement behind keeping the layout). A restored cache
+chooses its layers' storage as a new one does (`StreamVGGTCache.use_bounded_storage`). `session_checks` has checked
+every number of the metadata against the model, the budget and the tensors before this module allocates anything.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
 from .cache_layers import StreamCacheLayer
-from .cache_pool import SharedKVPool
+from .cache_streamvggt import StreamVGGTCache
 from .cache_token_meta import META_FIELDS, TokenMeta
-
-if TYPE_CHECKING:
-    from .cache_streamvggt import StreamVGGTCache
+from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 
 #: The stream's scalar state, saved in the metadata.
 CACHE_SCALARS = ("frames_seen", "num_streams", "frame_size", "tokens_per_frame")
 
+Tokens = tuple[torch.Tensor, torch.Tensor, TokenMeta]
+
 
 def export_cache_state(cache: StreamVGGTCache) -> tuple[dict[str, torch.Tensor], dict]:
-    """``(tensors, metadata)`` of ``cache``: every layer's buffers, the stream's scalars and the budgets' state."""
+    """``(tensors, metadata)`` of ``cache``: every layer's stored tokens, the stream's scalars and the budgets."""
     tensors: dict[str, torch.Tensor] = {}
     metadata: dict[str, Any] = {name: getattr(cache, name) for name in CACHE_SCALARS}
     metadata["budgets"] = cache.budgets.state()
     metadata["layers"] = []
     for index, layer in enumerate(cache.layers):
-        layer_tensors, layer_meta = export_layer(layer, f"global.{index}")
+        layer_tensors, layer_meta = _export_layer(layer, f"global.{index}")
         tensors.update(layer_tensors)
         metadata["layers"].append(layer_meta)
     if cache.pool is not None and cache.pool.is_allocated:
-        pool = cache.pool
-        metadata["pool"] = {"capacity": pool.capacity, "starts": list(pool.starts), "members": list(pool.members)}
-    camera_tensors, metadata["camera"] = export_layer(cache.camera.storage, "camera")
+        metadata["pool"] = cache.pool.layout()
+    camera_tensors, metadata["camera"] = _export_layer(cache.camera.storage, "camera")
     tensors.update(camera_tensors)
     return tensors, metadata
 
 
 def restore_cache_state(
-    cache: StreamVGGTCache, tensors: dict[str, torch.Tensor], metadata: dict, device: torch.device
+    config: StreamVGGTConfig,
+    cache_config: StreamCacheConfig,
+    tensors: dict[str, torch.Tensor],
+    metadata: dict,
+    device: torch.device,
 ) -> StreamVGGTCache:
-    """Fill the new, empty ``cache`` with the saved state on ``device``; returns it."""
-    if len(metadata["layers"]) != len(cache.layers):
+    """A new eager cache on ``device`` holding the saved state (checked by `session_checks` before)."""
+    cache = StreamVGGTCache(config, cache_config)
+    layers = metadata["layers"]
+    if len(layers) != len(cache.layers):
         raise ValueError("the saved session does not match this model (different number of cache layers)")
     for name in CACHE_SCALARS:
         value = metadata[name]
         setattr(cache, name, tuple(value) if isinstance(value, list) else value)
     cache.budgets.load_state(metadata["budgets"])
-    pool_layout = metadata.get("pool")
-    members = range(len(cache.layers))
-    if pool_layout is not None:
-        cache.pool = SharedKVPool(len(cache.layers))
-        members = pool_layout.get("members", members)
-        for index in range(len(cache.layers)):
-            if index not in members:  # it kept buffers of its own (its block ran on another device)
-                cache.pool.exclude(index)
-    for index, (layer, layer_meta) in enumerate(zip(cache.layers, metadata["layers"])):
-        if cache.pool is not None and pool_layout is not None and index in members:
-            layer.attach_pool(cache.pool, index)
-            import_pooled_layer(layer, f"global.{index}", tensors, layer_meta, device, pool_layout)
-        else:
-            import_layer(layer, f"global.{index}", tensors, layer_meta, device)
-    import_layer(cache.camera.storage, "camera", tensors, metadata["camera"], device)
+    held = [_saved_tokens(tensors, f"global.{index}", device) for index in range(len(layers))]
+    if cache.compressor.bounded and any(layer["reserve_tokens"] for layer in layers):
+        layout = metadata.get("pool")
+        members = None if layout is None else list(layout["members"])
+        cache.use_bounded_storage([layer["reserve_tokens"] for layer in layers], layers[0]["min_budget"], members)
+    pool = cache.pool
+    pooled = [tokens for layer, tokens in zip(cache.layers, held) if layer.pool is not None and tokens is not None]
+    if pool is not None and pooled:
+        lengths = [tokens[0].shape[2] if tokens is not None else 0 for tokens in held]
+        pool.prepare_restore(metadata.get("pool"), lengths, pooled[0][0])
+    for layer, layer_meta, tokens in zip(cache.layers, layers, held):
+        _import_layer(layer, layer_meta, tokens)
+    camera = metadata["camera"]
+    if cache.compressor.bounded and camera["reserve_tokens"]:
+        cache.camera.use_storage(camera["reserve_tokens"], camera["min_budget"], static_shapes=False)
+    _import_layer(cache.camera.storage, camera, _saved_tokens(tensors, "camera", device))
     return cache
 
 
-def export_layer(layer: StreamCacheLayer, prefix: str) -> tuple[dict[str, torch.Tensor], dict]:
-    """Tensors (filled part only) and metadata of a layer, for saving a session."""
-    length = layer.length
+def _export_layer(layer: StreamCacheLayer, prefix: str) -> tuple[dict[str, torch.Tensor], dict]:
+    """Tensors (the stored tokens only) and metadata of a layer."""
     meta = {
-        "length": length,
+        "length": layer.length,
         "cumulative_length": layer.cumulative_length,
         "capacity": layer.capacity,
         "reserve_tokens": layer.reserve_tokens,
         "min_budget": layer.min_budget,
     }
-    if not layer.is_initialized:
+    held = layer.export_tokens()
+    if held is None:
         return {}, meta
-    tensors = {
-        f"{prefix}.keys": layer.keys[:, :, :length].contiguous().cpu(),
-        f"{prefix}.values": layer.values[:, :, :length].contiguous().cpu(),
-    }
-    for name, tensor in layer.meta.items():
-        tensors[f"{prefix}.meta.{name}"] = tensor[:, :length].contiguous().cpu()
+    keys, values, token_meta = held
+    tensors = {f"{prefix}.keys": keys.contiguous().cpu(), f"{prefix}.values": values.contiguous().cpu()}
+    for name, tensor in token_meta.items():
+        tensors[f"{prefix}.meta.{name}"] = tensor.contiguous().cpu()
     return tensors, meta
 
 
-def _restore_scalars(layer: StreamCacheLayer, meta: dict) -> None:
-    """The layer's bounds and token counter, as `export_layer` saved them."""
-    layer.reserve_tokens = meta.get("reserve_tokens", 0)
-    layer.min_budget = meta.get("min_budget", 0)
+def _saved_tokens(tensors: dict[str, torch.Tensor], prefix: str, device: torch.device) -> Tokens | None:
+    if f"{prefix}.keys" not in tensors:
+        return None
+    meta = TokenMeta(**{name: tensors[f"{prefix}.meta.{name}"].to(device) for name in META_FIELDS})
+    return tensors[f"{prefix}.keys"].to(device), tensors[f"{prefix}.values"].to(device), meta
+
+
+def _import_layer(layer: StreamCacheLayer, meta: dict, tokens: Tokens | None) -> None:
+    """A layer's counter and stored tokens, with its saved capacity (so resumed growth is the uninterrupted one's)."""
     layer.cumulative_length = meta["cumulative_length"]
+    if tokens is not None:
+        layer.load_tokens(*tokens, capacity=meta["capacity"])
 
 
-def import_layer(
-    layer: StreamCacheLayer, prefix: str, tensors: dict[str, torch.Tensor], meta: dict, device: torch.device
-) -> None:
-    """Restore a layer saved by `export_layer` with the same capacity (so resumed attention is bit-identical)."""
-    _restore_scalars(layer, meta)
-    if f"{prefix}.keys" not in tensors:
-        layer._length = meta["length"]
-        return
-    keys, values = tensors[f"{prefix}.keys"].to(device), tensors[f"{prefix}.values"].to(device)
-    batch, heads, _, head_dim = keys.shape
-    layer.allocate(batch, heads, head_dim, meta["capacity"], keys)
-    layer.length = meta["length"]
-    layer.keys[:, :, : meta["length"]] = keys
-    layer.values[:, :, : meta["length"]] = values
-    for name, tensor in layer.meta.items():
-        tensor[:, : meta["length"]] = tensors[f"{prefix}.meta.{name}"].to(device)
-
-
-def import_pooled_layer(
-    layer: StreamCacheLayer, prefix: str, tensors: dict[str, torch.Tensor], meta: dict, device: torch.device,
-    pool_layout: dict,
-) -> None:
-    """Restore a pooled layer saved by `export_layer` into its pool (allocated by the first layer restored, with the
-    saved capacity) at its saved start slot."""
-    pool = layer.pool
-    assert pool is not None
-    _restore_scalars(layer, meta)
-    if f"{prefix}.keys" not in tensors:
-        return
-    keys, values = tensors[f"{prefix}.keys"].to(device), tensors[f"{prefix}.values"].to(device)
-    if not pool.is_allocated:
-        batch, heads, _, head_dim = keys.shape
-        pool.allocate(batch, heads, head_dim, int(pool_layout["capacity"]), device, keys.dtype)
-    stored = TokenMeta(**{name: tensors[f"{prefix}.meta.{name}"].to(device) for name in META_FIELDS})
-    pool.write(layer.pool_index, int(pool_layout["starts"][layer.pool_index]), keys, values, stored)
-    layer.device, layer.dtype = keys.device, keys.dtype
-    layer.is_initialized = True
-    layer._length = keys.shape[2]
-
-
-__all__ = [
-    "CACHE_SCALARS",
-    "export_cache_state",
-    "export_layer",
-    "import_layer",
-    "import_pooled_layer",
-    "restore_cache_state",
-]
+__all__ = ["CACHE_SCALARS", "export_cache_state", "restore_cache_state"]

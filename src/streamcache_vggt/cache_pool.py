@@ -33,16 +33,12 @@ detour, wrap and repack at different frames give the same outputs).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
-from .cache_layers import grown_capacity
+from .cache_sizing import flowing_room, pool_growth_room, pool_limit, pool_slack
 from .cache_token_meta import TokenMeta
-
-#: Moving budgets (the ``dynamic`` split) get a slack of ``(stored + P) // 40`` slots at a repack, at most
-#: ``(budget + P) // 40`` (2.5 %): what the layers whose budget rose before layer ``l`` took is what that layer finds
-#: missing; past the slack it detours, and only past slack + one frame does the pool grow.
-SLACK_DIVISOR = 40
 
 
 @dataclass
@@ -240,11 +236,6 @@ class SharedKVPool:
         assert self.meta is not None
         return [_meta_slice(self.meta, a, b) for a, b in self.pieces(layer)]
 
-    def write(self, layer: int, start: int, keys: torch.Tensor, values: torch.Tensor, meta: TokenMeta) -> None:
-        """Make ``layer``'s segment the ``n`` tokens ``keys [B, H, n, D]`` etc., starting at slot ``start``."""
-        source = PackedSlots.from_tensors(keys, values, meta)
-        self._write(layer, start, source, 0, source.slots)
-
     def _write(self, layer: int, start: int, source: PackedSlots, first: int, stop: int) -> None:
         """Make ``layer``'s segment ``source``'s slots ``[first, stop)``, starting at pool slot ``start``."""
         storage = self.storage
@@ -255,14 +246,52 @@ class SharedKVPool:
             storage.copy_from(a, source, offset, offset + b - a)
             offset += b - a
 
+    # -- persistence ------------------------------------------------------------------------------------------------
+
+    def layout(self) -> dict[str, Any]:
+        """Where everything lies: capacity, each layer's segment start, the members (saved with a session)."""
+        return {"capacity": self.capacity, "starts": list(self.starts), "members": list(self.members)}
+
+    def prepare_restore(self, layout: dict[str, Any] | None, lengths: list[int], like: torch.Tensor) -> None:
+        """Allocate the pool of a restored session before its layers `fill` their segments: as the saved `layout`
+        gives it (slot for slot), or, ``layout=None`` (a session saved without a pool, e.g. with static shapes),
+        the segments of ``lengths`` packed end to end in the pool's order — the first step then repacks with room.
+        The layout's numbers were checked against the file's tensors before (`session_checks`)."""
+        members = list(layout["members"]) if layout is not None else list(range(self.num_layers))
+        for index in range(self.num_layers):
+            if index not in members:
+                self.exclude(index)
+        batch, heads, _, head_dim = like.shape
+        packed = sum(lengths[index] for index in self.members)
+        self.allocate(batch, heads, head_dim, int(layout["capacity"]) if layout is not None else packed, like.device,
+                      like.dtype)
+        if layout is not None:
+            self.starts = [int(start) for start in layout["starts"]]
+            return
+        position = 0
+        for index in reversed(self.members):  # segments lie in the order L-1, ..., 0
+            self.starts[index] = position
+            position += lengths[index]
+
+    def fill(self, layer: int, keys: torch.Tensor, values: torch.Tensor, meta: TokenMeta) -> None:
+        """A restored layer's stored tokens, written into its segment at the start `prepare_restore` gave it."""
+        source = PackedSlots.from_tensors(keys, values, meta)
+        self._write(layer, self.starts[layer], source, 0, source.slots)
+
+    def select_streams(self, indices: torch.Tensor) -> None:
+        """Keep the streams ``indices`` of every segment (the `Cache` API's beam-search hook; unused by streaming)."""
+        storage = self.storage
+        if storage is not None:
+            self._use(PackedSlots(storage.kv[:, indices], storage.ints[:, indices], storage.protected[indices]))
+
     # -- a step -----------------------------------------------------------------------------------------------------
 
     def begin_step(self, budgets: list[int], step_tokens: int, budget: int, moving: bool) -> None:
         """This step's per-layer budgets and new tokens per layer; ``moving``: whether budgets move (slack)."""
         self.budgets = list(budgets)
         self.step_tokens = step_tokens
-        self.slack = (budget + step_tokens) // SLACK_DIVISOR if moving else 0
-        self.limit = budget + step_tokens + self.slack
+        self.slack = pool_slack(budget, step_tokens, moving)
+        self.limit = pool_limit(budget, step_tokens, self.slack)
 
     def open(self, layer: int, new_tokens: int, like: torch.Tensor, dtype: torch.dtype) -> Working:
         """The buffers layer ``layer`` attends over this step: ``[stored | new]`` with the new part unwritten."""
@@ -343,12 +372,9 @@ class SharedKVPool:
         assert storage is not None
         lengths = self.lengths
         stored = sum(lengths)
-        # The slack is for budgets moving between full layers: a stream still far below its budget gets the same
-        # share of what it holds (so a short stream at a large budget holds what it stores, not 2.5 % of the budget).
-        flowing = new_tokens + min(self.slack, (stored + new_tokens) // SLACK_DIVISOR)
+        flowing = flowing_room(self.slack, stored, new_tokens)
         growth = [
-            min(max(0, budget - length), grown_capacity(length + new_tokens, new_tokens) - length)
-            if index in self.members else 0
+            pool_growth_room(budget, length, new_tokens) if index in self.members else 0
             for index, (budget, length) in enumerate(zip(self.budgets, lengths))
         ]
         if capacity is None:
@@ -386,4 +412,4 @@ def _meta_slice(meta: TokenMeta, start: int, stop: int) -> TokenMeta:
     )
 
 
-__all__ = ["SLACK_DIVISOR", "PackedSlots", "SharedKVPool", "Working"]
+__all__ = ["PackedSlots", "SharedKVPool", "Working"]

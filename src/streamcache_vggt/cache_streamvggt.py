@@ -1,16 +1,16 @@
 """`StreamVGGTCache`: the streaming KV cache of StreamVGGT (a transformers `Cache`).
 
-One `StreamCacheLayer` per global block of the aggregator, plus the camera-head caches (`cache_camera`): in the
+One storage layer per global block of the aggregator, plus the camera-head caches (`cache_camera`): in the
 default ``"exact"`` mode one cache per (refinement iteration, trunk block) so that iteration ``j`` of frame ``t``
 sees iteration ``j`` of frames ``0..t`` — exactly the batch frame-causal camera head; in ``"reference"`` mode one
 cache per trunk block shared by all iterations, as upstream StreamVGGT's streaming code does. Frame blocks, the
 backbone and the DPT heads are per-frame and keep nothing.
 
-A bounded eager cache keeps its global layers in one `SharedKVPool` (budget + one step of room shared by all layers,
-grown as the stream fills: `cache_pool`); with ``static_shapes=True`` (`torch.compile`) every layer has its own
-buffer, allocated once on the first frame at its largest capacity (largest budget plus one step), its counts and
-statistics stay on the device until someone reads them (`last_stats`, `stored_tokens()`) and no shape of a step
-depends on the frame index.
+The cache chooses each layer's storage strategy once (`cache_layers`; `docs/cache.md`, "Storage"): growing buffers
+until a bounded stream's first frame, then segments of one `SharedKVPool` (eager) or static windows (static shapes,
+for `torch.compile`: counts and statistics stay on the device until someone reads them); a layer whose block runs
+on another device than the pool keeps growing buffers of its own. A step is: this step's budgets
+(`cache_budget`), then the storage's own begin; the blocks' updates and compressions; `end_step`.
 
 Shape symbols: ``B`` streams, ``H`` heads, ``T`` stored tokens of a layer, ``D`` head dim, ``P`` tokens per frame.
 """
@@ -22,12 +22,15 @@ from typing import Any
 import torch
 from transformers.cache_utils import Cache
 
-from .cache_budget import BUDGET_ALLOCATORS, MOVING_SLACK_DIVISOR, BudgetAllocator, capacity_slacks
+from .cache_budget import BUDGET_ALLOCATORS, BudgetAllocator
 from .cache_camera import StreamCameraCache
+from .cache_layer_growing import GrowingLayer
+from .cache_layer_pooled import PooledLayer
+from .cache_layer_static import StaticWindowLayer
 from .cache_layers import StreamCacheLayer
-from .cache_persistence import export_cache_state, restore_cache_state
 from .cache_policies import COMPRESSORS, check_policy_names
 from .cache_pool import SharedKVPool
+from .cache_sizing import reservation
 from .cache_statistics import LayerStats, StepStatistics
 from .cache_token_meta import TokenMeta
 from .compress_base import Compressor, TriageResult
@@ -66,7 +69,7 @@ class StreamVGGTCache(Cache):
             resolved = StreamCacheConfig.from_options(resolved or {})
         check_policy_names(resolved)  # before anything is built: a rejected config leaves nothing behind
         self.cache_config: StreamCacheConfig = resolved
-        super().__init__(layers=[StreamCacheLayer() for _ in range(config.depth)])
+        super().__init__(layers=[GrowingLayer() for _ in range(config.depth)])
         self.camera = StreamCameraCache(
             config.camera_trunk_depth, config.camera_iterations, self.cache_config.camera_cache_mode
         )
@@ -92,6 +95,7 @@ class StreamVGGTCache(Cache):
         self._pending_image_size: tuple[int, int] | None = None
         self._step_meta: TokenMeta | None = None
         self._step_budgets: list[int] | torch.Tensor | None = None
+        self._step_tokens = 0
         #: What the last step did (`last_stats`, the triage map of `triage_layer`): `cache_statistics.py`.
         self.statistics = StepStatistics()
 
@@ -99,9 +103,16 @@ class StreamVGGTCache(Cache):
         """Switch to static shapes (`torch.compile`); a cache that already holds frames keeps its tokens and
         capacities (its stored counts move to the device)."""
         self.static_shapes = True
-        for layer in [*self.layers, self.camera.storage]:
-            layer.enable_static_shapes()
-        self.pool = None  # every layer now holds its tokens in buffers of its own
+        for index, layer in enumerate(self.layers):
+            if layer.bounded and not isinstance(layer, StaticWindowLayer):
+                window = StaticWindowLayer(layer.reserve_tokens, layer.min_budget)
+                window.cumulative_length = layer.cumulative_length
+                held = layer.export_tokens()
+                if held is not None:
+                    window.load_tokens(*held, capacity=layer.reserve_tokens)
+                self.layers[index] = window
+        self.camera.enable_static_shapes()
+        self.pool = None  # every layer now holds its tokens in a window of its own
 
     @property
     def needs_scores(self) -> bool:
@@ -159,33 +170,12 @@ class StreamVGGTCache(Cache):
         if self._pending_batch is None:
             raise RuntimeError("StreamVGGTCache.begin_step called before check_step (the model calls both)")
         tokens_per_frame = patch_start_idx + grid_height * grid_width
+        self._step_tokens = num_frames * tokens_per_frame
         if self.compressor.bounded:
             if self.frames_seen == 0:
-                self._reserve(num_frames * tokens_per_frame, num_frames)
-            if self.static_shapes:
-                self.budgets.prepare(device)  # the same allocator state at every compiled step, resumed or not
-            self.budgets.reallocate()
-            # Without static shapes the layers need Python budgets; the dynamic split then reads its budgets from
-            # the device once per step (the only host synchronisation of a step; uniform budgets are Python ints).
-            budget_tensor = self.budgets.budget_tensor
-            static = self.static_shapes and budget_tensor is not None
-            python_budgets = None if static else self.budgets.budgets
-            self._step_budgets = budget_tensor if python_budgets is None else python_budgets
-            step_tokens = num_frames * tokens_per_frame
-            if self.pool is not None and python_budgets is not None:
-                self.pool.begin_step(python_budgets, step_tokens, self.budgets.budget, self.budgets.moving)
-                for layer, budget in zip(self.layers, python_budgets):
-                    if layer.pool is None:  # it left the pool (its block runs on another device): its own buffers
-                        target = budget + step_tokens
-                        layer.bound_capacity(target, target // MOVING_SLACK_DIVISOR)
-            elif python_budgets is not None and not self.static_shapes:
-                # Layers with buffers of their own (a session saved before the shared pool): they grow toward
-                # their budgets and are trimmed when they fall.
-                targets = [budget + step_tokens for budget in python_budgets]
-                capacities = [layer.capacity for layer in self.layers]
-                slacks = capacity_slacks(self.budgets, targets, capacities, step_tokens)
-                for layer, target, slack in zip(self.layers, targets, slacks):
-                    layer.bound_capacity(target, slack)
+                self._build_bounded_storage(self._step_tokens, num_frames)
+            self._step_budgets = self._this_steps_budgets(device)
+            self._begin_storage_step(self._step_budgets)
         self.ranker.begin_step(tokens_per_frame, (grid_height, grid_width), patch_start_idx)
         self.statistics.begin_step()
         self.grid_size = (grid_height, grid_width)
@@ -198,18 +188,65 @@ class StreamVGGTCache(Cache):
         self.camera.begin_step(batch, frame_indices, device)
         self.tokens_per_frame = tokens_per_frame
 
-    def _reserve(self, step_tokens: int, frames_per_step: int) -> None:
-        """Set every bounded buffer's largest size: the largest budget plus one step (allocated by the first update
-        with static shapes; approached by growth in eager mode)."""
-        capacity = self.budgets.max_layer_budget() + step_tokens
-        minimum = self.budgets.min_layer_budget()
-        for layer in self.layers:
-            layer.reserve(capacity, minimum, self.static_shapes)
-        if not self.static_shapes:
-            self.pool = SharedKVPool(len(self.layers))
-            for index, layer in enumerate(self.layers):
-                layer.attach_pool(self.pool, index)
+    def _this_steps_budgets(self, device: torch.device) -> list[int] | torch.Tensor:
+        """The allocator's budgets for this step: Python ints, or a device tensor (static shapes, dynamic split).
+
+        Without static shapes the layers need Python budgets; the dynamic split then reads its budgets from the
+        device once per step (the only host synchronisation of a step; uniform budgets are Python ints).
+        """
+        if self.static_shapes:
+            self.budgets.prepare(device)  # the same allocator state at every compiled step, resumed or not
+        self.budgets.reallocate()
+        budget_tensor = self.budgets.budget_tensor
+        if self.static_shapes and budget_tensor is not None:
+            return budget_tensor
+        return self.budgets.budgets
+
+    def _begin_storage_step(self, budgets: list[int] | torch.Tensor) -> None:
+        """The storage's own begin: the pool and the layers that size by this step's budgets learn them (static
+        windows, whose budgets may live on the device, never size by them)."""
+        if isinstance(budgets, torch.Tensor):
+            return
+        if self.pool is not None:
+            self.pool.begin_step(budgets, self._step_tokens, self.budgets.budget, self.budgets.moving)
+        for layer, budget in zip(self.layers, budgets):
+            layer.begin_step(budget, self._step_tokens)
+
+    def _build_bounded_storage(self, step_tokens: int, frames_per_step: int) -> None:
+        """On a bounded stream's first frame: every layer's largest size (the largest budget plus one step) and its
+        storage strategy."""
+        capacity = reservation(self.budgets.max_layer_budget(), step_tokens)
+        self.use_bounded_storage([capacity] * len(self.layers), self.budgets.min_layer_budget())
         self.camera.reserve(self.camera_layer_budget, frames_per_step, self.static_shapes)
+
+    def use_bounded_storage(
+        self, reservations: list[int], min_budget: int, pool_members: list[int] | None = None
+    ) -> None:
+        """Choose the global layers' storage (a new stream's first frame, or a restored session): static windows of
+        ``reservations[l]`` slots with static shapes, else segments of one shared pool for the ``pool_members``
+        (default all) and growing buffers capped at their reservation for the others."""
+        if self.static_shapes:
+            self.pool = None
+            self.layers[:] = [StaticWindowLayer(capacity, min_budget) for capacity in reservations]
+            return
+        pool = self.pool = SharedKVPool(len(self.layers))
+        members = range(len(self.layers)) if pool_members is None else pool_members
+        self.layers[:] = [
+            PooledLayer(pool, index, capacity, min_budget) if index in members else GrowingLayer(capacity, min_budget)
+            for index, capacity in enumerate(reservations)
+        ]
+        for index in range(len(self.layers)):
+            if index not in members:
+                pool.exclude(index)
+
+    def _leave_pool(self, layer_idx: int) -> StreamCacheLayer:
+        """The layer's block runs on another device than the pool (a device_map): from its first update on it keeps
+        growing buffers of its own, capped at its reservation (the free room it had flows to its neighbours)."""
+        layer, pool = self.layers[layer_idx], self.pool
+        assert pool is not None
+        pool.exclude(layer_idx)
+        own = self.layers[layer_idx] = GrowingLayer(layer.reserve_tokens, layer.min_budget)
+        return own
 
     def update(
         self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int, *args: Any, **kwargs: Any
@@ -219,14 +256,14 @@ class StreamVGGTCache(Cache):
             raise RuntimeError("StreamVGGTCache.update called outside a step (the model calls begin_step first)")
         # With a device_map each layer lives with its block, so the metadata follows the keys' device.
         meta = self._step_meta.to(key_states.device)
-        return self.layers[layer_idx].update(key_states, value_states, token_meta=meta, num_frames=self._step_frames)
+        layer = self.layers[layer_idx]
+        if layer.pool is not None and not layer.is_initialized and not layer.pool.accepts(key_states):
+            layer = self._leave_pool(layer_idx)
+        return layer.update(key_states, value_states, token_meta=meta, num_frames=self._step_frames)
 
     def attention_mask(self, layer_idx: int) -> torch.Tensor | None:
         """The mask (True = attend) of the last `update` of layer ``layer_idx`` over what it returned, or `None`."""
         return self.layers[layer_idx].attention_mask()
-
-    def stored_length(self, layer_idx: int) -> int:
-        return self.layers[layer_idx].length
 
     def layer_budget(self, layer_idx: int) -> int | torch.Tensor | None:
         """This step's budget of layer ``layer_idx`` (a device tensor with static shapes and dynamic budgets)."""
@@ -323,8 +360,7 @@ class StreamVGGTCache(Cache):
         if self.compressor.bounded:
             self.camera.compress(self.camera_layer_budget, self._camera_compressor)
         for layer in self.layers:
-            if layer.count is not None:  # static shapes: the host counter is kept here, outside the compiled step
-                layer.cumulative_length += layer._step_tokens
+            layer.end_step()
         if self.pool is not None:
             self.pool.shrink_if_oversized()
         self.ranker.end_step()
@@ -355,9 +391,7 @@ class StreamVGGTCache(Cache):
         return own + pooled + self.camera.memory_bytes()
 
     def reset(self) -> None:
-        for layer in self.layers:
-            layer.reset()
-            layer.reserve_tokens = 0  # the next stream sizes its buffers for its own frames
+        self.layers[:] = [GrowingLayer() for _ in self.layers]  # the next stream sizes its storage for its own frames
         self.camera.reset()
         self.pool = None
         self.budgets.reset()
@@ -370,23 +404,18 @@ class StreamVGGTCache(Cache):
         self._step_budgets = None
         self.statistics.reset()
 
-    # -- persistence (used by StreamVGGTSession): cache_persistence.py ---------------------------------------------
+    # -- beam-search hooks of the `Cache` API (unused by streaming) -------------------------------------------------
 
-    def export_state(self) -> tuple[dict[str, torch.Tensor], dict]:
-        """The cache as tensors and JSON metadata (`cache_persistence.export_cache_state`)."""
-        return export_cache_state(self)
+    def batch_select_indices(self, indices: torch.Tensor) -> None:
+        """Keep the streams ``indices`` of every global layer (the pool's rows once, for all its members)."""
+        if self.pool is not None:
+            self.pool.select_streams(indices)
+        for layer in self.layers:
+            if layer.pool is None:
+                layer.batch_select_indices(indices)
 
-    @classmethod
-    def from_state(
-        cls,
-        config: StreamVGGTConfig,
-        cache_config: StreamCacheConfig,
-        tensors: dict[str, torch.Tensor],
-        metadata: dict,
-        device: torch.device,
-    ) -> "StreamVGGTCache":
-        """A cache restored from `export_state`'s output on ``device`` (`cache_persistence.restore_cache_state`)."""
-        return restore_cache_state(cls(config, cache_config), tensors, metadata, device)
+    def reorder_cache(self, beam_idx: torch.LongTensor) -> None:
+        self.batch_select_indices(beam_idx)
 
     def __repr__(self) -> str:
         return (

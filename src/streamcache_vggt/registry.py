@@ -42,10 +42,6 @@ class Registry:
         if name not in self._entries:
             raise ValueError(f"Invalid value for `{field}`: {name!r}; known: {self.names()}")
 
-    def build(self, name: str, **kwargs: Any) -> Any:
-        """``get(name)(**kwargs)``."""
-        return self.get(name)(**kwargs)
-
     def from_cache_config(self, name: str, cache_config: Any, *args: Any) -> Any:
         """The policy registered as ``name``, built by its own ``from_cache_config(cache_config, *args)``."""
         return self.get(name).from_cache_config(cache_config, *args)

@@ -1,21 +1,35 @@
-"""Checks of a saved session's metadata against its tensors and the model, before any of it is restored.
+"""Checks of a saved session file before any of it is restored: format, checksum, and every number it claims.
 
-A session file (`StreamVGGTSession.save`) is JSON metadata beside tensors; the checksum covers the tensors only, so
-the metadata can be edited by hand and still pass it. Every field that steers the restored stream is checked here:
-the frame counter (``frames_seen``: new frames' positions and the anchors' ages) against what the layers have stored,
-the tokens per frame against the frame size and the model, the stream count and each layer's length against the
-tensors. A field that does not fit is a ``ValueError`` naming the file and the field, as `StreamVGGTSession.load`
-documents; nothing of the file is restored before.
+A session file (`StreamVGGTSession.save`) is JSON metadata beside tensors. Its format version is checked first (a
+file of another format is refused in one line naming both formats), then a CRC-32 over the tensors *and* the
+metadata (`session_checksum`: an edited budget, capacity or counter is detected as an edit). A file that passes the
+checksum is still data, never trusted: every field that steers the restored stream or sizes a buffer is checked here
+against the model, the cache settings saved with it and the tensors actually in the file — the frame counter against
+what the layers stored, the tokens per frame against the frame size, each layer's length against its tensors and its
+budget, every capacity and reservation against what the sizing rules (`cache_sizing`) could ever have reserved for
+that budget, the pool's layout against its capacity. A field that does not fit is a ``ValueError`` naming the file and
+the field, before any buffer is made (`tests/test_session_sizes.py` runs crafted files under a capped address space).
 """
 
 from __future__ import annotations
 
+import json
+import zlib
 from typing import TYPE_CHECKING, Any
 
-if TYPE_CHECKING:
-    import torch
+import torch
 
+from .cache_budget import BUDGET_ALLOCATORS
+from .cache_policies import compressor_bounds_the_cache
+from .cache_sizing import grown_capacity, pool_capacity_bound, reservation
+from .configuration_streamvggt import DEFAULT_CAMERA_FRAMES, StreamCacheConfig
+
+if TYPE_CHECKING:
     from .configuration_streamvggt import StreamVGGTConfig
+
+#: The session file format this version writes and reads (2: the checksum covers the metadata; the shared pool's
+#: layout is part of every eager bounded session).
+SESSION_FORMAT_VERSION = 2
 
 
 def inconsistent(path: str, error: BaseException) -> ValueError:
@@ -24,6 +38,28 @@ def inconsistent(path: str, error: BaseException) -> ValueError:
         f"{path}: the session file is inconsistent ({type(error).__name__}: {error}); expected a file written by "
         "StreamVGGTSession.save for this model"
     )
+
+
+def check_format_version(path: str, metadata: dict[str, Any]) -> None:
+    """Refuse a file of another format, naming the format it has and the one this version reads."""
+    found = metadata.get("format_version")
+    if found != SESSION_FORMAT_VERSION:
+        has = "has no format version" if found is None else f"has format {found!r}"
+        raise ValueError(
+            f"{path}: the session file {has}; this version of streamcache-vggt reads session format "
+            f"{SESSION_FORMAT_VERSION} (re-create the session by streaming again)"
+        )
+
+
+def session_checksum(metadata: dict[str, Any], tensors: dict[str, torch.Tensor]) -> int:
+    """CRC-32 of the metadata (every field but the checksum itself, as canonical JSON) and of the tensor names and
+    bytes in name order (any dtype, bf16 included)."""
+    fields = {name: value for name, value in metadata.items() if name != "checksum"}
+    checksum = zlib.crc32(json.dumps(fields, sort_keys=True, separators=(",", ":")).encode("utf-8"))
+    for key in sorted(tensors):
+        data = tensors[key].detach().contiguous().cpu().reshape(-1).view(torch.uint8).numpy()
+        checksum = zlib.crc32(data.data, zlib.crc32(key.encode("utf-8"), checksum))
+    return checksum
 
 
 def check_metadata_layout(path: str, metadata: dict[str, Any]) -> None:
@@ -44,10 +80,15 @@ def _count(value: Any, name: str, lowest: int = 0) -> int:
     return value
 
 
+def _at_most(value: int, bound: int, name: str, why: str) -> None:
+    if value > bound:
+        raise ValueError(f"{name} is {value}, more than the {bound} {why}")
+
+
 def check_cache_metadata(
     path: str, metadata: dict[str, Any], tensors: dict[str, torch.Tensor], config: StreamVGGTConfig
 ) -> None:
-    """Every field of ``metadata["cache"]`` against the tensors and ``config``.
+    """Every field of ``metadata["cache"]`` against the tensors, the saved cache settings and ``config``.
 
     Raises
     ------
@@ -56,12 +97,16 @@ def check_cache_metadata(
         ``KeyError``).
     """
     try:
-        _check_cache(metadata["cache"], tensors, config)
+        cache_config = StreamCacheConfig.from_options(metadata["cache_config"])
+        _check_cache(metadata["cache"], tensors, config, cache_config)
+        _check_sizes(metadata["cache"], cache_config, config)
     except (KeyError, IndexError, TypeError, ValueError) as error:
         raise inconsistent(path, error) from error
 
 
-def _check_cache(cache: dict[str, Any], tensors: dict[str, torch.Tensor], config: StreamVGGTConfig) -> None:
+def _check_cache(
+    cache: dict[str, Any], tensors: dict[str, torch.Tensor], config: StreamVGGTConfig, cache_config: StreamCacheConfig
+) -> None:
     frames_seen = _count(cache["frames_seen"], "cache frames_seen")
     frame_size, tokens_per_frame, num_streams = cache["frame_size"], cache["tokens_per_frame"], cache["num_streams"]
     layers = cache["layers"]
@@ -71,6 +116,8 @@ def _check_cache(cache: dict[str, Any], tensors: dict[str, torch.Tensor], config
     if frames_seen == 0:
         if frame_size is not None or tokens_per_frame is not None or num_streams is not None:
             raise ValueError("cache frames_seen is 0 but the cache has a frame size, tokens per frame or streams")
+        if any(name.startswith(("global.", "camera.")) for name in tensors):
+            raise ValueError("cache frames_seen is 0 but the file holds cached tokens")
         return
     if not (isinstance(frame_size, list) and len(frame_size) == 2):
         raise ValueError(f"cache frame_size is {frame_size!r}, expected [height, width]")
@@ -90,15 +137,17 @@ def _check_cache(cache: dict[str, Any], tensors: dict[str, torch.Tensor], config
                 f"cache frames_seen is {frames_seen}, but {name} was given {cumulative} tokens, i.e. "
                 f"{cumulative / tokens_per_frame:g} frames of {tokens_per_frame} tokens"
             )
-        _check_stored(layer, f"global.{index}", tensors, name, frames_seen, num_streams, config)
+        _check_stored(layer, f"global.{index}", tensors, name, frames_seen, (num_streams, config.num_heads))
     if cache.get("pool") is not None:
         lengths = [_count(layer["length"], "cache layer length") for layer in layers]
         pool = cache["pool"]
-        members = pool.get("members", list(range(len(layers)))) if isinstance(pool, dict) else list(range(len(layers)))
+        members = pool.get("members") if isinstance(pool, dict) else None
         if not isinstance(members, list) or not members or not all(m in range(len(layers)) for m in members):
             raise ValueError(f"cache pool members are {members!r}, expected a list of global layer indices")
         _check_pool_layout(pool, [length if i in members else 0 for i, length in enumerate(lengths)])
-    _check_stored(cache["camera"], "camera", tensors, "cache camera layer", frames_seen, None, config)
+    caches, _ = _camera_caches(config, cache_config.camera_cache_mode)  # one row per camera cache and stream
+    rows_and_heads = (caches * num_streams, config.camera_num_heads)
+    _check_stored(cache["camera"], "camera", tensors, "cache camera layer", frames_seen, rows_and_heads)
 
 
 def _check_pool_layout(pool: Any, lengths: list[int]) -> None:
@@ -125,12 +174,13 @@ def _check_stored(
     tensors: dict[str, torch.Tensor],
     name: str,
     frames_seen: int,
-    num_streams: int | None,
-    config: StreamVGGTConfig,
+    rows_and_heads: tuple[int, int] | None,
 ) -> None:
     """A layer's length and capacity against its tensors; its stored frames against the frame counter."""
     length = _count(layer["length"], f"{name} length")
     capacity = _count(layer["capacity"], f"{name} capacity")
+    _count(layer["reserve_tokens"], f"{name} reserve_tokens")
+    _count(layer["min_budget"], f"{name} min_budget")
     if length > capacity:
         raise ValueError(f"{name} length {length} exceeds its capacity {capacity}")
     keys = tensors.get(f"{prefix}.keys")
@@ -140,14 +190,85 @@ def _check_stored(
         return
     if keys.dim() != 4 or keys.shape[2] != length:
         raise ValueError(f"{name} length is {length}, but {prefix}.keys has shape {list(keys.shape)}")
-    if num_streams is not None and tuple(keys.shape[:2]) != (num_streams, config.num_heads):
+    if rows_and_heads is not None and tuple(keys.shape[:2]) != rows_and_heads:
         raise ValueError(
-            f"cache num_streams is {num_streams} and the model has {config.num_heads} heads, but {prefix}.keys has "
-            f"shape {list(keys.shape)}"
+            f"cache num_streams is {rows_and_heads[0]} and the model has {rows_and_heads[1]} heads, but {prefix}.keys "
+            f"has shape {list(keys.shape)}"
         )
-    frames = tensors.get(f"{prefix}.meta.frame")
-    if frames is not None and frames.numel() and int(frames.max()) >= frames_seen:
+    for field in ("values", "meta.frame", "meta.token", "meta.mass", "meta.merged", "meta.protected"):
+        tensor = tensors.get(f"{prefix}.{field}")
+        expected = list(keys.shape) if field == "values" else [keys.shape[0], length]
+        if tensor is None or list(tensor.shape) != expected:
+            found = "missing" if tensor is None else f"of shape {list(tensor.shape)}"
+            raise ValueError(f"{name}: {prefix}.{field} is {found}, expected shape {expected}")
+    frames = tensors[f"{prefix}.meta.frame"]
+    if frames.numel() and int(frames.max()) >= frames_seen:
         raise ValueError(f"cache frames_seen is {frames_seen}, but {name} stores tokens of frame {int(frames.max())}")
 
 
-__all__ = ["check_cache_metadata", "check_metadata_layout", "inconsistent"]
+def _camera_caches(config: StreamVGGTConfig, cache_mode: str | None) -> tuple[int, int]:
+    """(camera caches, entries one frame adds to each) for ``cache_mode`` (`cache_camera.StreamCameraCache`)."""
+    if cache_mode == "exact":
+        return config.camera_trunk_depth * config.camera_iterations, 1
+    return config.camera_trunk_depth, config.camera_iterations
+
+
+def _check_sizes(cache: dict[str, Any], cache_config: StreamCacheConfig, config: StreamVGGTConfig) -> None:
+    """Every capacity and reservation against the most the sizing rules could have reserved for this budget, model
+    and frame size (so that no restored buffer is larger than the uninterrupted stream's could be)."""
+    frames_seen, layers, camera = cache["frames_seen"], cache["layers"], cache["camera"]
+    caches, entries = _camera_caches(config, cache_config.camera_cache_mode)
+    if frames_seen == 0:
+        return
+    tokens_per_frame = cache["tokens_per_frame"]
+    if not compressor_bounds_the_cache(cache_config.compressor):  # unbounded: growth of what is stored only
+        for index, layer in enumerate([*layers, camera]):
+            name = f"cache layer {index}" if index < len(layers) else "cache camera layer"
+            _at_most(layer["reserve_tokens"], 0, f"{name} reserve_tokens", "an unbounded cache reserves")
+            _at_most(layer["capacity"], grown_capacity(layer["length"], layer["length"]), f"{name} capacity",
+                     f"slots growth gives {layer['length']} stored tokens")
+        return
+    height, width = cache["frame_size"]
+    grid = (height // config.patch_size, width // config.patch_size)
+    allocator = BUDGET_ALLOCATORS.from_cache_config(cache_config.budget_allocation, cache_config, config.depth)
+    allocator.configure(tokens_per_frame, grid)  # the budget must hold this stream (a configuration error if not)
+    largest = allocator.max_layer_budget()
+    if layers and cache.get("budgets", {}).get("floor") != allocator.floor:
+        raise ValueError(f"cache budgets floor is {cache['budgets'].get('floor')!r}, but budget {allocator.budget} "
+                         f"for {tokens_per_frame}-token frames gives {allocator.floor}")
+    # A step has at most every frame seen so far: the largest step the stream can have taken.
+    most_step = frames_seen * tokens_per_frame
+    most_reserved = reservation(largest, most_step)
+    pool = cache.get("pool")
+    members = pool["members"] if pool is not None else []
+    for index, layer in enumerate(layers):
+        name = f"cache layer {index}"
+        _at_most(layer["length"], largest, f"{name} length", "tokens its largest budget keeps")
+        _at_most(layer["reserve_tokens"], most_reserved, f"{name} reserve_tokens",
+                 f"slots a layer reserves (largest budget {largest} + {frames_seen} frames)")
+        if index not in members:  # buffers of its own: never beyond the reservation
+            _at_most(layer["capacity"], max(layer["reserve_tokens"], layer["length"]), f"{name} capacity",
+                     "slots it reserved")
+    if pool is not None:
+        bound = pool_capacity_bound(allocator.budget, largest, len(members), most_step, allocator.moving)
+        _at_most(pool["capacity"], bound, "cache pool capacity", f"slots the shared pool can hold for budget "
+                 f"{allocator.budget}")
+        for index in members:
+            _at_most(layers[index]["capacity"], pool["capacity"], f"cache layer {index} capacity", "pool slots")
+    camera_budget = (DEFAULT_CAMERA_FRAMES * entries if cache_config.camera_budget is None
+                     else cache_config.camera_budget // caches)
+    _at_most(camera["length"], camera_budget, "cache camera layer length", "entries the camera budget keeps")
+    _at_most(camera["reserve_tokens"], camera_budget + entries * frames_seen, "cache camera layer reserve_tokens",
+             f"entries a camera cache reserves (budget {camera_budget} + {frames_seen} frames)")
+    _at_most(camera["capacity"], max(camera["reserve_tokens"], camera["length"]), "cache camera layer capacity",
+             "entries it reserved")
+
+
+__all__ = [
+    "SESSION_FORMAT_VERSION",
+    "check_cache_metadata",
+    "check_format_version",
+    "check_metadata_layout",
+    "inconsistent",
+    "session_checksum",
+]

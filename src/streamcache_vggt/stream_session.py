@@ -7,7 +7,8 @@ inference session. A session can be saved to a single safetensors file (tensors 
 and resumed later: a resumed stream continues bit-identically to an uninterrupted one.
 
 A saved session carries the signature of the model that filled its cache (`model_signature`: the config fields
-that shape cached keys and values, and their dtype) and a checksum of its tensors. Loading it for a model with
+that shape cached keys and values, and their dtype), a format version and a checksum of its tensors and metadata
+(`session_checks`). Loading it for a model with
 another signature, or loading a truncated, garbled or corrupt file, raises a `ValueError` naming the file (and the
 differing fields), instead of streaming on with a cache that does not fit.
 """
@@ -17,15 +18,22 @@ from __future__ import annotations
 import json
 import logging
 import os
-import zlib
 from typing import TYPE_CHECKING, Any
 
 import torch
 
 from .cache_anchors import AnchorPolicy, AnchorState
+from .cache_persistence import export_cache_state, restore_cache_state
 from .cache_streamvggt import StreamVGGTCache
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
-from .session_checks import check_cache_metadata, check_metadata_layout, inconsistent
+from .session_checks import (
+    SESSION_FORMAT_VERSION,
+    check_cache_metadata,
+    check_format_version,
+    check_metadata_layout,
+    inconsistent,
+    session_checksum,
+)
 
 if TYPE_CHECKING:
     from .modeling_streamvggt import StreamVGGTModel
@@ -33,8 +41,6 @@ if TYPE_CHECKING:
     from .track_streaming import StreamingTracker
 
 logger = logging.getLogger(__name__)
-
-SESSION_FORMAT_VERSION = 1
 
 DYNAMIC_COMPILE_WARNING = (
     "compile=True with budget_allocation='dynamic': static shapes size every layer for its largest possible share of "
@@ -87,15 +93,6 @@ def model_signature(
         "camera_cache_mode": camera_cache_mode,
         "dtype": None if dtype is None else str(dtype).removeprefix("torch."),
     }
-
-
-def _tensors_checksum(tensors: dict[str, torch.Tensor]) -> int:
-    """CRC-32 of the tensor names and bytes, in name order (any dtype, bf16 included)."""
-    checksum = 0
-    for key in sorted(tensors):
-        data = tensors[key].detach().contiguous().cpu().reshape(-1).view(torch.uint8).numpy()
-        checksum = zlib.crc32(data.data, zlib.crc32(key.encode("utf-8"), checksum))
-    return checksum
 
 
 class StreamVGGTSession:
@@ -200,11 +197,12 @@ class StreamVGGTSession:
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the session to one ``.safetensors`` file (tensors + JSON metadata in its header).
 
-        The metadata holds the session's `signature` and a CRC-32 of the tensors, both checked by `load`.
+        The metadata holds the session's `signature` and a CRC-32 of the tensors and the rest of the metadata, both
+        checked by `load`.
         """
         from safetensors.torch import save_file
 
-        tensors, cache_meta = self.cache.export_state()
+        tensors, cache_meta = export_cache_state(self.cache)
         if self.anchor_state is not None:
             tensors.update({k: v.contiguous().cpu() for k, v in self.anchor_state.to_dict().items()})
         tracker_meta = None
@@ -218,8 +216,8 @@ class StreamVGGTSession:
             "tracker": tracker_meta,
             "model_type": self.config.model_type,
             "model_signature": self.signature(),
-            "checksum": {"crc32": _tensors_checksum(tensors)},
         }
+        metadata["checksum"] = {"crc32": session_checksum(metadata, tensors)}
         save_file(tensors, os.fspath(path), metadata={"streamvggt_session": json.dumps(metadata)})
 
     @classmethod
@@ -253,8 +251,6 @@ class StreamVGGTSession:
         if not os.path.isfile(path):
             raise FileNotFoundError(f"Session file {path!r} does not exist.")
         metadata, tensors = _read_session_file(path)
-        if metadata.get("format_version") != SESSION_FORMAT_VERSION:
-            raise ValueError(f"{path}: unsupported session format {metadata.get('format_version')}")
         check_metadata_layout(path, metadata)
         expected_dtype = dtype if dtype is not None else getattr(model, "dtype", None)
         _check_signature(path, metadata, model.config, expected_dtype)
@@ -269,8 +265,8 @@ class StreamVGGTSession:
 
     @staticmethod
     def saved_signature(path: str | os.PathLike) -> dict[str, Any] | None:
-        """The `model_signature` stored in a session file (``None`` for files saved before signatures existed);
-        reads the header only. Raises a `ValueError` naming the file when it is not a readable session."""
+        """The `model_signature` stored in a session file; reads the header only. Raises a `ValueError` naming
+        the file when it is not a readable session."""
         metadata, _ = _read_session_file(os.fspath(path), with_tensors=False)
         return metadata.get("model_signature")
 
@@ -278,7 +274,7 @@ class StreamVGGTSession:
     def _from_saved(cls, path: str, metadata: dict, tensors: dict, model, device) -> "StreamVGGTSession":
         cache_config = StreamCacheConfig.from_options(metadata["cache_config"])
         target = torch.device(device) if device is not None else next(model.parameters()).device
-        cache = StreamVGGTCache.from_state(model.config, cache_config, tensors, metadata["cache"], target)
+        cache = restore_cache_state(model.config, cache_config, tensors, metadata["cache"], target)
         session = cls(model.config, cache=cache, device=target)
         if metadata.get("tracker") is not None:
             if model.track_head is None:
@@ -312,11 +308,13 @@ def _read_session_file(path: str, with_tensors: bool = True) -> tuple[dict, dict
         ) from error
     if not isinstance(metadata, dict):
         raise ValueError(f"{path}: the session metadata is not a JSON object; the file is garbled")
+    check_format_version(path, metadata)
     checksum = metadata.get("checksum")
-    if with_tensors and isinstance(checksum, dict) and checksum.get("crc32") != _tensors_checksum(tensors):
+    valid = isinstance(checksum, dict) and checksum.get("crc32") == session_checksum(metadata, tensors)
+    if with_tensors and not valid:
         raise ValueError(
-            f"{path}: the tensor data does not match the checksum saved with it; the file is corrupt (re-save the "
-            "session)"
+            f"{path}: the tensor data or metadata does not match the checksum saved with it; the file is corrupt or "
+            "was edited (re-save the session)"
         )
     return metadata, tensors
 
@@ -324,8 +322,6 @@ def _read_session_file(path: str, with_tensors: bool = True) -> tuple[dict, dict
 def _check_signature(path: str, metadata: dict, config: StreamVGGTConfig, dtype: torch.dtype | None) -> None:
     """Refuse a session saved for another model, naming every differing field (session value vs model value)."""
     saved = metadata.get("model_signature")
-    if saved is None:  # written before signatures existed: the cache import still checks the layer count
-        return
     if not isinstance(saved, dict):
         raise ValueError(f"{path}: the session's model signature is garbled (not a JSON object)")
     cache_meta = metadata.get("cache") or {}
