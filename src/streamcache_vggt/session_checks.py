@@ -241,11 +241,24 @@ def _check_sizes(cache: dict[str, Any], cache_config: StreamCacheConfig, config:
     most_reserved = reservation(largest, most_step)
     pool = cache.get("pool")
     members = pool["members"] if pool is not None else []
+    smallest = allocator.min_layer_budget()
     for index, layer in enumerate(layers):
         name = f"cache layer {index}"
+        reserved = layer["reserve_tokens"]
         _at_most(layer["length"], largest, f"{name} length", "tokens its largest budget keeps")
-        _at_most(layer["reserve_tokens"], most_reserved, f"{name} reserve_tokens",
+        _at_most(reserved, most_reserved, f"{name} reserve_tokens",
                  f"slots a layer reserves (largest budget {largest} + {frames_seen} frames)")
+        # The first frame reserved the largest budget plus that step's frames (only a layer with buffers of its
+        # own grows its reservation for a longer step): a budget edited after the fact does not give it.
+        kept_first = index in members or pool is None
+        if reserved < largest + tokens_per_frame or (kept_first and (reserved - largest) % tokens_per_frame):
+            raise ValueError(
+                f"{name} reserve_tokens is {reserved}, but budget {allocator.budget} reserves its largest layer "
+                f"budget {largest} plus whole {tokens_per_frame}-token frames"
+            )
+        if layer["min_budget"] != smallest:
+            raise ValueError(f"{name} min_budget is {layer['min_budget']!r}, but budget {allocator.budget} gives "
+                             f"{smallest}")
         if index not in members:  # buffers of its own: never beyond the reservation
             _at_most(layer["capacity"], max(layer["reserve_tokens"], layer["length"]), f"{name} capacity",
                      "slots it reserved")
@@ -258,6 +271,11 @@ def _check_sizes(cache: dict[str, Any], cache_config: StreamCacheConfig, config:
     camera_budget = (DEFAULT_CAMERA_FRAMES * entries if cache_config.camera_budget is None
                      else cache_config.camera_budget // caches)
     _at_most(camera["length"], camera_budget, "cache camera layer length", "entries the camera budget keeps")
+    if camera["reserve_tokens"] < camera_budget + entries or camera["min_budget"] != camera_budget:
+        raise ValueError(
+            f"cache camera layer reserve_tokens {camera['reserve_tokens']} and min_budget {camera['min_budget']!r} "
+            f"do not fit camera budget {camera_budget} per cache (reserved: it plus one frame of {entries} entries)"
+        )
     _at_most(camera["reserve_tokens"], camera_budget + entries * frames_seen, "cache camera layer reserve_tokens",
              f"entries a camera cache reserves (budget {camera_budget} + {frames_seen} frames)")
     _at_most(camera["capacity"], max(camera["reserve_tokens"], camera["length"]), "cache camera layer capacity",

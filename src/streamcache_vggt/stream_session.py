@@ -323,7 +323,9 @@ def _check_signature(path: str, metadata: dict, config: StreamVGGTConfig, dtype:
     """Refuse a session saved for another model, naming every differing field (session value vs model value)."""
     saved = metadata.get("model_signature")
     if not isinstance(saved, dict):
-        raise ValueError(f"{path}: the session's model signature is garbled (not a JSON object)")
+        what = "is missing" if saved is None else "is garbled (not a JSON object)"
+        raise ValueError(f"{path}: the session's model signature {what}; expected a file written by "
+                         "StreamVGGTSession.save")
     cache_meta = metadata.get("cache") or {}
     frame_size = cache_meta.get("frame_size")
     camera_mode = str((metadata.get("cache_config") or {}).get("camera_cache_mode", saved.get("camera_cache_mode")))
