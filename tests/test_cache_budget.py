@@ -180,3 +180,56 @@ def test_an_impossible_camera_budget_raises_with_the_numbers(tiny_model, fixture
 def test_no_budget_check_for_the_unbounded_cache(tiny_model, fixture_inputs):
     output = next(tiny_model.stream([fixture_inputs["images"][:, 0]], compressor="none", budget=1, camera_budget=1))
     assert output.cache.stored_tokens() == [P] * L
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# a new allocator is one registered class: this file alone adds one and streams with it (issue 28 item 2)
+# ------------------------------------------------------------------------------------------------------------------
+
+
+class RampBudgetAllocator(BudgetAllocator):
+    """Layer ``l`` keeps its floor plus ``(l + 1) / (1 + ... + L)`` of the spare: deeper layers keep more."""
+
+    moving = False  # fixed budgets: the storage keeps no slack for them
+
+    def split(self, floor: int) -> list[int]:
+        spare, weights = self.budget - self.num_layers * floor, self.num_layers * (self.num_layers + 1) // 2
+        return [floor + spare * (layer + 1) // weights for layer in range(self.num_layers)]
+
+    def max_layer_budget(self) -> int:
+        return self.split(self._configured_floor())[-1]
+
+    def min_layer_budget(self) -> int:
+        return self.split(self._configured_floor())[0]
+
+
+@pytest.fixture
+def ramp(monkeypatch):
+    """"ramp" registered for one test (and gone after it, so the built-in names elsewhere stay the built-in ones)."""
+    monkeypatch.setitem(BUDGET_ALLOCATORS._entries, "ramp", RampBudgetAllocator)
+
+
+@pytest.mark.parametrize("static", [False, True])
+def test_an_allocator_registered_here_alone_bounds_a_stream(tiny_model, ramp, static):
+    """Budget 4 x 4 x 17 = 272, floor 17 + 2 + 17 = 36 (one anchor of 2 tokens): the spare 128 splits 1:2:3:4, so the
+    layers keep 36 + 12, + 25, + 38, + 51 = 48, 61, 74, 87 tokens. Eager: one shared pool holding them within its
+    limit budget + P = 289 slots (fixed budgets: no slack; a step that does not fit the view detours); static shapes:
+    a window of the largest budget + P = 104 slots per layer."""
+    from default_compressors import synthetic_stream
+
+    budgets = [48, 61, 74, 87]
+    session = tiny_model.new_session(compressor="evict", budget=L * 4 * P, budget_allocation="ramp", anchor_max=1,
+                                     camera_budget=NUM_CAMERA_CACHES * 6)
+    session.cache.static_shapes = static  # what compile=True selects, here without compiling
+    assert isinstance(session.cache.budgets, RampBudgetAllocator)
+    images = synthetic_stream(10, seed=0)
+    with torch.no_grad():
+        for t, output in enumerate(tiny_model.stream([images[:, i] for i in range(images.shape[1])], session=session)):
+            cache = output.cache
+            assert [stats.budget for stats in cache.last_stats] == budgets
+            assert cache.stored_tokens() == [min((t + 1) * P, budget) for budget in budgets], t
+            assert torch.isfinite(output.depth).all()
+    if static:
+        assert cache.pool is None and cache.capacity_tokens() == [87 + P] * L
+    else:
+        assert cache.pool is not None and sum(budgets) <= cache.pool.capacity <= L * 4 * P + P
