@@ -1,7 +1,7 @@
 """The invariants of docs/design/cache.md §10, each pinned by a test, on the fixture model.
 
-Every invariant runs on two streams of the fixture model (frames 42x56, P = 17 tokens per frame, 4 global layers,
-4 x 4 camera caches):
+Every invariant runs on two streams of the fixture model (`cache_streams.py`: frames 42x56, P = 17 tokens per frame,
+4 global layers, 4 x 4 camera caches):
 
 * ``fixture``: the fixture's three frames played forward and back (0, 1, 2, 1, 0), so that compression at frames 2
   and 3 changes what frames 3 and 4 attend to (with only three frames the first compression would happen at the
@@ -19,99 +19,32 @@ here (`test_memory_stops_growing_once_the_budget_is_reached`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import pytest
 import torch
 import torch.nn.functional as F
-from default_compressors import (
-    NUM_CAMERA_CACHES,
-    NUM_GLOBAL_LAYERS,
-    TOKENS_PER_FRAME,
-    layer_floor,
-    synthetic_stream,
+from cache_streams import (
+    RAW_OUTPUTS,
+    L,
+    P,
+    StreamCase,
+    StreamRun,
+    assert_caches_equal,
+    assert_outputs_equal,
+    cache_differs,
+    cached_run,
+    fixture_case,
+    max_diff,
+    outputs_differ,
+    run_stream,
+    synthetic_case,
 )
+from default_compressors import NUM_CAMERA_CACHES
 
 from streamcache_vggt.cache_layer_growing import GrowingLayer
 from streamcache_vggt.cache_layers import StreamCacheLayer
 from streamcache_vggt.cache_token_meta import TokenMeta
 from streamcache_vggt.compress_base import EVICTED, MERGED, PROTECTED, RETAINED, merge_into_targets
-from streamcache_vggt.stream_loop import resolve_cache_config
-
-P = TOKENS_PER_FRAME
-L = NUM_GLOBAL_LAYERS
-OUTPUT_NAMES = (
-    "pose_enc",
-    "pose_enc_list",
-    "extrinsics",
-    "intrinsics",
-    "depth",
-    "depth_conf",
-    "world_points",
-    "world_points_conf",
-)
-# Raw network outputs compared with a tolerance between a batch of two and a single stream. `intrinsics` and
-# `extrinsics` are closed-form functions of `pose_enc` (the focal length is W / (2 tan(FoV / 2)), badly conditioned
-# for the tiny random model's small FoVs), so comparing `pose_enc` covers them.
-RAW_OUTPUTS = ("pose_enc", "pose_enc_list", "depth", "depth_conf", "world_points", "world_points_conf")
-SYNTHETIC_FRAMES = 30
-
-
-# ------------------------------------------------------------------------------------------------------------------
-# Streams and their budgets
-# ------------------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class StreamCase:
-    name: str
-    images: torch.Tensor  # [1, S, 3, 42, 56]
-    other: torch.Tensor  # a second, different stream of the same length (batch independence)
-    anchors: dict  # anchor settings of every run on this stream
-    tight: dict  # tiny budgets: every compressor works at (almost) every frame
-
-    @property
-    def frames(self) -> int:
-        return self.images.shape[1]
-
-    @property
-    def floor(self) -> int:
-        return layer_floor(self.anchors["anchor_max"])
-
-    def everything(self) -> dict:
-        """Budgets holding every token the stream will ever produce (global layers and camera caches)."""
-        return {"budget": L * self.frames * P, "camera_budget": NUM_CAMERA_CACHES * self.frames, **self.anchors}
-
-    def tight_options(self, **options) -> dict:
-        return {**self.tight, **self.anchors, **options}
-
-
-def _fixture_case(fixture_inputs) -> StreamCase:
-    images = fixture_inputs["images"][:, [0, 1, 2, 1, 0]].contiguous()
-    anchors = {"anchor_max": 0}
-    floor = layer_floor(0)  # 34 = frame 0 + one frame
-    return StreamCase(
-        name="fixture",
-        images=images,
-        other=images.flip(-1).roll(1, dims=1).contiguous(),
-        anchors=anchors,
-        # B_l = 36 (uniform) / 34 + dynamic share of 8 spare tokens; 3 entries per camera cache (53 // 16).
-        tight={"budget": L * floor + 8, "camera_budget": NUM_CAMERA_CACHES * 3 + 5},
-    )
-
-
-def _synthetic_case() -> StreamCase:
-    anchors = {"anchor_max": 2, "anchor_min_interval": 4}
-    floor = layer_floor(2)  # 38 = frame 0 + 2 anchors x 2 tokens + one frame
-    return StreamCase(
-        name="synthetic",
-        images=synthetic_stream(SYNTHETIC_FRAMES, seed=0),
-        other=synthetic_stream(SYNTHETIC_FRAMES, seed=1, step=(0, 3)),
-        anchors=anchors,
-        # uniform B_l = 57 (about 3.4 frames); 6 entries per camera cache (103 // 16).
-        tight={"budget": L * (floor + P) + 10, "camera_budget": NUM_CAMERA_CACHES * 6 + 7},
-    )
-
 
 pytestmark = pytest.mark.usefixtures("single_thread")  # conftest: one intra-op thread
 
@@ -119,148 +52,7 @@ pytestmark = pytest.mark.usefixtures("single_thread")  # conftest: one intra-op 
 # The synthetic case is a 30-frame stream: its tests carry the declared `slow` marker (they still run by default).
 @pytest.fixture(scope="module", params=["fixture", pytest.param("synthetic", marks=pytest.mark.slow)])
 def case(request, fixture_inputs) -> StreamCase:
-    return _fixture_case(fixture_inputs) if request.param == "fixture" else _synthetic_case()
-
-
-# ------------------------------------------------------------------------------------------------------------------
-# Running a stream and recording the cache after every frame
-# ------------------------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class FrameRecord:
-    """The cache right after one frame."""
-
-    frames_seen: int
-    seq_length: int
-    stored: list[int]
-    budgets: list[int | None]
-    stats: list  # LayerStats per global layer
-    protected: list[int]  # protected stored tokens per layer (summed over streams)
-    camera_stored: list[int]
-    memory: int
-    frame0: list[list[dict]]  # [layer][stream] -> frame-0 slots sorted by token index
-    camera_frame0: list[list[dict]]
-
-
-@dataclass
-class StreamRun:
-    outputs: list[dict[str, torch.Tensor]]
-    records: list[FrameRecord]
-    cache: object
-    options: dict = field(default_factory=dict)
-
-
-def frame0_contents(layer: StreamCacheLayer) -> list[dict]:
-    """Per stream (row): the slots of frame 0 (found via meta.frame == 0), ordered by their token index."""
-    stored, meta = layer.length, layer.meta
-    is_frame0 = meta.frame[:, :stored] == 0
-    count = int(is_frame0[0].sum())
-    assert bool((is_frame0.sum(-1) == count).all()), "streams hold different numbers of frame-0 tokens"
-    # frame-0 slots first, by token index; every other slot sorts after them
-    order = torch.where(is_frame0, meta.token[:, :stored], stored + meta.token.new_tensor(10**6))
-    slots = order.argsort(dim=-1, stable=True)[:, :count]  # [B, count]
-    rows = torch.arange(slots.shape[0]).unsqueeze(1)
-    gathered = {
-        "token": meta.token[rows, slots],
-        "keys": layer.keys[rows, :, slots],  # [B, count, H, D]
-        "values": layer.values[rows, :, slots],
-        "mass": meta.mass[rows, slots],
-        "merged": meta.merged[rows, slots],
-        "protected": meta.protected[rows, slots],
-    }
-    return [{name: tensor[b].clone() for name, tensor in gathered.items()} for b in range(slots.shape[0])]
-
-
-def record(cache) -> FrameRecord:
-    return FrameRecord(
-        frames_seen=cache.frames_seen,
-        seq_length=cache.get_seq_length(),
-        stored=cache.stored_tokens(),
-        budgets=[stats.budget for stats in cache.last_stats],
-        stats=list(cache.last_stats),
-        protected=[int(layer.meta.protected[:, : layer.length].sum()) for layer in cache.layers],
-        camera_stored=cache.camera.stored_tokens(),
-        memory=cache.memory_bytes(),
-        frame0=[frame0_contents(layer) for layer in cache.layers],
-        camera_frame0=[frame0_contents(cache.camera.storage)],  # rows: cache c of stream b is row c * B + b
-    )
-
-
-def snapshot(output) -> dict[str, torch.Tensor]:
-    values = {}
-    for name in OUTPUT_NAMES:
-        value = getattr(output, name)
-        values[name] = torch.stack(list(value)) if isinstance(value, (list, tuple)) else value.clone()
-    return values
-
-
-def run_stream(model, images: torch.Tensor, session=None, **options) -> StreamRun:
-    session = session if session is not None else model.new_session(**options)
-    frames = [images[:, t] for t in range(images.shape[1])]
-    outputs, records = [], []
-    for output in model.stream(frames, session=session):
-        outputs.append(snapshot(output))
-        records.append(record(output.cache))
-    return StreamRun(outputs=outputs, records=records, cache=session.cache, options=options)
-
-
-_RUNS: dict = {}
-
-
-def cached_run(model, case: StreamCase, which: str = "images", **options) -> StreamRun:
-    """`run_stream`, memoised per (stream, resolved cache config): several invariants read the same run."""
-    resolved = resolve_cache_config(model.config.cache_config, **options).to_dict()
-    key = (case.name, which, tuple(sorted((k, repr(v)) for k, v in resolved.items())))
-    if key not in _RUNS:
-        _RUNS[key] = run_stream(model, getattr(case, which), **options)
-    return _RUNS[key]
-
-
-def assert_outputs_equal(mine: StreamRun, reference: StreamRun, label: str) -> None:
-    assert len(mine.outputs) == len(reference.outputs)
-    for t, (a, b) in enumerate(zip(mine.outputs, reference.outputs)):
-        for name in OUTPUT_NAMES:
-            if not torch.equal(a[name], b[name]):
-                diff = _max_diff(a[name], b[name]) if a[name].shape == b[name].shape else "shape"
-                pytest.fail(f"{label}: frame {t} {name} differs (max abs diff {diff})")
-
-
-def _max_diff(a: torch.Tensor, b: torch.Tensor) -> float:
-    return (a.double() - b.double()).abs().max().item()
-
-
-def _layer_tensors(layer: StreamCacheLayer) -> dict[str, torch.Tensor]:
-    stored = layer.length
-    tensors = {"keys": layer.keys[:, :, :stored], "values": layer.values[:, :, :stored]}
-    tensors.update({f"meta.{name}": t[:, :stored] for name, t in layer.meta.items()})
-    return tensors
-
-
-def assert_caches_equal(mine, reference, label: str, protection: bool = True, masses: bool = True) -> None:
-    """Stored keys, values and metadata equal bit for bit (``protection=False``: except the protected flags;
-    ``masses=False``: except the masses)."""
-    assert mine.stored_tokens() == reference.stored_tokens(), label
-    assert mine.camera.stored_tokens() == reference.camera.stored_tokens(), label
-    pairs = list(zip(mine.layers, reference.layers)) + [(mine.camera.storage, reference.camera.storage)]
-    for index, (a, b) in enumerate(pairs):
-        ta, tb = _layer_tensors(a), _layer_tensors(b)
-        for name in ta:
-            if (name == "meta.protected" and not protection) or (name == "meta.mass" and not masses):
-                continue
-            assert torch.equal(ta[name], tb[name]), f"{label}: cache layer {index} {name} differs"
-
-
-def outputs_differ(a: StreamRun, b: StreamRun) -> bool:
-    return any(not torch.equal(x[n], y[n]) for x, y in zip(a.outputs, b.outputs) for n in OUTPUT_NAMES)
-
-
-def cache_differs(a, b) -> bool:
-    for la, lb in zip(a.layers, b.layers):
-        ta, tb = _layer_tensors(la), _layer_tensors(lb)
-        if any(ta[n].shape != tb[n].shape or not torch.equal(ta[n], tb[n]) for n in ta):
-            return True
-    return False
+    return fixture_case(fixture_inputs) if request.param == "fixture" else synthetic_case()
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -359,7 +151,7 @@ def test_layer_stats_account_for_every_token(tiny_model, case, compressor):
 
 @pytest.mark.slow
 def test_dynamic_allocation_actually_moves_budget_between_layers(tiny_model):
-    case = _synthetic_case()
+    case = synthetic_case()
     run = cached_run(tiny_model, case, **case.tight_options(compressor="hybrid", budget_allocation="dynamic"))
     assert any(len(set(rec.budgets)) > 1 for rec in run.records), "dynamic budgets never differed between layers"
 
@@ -403,7 +195,7 @@ def test_frame0_keys_and_values_never_change(tiny_model, case, compressor, alloc
 @pytest.mark.slow
 def test_merge_into_protected_may_change_frame0(tiny_model):
     """The exception of §10.3: with merge_into_protected, frame-0 tokens absorb merged tokens (but never leave)."""
-    case = _synthetic_case()
+    case = synthetic_case()
     run = cached_run(tiny_model, case, **case.tight_options(compressor="merge", merge_into_protected=True))
     changes = _frame0_changes(run)
     assert any("keys" in c for c in changes) and any("values" in c for c in changes)
@@ -444,7 +236,7 @@ def test_equivalent_configurations_are_bit_identical(tiny_model, case, pair):
 @pytest.mark.slow
 def test_the_equivalences_are_not_vacuous(tiny_model, fixture_inputs):
     """evict, merge and a default hybrid really differ on these streams, and lambda > 0 really changes the scores."""
-    for case in (_fixture_case(fixture_inputs), _synthetic_case()):
+    for case in (fixture_case(fixture_inputs), synthetic_case()):
         evict = cached_run(tiny_model, case, **case.tight_options(compressor="evict"))
         merge = cached_run(tiny_model, case, **case.tight_options(compressor="merge"))
         hybrid = cached_run(tiny_model, case, **case.tight_options(compressor="hybrid"))
@@ -647,7 +439,7 @@ def test_merged_tokens_are_mass_weighted_means_of_their_members(tiny_model, case
 
 def assert_close_to_scale(mine: torch.Tensor, reference: torch.Tensor, label: str, tol: float = 1e-5) -> None:
     bound = tol * max(1.0, reference.abs().max().item())
-    diff = _max_diff(mine, reference)
+    diff = max_diff(mine, reference)
     assert diff <= bound, f"{label}: max abs diff {diff:.3e} > {bound:.3e}"
 
 
@@ -679,7 +471,7 @@ BATCH_CASES = [("fixture", "evict"), ("fixture", "merge"), ("fixture", "hybrid")
     ids=["-".join(c) for c in BATCH_CASES],
 )
 def test_streams_in_a_batch_are_independent(tiny_model, fixture_inputs, stream, compressor):
-    case = _fixture_case(fixture_inputs) if stream == "fixture" else _synthetic_case()
+    case = fixture_case(fixture_inputs) if stream == "fixture" else synthetic_case()
     # Uniform budgets: the dynamic split is shared by the batch (batch-mean layer scores, design/cache.md §7), so only
     # uniform allocation makes B_l independent of the other streams.
     options = case.tight_options(compressor=compressor, budget_allocation="uniform")
@@ -691,7 +483,7 @@ def test_streams_in_a_batch_are_independent(tiny_model, fixture_inputs, stream, 
 @pytest.mark.slow
 def test_a_duplicated_stream_under_dynamic_budgets_matches_running_it_alone(tiny_model):
     """With the batch-shared dynamic split, two copies of one stream must still each equal the stream alone."""
-    case = _synthetic_case()
+    case = synthetic_case()
     options = case.tight_options(compressor="hybrid", budget_allocation="dynamic")
     pair = run_stream(tiny_model, torch.cat([case.images, case.images]), **options)
     single = cached_run(tiny_model, case, **options)
@@ -706,7 +498,7 @@ def test_a_duplicated_stream_under_dynamic_budgets_matches_running_it_alone(tiny
 @pytest.mark.slow
 @pytest.mark.parametrize("compressor", ["evict", "merge", "hybrid"])
 def test_memory_stops_growing_once_the_budget_is_reached(tiny_model, compressor):
-    case = _synthetic_case()
+    case = synthetic_case()
     options = case.tight_options(compressor=compressor, budget_allocation="uniform")
     run = cached_run(tiny_model, case, **options)
     layer_budget, camera_budget = options["budget"] // L, options["camera_budget"] // NUM_CAMERA_CACHES
@@ -734,7 +526,7 @@ def test_streams_in_a_batch_are_independent_at_the_minimum_camera_budget(tiny_mo
     diversities are mathematically equal (both are equally far from the mean of the two normalised keys), so the
     decision must not depend on float rounding that changes with the batch composition.
     """
-    case = _fixture_case(fixture_inputs)
+    case = fixture_case(fixture_inputs)
     options = case.tight_options(compressor="evict", budget_allocation="uniform", camera_budget=NUM_CAMERA_CACHES * 2)
     pair = run_stream(tiny_model, torch.cat([case.images, case.other]), **options)
     alone = [cached_run(tiny_model, case, "images", **options), cached_run(tiny_model, case, "other", **options)]

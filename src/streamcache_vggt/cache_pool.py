@@ -1,33 +1,10 @@
 """`SharedKVPool`: one buffer holding the keys, values and metadata of every global layer of an eager bounded cache.
 
-Why (issue 21): a layer attends over its stored tokens *and* the new frame before compressing back to its budget,
-so it needs ``budget_l + P`` contiguous slots while its block runs — but only one layer runs at a time. Per-layer
-buffers therefore hold ``L`` frames of room where one is ever used; the pool holds one frame of room for all layers
-(plus a little slack when the dynamic split moves budgets between layers): ``budget + P + slack`` slots in all.
-
-Layout. The layers' *segments* (runs of slots) lie in the pool in the order ``L-1, ..., 1, 0`` from left to right,
-and the pool is circular (after the end comes slot 0). A step of layer ``l`` writes its new tokens into the free
-slots right after its segment and attends over ``[stored | new]`` — a view of the pool, no copy. The compressor
-then keeps the survivors at the *end* of that region (`StreamCacheLayer.keep_slots` with suffix compaction: at most
-the tokens that left move), so the slots it freed are right after the segment of layer ``l + 1``, which runs next.
-The free frame travels from layer to layer and is back after layer 0's segment for the next frame; every segment
-moves ``P`` slots to the right per frame.
-
-Two cases take a one-layer detour (`detours`) instead of the view, never a whole-cache copy:
-
-* the region would wrap around the end of the pool (about one layer per frame);
-* the free room after the segment is shorter than the new frame (its budget rose by more than what flowed to it).
-
-The layer then works in a transient ``[stored | new]`` buffer (its stored tokens copied in, as upstream's per-frame
-``torch.cat`` does for every layer) and its survivors are written back, in up to two pieces, at the far end of the
-free space around its segment, so that all of that free space keeps flowing to the next layer. Only when even that
-does not fit — while the stream fills, or when budgets moved by more than the slack — is the pool *repacked*
-(`repacks`): reallocated with room after every segment that still grows (the amortised growth of `grown_capacity`,
-capped at ``budget + P + slack``), a copy of everything but rare: a few times while the stream fills.
-
-The tokens a layer attends to are always ``[stored | new]`` in the same order, wherever they lie in the pool, so
-where a segment sits never changes what the model computes (`tests/test_cache_pool.py` checks that layouts that
-detour, wrap and repack at different frames give the same outputs).
+The global layers' segments of an eager bounded cache, ``budget + P + slack`` slots in all instead of ``budget + L P``
+with a buffer per layer. How it works — the circular layout, the view ``[stored | new]`` a layer attends over, the
+suffix compaction that hands the freed room to the next layer, detours and repacks — is explained once, in
+`docs/cache.md` ("Storage", "The pool's layout"); the sizes it takes are `cache_sizing`'s. `PooledLayer` is the
+layer's side of it.
 """
 
 from __future__ import annotations
