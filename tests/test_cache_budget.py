@@ -12,7 +12,6 @@ from default_compressors import NUM_CAMERA_CACHES, NUM_GLOBAL_LAYERS, TOKENS_PER
 
 from streamcache_vggt import StreamCacheConfig
 from streamcache_vggt.cache_budget import BUDGET_ALLOCATORS, BudgetAllocator, anchor_share
-from streamcache_vggt.cache_streamvggt import StreamVGGTCache
 
 P = TOKENS_PER_FRAME
 L = NUM_GLOBAL_LAYERS
@@ -106,17 +105,18 @@ def test_dynamic_state_does_not_leak_across_a_cache_reset(tiny_model, fixture_in
     other = images.flip(-1).contiguous()
     options = StreamCacheConfig(compressor="hybrid", budget=L * 34 + 20, anchor_max=0, camera_budget=48)
 
-    def run(cache, frames):
+    def run(session, frames):
         with torch.no_grad():
-            return [tiny_model(frames[:, t : t + 1], cache=cache) for t in range(frames.shape[1])]
+            return [tiny_model(frames[:, t : t + 1], session=session) for t in range(frames.shape[1])]
 
-    reused = StreamVGGTCache(tiny_model.config, options)
-    run(reused, images)
+    session = tiny_model.new_session(options)
+    reused = session.cache
+    run(session, images)
     assert all(s is not None for s in reused.budgets.mean_scores)
     reused.reset()
     assert reused.budgets.state() == {"floor": None, "mean_scores": [None] * L, "budgets": []}
-    again = run(reused, other)
-    fresh = run(StreamVGGTCache(tiny_model.config, options), other)
+    again = run(session, other)
+    fresh = run(tiny_model.new_session(options), other)
     for a, b in zip(again, fresh):
         assert torch.equal(a.depth, b.depth) and torch.equal(a.pose_enc, b.pose_enc)
 
@@ -144,10 +144,11 @@ def _untouched(cache) -> None:
 def test_an_impossible_budget_raises_when_the_stream_starts(tiny_model, fixture_inputs, anchor_max, budget, numbers):
     frame = fixture_inputs["images"][:, :1]
     config = StreamCacheConfig(compressor="evict", budget=budget, anchor_max=anchor_max)
-    cache = StreamVGGTCache(tiny_model.config, config)
+    session = tiny_model.new_session(config)
+    cache = session.cache
     _untouched(cache)  # constructing the cache does not check anything yet
     with pytest.raises(ValueError) as error, torch.no_grad():
-        tiny_model(frame, cache=cache)
+        tiny_model(frame, session=session)
     message = str(error.value)
     for number in numbers:
         assert number in message, message
@@ -160,18 +161,20 @@ def test_an_impossible_budget_raises_when_the_stream_starts(tiny_model, fixture_
 
 
 def test_an_impossible_budget_leaves_the_budget_allocator_untouched(tiny_model, fixture_inputs):
-    cache = StreamVGGTCache(tiny_model.config, StreamCacheConfig(compressor="evict", budget=100, anchor_max=0))
+    session = tiny_model.new_session(StreamCacheConfig(compressor="evict", budget=100, anchor_max=0))
+    cache = session.cache
     before = cache.budgets.state()
     with pytest.raises(ValueError, match="budget 100"), torch.no_grad():
-        tiny_model(fixture_inputs["images"][:, :1], cache=cache)
+        tiny_model(fixture_inputs["images"][:, :1], session=session)
     assert cache.budgets.state() == before
 
 
 def test_an_impossible_camera_budget_raises_with_the_numbers(tiny_model, fixture_inputs):
     config = StreamCacheConfig(compressor="merge", budget=1000, anchor_max=1, camera_budget=47)
-    cache = StreamVGGTCache(tiny_model.config, config)
+    session = tiny_model.new_session(config)
+    cache = session.cache
     with pytest.raises(ValueError) as error, torch.no_grad():
-        tiny_model(fixture_inputs["images"][:, :1], cache=cache)
+        tiny_model(fixture_inputs["images"][:, :1], session=session)
     message = str(error.value)
     assert "camera_budget 47" in message and "2 tokens per cache" in message and "camera_budget >= 48" in message
     _untouched(cache)

@@ -400,11 +400,9 @@ def test_compile_refuses_an_unbounded_cache(tiny_model, stream):
 
 @pytest.mark.slow
 def test_a_resumed_session_continues_compiled(fresh_model, stream, tmp_path):
-    """``StreamVGGTSession.load(..., compile=...)``: the restored cache switches to static shapes (same tokens; the
+    """``model.load_session(..., compile=...)``: the restored cache switches to static shapes (same tokens; the
     eager pool becomes one buffer per layer at its static reservation, the largest budget + one step) and the
     remaining steps run as one compiled graph, matching the uninterrupted eager stream."""
-    from streamcache_vggt import StreamVGGTSession
-
     frames = [stream[:, t] for t in range(FRAMES)]
     reference, _ = _run(fresh_model, stream, **options("hybrid"))
     session = fresh_model.new_session(**options("hybrid"))
@@ -413,7 +411,7 @@ def test_a_resumed_session_continues_compiled(fresh_model, stream, tmp_path):
     reservations = [layer.reserve_tokens for layer in session.cache.layers]
     session.save(tmp_path / "session.safetensors")
     counter = _compile_counter(CAPTURE)
-    resumed = StreamVGGTSession.load(tmp_path / "session.safetensors", fresh_model, compile={"backend": counter})
+    resumed = fresh_model.load_session(tmp_path / "session.safetensors", compile={"backend": counter})
     assert resumed.compile and resumed.cache.static_shapes and resumed.cache.pool is None
     assert resumed.cache.capacity_tokens() == reservations == [55 + P] * L
     assert resumed.cache.stored_tokens() == session.cache.stored_tokens()

@@ -13,7 +13,7 @@ import pytest
 import torch
 from default_compressors import GRID, NUM_GLOBAL_LAYERS, TOKENS_PER_FRAME, layer_floor, synthetic_stream
 
-from streamcache_vggt import StreamCacheConfig, StreamVGGTCache, StreamVGGTSession
+from streamcache_vggt import StreamCacheConfig, StreamVGGTCache
 from streamcache_vggt.cache_policies import BUDGET_ALLOCATORS, COMPRESSORS, SCORERS, check_policy_names
 from streamcache_vggt.compress_base import Compressor
 from streamcache_vggt.configuration_streamvggt import StreamVGGTConfig
@@ -113,6 +113,6 @@ def test_registered_names_work_in_the_model_config_and_sessions(tiny_model, tmp_
     with torch.no_grad():
         tiny_model(synthetic_stream(1, seed=0), session=session)
     session.save(tmp_path / "custom.safetensors")
-    resumed = StreamVGGTSession.load(tmp_path / "custom.safetensors", tiny_model)
+    resumed = tiny_model.load_session(tmp_path / "custom.safetensors")
     assert isinstance(resumed.cache.compressor, MergeHalfCompressor)
     assert isinstance(resumed.cache.ranker.scorer, InverseFFNScorer)

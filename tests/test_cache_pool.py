@@ -14,7 +14,6 @@ import pytest
 import torch
 from default_compressors import NUM_GLOBAL_LAYERS, TOKENS_PER_FRAME, synthetic_stream
 
-from streamcache_vggt import StreamVGGTSession
 from streamcache_vggt.cache_pool import SharedKVPool
 from streamcache_vggt.cache_token_meta import TokenMeta
 from streamcache_vggt.session_checks import check_cache_metadata
@@ -200,7 +199,7 @@ def test_a_saved_session_restores_the_pool_slot_for_slot(tiny_model, stream, tmp
     _, session = _run(tiny_model, stream, frames=range(9), **options)
     session.save(tmp_path / "session.safetensors")
     pool = session.cache.pool
-    resumed = StreamVGGTSession.load(tmp_path / "session.safetensors", tiny_model)
+    resumed = tiny_model.load_session(tmp_path / "session.safetensors")
     restored = resumed.cache.pool
     assert restored is not None and restored.capacity == pool.capacity and restored.starts == pool.starts
     assert restored.lengths == pool.lengths
@@ -234,7 +233,7 @@ def test_a_session_saved_before_the_pool_continues_with_buffers_of_its_own(tiny_
         tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118 (safetensors API)
     del header["cache"]["pool"]
     save_file(tensors, tmp_path / "old.safetensors", metadata={"streamvggt_session": json.dumps(header)})
-    resumed = StreamVGGTSession.load(tmp_path / "old.safetensors", tiny_model)
+    resumed = tiny_model.load_session(tmp_path / "old.safetensors")
     assert resumed.cache.pool is None and all(layer.pool is None for layer in resumed.cache.layers)
     assert resumed.cache.stored_tokens() == session.cache.stored_tokens()
     continued, _ = _run(tiny_model, stream, session=resumed, frames=range(9, stream.shape[1]))
@@ -269,6 +268,6 @@ def test_a_layer_on_another_device_keeps_buffers_of_its_own(tiny_model, stream, 
             torch.testing.assert_close(a[name], b[name], rtol=1e-5, atol=1e-5)
     assert cache.memory_bytes() == cache.pool.nbytes() + cache.layers[2].memory_bytes() + cache.camera.memory_bytes()
     session.save(tmp_path / "split.safetensors")
-    resumed = StreamVGGTSession.load(tmp_path / "split.safetensors", tiny_model)
+    resumed = tiny_model.load_session(tmp_path / "split.safetensors")
     assert resumed.cache.pool.members == [0, 1, 3] and resumed.cache.layers[2].pool is None
     assert resumed.cache.stored_tokens() == cache.stored_tokens()

@@ -43,12 +43,13 @@ def test_forward_scales_uint8_and_uint16_like_floats(tiny_model, frames_uint8, d
 
 @pytest.mark.parametrize("dtype", [torch.int32, torch.int64, torch.int16, torch.bool])
 def test_other_integer_types_are_rejected_and_the_cache_is_untouched(tiny_model, frames_uint8, dtype):
-    cache = StreamVGGTCache(tiny_model.config, StreamCacheConfig(compressor="none"))
+    session = tiny_model.new_session(StreamCacheConfig(compressor="none"))
+    cache = session.cache
     with torch.no_grad():
-        tiny_model(frames_uint8[:, :1], cache=cache)
+        tiny_model(frames_uint8[:, :1], session=session)
         before = _cache_state(cache)
         with pytest.raises(ValueError) as error:
-            tiny_model(frames_uint8[:, 1:2].to(dtype), cache=cache)
+            tiny_model(frames_uint8[:, 1:2].to(dtype), session=session)
     message = str(error.value)
     assert "uint8 (0..255) or uint16 (0..65535)" in message and str(dtype).removeprefix("torch.") in message
     assert _cache_state(cache) == before
@@ -61,9 +62,10 @@ def test_other_integer_types_are_rejected_and_the_cache_is_untouched(tiny_model,
 def test_floats_outside_unit_range_are_rejected_with_the_range(tiny_model, scale, offset, observed, hint):
     pixels = torch.zeros(1, 1, 3, 42, 56)
     pixels[..., 0, 0] = 1.0  # the range of the frame is exactly [0, 1] before the affine map
-    cache = StreamVGGTCache(tiny_model.config, StreamCacheConfig(compressor="none"))
+    session = tiny_model.new_session(StreamCacheConfig(compressor="none"))
+    cache = session.cache
     with torch.no_grad(), pytest.raises(ValueError) as error:
-        tiny_model(pixels * scale + offset, cache=cache)
+        tiny_model(pixels * scale + offset, session=session)
     assert f"got values in {observed}" in str(error.value) and hint in str(error.value)
     assert cache.frames_seen == 0 and cache.memory_bytes() == 0
 

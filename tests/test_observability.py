@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from streamcache_vggt.cache_streamvggt import StreamVGGTCache
 from streamcache_vggt.compress_base import EVICTED, MERGED, PROTECTED, RETAINED
 from streamcache_vggt.configuration_streamvggt import StreamCacheConfig
 from streamcache_vggt.exports.visualization import render_triage_map
@@ -21,11 +20,12 @@ def test_stats_and_triage_maps_account_for_every_token(tiny_model, fixture_input
         anchor_max=0,
         camera_budget=48,
     )
-    cache = StreamVGGTCache(tiny_model.config, config)
+    session = tiny_model.new_session(config)
+    cache = session.cache
     cache.triage_layer = 1
     with torch.no_grad():
         for step in range(6):
-            tiny_model(images[:, step % 3 : step % 3 + 1].roll(step, -1), cache=cache)
+            tiny_model(images[:, step % 3 : step % 3 + 1].roll(step, -1), session=session)
             stats = cache.last_stats
             assert [s.layer for s in stats] == [0, 1, 2, 3]
             for s in stats:

@@ -210,9 +210,10 @@ def test_streaming_options_are_validated(pipe, frames):
         )
 
 
-def test_session_and_cache_are_not_moved_by_accelerate(tiny_model):
-    # accelerate's hooks call .to() on every forward kwarg except these (design/hf_conventions.md trap #11).
-    assert {"cache", "session"} <= set(tiny_model._skip_keys_device_placement)
+def test_the_session_is_not_moved_by_accelerate(tiny_model):
+    # accelerate's hooks call .to() on every forward kwarg except these (design/hf_conventions.md trap #11); the
+    # session (which holds the cache) is the forward's only streaming kwarg.
+    assert "session" in set(tiny_model._skip_keys_device_placement)
 
 
 def test_an_odd_sized_image_in_a_folder_is_named_or_skipped(pipe, frames, tiny_model, tmp_path, caplog):

@@ -21,9 +21,11 @@ def test_cache_is_importable_from_the_package_top_level(tiny_model):
     from streamcache_vggt.cache_streamvggt import StreamVGGTCache as defined
 
     assert StreamVGGTCache is defined and "StreamVGGTCache" in streamcache_vggt.__all__
-    cache = StreamVGGTCache(tiny_model.config)
+    session = tiny_model.new_session()
+    cache = session.cache
+    assert isinstance(cache, StreamVGGTCache)
     frames = torch.rand(2, 3, HEIGHT, WIDTH, generator=torch.Generator().manual_seed(0))
-    outputs = list(tiny_model.stream(frames, cache=cache))
+    outputs = list(tiny_model.stream(frames, session=session))
     assert len(outputs) == 2 and cache.frames_seen == 2 and outputs[-1].cache is cache
 
 

@@ -45,7 +45,7 @@ def test_signature_is_saved_and_a_matching_model_resumes_bit_identically(tiny_mo
     assert signature["tokens_per_frame"] == config.patch_start_idx + (42 // 14) * (56 // 14)
     assert signature["dtype"] == "float32" and signature["camera_cache_mode"] == "exact"
     assert signature == model_signature(config, "exact", (42, 56), torch.float32)
-    resumed = StreamVGGTSession.load(path, tiny_model)
+    resumed = tiny_model.load_session(path)
     output = next(tiny_model.stream([images[:, 2]], session=resumed))
     for name in OUTPUTS:
         assert torch.equal(getattr(output, name), getattr(expected, name)), name
@@ -64,7 +64,7 @@ def test_a_session_of_another_model_is_refused_naming_the_fields(fixture_config,
     path, _ = saved
     other = random_model(fixture_config, **overrides)
     with pytest.raises(ValueError) as error:
-        StreamVGGTSession.load(path, other)
+        other.load_session(path)
     message = str(error.value)
     assert str(path) in message and "was saved for a different model" in message
     for field in fields:
@@ -74,7 +74,7 @@ def test_a_session_of_another_model_is_refused_naming_the_fields(fixture_config,
 def test_a_session_of_another_dtype_is_refused(tiny_model, saved):
     path, _ = saved
     with pytest.raises(ValueError, match=r"dtype 'float32' \(session\) vs 'bfloat16' \(model\)") as error:
-        StreamVGGTSession.load(path, tiny_model, dtype=torch.bfloat16)
+        tiny_model.load_session(path, dtype=torch.bfloat16)
     assert "autocast" in str(error.value)
 
 
@@ -113,7 +113,7 @@ def test_damaged_session_files_raise_a_value_error_naming_the_file(tiny_model, s
         flipped[-5] ^= 0xFF  # inside the tensor data, which safetensors itself does not check
         broken.write_bytes(bytes(flipped))
     with pytest.raises(ValueError) as error:
-        StreamVGGTSession.load(broken, tiny_model)
+        tiny_model.load_session(broken)
     assert str(broken) in str(error.value)
     if case == "flipped byte":
         assert "does not match the checksum" in str(error.value)
@@ -123,7 +123,7 @@ def test_damaged_session_files_raise_a_value_error_naming_the_file(tiny_model, s
 
 def test_a_missing_session_file_is_a_file_not_found_error(tiny_model, tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.safetensors"):
-        StreamVGGTSession.load(tmp_path / "missing.safetensors", tiny_model)
+        tiny_model.load_session(tmp_path / "missing.safetensors")
 
 
 def test_an_inconsistent_file_is_a_value_error_not_a_key_error(tiny_model, saved, tmp_path):
@@ -137,7 +137,7 @@ def test_an_inconsistent_file_is_a_value_error_not_a_key_error(tiny_model, saved
     broken = tmp_path / "inconsistent.safetensors"
     _write_with_header(path, broken, header)
     with pytest.raises(ValueError, match="the session file is inconsistent") as error:
-        StreamVGGTSession.load(broken, tiny_model)
+        tiny_model.load_session(broken)
     assert str(broken) in str(error.value) and isinstance(error.value.__cause__, KeyError)
 
 
@@ -150,7 +150,7 @@ def test_a_file_without_signature_still_loads(tiny_model, images, saved, tmp_pat
     older = tmp_path / "older.safetensors"
     _write_with_header(path, older, header)
     assert StreamVGGTSession.saved_signature(older) is None
-    resumed = StreamVGGTSession.load(older, tiny_model)
+    resumed = tiny_model.load_session(older)
     output = next(tiny_model.stream([images[:, 2]], session=resumed))
     assert torch.equal(output.depth, expected.depth)
 
@@ -185,7 +185,7 @@ def test_edited_session_metadata_is_refused_naming_the_file_and_field(tiny_model
     edited = tmp_path / "edited.safetensors"
     _edited_session(path, edited, edit)
     with pytest.raises(ValueError) as error:
-        StreamVGGTSession.load(edited, tiny_model)
+        tiny_model.load_session(edited)
     assert str(edited) in str(error.value) and fragment in str(error.value)
 
 

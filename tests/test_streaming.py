@@ -1,4 +1,4 @@
-"""Streaming: frame-by-frame inference with `StreamVGGTCache` equals the batch frame-causal forward."""
+"""Streaming: frame-by-frame inference with a `StreamVGGTSession` equals the batch frame-causal forward."""
 
 from __future__ import annotations
 
@@ -9,18 +9,16 @@ from conftest import assert_matches_reference
 from PIL import Image
 
 from streamcache_vggt import StreamCacheConfig
-from streamcache_vggt.cache_streamvggt import StreamVGGTCache
-from streamcache_vggt.stream_session import StreamVGGTSession
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 UNBOUNDED = StreamCacheConfig(compressor="none")
 
 
-def stream_frames(model, images, cache):
+def stream_frames(model, images, session):
     outputs = []
     with torch.no_grad():
         for index in range(images.shape[1]):
-            outputs.append(model(images[:, index : index + 1], cache=cache))
+            outputs.append(model(images[:, index : index + 1], session=session))
     return outputs
 
 
@@ -34,8 +32,7 @@ def images(fixture_inputs):
 
 
 def test_streaming_reproduces_batch_causal_reference(tiny_model, images, reference):
-    cache = StreamVGGTCache(tiny_model.config, UNBOUNDED)
-    outputs = stream_frames(tiny_model, images, cache)
+    outputs = stream_frames(tiny_model, images, tiny_model.new_session(UNBOUNDED))
     for name in OUTPUTS:
         assert_matches_reference(stacked(outputs, name), reference[f"causal.{name}"], f"stream vs causal.{name}")
     pose_list = torch.stack([torch.cat([o.pose_enc_list[j] for o in outputs], 1) for j in range(4)])
@@ -45,8 +42,9 @@ def test_streaming_reproduces_batch_causal_reference(tiny_model, images, referen
 
 
 def test_cache_holds_the_reference_keys_and_values(tiny_model, images, reference):
-    cache = StreamVGGTCache(tiny_model.config, UNBOUNDED)
-    stream_frames(tiny_model, images, cache)
+    session = tiny_model.new_session(UNBOUNDED)
+    stream_frames(tiny_model, images, session)
+    cache = session.cache
     assert cache.frames_seen == 3
     tokens_per_frame = 17
     assert cache.stored_tokens() == [3 * tokens_per_frame] * tiny_model.config.depth
@@ -62,8 +60,9 @@ def test_cache_holds_the_reference_keys_and_values(tiny_model, images, reference
 
 
 def test_reference_camera_mode_reproduces_upstream_streaming(tiny_model, images, reference):
-    cache = StreamVGGTCache(tiny_model.config, StreamCacheConfig(compressor="none", camera_cache_mode="reference"))
-    outputs = stream_frames(tiny_model, images, cache)
+    session = tiny_model.new_session(StreamCacheConfig(compressor="none", camera_cache_mode="reference"))
+    outputs = stream_frames(tiny_model, images, session)
+    cache = session.cache
     for name in OUTPUTS:
         assert_matches_reference(stacked(outputs, name), reference[f"stream.{name}"], f"stream.{name}")
     pose_list = torch.stack([torch.cat([o.pose_enc_list[j] for o in outputs], 1) for j in range(4)])
@@ -72,28 +71,40 @@ def test_reference_camera_mode_reproduces_upstream_streaming(tiny_model, images,
 
 
 def test_chunked_streaming_equals_frame_by_frame(tiny_model, images):
-    frame_by_frame = stream_frames(tiny_model, images, StreamVGGTCache(tiny_model.config, UNBOUNDED))
-    chunk_cache = StreamVGGTCache(tiny_model.config, UNBOUNDED)
+    frame_by_frame = stream_frames(tiny_model, images, tiny_model.new_session(UNBOUNDED))
+    chunked_session = tiny_model.new_session(UNBOUNDED)
     with torch.no_grad():
-        first = tiny_model(images[:, :1], cache=chunk_cache)
-        rest = tiny_model(images[:, 1:], cache=chunk_cache)
+        first = tiny_model(images[:, :1], session=chunked_session)
+        rest = tiny_model(images[:, 1:], session=chunked_session)
     for name in OUTPUTS:
         chunked = torch.cat([getattr(first, name), getattr(rest, name)], dim=1)
         torch.testing.assert_close(chunked, stacked(frame_by_frame, name), rtol=1e-5, atol=1e-5)
     assert rest.frame_indices.tolist() == [1, 2]
 
 
-def test_use_cache_creates_and_returns_a_cache(tiny_model, images):
+@pytest.mark.parametrize("removed", ["cache", "use_cache"])
+def test_the_removed_ways_to_stream_are_refused_naming_session(tiny_model, images, removed):
+    """``session=`` is the one way to stream: ``cache=`` and ``use_cache=`` (which streamed without the session's
+    anchors and tracks) raise a one-line `TypeError` naming ``session=``, and change no state."""
+    session = tiny_model.new_session(UNBOUNDED)
+    value = session.cache if removed == "cache" else True
     with torch.no_grad():
-        output = tiny_model(images[:, :1], use_cache=True)
-    assert isinstance(output.cache, StreamVGGTCache) and output.cache.frames_seen == 1
+        for call in (
+            lambda: tiny_model(images[:, :1], **{removed: value}),
+            lambda: tiny_model(images[:, :1], session=session, **{removed: value}),
+            lambda: next(tiny_model.stream([images[:, 0]], **{removed: value})),
+        ):
+            with pytest.raises(TypeError, match=f"got {removed}=.*session=model.new_session") as error:
+                call()
+            assert "\n" not in str(error.value)
+    assert session.frames_seen == 0 and session.cache.memory_bytes() == 0
 
 
 def test_two_streams_in_a_batch_are_independent(tiny_model, images):
     other = images.flip(-1).roll(1, dims=1)  # a different, valid stream
     pair = torch.cat([images, other], dim=0)
-    batched = stream_frames(tiny_model, pair, StreamVGGTCache(tiny_model.config, UNBOUNDED))
-    alone = [stream_frames(tiny_model, s, StreamVGGTCache(tiny_model.config, UNBOUNDED)) for s in (images, other)]
+    batched = stream_frames(tiny_model, pair, tiny_model.new_session(UNBOUNDED))
+    alone = [stream_frames(tiny_model, s, tiny_model.new_session(UNBOUNDED)) for s in (images, other)]
     for name in OUTPUTS:
         for b in range(2):
             torch.testing.assert_close(stacked(batched, name)[b : b + 1], stacked(alone[b], name), rtol=1e-5, atol=1e-5)
@@ -136,7 +147,7 @@ def test_session_save_and_resume_is_bit_identical(tiny_model, images, tmp_path):
     session = tiny_model.new_session(compressor="none")
     list(tiny_model.stream([images[:, 0], images[:, 1]], session=session))
     session.save(tmp_path / "session.safetensors")
-    resumed = StreamVGGTSession.load(tmp_path / "session.safetensors", tiny_model)
+    resumed = tiny_model.load_session(tmp_path / "session.safetensors")
     assert resumed.frames_seen == 2 and resumed.cache_config.compressor == "none"
     last = next(tiny_model.stream([images[:, 2]], session=resumed))
     for name in OUTPUTS:
@@ -160,20 +171,20 @@ def _bad_frames(images):
     "case", ["different size", "wrong channels", "wrong rank", "not a multiple of 14", "non-finite", "batch changed"]
 )
 def test_bad_frames_are_rejected_and_the_stream_continues(tiny_model, images, case):
-    cache = StreamVGGTCache(tiny_model.config, UNBOUNDED)
-    reference_cache = StreamVGGTCache(tiny_model.config, UNBOUNDED)
+    session, reference_session = tiny_model.new_session(UNBOUNDED), tiny_model.new_session(UNBOUNDED)
+    cache = session.cache
     with torch.no_grad():
-        tiny_model(images[:, :1], cache=cache)
-        tiny_model(images[:, :1], cache=reference_cache)
+        tiny_model(images[:, :1], session=session)
+        tiny_model(images[:, :1], session=reference_session)
         before = ([layer.stored_keys().clone() for layer in cache.layers], cache.frames_seen, cache.memory_bytes())
         with pytest.raises(ValueError) as error:
-            tiny_model(_bad_frames(images)[case], cache=cache)
+            tiny_model(_bad_frames(images)[case], session=session)
         assert "expected" in str(error.value)
         after = ([layer.stored_keys() for layer in cache.layers], cache.frames_seen, cache.memory_bytes())
         assert before[1:] == after[1:]
         assert all(torch.equal(a, b) for a, b in zip(before[0], after[0]))
-        continued = tiny_model(images[:, 1:2], cache=cache)
-        expected = tiny_model(images[:, 1:2], cache=reference_cache)
+        continued = tiny_model(images[:, 1:2], session=session)
+        expected = tiny_model(images[:, 1:2], session=reference_session)
     assert torch.equal(continued.depth, expected.depth) and torch.equal(continued.pose_enc, expected.pose_enc)
 
 
@@ -215,7 +226,7 @@ def test_session_resume_continues_streaming_tracks(tiny_model, images, fixture_i
     session = tiny_model.new_session(compressor="none", track_window=3)
     list(tiny_model.stream(frames[:3], query_points=queries, session=session))
     session.save(tmp_path / "tracks.safetensors")
-    resumed = StreamVGGTSession.load(tmp_path / "tracks.safetensors", tiny_model)
+    resumed = tiny_model.load_session(tmp_path / "tracks.safetensors")
     continued = list(tiny_model.stream(frames[3:], session=resumed))
     for mine, expected in zip(continued, uninterrupted[3:]):
         assert torch.equal(mine.track, expected.track) and torch.equal(mine.vis, expected.vis)
@@ -226,13 +237,8 @@ def test_streaming_tracks_live_on_the_session_not_the_cache(tiny_model, images, 
     queries = fixture_inputs["query_points"]
     session = tiny_model.new_session(compressor="none", track_window=3)
     with torch.no_grad():
-        with pytest.raises(ValueError, match="StreamVGGTSession"):
-            tiny_model(images[:, :1], query_points=queries, cache=session.cache)
-        assert session.cache.frames_seen == 0  # rejected before anything changed
         first = tiny_model(images[:, :1], query_points=queries, session=session)
         assert session.tracker is not None and not hasattr(session.cache, "tracker")
         second = tiny_model(images[:, 1:2], session=session)  # later steps continue the session's tracks
     torch.testing.assert_close(first.track[:, 0], queries)
     assert second.track.shape == first.track.shape
-    with pytest.raises(ValueError, match="not both"), torch.no_grad():
-        tiny_model(images[:, 2:3], session=session, cache=tiny_model.new_session().cache)

@@ -2,13 +2,16 @@
 
 ``StreamVGGTModel`` wires the aggregator and the heads like VGGT's top model: one call per head, heads behind the
 ``enable_*`` flags. ``forward`` runs offline VGGT (bidirectional), the StreamVGGT frame-causal batch forward, or a
-streaming step with a `StreamVGGTCache`; ``stream`` is the generate-like frame loop.
+streaming step of a `StreamVGGTSession` (``session=``, the one way to stream, as sam2_video's inference session);
+``stream`` is the generate-like frame loop. The model builds its sessions (``new_session``) and loads saved ones
+(``load_session``), handing the session module what it needs of the model.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -17,7 +20,7 @@ from transformers import PreTrainedModel
 from transformers import initialization as init
 
 from .cache_streamvggt import StreamVGGTCache
-from .configuration_streamvggt import StreamVGGTConfig
+from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 from .geometry import pose_encoding_to_extrinsics_intrinsics
 from .head_camera import CameraHead
 from .head_dpt import DPTHead
@@ -27,8 +30,8 @@ from .model_aggregator import Aggregator, imagenet_normalisation
 from .model_backbone_dinov2 import DinoV2Backbone
 from .model_blocks import LayerScale
 from .outputs import StreamVGGTOutput
-from .stream_loop import StreamVGGTStreamingMixin
-from .stream_session import StreamVGGTSession
+from .stream_loop import StreamVGGTStreamingMixin, refuse_removed_stream_arguments, resolve_cache_config
+from .stream_session import StreamVGGTSession, restore_session
 
 if TYPE_CHECKING:
     from .head_track import TrackHead
@@ -49,7 +52,7 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
     # The reference runs these heads in fp32 under bf16/fp16 autocast; keep their weights fp32 when loading in
     # half precision too (`_strict` also covers bf16, design/hf_conventions.md trap #14).
     _keep_in_fp32_modules_strict = ["camera_head", "depth_head", "point_head"]
-    _skip_keys_device_placement = ["cache", "session"]
+    _skip_keys_device_placement = ["session"]
 
     @torch.no_grad()
     def _init_weights(self, module: nn.Module) -> None:
@@ -108,6 +111,52 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
         self._compiled_steps: dict[str, Any] = {}  # torch.compile'd `_predict`, by compile options (not weights)
         self.post_init()
 
+    # -- sessions: the model builds and loads them ----------------------------------------------------------------
+
+    def new_session(
+        self,
+        cache_config: StreamCacheConfig | dict | None = None,
+        compile: bool | dict[str, Any] = False,
+        **options: Any,
+    ) -> StreamVGGTSession:
+        """A fresh `StreamVGGTSession` with the model's cache config updated by ``cache_config`` / ``options``;
+        ``compile=True`` (or a dict of `torch.compile` options) compiles every streaming step after the first."""
+        resolved = resolve_cache_config(self.config.cache_config, cache_config, **options)
+        return StreamVGGTSession(
+            self.config, cache_config=resolved, device=self.device, dtype=self.dtype, compile=compile
+        )
+
+    def load_session(
+        self,
+        path: str | os.PathLike[str],
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+        compile: bool | dict[str, Any] = False,
+    ) -> StreamVGGTSession:
+        """Resume a session saved with `StreamVGGTSession.save` (`stream_session.restore_session`).
+
+        Args:
+            path: the session file; its saved `model_signature` must be this model's.
+            device: where to put the cache (default: the model's device).
+            dtype: the dtype the stream runs in, which the cached keys must have (default ``self.dtype``; pass the
+                autocast dtype when streaming a float32 model under bf16 / fp16 autocast).
+            compile: continue the stream with compiled steps (as for a new session); the restored cache switches to
+                static shapes, keeping its tokens and capacities.
+
+        Raises:
+            FileNotFoundError: the file does not exist.
+            ValueError: the file is not a readable session, its metadata does not fit its tensors or this model, or
+                it was saved for a model with another signature (the message names the file and the fields).
+        """
+        return restore_session(
+            path,
+            self.config,
+            device=torch.device(device) if device is not None else self.device,
+            dtype=dtype if dtype is not None else self.dtype,
+            tracker_network=self.track_head.tracker if self.track_head is not None else None,
+            compile=compile,
+        )
+
     # ------------------------------------------------------------------------------------------------------------
 
     def _layers_read_by_heads(self) -> set[int]:
@@ -121,9 +170,7 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
         self,
         pixel_values: torch.Tensor,
         query_points: torch.Tensor | None = None,
-        cache: StreamVGGTCache | None = None,
         session: StreamVGGTSession | None = None,
-        use_cache: bool = False,
         causal: bool | None = None,
         return_dict: bool = True,
         output_aggregated_tokens: bool = False,
@@ -137,16 +184,13 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
             query_points (`torch.Tensor`, *optional*): ``[B, N, 2]`` (or ``[N, 2]``) pixel (x, y) of points to track
                 (needs the track head). In a streaming step they start streaming tracks on the step's first frame,
                 kept by the ``session``.
-            cache (`StreamVGGTCache`, *optional*): the S frames are the next frames of its B streams (streaming step).
-                A given cache is always used and updated.
-            session (`StreamVGGTSession`, *optional*): the streaming state (cache, streaming tracker, dynamic
-                anchors) of the streams, like sam2_video's inference session; its cache is used as ``cache``. A call
-                with a session is one whole streaming step (cache update, tracks and the session's anchors), the
-                same step ``model.stream`` takes per frame. Needed for streaming tracks.
-            use_cache (`bool`, defaults to `False`): create a new cache when none is given and return it (the first
-                step of a stream).
+            session (`StreamVGGTSession`, *optional*): the streaming state of the streams (the cache, the streaming
+                tracker, the dynamic anchors), like sam2_video's inference session: the S frames are the next frames
+                of its B streams. A call with a session is one whole streaming step (cache update, tracks and the
+                session's anchors), the same step ``model.stream`` takes per frame; ``model.new_session(...)`` makes
+                one. This is the only way to stream: ``cache=`` / ``use_cache=`` raise a `TypeError` naming it.
             causal (`bool`, *optional*): `False` = offline VGGT, `True` = StreamVGGT frame-causal batch forward;
-                default ``config.causal``. Streaming (with a cache) is always frame-causal.
+                default ``config.causal``. Streaming (with a session) is always frame-causal.
             output_aggregated_tokens (`bool`, defaults to `False`): also return every aggregator layer (memory heavy).
             output_ffn_scores (`bool`, defaults to `False`): also return the global blocks' FFN-residual token scores
                 ``[L, B, S, P]``.
@@ -156,23 +200,14 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
                 and ``weights [B, S, H, W]`` (per-pixel loss weights, e.g. a distillation teacher's confidence). The
                 output then carries ``loss`` and ``loss_dict``.
         """
+        refuse_removed_stream_arguments(kwargs, "StreamVGGTModel.forward()")
         if kwargs:
             raise TypeError(f"StreamVGGTModel.forward() got unexpected arguments: {sorted(kwargs)}")
         pixel_values = check_pixel_values(pixel_values, self.config.patch_size)
         causal = self.config.causal if causal is None else causal
-        if session is not None:
-            if cache is not None and cache is not session.cache:
-                raise ValueError("pass either a session or a cache, not both (a session holds its own cache)")
-            cache = session.cache
-        if cache is None and use_cache:
-            cache = StreamVGGTCache(self.config)
+        cache = session.cache if session is not None else None
         if query_points is not None and self.track_head is None:
             raise ValueError("query_points were given but the model has no track head (config.enable_track=False)")
-        if query_points is not None and cache is not None and session is None:
-            raise ValueError(
-                "streaming tracks are kept by a StreamVGGTSession: pass session=model.new_session(...) (or "
-                "StreamVGGTSession(model.config, cache=cache)) instead of a bare cache together with query_points"
-            )
         if cache is not None:
             # Validate against the stream before any state changes, so a rejected frame leaves the cache intact.
             cache.check_step(pixel_values)
@@ -186,7 +221,7 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
             frame_indices = torch.arange(frames, device=pixel_values.device)
         keep_layers = None if output_aggregated_tokens else self._layers_read_by_heads()
         predict = self._predict
-        if session is not None and session.compile and cache is not None and cache.frames_seen > 0:
+        if session is not None and session.compile and session.frames_seen > 0:
             # The first frame allocates the cache and runs eagerly; every later step has the same shapes.
             predict = self._compiled_predict(session.compile_options)
         predictions = predict(pixel_values, causal, cache, frozenset(keep_layers or ()), keep_layers is None,
@@ -210,14 +245,13 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
 
         if labels is not None:
             if cache is not None:
-                raise ValueError("labels cannot be combined with a streaming cache; train on whole clips")
+                raise ValueError("labels cannot be combined with a streaming session; train on whole clips")
             losses = vggt_loss(output, labels, self.config.loss_settings)
             output.loss = losses.pop("loss")
             output.loss_dict = {key: value.detach() for key, value in losses.items()}
-        if cache is not None:
+        if session is not None and cache is not None:
             cache.end_step(frames)
             output.cache = cache
-        if session is not None:
             # The session's own bookkeeping (dynamic anchors) belongs to the step: a caller looping over
             # ``model(x, session=session)`` streams exactly like ``model.stream``.
             session.after_step(output)

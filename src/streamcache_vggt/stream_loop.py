@@ -1,8 +1,10 @@
 """The generate-like streaming loop: ``model.stream(frames)`` yields one `StreamVGGTOutput` per frame.
 
-The loop follows `GenerationMixin`'s skeleton: prepare (options -> cache config, session), initialise the cache,
-run one forward per step, hand every output to an optional streamer (``put`` / ``end``, like transformers'
-`BaseStreamer`) and stop at ``max_frames``. It runs under `torch.inference_mode()`.
+The loop follows `GenerationMixin`'s skeleton: prepare (options -> cache config, session), run one
+``model(frame, session=session)`` step per frame, hand every output to an optional streamer (``put`` / ``end``, like
+transformers' `BaseStreamer`) and stop at ``max_frames``. It runs under `torch.inference_mode()`. A session
+(`StreamVGGTSession`) is the one way to stream, as in sam2_video: ``cache=`` and ``use_cache=`` are refused with an
+error naming ``session=`` (`refuse_removed_stream_arguments`).
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from __future__ import annotations
 import functools
 import logging
 from collections.abc import Iterable, Iterator
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -19,9 +21,6 @@ from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 from .input_checks import scale_integer_pixels
 from .outputs import StreamVGGTOutput
 from .stream_session import StreamVGGTSession
-
-if TYPE_CHECKING:
-    from .cache_streamvggt import StreamVGGTCache
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +59,26 @@ class _StreamingModel(Protocol):
         self, cache_config: StreamCacheConfig | dict | None = None, compile: bool | dict[str, Any] = False,
         **options: Any,
     ) -> StreamVGGTSession: ...
+
+
+#: Streaming arguments of earlier versions and why they went: the session holds the cache *and* the per-stream state
+#: (dynamic anchors, streaming tracks), so a bare cache streamed without them, silently differently.
+REMOVED_STREAM_ARGUMENTS = {
+    "cache": "a bare cache= kept no dynamic anchors or tracks",
+    "use_cache": "use_cache=True started a bare cache",
+}
+
+
+def refuse_removed_stream_arguments(arguments: dict[str, Any], where: str) -> None:
+    """A one-line `TypeError` naming ``session=`` for ``cache=`` / ``use_cache=`` (streaming is ``session=`` only)."""
+    removed = sorted(set(arguments) & set(REMOVED_STREAM_ARGUMENTS))
+    if removed:
+        reasons = "; ".join(REMOVED_STREAM_ARGUMENTS[name] for name in removed)
+        raise TypeError(
+            f"{where} got {', '.join(f'{name}=' for name in removed)}, which no longer streams ({reasons}); stream "
+            "with session=model.new_session(...) (or model.load_session(path)) instead: a session holds the cache "
+            "and the per-stream state"
+        )
 
 
 def resolve_cache_config(
@@ -115,26 +134,12 @@ class FrameConverter:
 
 
 class StreamVGGTStreamingMixin:
-    """Adds ``stream`` to `StreamVGGTModel`."""
-
-    def new_session(
-        self: _StreamingModel,
-        cache_config: StreamCacheConfig | dict | None = None,
-        compile: bool | dict[str, Any] = False,
-        **options: Any,
-    ) -> StreamVGGTSession:
-        """A fresh `StreamVGGTSession` with the model's cache config updated by ``cache_config`` / ``options``;
-        ``compile=True`` (or a dict of `torch.compile` options) compiles every streaming step after the first."""
-        resolved = resolve_cache_config(self.config.cache_config, cache_config, **options)
-        return StreamVGGTSession(
-            self.config, cache_config=resolved, device=self.device, dtype=self.dtype, compile=compile
-        )
+    """Adds ``stream`` to `StreamVGGTModel` (which builds the sessions it streams: ``new_session``)."""
 
     @torch.inference_mode()
     def stream(
         self: _StreamingModel,
         frames: Iterable[Any],
-        cache: StreamVGGTCache | None = None,
         query_points: torch.Tensor | None = None,
         *,
         session: StreamVGGTSession | None = None,
@@ -151,9 +156,9 @@ class StreamVGGTStreamingMixin:
         Args:
             frames: an iterable of frames: ``[B, 3, H, W]`` / ``[3, H, W]`` tensors in [0, 1], PIL images or numpy
                 arrays (those are preprocessed with the model's image processor).
-            cache: a `StreamVGGTCache` to continue (otherwise a new one is made).
             query_points: ``[B, N, 2]`` pixel (x, y) in the first streamed frame, to track (needs the track head).
-            session: a `StreamVGGTSession` to continue (holds the cache and per-stream state).
+            session: a `StreamVGGTSession` to continue (holds the cache and per-stream state); otherwise a new one
+                is made from ``cache_config`` / ``options`` (``model.new_session``).
             cache_config / **options: per-stream cache settings, e.g. ``compressor="evict", budget=20000``.
             streamer: an object with ``put(output)`` and ``end()``.
             max_frames: stop after this many frames.
@@ -163,18 +168,12 @@ class StreamVGGTStreamingMixin:
                 the cache keeps static shapes, so the compiled step never recompiles (see `docs/devices.md`).
         """
         # 1. prepare: resolve the per-stream cache config and the session holding the cache
+        refuse_removed_stream_arguments(options, "model.stream()")
         warn_if_not_causal(self.config)
         if session is None:
-            if cache is not None:
-                if cache_config is not None or options:
-                    raise ValueError("pass cache options when creating the cache, not with an existing cache")
-                session = StreamVGGTSession(
-                    self.config, cache=cache, device=self.device, dtype=self.dtype, compile=compile
-                )
-            else:
-                session = self.new_session(cache_config, compile=compile, **options)
-        elif cache is not None or cache_config is not None or options:
-            raise ValueError("pass either a session or a cache / cache options, not both")
+            session = self.new_session(cache_config, compile=compile, **options)
+        elif cache_config is not None or options:
+            raise ValueError("pass either a session or cache options, not both (the session holds its cache config)")
         elif compile and not session.compile:
             raise ValueError("this session was created without compile: pass compile=True to new_session instead")
         convert = FrameConverter(self.config, processor)
@@ -205,4 +204,11 @@ class StreamVGGTStreamingMixin:
             streamer.end()
 
 
-__all__ = ["FrameConverter", "StreamVGGTStreamingMixin", "resolve_cache_config", "warn_if_not_causal"]
+__all__ = [
+    "FrameConverter",
+    "REMOVED_STREAM_ARGUMENTS",
+    "StreamVGGTStreamingMixin",
+    "refuse_removed_stream_arguments",
+    "resolve_cache_config",
+    "warn_if_not_causal",
+]

@@ -3,8 +3,10 @@
 A session holds the cache (the KV storage), the frame counter and the per-stream state that the streaming loop keeps
 beside the cache: the dynamic anchors (`AnchorPolicy`, `AnchorState`) and the streaming point tracker. The model's
 forward takes the session explicitly (``model(frames, session=session)``), as sam2_video's forward takes its
-inference session. A session can be saved to a single safetensors file (tensors plus JSON metadata in the header)
-and resumed later: a resumed stream continues bit-identically to an uninterrupted one.
+inference session. The model builds its sessions (``model.new_session(...)``) and loads them
+(``model.load_session(path)``, which hands `restore_session` what it needs of the model: this module never reads the
+model's modules). A session can be saved to a single safetensors file (tensors plus JSON metadata in the header) and
+resumed later: a resumed stream continues bit-identically to an uninterrupted one.
 
 A saved session carries the signature of the model that filled its cache (`model_signature`: the config fields
 that shape cached keys and values, and their dtype) and a checksum of its tensors. Loading it for a model with
@@ -28,8 +30,8 @@ from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
 from .session_checks import check_cache_metadata, check_metadata_layout, inconsistent
 
 if TYPE_CHECKING:
-    from .modeling_streamvggt import StreamVGGTModel
     from .outputs import StreamVGGTOutput
+    from .track_predictor import TrackPredictor
     from .track_streaming import StreamingTracker
 
 logger = logging.getLogger(__name__)
@@ -222,51 +224,6 @@ class StreamVGGTSession:
         }
         save_file(tensors, os.fspath(path), metadata={"streamvggt_session": json.dumps(metadata)})
 
-    @classmethod
-    def load(
-        cls,
-        path: str | os.PathLike[str],
-        model: StreamVGGTModel,
-        device: torch.device | str | None = None,
-        dtype: torch.dtype | None = None,
-        compile: bool | dict[str, Any] = False,
-    ) -> "StreamVGGTSession":
-        """Resume a session saved with `save` for ``model`` (a `StreamVGGTModel`).
-
-        Args:
-            path: the session file.
-            model: the model that continues the stream; its config must give the saved `model_signature`.
-            device: where to put the cache (default: the model's device).
-            dtype: the dtype the stream runs in, which the cached keys must have (default ``model.dtype``; pass the
-                autocast dtype when streaming a float32 model under bf16 / fp16 autocast).
-            compile: continue the stream with compiled steps (as for a new session); the restored cache switches to
-                static shapes, keeping its tokens and capacities.
-
-        Raises:
-            FileNotFoundError: the file does not exist.
-            ValueError: the file is not a readable session (truncated, garbled, corrupt: the message names it), its
-                metadata does not fit its tensors or the model (`session_checks`: frame counter, tokens per frame,
-                streams, layer lengths; the message names the field), or it was saved for a model with another
-                signature (the message names the differing fields).
-        """
-        path = os.fspath(path)
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"Session file {path!r} does not exist.")
-        metadata, tensors = _read_session_file(path)
-        if metadata.get("format_version") != SESSION_FORMAT_VERSION:
-            raise ValueError(f"{path}: unsupported session format {metadata.get('format_version')}")
-        check_metadata_layout(path, metadata)
-        expected_dtype = dtype if dtype is not None else getattr(model, "dtype", None)
-        _check_signature(path, metadata, model.config, expected_dtype)
-        check_cache_metadata(path, metadata, tensors, model.config)  # hand-edited fields: before anything is restored
-        try:
-            session = cls._from_saved(path, metadata, tensors, model, device)
-        except (KeyError, IndexError, TypeError, RuntimeError, ValueError) as error:
-            raise inconsistent(path, error) from error
-        if compile:
-            session.enable_compile(compile)
-        return session
-
     @staticmethod
     def saved_signature(path: str | os.PathLike) -> dict[str, Any] | None:
         """The `model_signature` stored in a session file (``None`` for files saved before signatures existed);
@@ -274,24 +231,68 @@ class StreamVGGTSession:
         metadata, _ = _read_session_file(os.fspath(path), with_tensors=False)
         return metadata.get("model_signature")
 
-    @classmethod
-    def _from_saved(cls, path: str, metadata: dict, tensors: dict, model, device) -> "StreamVGGTSession":
-        cache_config = StreamCacheConfig.from_options(metadata["cache_config"])
-        target = torch.device(device) if device is not None else next(model.parameters()).device
-        cache = StreamVGGTCache.from_state(model.config, cache_config, tensors, metadata["cache"], target)
-        session = cls(model.config, cache=cache, device=target)
-        if metadata.get("tracker") is not None:
-            if model.track_head is None:
-                raise ValueError(f"{path} holds streaming tracks but the model has no track head")
-            from .track_streaming import StreamingTracker
 
-            tracker_tensors = {k[len("tracker.") :]: v for k, v in tensors.items() if k.startswith("tracker.")}
-            session.tracker = StreamingTracker.from_state(
-                model.track_head.tracker, tracker_tensors, metadata["tracker"], target
-            )
-        anchor_tensors = {k: v.to(target) for k, v in tensors.items() if k.startswith("anchors.")}
-        session.anchor_state = AnchorState.from_dict(anchor_tensors)
-        return session
+def restore_session(
+    path: str | os.PathLike[str],
+    config: StreamVGGTConfig,
+    device: torch.device,
+    dtype: torch.dtype | None,
+    tracker_network: TrackPredictor | None = None,
+    compile: bool | dict[str, Any] = False,
+) -> StreamVGGTSession:
+    """Resume a session saved with `StreamVGGTSession.save`; what ``model.load_session(path)`` calls.
+
+    The model hands over what the session needs of it, so this module does not reach into the model: its
+    ``config`` (checked against the saved `model_signature`), the ``device`` for the cache, the ``dtype`` the cached
+    keys must have, and the ``tracker_network`` (its track head's predictor, ``None`` without a track head) that
+    the saved streaming tracks continue with.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file is not a readable session (truncated, garbled, corrupt: the message names it), its
+            metadata does not fit its tensors or the model (`session_checks`: frame counter, tokens per frame,
+            streams, layer lengths; the message names the field), or it was saved for a model with another
+            signature (the message names the differing fields).
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"Session file {path!r} does not exist.")
+    metadata, tensors = _read_session_file(path)
+    if metadata.get("format_version") != SESSION_FORMAT_VERSION:
+        raise ValueError(f"{path}: unsupported session format {metadata.get('format_version')}")
+    check_metadata_layout(path, metadata)
+    _check_signature(path, metadata, config, dtype)
+    check_cache_metadata(path, metadata, tensors, config)  # hand-edited fields: before anything is restored
+    try:
+        session = _from_saved(path, metadata, tensors, config, device, tracker_network)
+    except (KeyError, IndexError, TypeError, RuntimeError, ValueError) as error:
+        raise inconsistent(path, error) from error
+    if compile:
+        session.enable_compile(compile)
+    return session
+
+
+def _from_saved(
+    path: str,
+    metadata: dict,
+    tensors: dict[str, torch.Tensor],
+    config: StreamVGGTConfig,
+    device: torch.device,
+    tracker_network: TrackPredictor | None,
+) -> StreamVGGTSession:
+    cache_config = StreamCacheConfig.from_options(metadata["cache_config"])
+    cache = StreamVGGTCache.from_state(config, cache_config, tensors, metadata["cache"], device)
+    session = StreamVGGTSession(config, cache=cache, device=device)
+    if metadata.get("tracker") is not None:
+        if tracker_network is None:
+            raise ValueError(f"{path} holds streaming tracks but the model has no track head")
+        from .track_streaming import StreamingTracker
+
+        tracker_tensors = {k[len("tracker.") :]: v for k, v in tensors.items() if k.startswith("tracker.")}
+        session.tracker = StreamingTracker.from_state(tracker_network, tracker_tensors, metadata["tracker"], device)
+    anchor_tensors = {k: v.to(device) for k, v in tensors.items() if k.startswith("anchors.")}
+    session.anchor_state = AnchorState.from_dict(anchor_tensors)
+    return session
 
 
 def _read_session_file(path: str, with_tensors: bool = True) -> tuple[dict, dict[str, torch.Tensor]]:
@@ -349,4 +350,4 @@ def _check_signature(path: str, metadata: dict, config: StreamVGGTConfig, dtype:
         )
 
 
-__all__ = ["SESSION_FORMAT_VERSION", "SIGNATURE_FIELDS", "StreamVGGTSession", "model_signature"]
+__all__ = ["SESSION_FORMAT_VERSION", "SIGNATURE_FIELDS", "StreamVGGTSession", "model_signature", "restore_session"]

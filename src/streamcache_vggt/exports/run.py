@@ -218,8 +218,8 @@ class ReconstructionRun:
             elif self.session_path.is_file():
                 signature = StreamVGGTSession.saved_signature(self.session_path) or {}
                 saved_dtype = _torch_dtype(signature.get("dtype"))
-                session = StreamVGGTSession.load(
-                    self.session_path, model, device=model.device, dtype=saved_dtype, compile=compile
+                session = model.load_session(
+                    self.session_path, device=model.device, dtype=saved_dtype, compile=compile
                 )
                 keep = session.frames_seen
             else:
