@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .datasets.base import SequenceData
-from .scene_renderer import _intersect, _look_rotation, _random_scene, _shade
+from .scene_raycast import intersect, look_rotation, shade
+from .scene_renderer import _random_scene
 
 __all__ = [
     "REVISIT_PATHS",
@@ -160,7 +161,7 @@ def camera_path(path: str, num_frames: int, scene: dict, yaw_rate_deg: float = 2
     pitch = _PITCH_BASE + _PITCH_AMPLITUDE * np.sin(2.0 * np.pi * frames / _PITCH_PERIOD)
     forward = np.stack([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)], axis=1)
     cam2world = np.tile(np.eye(4), (num_frames, 1, 1))
-    cam2world[:, :3, :3] = _look_rotation(forward)
+    cam2world[:, :3, :3] = look_rotation(forward)
     cam2world[:, :3, 3] = positions
     return cam2world
 
@@ -177,8 +178,8 @@ def _render(scene: dict, cam2world: np.ndarray, intrinsics: np.ndarray, height: 
         poses = cam2world[start : start + step]
         rays_world = np.einsum("nij,hwj->nhwi", poses[:, :3, :3], rays_camera).reshape(-1, 3)
         origins = np.repeat(poses[:, :3, 3], height * width, axis=0)
-        depth, surface, normal, uv = _intersect(scene, origins, rays_world)
-        colors = _shade(scene, surface, normal, uv)
+        depth, surface, normal, uv = intersect(scene, origins, rays_world)
+        colors = shade(scene, surface, normal, uv)
         count = poses.shape[0]
         images[start : start + count] = np.round(colors * 255).astype(np.uint8).reshape(count, height, width, 3)
         depths[start : start + count] = depth.astype(np.float32).reshape(count, height, width)
