@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from .file_names import safe_file_stem, unique_file_stem
+from .formats import EXPORTERS, parse_formats
 from .frame_store import FrameStore
 from .frame_writers import FrameWriter
 from .reconstruction import frame_file_stem
@@ -44,8 +45,6 @@ _STORE_SUFFIXES = (".npz", ".jsonl", ".json", ".safetensors", ".tmp")
 
 def point_formats() -> list[str]:
     """Formats whose whole-scene product is a point selection, and so read point chunks (`Exporter.points`)."""
-    from . import EXPORTERS
-
     return [name for name, exporter in EXPORTERS.items() if exporter.points]
 
 
@@ -125,8 +124,6 @@ class StreamingExport:
         conf_threshold: float | str | None = None,
         options: Mapping[str, Mapping[str, Any]] | None = None,
     ) -> None:
-        from . import EXPORTERS, parse_formats
-
         self.out_dir = Path(out_dir)
         self.formats = parse_formats(formats)
         self.conf_threshold = conf_threshold
@@ -174,8 +171,6 @@ class StreamingExport:
         per-frame files named by a run's manifests (the frame store's records, and each `FrameWriter`'s own, such as
         ``depth/depth.json`` or the COLMAP ``images.txt``); a file of someone else is never listed, whatever its name.
         """
-        from . import EXPORTERS
-
         out = self.out_dir
         exporters = list(EXPORTERS.values()) if formats is None else [EXPORTERS[name] for name in formats]
         files = {out / name for exporter in exporters for name in exporter.files}
@@ -205,8 +200,6 @@ class StreamingExport:
 
     def _folders(self) -> list[Path]:
         """The folders outputs live in (the frame store, each format's), deepest first."""
-        from . import EXPORTERS
-
         out = self.out_dir
         folders = {self.store.directory}
         for exporter in EXPORTERS.values():
@@ -320,8 +313,6 @@ class StreamingExport:
 
     def finish(self) -> ExportResult:
         """Close the per-frame files and build the whole-scene products from the frames on disk."""
-        from . import EXPORTERS
-
         self.store.close()
         for writer in self._writers.values():
             writer.close()
