@@ -3,7 +3,8 @@
 Layers, bottom to top: the flat hub core (the top level: what the registered classes import, copied to the Hub by
 ``trust_remote_code`` export) < the tools on it in `hub/` (`checkpoints` < `conversion` < `loading`, `export`,
 `import_hooks`) < `exports/`, `eval/`, `training/`, `app/` < `cli/`. Nothing imports `cli/`; the top level holds the
-hub core and nothing else (besides the package's ``__init__.py``).
+hub core and nothing else (besides the package's ``__init__.py``). The package's import graph has no circle, type-only
+(``if TYPE_CHECKING:``) and function-local imports included: a circle shows code in the wrong module.
 """
 
 from __future__ import annotations
@@ -36,6 +37,138 @@ def imported_modules(path: Path, package_dir: Path = PACKAGE_DIR) -> set[str]:
             names.add(module)
             names.update(f"{module}.{alias.name}" for alias in node.names)  # `from . import cli`
     return {name for name in names if name == PACKAGE or name.startswith(PACKAGE + ".")}
+
+
+def module_name(path: Path, package_dir: Path = PACKAGE_DIR) -> str:
+    """The dotted name of the module at ``path`` (a package's ``__init__.py`` is the package)."""
+    parts = list(path.relative_to(package_dir.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_edges(path: Path, modules: set[str], package_dir: Path = PACKAGE_DIR) -> set[str]:
+    """The package modules that the module at ``path`` imports, anywhere in it (under ``if TYPE_CHECKING:`` and
+    inside functions too): ``from a.b import c`` is an edge to ``a.b.c`` when that is a module, else to ``a.b``."""
+    edges = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            edges.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            source = _from_module(node, path, package_dir)
+            for alias in node.names:
+                submodule = f"{source}.{alias.name}"
+                edges.add(submodule if submodule in modules else source)
+    return (edges & modules) - {module_name(path, package_dir)}
+
+
+def _from_module(node: ast.ImportFrom, path: Path, package_dir: Path) -> str:
+    """The absolute name of the module a ``from ... import`` reads from (relative levels resolved)."""
+    if not node.level:
+        return node.module or ""
+    package_parts = list(path.relative_to(package_dir.parent).parts[:-1])
+    base = package_parts[: len(package_parts) - node.level + 1]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def import_graph(package_dir: Path = PACKAGE_DIR) -> dict[str, set[str]]:
+    """Every module of the package -> the package modules it imports."""
+    paths = {module_name(path, package_dir): path for path in sorted(package_dir.rglob("*.py"))}
+    return {name: import_edges(path, set(paths), package_dir) for name, path in paths.items()}
+
+
+def import_circles(graph: dict[str, set[str]]) -> set[frozenset[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles = set()
+    for root in sorted(graph):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = len(index)
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph[child]))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                component = set()
+                while True:
+                    member = stack.pop()
+                    on_stack.discard(member)
+                    component.add(member)
+                    if member == node:
+                        break
+                if len(component) > 1:
+                    circles.add(frozenset(component))
+    return circles
+
+
+def _short(circle: frozenset[str]) -> list[str]:
+    return sorted(name.removeprefix(PACKAGE + ".") for name in circle)
+
+
+#: Circles other engineers remove in parallel branches (issue 28: cache_layers <-> cache_pool and
+#: cache_persistence <-> cache_streamvggt, the storage work; frame_sources <-> live_sources <-> live_queue, the
+#: frame-source work). The lead removes this allow-list when the branches are merged: it must end up empty.
+KNOWN_CIRCLES_BEING_REMOVED = {
+    frozenset({f"{PACKAGE}.cache_layers", f"{PACKAGE}.cache_pool"}),
+    frozenset({f"{PACKAGE}.cache_persistence", f"{PACKAGE}.cache_streamvggt"}),
+    frozenset({f"{PACKAGE}.frame_sources", f"{PACKAGE}.live_sources", f"{PACKAGE}.live_queue"}),
+}
+
+
+def test_the_package_import_graph_has_no_circle():
+    graph = import_graph()
+    assert len(graph) > 40 and f"{PACKAGE}.stream_session" in graph[f"{PACKAGE}.stream_loop"]  # the scan read edges
+    unexpected = import_circles(graph) - KNOWN_CIRCLES_BEING_REMOVED
+    assert [_short(circle) for circle in sorted(unexpected, key=sorted)] == []
+
+
+def test_the_model_and_its_streaming_modules_import_one_way():
+    # modeling_streamvggt -> stream_loop -> stream_session, never back (the session does not know the model).
+    graph = import_graph()
+    names = [f"{PACKAGE}.{name}" for name in ("modeling_streamvggt", "stream_loop", "stream_session")]
+    for lower, higher in ((names[1], names[0]), (names[2], names[0]), (names[2], names[1])):
+        assert higher not in graph[lower], (lower, higher)
+    assert not any(frozenset(names) & circle for circle in import_circles(graph))
+
+
+def test_the_circle_check_sees_type_only_and_function_local_imports(tmp_path):
+    # The checker itself: a circle closed only by an ``if TYPE_CHECKING:`` import, one closed by an import inside a
+    # function, and a three-module one are all found; a one-way chain is not a circle.
+    package = tmp_path / PACKAGE
+    (package / "sub").mkdir(parents=True)
+    for name, text in {
+        "__init__.py": "",
+        "a.py": "from typing import TYPE_CHECKING\nfrom .b import thing\nif TYPE_CHECKING:\n    from .c import C\n",
+        "b.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .a import A\n",
+        "c.py": "def late():\n    from .sub import d\n",
+        "sub/__init__.py": "",
+        "sub/d.py": "import streamcache_vggt.e\n",
+        "e.py": "def later():\n    from streamcache_vggt import c\n",
+        "f.py": "from . import a\nfrom .sub.d import x\n",
+    }.items():
+        (package / name).write_text(text)
+    graph = import_graph(package)
+    assert graph[f"{PACKAGE}.f"] == {f"{PACKAGE}.a", f"{PACKAGE}.sub.d"}
+    assert import_circles(graph) == {
+        frozenset({f"{PACKAGE}.a", f"{PACKAGE}.b"}),
+        frozenset({f"{PACKAGE}.c", f"{PACKAGE}.sub.d", f"{PACKAGE}.e"}),
+    }
 
 
 def library_files() -> list[Path]:
@@ -95,3 +228,17 @@ def test_no_module_is_over_600_lines():
     lengths = {str(path.relative_to(PACKAGE_DIR)): len(path.read_text().splitlines()) for path in files}
     assert len(lengths) > 40 and "cli/main.py" in lengths
     assert {name: count for name, count in lengths.items() if count > 600} == {}
+
+
+#: Modules other engineers split in parallel branches (issue 28: the cache storage, the live sources, the config);
+#: the lead removes this allow-list when the branches are merged, so that no module is over 500 lines.
+KNOWN_MODULES_OVER_500_BEING_SPLIT = {"cache_layers.py", "configuration_streamvggt.py", "live_sources.py"}
+
+
+def test_no_module_is_over_500_lines():
+    # eval/fidelity.py, eval/metrics/recon.py, exports/reconstruction.py and eval/scene_renderer.py were split by
+    # concept for issue 28 (their public names still import from where they did).
+    files = PACKAGE_DIR.rglob("*.py")
+    lengths = {str(path.relative_to(PACKAGE_DIR)): len(path.read_text().splitlines()) for path in files}
+    over = {name: count for name, count in lengths.items() if count > 500}
+    assert len(lengths) > 40 and set(over) - KNOWN_MODULES_OVER_500_BEING_SPLIT == set(), over
