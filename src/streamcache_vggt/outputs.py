@@ -57,7 +57,7 @@ class StreamVGGTOutput(ModelOutput):
             (only with ``output_aggregated_tokens=True``).
         ffn_scores (`torch.FloatTensor`, *optional*): ``[L, B, S, P]`` FFN-residual token scores of the global blocks
             (only with ``output_ffn_scores=True``).
-        cache (`StreamVGGTCache`, *optional*): the updated streaming cache (only with ``use_cache=True``).
+        cache (`StreamVGGTCache`, *optional*): the updated cache of the step's session (only in a streaming step).
         frame_indices (`torch.LongTensor` of shape ``[S]``, *optional*): stream frame index of every output frame.
         loss_dict (`dict[str, torch.Tensor]`, *optional*): the loss components, detached (with ``labels``).
     """

@@ -194,7 +194,7 @@ class StreamVGGTSession:
         return layer.keys.dtype if layer is not None and layer.is_initialized else None
 
     def signature(self) -> dict[str, Any]:
-        """`model_signature` of this session's cache (saved with it, checked by `load`)."""
+        """`model_signature` of this session's cache (saved with it, checked by `restore_session`)."""
         return model_signature(
             self.config, self.cache_config.camera_cache_mode, self.cache.frame_size, self.cache_dtype()
         )
@@ -202,7 +202,8 @@ class StreamVGGTSession:
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the session to one ``.safetensors`` file (tensors + JSON metadata in its header).
 
-        The metadata holds the session's `signature` and a CRC-32 of the tensors, both checked by `load`.
+        The metadata holds the session's `signature` and a CRC-32 of the tensors, both checked when it is loaded
+        (``model.load_session``, `restore_session`).
         """
         from safetensors.torch import save_file
 
@@ -343,7 +344,7 @@ def _check_signature(path: str, metadata: dict, config: StreamVGGTConfig, dtype:
     if differing:
         hint = ""
         if any(item.startswith("dtype ") for item in differing):
-            hint = " (a session recorded under autocast needs load(..., dtype=<the autocast dtype>))"
+            hint = " (a session recorded under autocast needs model.load_session(path, dtype=<autocast dtype>))"
         raise ValueError(
             f"{path} was saved for a different model: {'; '.join(differing)}; expected a session saved with a model "
             f"of this configuration{hint}"
