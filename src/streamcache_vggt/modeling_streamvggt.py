@@ -30,7 +30,7 @@ from .model_aggregator import Aggregator, imagenet_normalisation
 from .model_backbone_dinov2 import DinoV2Backbone
 from .model_blocks import LayerScale
 from .outputs import StreamVGGTOutput
-from .stream_loop import StreamVGGTStreamingMixin, refuse_removed_stream_arguments, resolve_cache_config
+from .stream_loop import StreamVGGTStreamingMixin, refuse_cache_arguments, resolve_cache_config
 from .stream_session import StreamVGGTSession, restore_session
 
 if TYPE_CHECKING:
@@ -200,7 +200,7 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
                 and ``weights [B, S, H, W]`` (per-pixel loss weights, e.g. a distillation teacher's confidence). The
                 output then carries ``loss`` and ``loss_dict``.
         """
-        refuse_removed_stream_arguments(kwargs, "StreamVGGTModel.forward()")
+        refuse_cache_arguments(kwargs, "StreamVGGTModel.forward()")
         if kwargs:
             raise TypeError(f"StreamVGGTModel.forward() got unexpected arguments: {sorted(kwargs)}")
         pixel_values = check_pixel_values(pixel_values, self.config.patch_size)

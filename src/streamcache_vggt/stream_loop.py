@@ -3,8 +3,8 @@
 The loop follows `GenerationMixin`'s skeleton: prepare (options -> cache config, session), run one
 ``model(frame, session=session)`` step per frame, hand every output to an optional streamer (``put`` / ``end``, like
 transformers' `BaseStreamer`) and stop at ``max_frames``. It runs under `torch.inference_mode()`. A session
-(`StreamVGGTSession`) is the one way to stream, as in sam2_video: ``cache=`` and ``use_cache=`` are refused with an
-error naming ``session=`` (`refuse_removed_stream_arguments`).
+(`StreamVGGTSession`) is the one way to stream, as in sam2_video: ``cache=`` and ``use_cache=`` (what a transformers
+user reaches for) are refused with an error naming ``session=`` (`refuse_cache_arguments`).
 """
 
 from __future__ import annotations
@@ -61,23 +61,24 @@ class _StreamingModel(Protocol):
     ) -> StreamVGGTSession: ...
 
 
-#: Streaming arguments of earlier versions and why they went: the session holds the cache *and* the per-stream state
-#: (dynamic anchors, streaming tracks), so a bare cache streamed without them, silently differently.
-REMOVED_STREAM_ARGUMENTS = {
-    "cache": "a bare cache= kept no dynamic anchors or tracks",
-    "use_cache": "use_cache=True started a bare cache",
+#: The cache arguments a transformers user reaches for (``use_cache=True``, ``past_key_values``-style ``cache=``), and
+#: why this model does not stream with them: the session holds the cache *and* the per-stream state beside it (dynamic
+#: anchors, streaming tracks), which a bare cache would silently stream without.
+REFUSED_CACHE_ARGUMENTS = {
+    "cache": "a bare cache keeps no dynamic anchors or tracks",
+    "use_cache": "the session makes and keeps the cache",
 }
 
 
-def refuse_removed_stream_arguments(arguments: dict[str, Any], where: str) -> None:
+def refuse_cache_arguments(arguments: dict[str, Any], where: str) -> None:
     """A one-line `TypeError` naming ``session=`` for ``cache=`` / ``use_cache=`` (streaming is ``session=`` only)."""
-    removed = sorted(set(arguments) & set(REMOVED_STREAM_ARGUMENTS))
-    if removed:
-        reasons = "; ".join(REMOVED_STREAM_ARGUMENTS[name] for name in removed)
+    refused = sorted(set(arguments) & set(REFUSED_CACHE_ARGUMENTS))
+    if refused:
+        reasons = "; ".join(REFUSED_CACHE_ARGUMENTS[name] for name in refused)
         raise TypeError(
-            f"{where} got {', '.join(f'{name}=' for name in removed)}, which no longer streams ({reasons}); stream "
-            "with session=model.new_session(...) (or model.load_session(path)) instead: a session holds the cache "
-            "and the per-stream state"
+            f"{where} got {', '.join(f'{name}=' for name in refused)}, which this model does not stream with "
+            f"({reasons}); stream with session=model.new_session(...) (or model.load_session(path)) instead: a "
+            "session holds the cache and the per-stream state"
         )
 
 
@@ -168,7 +169,7 @@ class StreamVGGTStreamingMixin:
                 the cache keeps static shapes, so the compiled step never recompiles (see `docs/devices.md`).
         """
         # 1. prepare: resolve the per-stream cache config and the session holding the cache
-        refuse_removed_stream_arguments(options, "model.stream()")
+        refuse_cache_arguments(options, "model.stream()")
         warn_if_not_causal(self.config)
         if session is None:
             session = self.new_session(cache_config, compile=compile, **options)
@@ -206,9 +207,9 @@ class StreamVGGTStreamingMixin:
 
 __all__ = [
     "FrameConverter",
-    "REMOVED_STREAM_ARGUMENTS",
+    "REFUSED_CACHE_ARGUMENTS",
     "StreamVGGTStreamingMixin",
-    "refuse_removed_stream_arguments",
+    "refuse_cache_arguments",
     "resolve_cache_config",
     "warn_if_not_causal",
 ]
