@@ -78,6 +78,22 @@ def test_a_session_of_another_dtype_is_refused(tiny_model, saved):
     assert "autocast" in str(error.value)
 
 
+def test_the_model_hands_its_tracker_to_a_resumed_session(fixture_config, fixture_inputs, images, tmp_path):
+    # model.load_session gives stream_session the track head's predictor (the session module never reads the model):
+    # a session with streaming tracks resumes on a model with a track head and is refused by one without.
+    tracking = random_model(fixture_config)
+    session = tracking.new_session(compressor="none", track_window=3)
+    list(tracking.stream([images[:, 0], images[:, 1]], query_points=fixture_inputs["query_points"], session=session))
+    path = tmp_path / "tracks.safetensors"
+    session.save(path)
+    resumed = tracking.load_session(path)
+    assert resumed.tracker is not None and resumed.tracker.tracker is tracking.track_head.tracker
+    without_tracks = random_model(fixture_config, enable_track=False)
+    with pytest.raises(ValueError, match="holds streaming tracks but the model has no track head") as error:
+        without_tracks.load_session(path)
+    assert str(path) in str(error.value)
+
+
 def _header(path) -> tuple[int, dict]:
     data = path.read_bytes()
     (length,) = struct.unpack("<Q", data[:8])
