@@ -90,7 +90,7 @@ CAPPED_LOADS = textwrap.dedent(
     from streamcache_vggt import StreamVGGTModel, StreamVGGTSession
 
     model = StreamVGGTModel.from_pretrained(streamcache_vggt.DEMO_MODEL).eval()
-    session = StreamVGGTSession.load(sys.argv[2], model)  # the genuine file, before the cap: what a slot costs
+    session = model.load_session(sys.argv[2])  # the genuine file, before the cap: what a slot costs
     slot_bytes = session.cache.layers[0].bytes_per_slot()
     del session
     held = int(open("/proc/self/statm").read().split()[0]) * resource.getpagesize()
@@ -98,7 +98,7 @@ CAPPED_LOADS = textwrap.dedent(
     results = {}
     for path in sys.argv[2:]:
         try:
-            StreamVGGTSession.load(path, model)
+            model.load_session(path)
             results[path] = "loaded"
         except ValueError as error:
             results[path] = str(error)
@@ -134,7 +134,7 @@ def test_an_edit_that_keeps_the_old_checksum_is_refused_as_an_edit(demo_model, s
     edited = _crafted(saved, tmp_path / "edited.safetensors", lambda m: m["cache_config"].update(budget=10**12),
                       sign=False)
     with pytest.raises(ValueError, match="does not match the checksum saved with it; the file is corrupt or was"):
-        StreamVGGTSession.load(edited, demo_model)
+        demo_model.load_session(edited)
 
 
 @pytest.mark.parametrize("found, named", [(1, "has format 1"), (None, "has no format version")])
@@ -144,7 +144,7 @@ def test_a_session_of_another_format_is_refused_naming_both_formats(demo_model, 
         if found is not None:
             metadata["format_version"] = found
     path = _crafted(saved, tmp_path / "older.safetensors", older)
-    for read in (lambda: StreamVGGTSession.load(path, demo_model), lambda: StreamVGGTSession.saved_signature(path)):
+    for read in (lambda: demo_model.load_session(path), lambda: StreamVGGTSession.saved_signature(path)):
         with pytest.raises(ValueError) as error:
             read()
         message = str(error.value)
@@ -156,4 +156,4 @@ def test_a_session_without_a_model_signature_is_refused(demo_model, saved, tmp_p
     """No 'before signatures' path: a file without one (consistently signed) is refused, never loaded unchecked."""
     path = _crafted(saved, tmp_path / "unsigned.safetensors", lambda m: m.pop("model_signature"))
     with pytest.raises(ValueError, match="model signature"):
-        StreamVGGTSession.load(path, demo_model)
+        demo_model.load_session(path)

@@ -3,8 +3,10 @@
 A session holds the cache (the KV storage), the frame counter and the per-stream state that the streaming loop keeps
 beside the cache: the dynamic anchors (`AnchorPolicy`, `AnchorState`) and the streaming point tracker. The model's
 forward takes the session explicitly (``model(frames, session=session)``), as sam2_video's forward takes its
-inference session. A session can be saved to a single safetensors file (tensors plus JSON metadata in the header)
-and resumed later: a resumed stream continues bit-identically to an uninterrupted one.
+inference session. The model builds its sessions (``model.new_session(...)``) and loads them
+(``model.load_session(path)``, which hands `restore_session` what it needs of the model: this module never reads the
+model's modules). A session can be saved to a single safetensors file (tensors plus JSON metadata in the header) and
+resumed later: a resumed stream continues bit-identically to an uninterrupted one.
 
 A saved session carries the signature of the model that filled its cache (`model_signature`: the config fields
 that shape cached keys and values, and their dtype), a format version and a checksum of its tensors and metadata
@@ -36,8 +38,8 @@ from .session_checks import (
 )
 
 if TYPE_CHECKING:
-    from .modeling_streamvggt import StreamVGGTModel
     from .outputs import StreamVGGTOutput
+    from .track_predictor import TrackPredictor
     from .track_streaming import StreamingTracker
 
 logger = logging.getLogger(__name__)
@@ -189,7 +191,7 @@ class StreamVGGTSession:
         return layer.keys.dtype if layer is not None and layer.is_initialized else None
 
     def signature(self) -> dict[str, Any]:
-        """`model_signature` of this session's cache (saved with it, checked by `load`)."""
+        """`model_signature` of this session's cache (saved with it, checked by `restore_session`)."""
         return model_signature(
             self.config, self.cache_config.camera_cache_mode, self.cache.frame_size, self.cache_dtype()
         )
@@ -198,7 +200,7 @@ class StreamVGGTSession:
         """Write the session to one ``.safetensors`` file (tensors + JSON metadata in its header).
 
         The metadata holds the session's `signature` and a CRC-32 of the tensors and the rest of the metadata, both
-        checked by `load`.
+        checked when it is loaded (``model.load_session``, `restore_session`).
         """
         from safetensors.torch import save_file
 
@@ -220,49 +222,6 @@ class StreamVGGTSession:
         metadata["checksum"] = {"crc32": session_checksum(metadata, tensors)}
         save_file(tensors, os.fspath(path), metadata={"streamvggt_session": json.dumps(metadata)})
 
-    @classmethod
-    def load(
-        cls,
-        path: str | os.PathLike[str],
-        model: StreamVGGTModel,
-        device: torch.device | str | None = None,
-        dtype: torch.dtype | None = None,
-        compile: bool | dict[str, Any] = False,
-    ) -> "StreamVGGTSession":
-        """Resume a session saved with `save` for ``model`` (a `StreamVGGTModel`).
-
-        Args:
-            path: the session file.
-            model: the model that continues the stream; its config must give the saved `model_signature`.
-            device: where to put the cache (default: the model's device).
-            dtype: the dtype the stream runs in, which the cached keys must have (default ``model.dtype``; pass the
-                autocast dtype when streaming a float32 model under bf16 / fp16 autocast).
-            compile: continue the stream with compiled steps (as for a new session); the restored cache switches to
-                static shapes, keeping its tokens and capacities.
-
-        Raises:
-            FileNotFoundError: the file does not exist.
-            ValueError: the file is not a readable session (truncated, garbled, corrupt: the message names it), its
-                metadata does not fit its tensors or the model (`session_checks`: frame counter, tokens per frame,
-                streams, layer lengths; the message names the field), or it was saved for a model with another
-                signature (the message names the differing fields).
-        """
-        path = os.fspath(path)
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"Session file {path!r} does not exist.")
-        metadata, tensors = _read_session_file(path)
-        check_metadata_layout(path, metadata)
-        expected_dtype = dtype if dtype is not None else getattr(model, "dtype", None)
-        _check_signature(path, metadata, model.config, expected_dtype)
-        check_cache_metadata(path, metadata, tensors, model.config)  # hand-edited fields: before anything is restored
-        try:
-            session = cls._from_saved(path, metadata, tensors, model, device)
-        except (KeyError, IndexError, TypeError, RuntimeError, ValueError) as error:
-            raise inconsistent(path, error) from error
-        if compile:
-            session.enable_compile(compile)
-        return session
-
     @staticmethod
     def saved_signature(path: str | os.PathLike) -> dict[str, Any] | None:
         """The `model_signature` stored in a session file; reads the header only. Raises a `ValueError` naming
@@ -270,24 +229,66 @@ class StreamVGGTSession:
         metadata, _ = _read_session_file(os.fspath(path), with_tensors=False)
         return metadata.get("model_signature")
 
-    @classmethod
-    def _from_saved(cls, path: str, metadata: dict, tensors: dict, model, device) -> "StreamVGGTSession":
-        cache_config = StreamCacheConfig.from_options(metadata["cache_config"])
-        target = torch.device(device) if device is not None else next(model.parameters()).device
-        cache = restore_cache_state(model.config, cache_config, tensors, metadata["cache"], target)
-        session = cls(model.config, cache=cache, device=target)
-        if metadata.get("tracker") is not None:
-            if model.track_head is None:
-                raise ValueError(f"{path} holds streaming tracks but the model has no track head")
-            from .track_streaming import StreamingTracker
 
-            tracker_tensors = {k[len("tracker.") :]: v for k, v in tensors.items() if k.startswith("tracker.")}
-            session.tracker = StreamingTracker.from_state(
-                model.track_head.tracker, tracker_tensors, metadata["tracker"], target
-            )
-        anchor_tensors = {k: v.to(target) for k, v in tensors.items() if k.startswith("anchors.")}
-        session.anchor_state = AnchorState.from_dict(anchor_tensors)
-        return session
+def restore_session(
+    path: str | os.PathLike[str],
+    config: StreamVGGTConfig,
+    device: torch.device,
+    dtype: torch.dtype | None,
+    tracker_network: TrackPredictor | None = None,
+    compile: bool | dict[str, Any] = False,
+) -> StreamVGGTSession:
+    """Resume a session saved with `StreamVGGTSession.save`; what ``model.load_session(path)`` calls.
+
+    The model hands over what the session needs of it, so this module does not reach into the model: its
+    ``config`` (checked against the saved `model_signature`), the ``device`` for the cache, the ``dtype`` the cached
+    keys must have, and the ``tracker_network`` (its track head's predictor, ``None`` without a track head) that
+    the saved streaming tracks continue with.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file is not a readable session (truncated, garbled, corrupt: the message names it), its
+            metadata does not fit its tensors or the model (`session_checks`: frame counter, tokens per frame,
+            streams, layer lengths; the message names the field), or it was saved for a model with another
+            signature (the message names the differing fields).
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"Session file {path!r} does not exist.")
+    metadata, tensors = _read_session_file(path)
+    check_metadata_layout(path, metadata)
+    _check_signature(path, metadata, config, dtype)
+    check_cache_metadata(path, metadata, tensors, config)  # hand-edited fields: before anything is restored
+    try:
+        session = _from_saved(path, metadata, tensors, config, device, tracker_network)
+    except (KeyError, IndexError, TypeError, RuntimeError, ValueError) as error:
+        raise inconsistent(path, error) from error
+    if compile:
+        session.enable_compile(compile)
+    return session
+
+
+def _from_saved(
+    path: str,
+    metadata: dict,
+    tensors: dict[str, torch.Tensor],
+    config: StreamVGGTConfig,
+    device: torch.device,
+    tracker_network: TrackPredictor | None,
+) -> StreamVGGTSession:
+    cache_config = StreamCacheConfig.from_options(metadata["cache_config"])
+    cache = restore_cache_state(config, cache_config, tensors, metadata["cache"], device)
+    session = StreamVGGTSession(config, cache=cache, device=device)
+    if metadata.get("tracker") is not None:
+        if tracker_network is None:
+            raise ValueError(f"{path} holds streaming tracks but the model has no track head")
+        from .track_streaming import StreamingTracker
+
+        tracker_tensors = {k[len("tracker.") :]: v for k, v in tensors.items() if k.startswith("tracker.")}
+        session.tracker = StreamingTracker.from_state(tracker_network, tracker_tensors, metadata["tracker"], device)
+    anchor_tensors = {k: v.to(device) for k, v in tensors.items() if k.startswith("anchors.")}
+    session.anchor_state = AnchorState.from_dict(anchor_tensors)
+    return session
 
 
 def _read_session_file(path: str, with_tensors: bool = True) -> tuple[dict, dict[str, torch.Tensor]]:
@@ -340,11 +341,11 @@ def _check_signature(path: str, metadata: dict, config: StreamVGGTConfig, dtype:
     if differing:
         hint = ""
         if any(item.startswith("dtype ") for item in differing):
-            hint = " (a session recorded under autocast needs load(..., dtype=<the autocast dtype>))"
+            hint = " (a session recorded under autocast needs model.load_session(path, dtype=<autocast dtype>))"
         raise ValueError(
             f"{path} was saved for a different model: {'; '.join(differing)}; expected a session saved with a model "
             f"of this configuration{hint}"
         )
 
 
-__all__ = ["SESSION_FORMAT_VERSION", "SIGNATURE_FIELDS", "StreamVGGTSession", "model_signature"]
+__all__ = ["SESSION_FORMAT_VERSION", "SIGNATURE_FIELDS", "StreamVGGTSession", "model_signature", "restore_session"]
