@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import subprocess
@@ -59,6 +60,22 @@ def test_export_writes_code_weights_card_and_pipeline(exported, tiny_model):
     # The export leaves the classes and the model as they were.
     assert StreamVGGTModel._auto_class is None and StreamVGGTConfig._auto_class is None
     assert "custom_pipelines" not in tiny_model.config.__dict__
+
+
+def test_the_exported_folder_carries_no_live_capture_code(exported):
+    folder, files = exported
+    modules = sorted(path for path in files if path.suffix == ".py")
+    assert "frame_sources.py" in {path.name for path in modules}  # the pipeline still takes files and FrameSources
+    assert [path.name for path in modules if path.name.startswith("live")] == []
+    threaded = []
+    for path in modules:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = [alias.name for alias in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            if any(name.split(".")[0] in {"threading", "_thread", "socket", "select"} for name in names):
+                threaded.append(path.name)
+    assert threaded == []
 
 
 def test_check_hub_code_names_the_offending_import(tmp_path):

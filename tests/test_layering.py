@@ -2,8 +2,8 @@
 
 Layers, bottom to top: the flat hub core (the top level: what the registered classes import, copied to the Hub by
 ``trust_remote_code`` export) < the tools on it in `hub/` (`checkpoints` < `conversion` < `loading`, `export`,
-`import_hooks`) < `exports/`, `eval/`, `training/`, `app/` < `cli/`. Nothing imports `cli/`; the top level holds the
-hub core and nothing else (besides the package's ``__init__.py``).
+`import_hooks`) and the live frame sources in `live/` < `exports/`, `eval/`, `training/`, `app/` < `cli/`. Nothing
+imports `cli/`; the top level holds the hub core and nothing else (besides the package's ``__init__.py``).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from streamcache_vggt.hub.export import hub_code_files
 
 PACKAGE_DIR = Path(streamcache_vggt.__file__).resolve().parent
 PACKAGE = "streamcache_vggt"
-SUBPACKAGES = ("app", "cli", "eval", "exports", "hub", "training")
+SUBPACKAGES = ("app", "cli", "eval", "exports", "hub", "live", "training")
 
 
 def imported_modules(path: Path, package_dir: Path = PACKAGE_DIR) -> set[str]:
@@ -95,3 +95,34 @@ def test_no_module_is_over_600_lines():
     lengths = {str(path.relative_to(PACKAGE_DIR)): len(path.read_text().splitlines()) for path in files}
     assert len(lengths) > 40 and "cli/main.py" in lengths
     assert {name: count for name, count in lengths.items() if count > 600} == {}
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE_DIR.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def test_the_frame_sources_and_the_live_sources_form_no_import_circle():
+    # Type-only imports count too (the scan reads every import statement): one factory, the live code on top of it.
+    modules = {_module_name(path): path for path in sorted(PACKAGE_DIR.rglob("*.py"))}
+    graph = {
+        name: {found for found in imported_modules(path) if found in modules} - {name} for name, path in modules.items()
+    }
+    watched = [name for name in modules if name.endswith(".frame_sources") or ".live" in name]
+    assert f"{PACKAGE}.live.stream_source" in watched and f"{PACKAGE}.frame_sources" in watched
+    assert graph[f"{PACKAGE}.frame_sources"] == set()  # the hub core's factory knows no live code
+
+    def reaches(start: str, goal: str) -> bool:
+        seen, todo = set(), [start]
+        while todo:
+            current = todo.pop()
+            for nxt in graph[current]:
+                if nxt == goal:
+                    return True
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        return False
+
+    circles = sorted(f"{name} -> {other}" for name in watched for other in graph[name] if reaches(other, name))
+    assert circles == []

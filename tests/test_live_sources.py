@@ -28,8 +28,7 @@ from streamcache_vggt.eval.synthetic_stream import send_stream
 from streamcache_vggt.exports import StreamingExport
 from streamcache_vggt.exports.run import ReconstructionRun
 from streamcache_vggt.frame_sources import open_frame_source
-from streamcache_vggt.live_queue import LiveStats
-from streamcache_vggt.live_sources import LiveFrameSource, PushedFrameSource, is_live_source, open_source
+from streamcache_vggt.live import LiveFrameSource, LiveStats, PushedFrameSource, is_live_source
 
 NUM_FRAMES = 24
 FPS = 30.0
@@ -363,9 +362,9 @@ def test_is_live_source(spec, live):
     assert is_live_source(spec) is live
 
 
-def test_open_frame_source_and_open_source_route_live_specs(tmp_path):
+def test_open_frame_source_routes_live_specs_with_their_options(tmp_path):
     assert isinstance(open_frame_source("udp://127.0.0.1:5000"), LiveFrameSource)
-    source = open_source("-", stride=2, realtime=True, stall_timeout=2.0)
+    source = open_frame_source("-", stride=2, realtime=True, stall_timeout=2.0)
     assert isinstance(source, LiveFrameSource) and source.realtime and source.queue_size == 1 and source.stride == 2
     with pytest.raises(ValueError, match="is not a live source"):
         LiveFrameSource("clip.mp4")

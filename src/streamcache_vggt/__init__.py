@@ -3,7 +3,8 @@
 Importing the package registers the config with `AutoConfig`, and arranges for the model (`AutoModel`), the image
 processor (`AutoImageProcessor`) and the ``"streaming-3d-reconstruction"`` pipeline task (`pipeline(...)`) to be
 registered as soon as transformers' auto-modeling / image-processing / pipeline modules are imported (see
-`import_hooks`): the import costs about what ``import torch, transformers`` costs (transformers' modeling code,
+`import_hooks`), and for the live frame sources of `live` to join `open_frame_source` once `frame_sources` is
+imported. The import costs about what ``import torch, transformers`` costs (transformers' modeling code,
 which loads scipy through its losses, is imported when a model is first used), and ``AutoModel.from_pretrained``
 and ``pipeline("streaming-3d-reconstruction", ...)`` work after ``import streamcache_vggt``. Every other public name
 (`StreamVGGTModel` included) is imported on first use, from the module listed in `_LAZY_EXPORTS`.
@@ -103,6 +104,14 @@ def _register_pipeline(module: ModuleType) -> None:
     )
 
 
+def _register_live_sources(module: ModuleType) -> None:
+    # The hub core's `open_frame_source` opens files, folders and globs; the installed package adds live sources (a
+    # model folder exported for the Hub carries no capture code: see `live`).
+    from .frame_sources import register_source_opener
+
+    register_source_opener(module.is_live_source, module.open_live_source)
+
+
 if MODULE_ALIASES not in sys.meta_path:  # the documented old names of the modules that moved to hub/
     sys.meta_path.append(MODULE_ALIASES)
 AutoConfig.register(StreamVGGTConfig.model_type, StreamVGGTConfig, exist_ok=True)
@@ -116,6 +125,7 @@ POST_IMPORT_HOOKS.when_imported(
     _register_image_processor,
 )
 POST_IMPORT_HOOKS.when_imported("transformers.pipelines", f"{__name__}.pipeline_streamvggt", _register_pipeline)
+POST_IMPORT_HOOKS.when_imported(f"{__name__}.frame_sources", f"{__name__}.live", _register_live_sources)
 
 __all__ = [
     "DEMO_MODEL",

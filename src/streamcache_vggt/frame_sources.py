@@ -17,11 +17,12 @@ Example
 
 from __future__ import annotations
 
+import fnmatch
 import glob as globlib
 import logging
 import os
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -267,8 +268,78 @@ class ImageFolderFrameSource(ImageFilesFrameSource):
         self.folder = folder
 
 
+def _name_matches(pattern: str, name: str) -> bool:
+    # As glob: a wildcard never matches a leading dot unless the pattern starts with one.
+    if name.startswith(".") and not pattern.startswith("."):
+        return False
+    return fnmatch.fnmatchcase(name, pattern) if os.name != "nt" else fnmatch.fnmatch(name, pattern)
+
+
+def _parts_match(patterns: Sequence[str], parts: Sequence[str]) -> bool:
+    """Whether the path ``parts`` match the pattern segments (``**``: zero or more folders, not hidden ones)."""
+    if not patterns:
+        return not parts
+    if patterns[0] == "**":
+        if _parts_match(patterns[1:], parts):
+            return True
+        return bool(parts) and not parts[0].startswith(".") and _parts_match(patterns, parts[1:])
+    return bool(parts) and _name_matches(patterns[0], parts[0]) and _parts_match(patterns[1:], parts[1:])
+
+
+def glob_files(pattern: str) -> list[Path]:
+    """The files matching ``pattern`` (``**`` recurses), following symbolic links to folders but never into a loop.
+
+    `glob.glob` follows every link: a link ``loop -> ..`` lists a tree again at every depth, two self-links make
+    the walk exponential. Here a folder is walked once (by its real path), and a link back to the folder holding it
+    or to one of its parents is not followed.
+    """
+    segments = [segment for segment in re.split(r"[/\\]" if os.name == "nt" else "/", pattern) if segment]
+    fixed = next((position for position, segment in enumerate(segments) if globlib.has_magic(segment)), len(segments))
+    root = os.path.join(os.sep if os.path.isabs(pattern) else "", *segments[:fixed]) or os.curdir
+    if fixed == len(segments):
+        return [Path(root)] if os.path.isfile(root) else []
+    patterns = segments[fixed:]
+    if "**" not in patterns:  # no recursion: globbing cannot loop
+        return [Path(match) for match in globlib.glob(pattern) if os.path.isfile(match)]
+    found: list[Path] = []
+    walked: set[str] = set()
+    for folder, subfolders, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        walked.add(real)
+        keep = []
+        for name in subfolders:
+            target = os.path.realpath(os.path.join(folder, name))
+            looping = target == real or real.startswith(target.rstrip(os.sep) + os.sep)
+            if not looping and target not in walked:
+                walked.add(target)
+                keep.append(name)
+        subfolders[:] = keep
+        relative = Path(os.path.relpath(folder, root)).parts if folder != root else ()
+        found.extend(Path(folder, name) for name in files if _parts_match(patterns, (*relative, name)))
+    return found
+
+
+def _once_each(paths: Sequence[Path]) -> list[Path]:
+    """``paths`` without the later names of a file already listed (a link to it, or the same file reached twice)."""
+    seen: set[tuple[int, int]] = set()
+    unique = []
+    for path in paths:
+        try:
+            status = path.stat()
+        except OSError:  # a dangling link: kept, so that reading it fails under its name
+            unique.append(path)
+            continue
+        if (status.st_dev, status.st_ino) not in seen:
+            seen.add((status.st_dev, status.st_ino))
+            unique.append(path)
+    return unique
+
+
 class GlobFrameSource(ImageFilesFrameSource):
     """Frames from the image files matching a glob pattern (``**`` recurses), in natural order of their paths.
+
+    Symbolic links to folders are followed but never into a loop, and a file reached twice (through a link) is
+    read once (`glob_files`).
 
     Parameters
     ----------
@@ -286,16 +357,12 @@ class GlobFrameSource(ImageFilesFrameSource):
         max_frames: int | None = None,
         on_error: str = "raise",
     ) -> None:
-        matches = [
-            Path(match)
-            for match in globlib.glob(os.path.expanduser(pattern), recursive=True)
-            if os.path.isfile(match) and Path(match).suffix.lower() in IMAGE_EXTENSIONS
-        ]
+        candidates = sorted(glob_files(os.path.expanduser(pattern)), key=lambda path: natural_sort_key(str(path)))
+        matches = _once_each([path for path in candidates if path.suffix.lower() in IMAGE_EXTENSIONS])
         if not matches:
             raise ValueError(
                 f"The glob pattern {pattern!r} matches no image file (extensions {', '.join(IMAGE_EXTENSIONS)})."
             )
-        matches.sort(key=lambda path: natural_sort_key(str(path)))
         super().__init__(matches, stride, start, max_frames, on_error, description=f"glob {pattern!r}")
         self.pattern = pattern
 
@@ -393,14 +460,26 @@ class VideoFrameSource(FrameSource):
             )
 
 
+#: Openers of other kinds of sources (the installed package's live sources): ``(claims, opener)`` pairs.
+_SOURCE_OPENERS: list[tuple[Callable[[Any], bool], Callable[..., FrameSource]]] = []
+
+
+def register_source_opener(claims: Callable[[Any], bool], opener: Callable[..., FrameSource]) -> None:
+    """Let `open_frame_source` open the specs ``claims(spec)`` accepts with ``opener(spec, stride, start, max_frames,
+    **options)`` (``options``: the keyword arguments `open_frame_source` does not know). Registering again replaces."""
+    _SOURCE_OPENERS[:] = [(known, other) for known, other in _SOURCE_OPENERS if other is not opener]
+    _SOURCE_OPENERS.append((claims, opener))
+
+
 def open_frame_source(
     source: str | os.PathLike[str] | Sequence[str | os.PathLike[str]] | FrameSource,
     stride: int = 1,
     start: int = 0,
     max_frames: int | None = None,
     on_error: str = "raise",
+    **options: Any,
 ) -> FrameSource:
-    """Open any supported frame source.
+    """Open any supported frame source: the one factory for files, folders, globs and live sources.
 
     Parameters
     ----------
@@ -410,13 +489,16 @@ def open_frame_source(
         - a file with a video extension (`VIDEO_EXTENSIONS`): `VideoFrameSource`;
         - another file: a single image;
         - a list/tuple of paths: `ImageFilesFrameSource`, in the given order;
-        - ``"-"``, a stream URL or a capture device: `live_sources.LiveFrameSource` (every frame, default stall
-          timeout; build one yourself for real-time dropping);
+        - a spec a registered opener claims (`register_source_opener`): with the installed package, ``"-"``, a stream
+          URL or a capture device open as a `streamcache_vggt.live.LiveFrameSource`;
         - a `FrameSource`: returned as is (the selection arguments must then be left at their defaults).
     stride, start, max_frames : int
         Frame selection (see the module docstring).
     on_error : {"raise", "skip"}
         Handling of unreadable images in image lists (not used for videos, where a decode error always raises).
+    **options
+        Options of the registered opener (live sources: ``realtime``, ``stall_timeout``, ``start_timeout``, ...);
+        an error for any other source.
 
     Returns
     -------
@@ -429,6 +511,13 @@ def open_frame_source(
     ValueError
         If the source holds no (selected) frame, or is not readable.
     """
+    for claims, opener in _SOURCE_OPENERS:
+        if claims(source):
+            return opener(source, stride, start, max_frames, **options)
+    if options:
+        raise ValueError(
+            f"{', '.join(sorted(options))} apply to live sources ('-', a stream URL or a camera), not to {source!r}"
+        )
     if isinstance(source, FrameSource):
         if (stride, start, max_frames) != (1, 0, None):
             raise ValueError("Pass stride/start/max_frames when building the FrameSource, not to open_frame_source.")
@@ -440,10 +529,6 @@ def open_frame_source(
             f"Unsupported frame source of type {type(source).__name__}; expected a path, a glob pattern, a list "
             "of paths or a FrameSource."
         )
-    from .live_sources import LiveFrameSource, is_live_source  # it builds on this module
-
-    if is_live_source(source):
-        return LiveFrameSource(str(source), stride, start, max_frames)
     path = Path(source)
     if path.is_dir():
         return ImageFolderFrameSource(path, stride, start, max_frames, on_error)
@@ -453,7 +538,10 @@ def open_frame_source(
         return ImageFilesFrameSource([path], stride, start, max_frames, on_error, description=f"file {str(path)!r}")
     if isinstance(source, str) and globlib.has_magic(source):
         return GlobFrameSource(source, stride, start, max_frames, on_error)
-    raise FileNotFoundError(f"Frame source {str(source)!r} is neither an existing file or folder nor a glob pattern.")
+    hint = "" if _SOURCE_OPENERS else " (live sources, such as '-' or a stream URL, need the streamcache_vggt package)"
+    raise FileNotFoundError(
+        f"Frame source {str(source)!r} is neither an existing file or folder nor a glob pattern{hint}."
+    )
 
 
 __all__ = [
@@ -465,6 +553,8 @@ __all__ = [
     "ImageFilesFrameSource",
     "ImageFolderFrameSource",
     "VideoFrameSource",
+    "glob_files",
     "natural_sort_key",
     "open_frame_source",
+    "register_source_opener",
 ]

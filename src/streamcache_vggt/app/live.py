@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from ..live_sources import PushedFrameSource
+from ..live import PushedFrameSource
 from .inputs import InputError
 from .runner import RunOptions, RunUpdate, stream_reconstruction
 

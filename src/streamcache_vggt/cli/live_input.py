@@ -1,7 +1,7 @@
 """The live-source options of ``streamcache-vggt reconstruct`` and how its loop reports them.
 
 The source itself (decoding thread, bounded queue, real-time dropping, stall timeout) is
-`streamcache_vggt.live_sources.LiveFrameSource`; this module only maps the command line onto it and formats its
+`streamcache_vggt.live.LiveFrameSource`; this module only maps the command line onto it and formats its
 counters for the progress bar and the closing lines.
 """
 
@@ -36,32 +36,38 @@ def add_live_arguments(parser: argparse.ArgumentParser) -> None:
 
 def open_input(args: argparse.Namespace, spec: str | None = None) -> Any:
     """The frame source of ``spec`` (default ``args.input``): a file / folder / glob, or a live source."""
-    from ..live_sources import open_source
+    from ..frame_sources import open_frame_source
 
+    live_options: dict[str, Any] = {"realtime": True} if args.realtime else {}
     for option, value in (("--stall-timeout", args.stall_timeout), ("--start-timeout", args.start_timeout)):
         if value is not None and not value > 0:
             raise ValueError(f"{option} must be > 0 seconds, got {value:g}")
-    return open_source(
-        args.input if spec is None else spec,
-        stride=args.stride,
-        start=args.start,
-        max_frames=args.max_frames,
-        on_error=args.on_error,
-        realtime=args.realtime,
-        stall_timeout=args.stall_timeout,
-        start_timeout=args.start_timeout,
-    )
+        if value is not None:
+            live_options[option[2:].replace("-", "_")] = value
+    source = args.input if spec is None else spec
+    try:
+        return open_frame_source(
+            source, stride=args.stride, start=args.start, max_frames=args.max_frames, on_error=args.on_error,
+            **live_options,
+        )  # fmt: skip
+    except ValueError as error:
+        if live_options and "apply to live sources" in str(error):  # name the flags, not the keyword arguments
+            raise ValueError(
+                "--realtime, --stall-timeout and --start-timeout apply to live sources ('-', a stream URL or a "
+                f"camera), not to {source!r}"
+            ) from None
+        raise
 
 
 def live_fields(source: Any) -> dict[str, int]:
     """Progress-bar fields of a live source (frames received, dropped); nothing for files."""
-    from ..live_sources import LiveFrameSource, progress_fields
+    from ..live import LiveFrameSource, progress_fields
 
     return progress_fields(source) if isinstance(source, LiveFrameSource) else {}
 
 
 def live_summary(source: Any) -> str | None:
     """The closing line of a live source (``None`` for files)."""
-    from ..live_sources import LiveFrameSource, summary_line
+    from ..live import LiveFrameSource, summary_line
 
     return summary_line(source) if isinstance(source, LiveFrameSource) else None

@@ -30,7 +30,7 @@ def check_new_stream(model: Any, processor: Any, source: Any, cache_options: dic
     session = model.new_session(**cache_options)  # resolves (and checks) the cache options
     if not session.cache.compressor.bounded:
         return
-    from ..live_sources import LiveFrameSource, PushedFrameSource
+    from ..live import LiveFrameSource, PushedFrameSource
 
     if isinstance(source, (LiveFrameSource, PushedFrameSource)):
         return  # read once only (a peek would take a pipe's bytes or a stream's connection): its first step checks

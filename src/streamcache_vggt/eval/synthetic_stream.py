@@ -32,7 +32,7 @@ CONNECT_RETRY_SECONDS = 0.1
 #: A packet leaves as soon as it is muxed, and video PES packets carry their length, so that a reader's demuxer can
 #: hand a PES over as soon as it has arrived (without the length it waits for the next one to start). FFmpeg's video
 #: parser still holds the newest frame until the next start code: the last frame before a stall reaches the reader
-#: when its read times out (`live_sources`).
+#: when its read times out (`live.stream_source`).
 MUXER_OPTIONS = {"flush_packets": "1", "omit_video_pes_length": "0"}
 
 

@@ -1,7 +1,7 @@
 """What every live source shares: the bounded queue between the thread that produces frames and the consumer, and
 the counters of a live iteration (`LiveStats`: received, delivered, dropped, why it ended).
 
-`live_sources.LiveFrameSource` (a decoding thread) and `live_sources.PushedFrameSource` (frames pushed by a caller,
+`stream_source.LiveFrameSource` (a decoding thread) and `pushed_source.PushedFrameSource` (frames pushed by a caller,
 e.g. the web page's camera) fill a `FrameQueue`; the pipeline or `reconstruct` takes frames from it.
 """
 
@@ -11,10 +11,12 @@ import threading
 from collections import deque
 from dataclasses import dataclass
 
-from .frame_sources import Frame
+from ..frame_sources import Frame
 
 #: How often a waiting thread (producer, decoder or consumer) looks at the stop flag and the stall clock (seconds).
 POLL_SECONDS = 0.05
+#: Frames waiting for the consumer in real-time mode: the newest only, so that it never works on stale frames.
+DEFAULT_REALTIME_QUEUE_SIZE = 1
 
 
 @dataclass
@@ -135,4 +137,4 @@ class FrameQueue:
             return len(self._frames)
 
 
-__all__ = ["POLL_SECONDS", "FrameQueue", "LiveStats"]
+__all__ = ["DEFAULT_REALTIME_QUEUE_SIZE", "POLL_SECONDS", "FrameQueue", "LiveStats"]

@@ -46,8 +46,8 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-from .frame_sources import Frame, FrameSource, _import_av
-from .live_queue import POLL_SECONDS, FrameQueue, LiveStats
+from ..frame_sources import Frame, FrameSource, _import_av
+from .frame_queue import DEFAULT_REALTIME_QUEUE_SIZE, POLL_SECONDS, FrameQueue, LiveStats
 
 logger = logging.getLogger(__name__)
 
@@ -59,8 +59,6 @@ DEFAULT_STALL_TIMEOUT = 10.0
 #: The wait for the first frame: long enough to start the sender after the reader (which listens first).
 DEFAULT_START_TIMEOUT = 60.0
 DEFAULT_QUEUE_SIZE = 8
-#: Frames waiting for the model in real-time mode: the newest only, so the model never works on stale frames.
-DEFAULT_REALTIME_QUEUE_SIZE = 1
 # Demuxer options that make FFmpeg start on the first frames instead of analysing seconds of a live stream
 # (not `fflags=nobuffer`: it discards the frames read while probing).
 _LOW_LATENCY_OPTIONS = {"probesize": "32768", "analyzeduration": "1"}
@@ -371,162 +369,29 @@ class LiveFrameSource(FrameSource):
                 self.stats.ended_by = "stopped"
 
 
-class PushedFrameSource(FrameSource):
-    """Frames pushed by the caller (a browser's camera, a robot's image callback), read by one consumer.
-
-    `push` never waits in real-time mode (default): when the consumer is still busy, the oldest waiting frame is
-    dropped and counted, so the consumer always gets the newest one. `close` ends the stream after the frames already
-    queued; so does ``max_frames`` delivered frames, or ``stall_timeout`` seconds without a push.
-
-    Parameters
-    ----------
-    name : str
-        Prefix of the frame names (``"<name>_<index:06d>"``).
-    realtime : bool, default True
-        Drop the oldest waiting frame when the queue is full; otherwise `push` waits for room.
-    queue_size : int, default 1
-        Frames waiting for the consumer.
-    max_frames : int, optional
-        End the stream after this many delivered frames.
-    stall_timeout : float, optional
-        End the stream when nothing was pushed for this many seconds (after the first push).
-    """
-
-    def __init__(
-        self,
-        name: str = "frame",
-        realtime: bool = True,
-        queue_size: int = DEFAULT_REALTIME_QUEUE_SIZE,
-        max_frames: int | None = None,
-        stall_timeout: float | None = None,
-    ) -> None:
-        super().__init__(max_frames=max_frames)
-        if not isinstance(queue_size, int) or queue_size < 1:
-            raise ValueError(f"`queue_size` must be an integer >= 1, got {queue_size!r}.")
-        self.name = name
-        self.realtime = realtime
-        self.stall_timeout = stall_timeout
-        self.stats = LiveStats()
-        self._queue = FrameQueue(queue_size)
-        self._stop = threading.Event()
-
-    @property
-    def closed(self) -> bool:
-        return self._queue.closed
-
-    def push(self, image: Any, timestamp: float | None = None) -> None:
-        """Queue one frame (a PIL image, or anything the pipeline takes); ignored once the stream is closed."""
-        if self._queue.closed:
-            return
-        index = self.stats.received
-        self.stats.count_received(time.perf_counter(), timestamp)
-        frame = Frame(image=image, index=index, name=f"{self.name}_{index:06d}", timestamp=timestamp)
-        self.stats.dropped += self._queue.put(frame, drop_oldest=self.realtime, stop=self._stop)
-
-    def close(self, reason: str = "closed") -> None:
-        """End the stream once the queued frames are consumed."""
-        if not self._queue.closed:
-            self.stats.ended_by = self.stats.ended_by or reason
-            self._queue.close()
-            self._stop.set()
-
-    def request_stop(self) -> None:
-        """End the stream from any thread (the consumer stops): as `close`, ended by ``"stopped"``."""
-        self.close("stopped")
-
-    def after(self, index: int, done: int) -> FrameSource | None:
-        raise ValueError("a pushed frame source cannot be resumed")
-
-    def iter_frames(self) -> Iterator[Frame]:
-        try:
-            while True:
-                if self.max_frames is not None and self.stats.delivered >= self.max_frames:
-                    self.close("max frames")
-                    return
-                frame = self._queue.get(POLL_SECONDS)
-                if frame is not None:
-                    self.stats.delivered += 1
-                    yield frame
-                    self.stats.finished_at = time.perf_counter()
-                    continue
-                if self._queue.closed and not len(self._queue):
-                    return
-                last = self.stats.last_frame_at
-                if self.stall_timeout is not None and last is not None:
-                    if time.perf_counter() - last > self.stall_timeout:
-                        self.close("stalled")
-        finally:
-            self.close("stopped")
+#: `LiveFrameSource` options that `open_frame_source` passes on for a live spec (and refuses for a file).
+LIVE_OPTIONS = ("realtime", "stall_timeout", "start_timeout", "queue_size", "format", "options")
 
 
-def progress_fields(source: LiveFrameSource | PushedFrameSource) -> dict[str, int]:
-    """Fields for a progress bar: frames received and, in real-time mode, dropped so far."""
-    values = {"received": source.stats.received}
-    if source.realtime:
-        values["dropped"] = source.stats.dropped
-    return values
-
-
-def summary_line(source: LiveFrameSource | PushedFrameSource) -> str:
-    """One line about a finished (or running) live source: received / processed / dropped and why it ended."""
-    stats = source.stats
-    rate = stats.source_fps
-    text = f"live source: received {stats.received} frames"
-    if rate is not None:
-        text += f" ({rate:.1f} frames/s)"
-    text += f", processed {stats.delivered}"
-    if stats.processed_fps is not None:
-        text += f" ({stats.processed_fps:.1f} frames/s)"
-    if source.realtime:
-        text += f", dropped {stats.dropped} (--realtime)"
-    return text + f"; ended by: {stats.ended_by or 'running'}"
-
-
-def open_source(
-    spec: Any,
-    stride: int = 1,
-    start: int = 0,
-    max_frames: int | None = None,
-    on_error: str = "raise",
-    realtime: bool = False,
-    stall_timeout: float | None = None,
-    start_timeout: float | None = None,
-) -> FrameSource:
-    """`open_frame_source` for files and folders, `LiveFrameSource` for live specs (`is_live_source`).
-
-    ``realtime`` and the timeouts (``None``: the defaults) apply to live sources only; passing them with a file is
-    an error.
-    """
-    from .frame_sources import open_frame_source
-
-    if is_live_source(spec):
-        return LiveFrameSource(
-            spec,
-            stride,
-            start,
-            max_frames,
-            realtime=realtime,
-            stall_timeout=DEFAULT_STALL_TIMEOUT if stall_timeout is None else stall_timeout,
-            start_timeout=DEFAULT_START_TIMEOUT if start_timeout is None else start_timeout,
-        )
-    if realtime or stall_timeout is not None or start_timeout is not None:
+def open_live_source(
+    spec: str, stride: int = 1, start: int = 0, max_frames: int | None = None, **options: Any
+) -> LiveFrameSource:
+    """How `open_frame_source` opens the specs `is_live_source` claims (registered by ``import streamcache_vggt``)."""
+    unknown = sorted(set(options) - set(LIVE_OPTIONS))
+    if unknown:
         raise ValueError(
-            "--realtime, --stall-timeout and --start-timeout apply to live sources ('-', a stream URL or a camera), "
-            f"not to {spec!r}"
+            f"unknown live source option(s) {', '.join(unknown)}; expected some of {', '.join(LIVE_OPTIONS)}"
         )
-    return open_frame_source(spec, stride=stride, start=start, max_frames=max_frames, on_error=on_error)
+    return LiveFrameSource(spec, stride, start, max_frames, **options)
 
 
 __all__ = [
     "CAPTURE_FORMATS",
     "DEFAULT_START_TIMEOUT",
     "DEFAULT_STALL_TIMEOUT",
+    "LIVE_OPTIONS",
     "NETWORK_SCHEMES",
     "LiveFrameSource",
-    "LiveStats",
-    "PushedFrameSource",
     "is_live_source",
-    "open_source",
-    "progress_fields",
-    "summary_line",
+    "open_live_source",
 ]
