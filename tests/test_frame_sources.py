@@ -263,3 +263,33 @@ def test_hidden_image_files_are_skipped_with_a_warning_naming_them(
         source = open_frame_source(image_folder)
     assert source.num_frames == 5
     assert "Skipping 2 hidden image file(s)" in caplog.text and "'..png', '.hidden.png'" in caplog.text
+
+
+def test_a_glob_through_symlink_loops_reads_each_image_once_and_ends_promptly(tmp_path: Path) -> None:
+    import time
+
+    images = tmp_path / "imgs"
+    (images / "sub").mkdir(parents=True)
+    for index, folder in enumerate((images, images, images / "sub")):
+        Image.fromarray(_frame_pixels(index)).save(folder / f"frame_{index}.png")
+    (images / "loop").symlink_to("..")  # back to the parent: glob.glob lists the tree again at every depth
+    (images / "sub" / "l1").symlink_to(".")  # two self-links: glob.glob's walk grows exponentially
+    (images / "sub" / "l2").symlink_to(".")
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    Image.fromarray(_frame_pixels(7)).save(outside / "far.png")
+    (images / "far").symlink_to(outside)  # a link to a folder that is no loop is still followed, once
+    (images / "same.png").symlink_to(images / "frame_0.png")  # the same file under a second name: read once
+
+    started = time.perf_counter()
+    source = open_frame_source(str(images / "**" / "*.png"))
+    assert time.perf_counter() - started < 5.0
+    assert [path.relative_to(images).as_posix() for path in source.paths] == [
+        "far/far.png",
+        "frame_0.png",
+        "frame_1.png",
+        "sub/frame_2.png",
+    ]
+    assert [_decoded_index(image) for image in source] == [7, 0, 1, 2]
+    # Without `**` no walk can loop; the second name of a file is still dropped.
+    assert [path.name for path in open_frame_source(str(images / "*.png")).paths] == ["frame_0.png", "frame_1.png"]
