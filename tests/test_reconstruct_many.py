@@ -154,3 +154,29 @@ def test_accelerate_two_processes_shard_the_videos(model_dir, videos, alone, tmp
         for mine, reference in zip(_poses_matrices(sharded), _poses_matrices(alone[name])):
             np.testing.assert_allclose(mine[1], reference[1], rtol=1e-5, atol=1e-6)
             np.testing.assert_allclose(mine[2], reference[2], rtol=1e-5, atol=1e-6)
+
+
+def test_a_video_named_like_the_summary_leaves_the_summary_intact(single_thread, model_dir, videos, alone, tmp_path):
+    import shutil
+
+    assert output_names(["a/summary.json.mp4", "b/SUMMARY.md.mkv", "Clip.mp4", "clip.mp4"]) == [
+        "summary.json-2",
+        "SUMMARY.md-2",
+        "Clip",
+        "clip-2",  # one folder per input on a case-insensitive file system too
+    ]
+    named = tmp_path / "in"
+    named.mkdir()
+    shutil.copy(videos / "room_a.mp4", named / "summary.json.mp4")
+    shutil.copy(videos / "room_b.mp4", named / "summary.md.mp4")
+    out = tmp_path / "o"
+    assert main(["reconstruct", str(named), "--model", str(model_dir), "--out", str(out), *OPTIONS]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert [(record["output"], record["status"]) for record in summary["videos"]] == [
+        ("summary.json-2", "ok"),
+        ("summary.md-2", "ok"),
+    ]
+    poses = json.loads((out / "summary.json-2" / "poses.json").read_text())
+    matrices = [(camera, intrinsics) for _, camera, intrinsics in _poses_matrices(poses)]
+    assert matrices == [(camera, intrinsics) for _, camera, intrinsics in _poses_matrices(alone["room_a.mp4"])]
+    assert (out / "summary.md").is_file() and not (out / "summary.json.tmp").exists()

@@ -31,6 +31,8 @@ RunOne = Callable[[argparse.Namespace], "tuple[int, RunOutcome]"]
 
 SUMMARY_JSON = "summary.json"
 SUMMARY_MARKDOWN = "summary.md"
+#: The files a many-input run writes at the top of --out (the summary and its temporary file): no input's folder.
+SUMMARY_FILES = (SUMMARY_JSON, SUMMARY_JSON + ".tmp", SUMMARY_MARKDOWN)
 LIST_SUFFIX = ".txt"
 EXIT_INTERRUPTED = 130
 
@@ -87,9 +89,13 @@ def expand_inputs(specs: list[str]) -> list[str] | None:
 
 
 def output_names(inputs: list[str]) -> list[str]:
-    """One folder name per input: the file stem (URLs: host and path), made unique by a ``-2``, ``-3``, ... suffix."""
+    """One folder name per input: the file stem (URLs: host and path), made unique by a ``-2``, ``-3``, ... suffix.
+
+    Names never take the run summary's files (a video ``summary.json.mp4`` goes to ``summary.json-2/``), and are unique
+    ignoring case, so that two inputs never share a folder on a case-insensitive file system either.
+    """
     names: list[str] = []
-    used: set[str] = set()
+    used: set[str] = {name.lower() for name in SUMMARY_FILES}
     for spec in inputs:
         if "://" in spec:
             base = spec.split("://", 1)[1].rstrip("/")
@@ -99,10 +105,10 @@ def output_names(inputs: list[str]) -> list[str]:
             base = Path(spec).stem or Path(spec).name
         base = re.sub(r"[^A-Za-z0-9._-]+", "_", base).strip("._") or "input"
         name, count = base, 1
-        while name in used:
+        while name.lower() in used:
             count += 1
             name = f"{base}-{count}"
-        used.add(name)
+        used.add(name.lower())
         names.append(name)
     return names
 
@@ -195,7 +201,7 @@ def run_many(args: argparse.Namespace, inputs: list[str], run_one: RunOne) -> in
 def write_summary(out_dir: Path, records: list[dict[str, Any]], num_processes: int) -> None:
     """``summary.json`` (the records) and ``summary.md`` (a table) in ``out_dir``."""
     summary = {"processes": num_processes, "videos": records}
-    temporary = out_dir / (SUMMARY_JSON + ".tmp")
+    temporary = out_dir / SUMMARY_FILES[1]
     temporary.write_text(json.dumps(summary, indent=2))
     os.replace(temporary, out_dir / SUMMARY_JSON)
     lines = [
