@@ -130,6 +130,7 @@ class ReconstructionRun:
         self.stop_requested = False
         self._saved_state: dict[str, Any] | None = None
         self._overwrite = False
+        self._outputs_started = False
         self._started: float | None = None
         self._seconds = 0.0
 
@@ -225,21 +226,32 @@ class ReconstructionRun:
             else:
                 keep = 0
                 logger.warning("no saved session in the run folder: starting again from the first frame")
-        elif self._overwrite:
-            self.export.clean()
         if session is None:
             session = model.new_session(compile=compile, **cache_options)
-        last = self.export.start(resume_frames=keep)
+        self.session = session
+        self.remaining = source
+        if state is None:
+            # A new run writes nothing (and --overwrite deletes nothing) before its first frame: a source that never
+            # gives one (a live stream that is not running, garbage on standard input) leaves the folder as it was.
+            return session
+        last = self._start_outputs(keep)
         self.resumed_after = self.export.frames
-        self.complete = bool(state and state["complete"])
-        self._write_state(self.complete)
+        self.complete = bool(state["complete"])
         self.remaining = None if self.complete else source
         if last is not None and not self.complete:
             self.remaining = _frames_after(source, last["source_index"], self.resumed_after)
             if self.remaining is None:
                 self.complete = True
-        self.session = session
         return session
+
+    def _start_outputs(self, keep: int | None = None) -> dict | None:
+        """Create the outputs (a new run: at its first frame) and the run state; the last kept record, if any."""
+        if self._saved_state is None and self._overwrite:
+            self.export.clean()
+        last = self.export.start(resume_frames=keep)
+        self._write_state(bool(self._saved_state and self._saved_state["complete"]))
+        self._outputs_started = True
+        return last
 
     @property
     def total_frames(self) -> int | None:
@@ -289,8 +301,11 @@ class ReconstructionRun:
                     with autocast_context(model.device, autocast_dtype):
                         result = next(results, None)
                     if result is None:
-                        self.complete = not self.stop_requested  # a source ended by a stop stays resumable
+                        # A source ended by a stop stays resumable; one that gave no frame leaves nothing to complete.
+                        self.complete = not self.stop_requested and self._outputs_started
                         return
+                    if not self._outputs_started:
+                        self._start_outputs()
                     self.export.add_frame(result)
                 except (ValueError, OSError) as error:  # a bad frame mid-stream: keep and export the frames done
                     self.error = error
@@ -330,6 +345,17 @@ class ReconstructionRun:
         if self._started is not None and not self._seconds:
             self._seconds = time.perf_counter() - self._started
         session = self.session
+        if not self._outputs_started:  # no frame arrived: nothing was written, nothing is
+            return RunOutcome(
+                frames=0,
+                streamed=0,
+                resumed_after=0,
+                seconds=self._seconds,
+                peak_cache_bytes=0,
+                compressor=None if session is None else session.cache_config.compressor,
+                complete=False,
+                error=self.error,
+            )
         if self.complete:
             self._write_state(complete=True)
             self.session_path.unlink(missing_ok=True)  # nothing left to resume

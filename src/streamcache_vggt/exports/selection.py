@@ -42,11 +42,14 @@ def conf_threshold_from_text(value: str | None) -> float | str | None:
             raise ValueError(f"--conf-threshold {value!r}: {error}") from None
         return text
     try:
-        return float(text)
+        number = float(text)
     except ValueError:
         raise ValueError(
             f"--conf-threshold must be a percentile like '50%' or a number like 3.0, got {value!r}"
         ) from None
+    if not math.isfinite(number):  # 'nan', 'inf', '1e400': every comparison with them drops every point
+        raise ValueError(f"--conf-threshold must be a finite number or a percentile like '50%', got {value!r}")
+    return number
 
 
 def parse_conf_threshold(threshold: float | str | None) -> float | None | tuple[str, float]:
@@ -68,6 +71,8 @@ def parse_conf_threshold(threshold: float | str | None) -> float | None | tuple[
             raise ValueError(f"The confidence percentile must lie in [0, 100], got {percentile}.")
         return ("percentile", percentile)
     if isinstance(threshold, (int, float, np.number)) and not isinstance(threshold, (bool, np.bool_)):
+        if not math.isfinite(float(threshold)):
+            raise ValueError(f"An absolute confidence threshold must be a finite number, got {threshold!r}.")
         return float(threshold)
     raise ValueError(f"`threshold` must be None, a number or a percentile string like '50%', got {threshold!r}.")
 
