@@ -28,7 +28,7 @@ from streamcache_vggt.eval.synthetic_stream import send_stream
 from streamcache_vggt.exports import StreamingExport
 from streamcache_vggt.exports.run import ReconstructionRun
 from streamcache_vggt.frame_sources import open_frame_source
-from streamcache_vggt.live import LiveFrameSource, LiveStats, PushedFrameSource, is_live_source
+from streamcache_vggt.live import LiveFrameSource, LiveStats, PushedFrameSource, is_live_source, summary_line
 
 NUM_FRAMES = 24
 FPS = 30.0
@@ -296,6 +296,24 @@ def test_the_source_rate_comes_from_the_stream_timestamps_where_it_has_them():
     for index in range(5):
         untimed.count_received(10.0 + index * 0.1, None)  # no timestamps (e.g. a page's camera): arrival times
     assert untimed.source_fps == pytest.approx(10.0)
+
+
+def test_a_looped_or_restarted_stream_clock_keeps_the_source_rate_and_the_counts_add_up():
+    looped = LiveStats()
+    for index in range(100):  # 25 frames/s, its clock back to 0 every 10 frames (a looped file)
+        looped.count_received(50.0 + index / 25, (index % 10) / 25)
+    assert looped.source_fps == pytest.approx(25.0)  # last - first timestamp gave 9 frames in 0.36 s per lap
+    restarted = LiveStats()
+    for index in range(50):  # 25 frames/s, the clock restarted at a resolution change after 25 frames
+        restarted.count_received(10.0 + index / 25, (index % 25) / 25)
+    assert restarted.source_fps == pytest.approx(25.0)  # not 50: the second half covers the same timestamps
+    stopped = LiveStats(received=12, delivered=7, dropped=3, ended_by="stopped")
+    assert stopped.unprocessed == 2
+    source = PushedFrameSource(realtime=True)
+    source.stats = stopped
+    assert "received 12 frames, processed 7, dropped 3 (--realtime), 2 still queued when it stopped" in summary_line(
+        source
+    )
 
 
 def test_request_stop_ends_the_iteration(frames, writers):

@@ -39,6 +39,11 @@ class LiveStats:
         `time.perf_counter` times of the first and the last received frame.
     first_stream_time, last_stream_time : float or None
         The stream's own timestamps (seconds) of those frames, where it has them.
+    stream_span : float
+        Seconds of stream time the received frames cover: the sum of the steps between consecutive timestamps that
+        advance (a stream that loops or restarts its clock, e.g. at a resolution change, steps back: not counted).
+    stream_steps : int
+        The number of those steps.
     finished_at : float or None
         When the consumer came back for a frame after the last one it processed (the end of its work).
     """
@@ -51,6 +56,8 @@ class LiveStats:
     last_frame_at: float | None = None
     first_stream_time: float | None = None
     last_stream_time: float | None = None
+    stream_span: float = 0.0
+    stream_steps: int = 0
     finished_at: float | None = None
 
     def count_received(self, now: float, stream_time: float | None) -> None:
@@ -59,6 +66,9 @@ class LiveStats:
         self.first_frame_at = self.first_frame_at or now
         self.last_frame_at = now
         if stream_time is not None:
+            if self.last_stream_time is not None and stream_time > self.last_stream_time:
+                self.stream_span += stream_time - self.last_stream_time
+                self.stream_steps += 1
             self.first_stream_time = stream_time if self.first_stream_time is None else self.first_stream_time
             self.last_stream_time = stream_time
 
@@ -66,17 +76,22 @@ class LiveStats:
     def source_fps(self) -> float | None:
         """Frames per second of the source (``None`` before the second frame).
 
-        From the stream's own timestamps where they advance, else from the arrival times. Arrival times understate
-        the rate of a stream that stalls or ends: the demuxer hands over its last frame only when the read that
-        waits for more times out (a 300-frame UDP stream at 30 fps read "23 frames/s" with a 3 s stall timeout).
+        From the steps of the stream's own timestamps where they advance, else from the arrival times. Arrival
+        times understate the rate of a stream that stalls or ends: the demuxer hands over its last frame only when
+        the read that waits for more times out (a 300-frame UDP stream at 30 fps read "23 frames/s" with a 3 s stall
+        timeout). Last minus first timestamp would not do either: a looped stream's clock comes back to its start
+        (it read "303025.0 frames/s"), one restarted at a resolution change covers half the time (twice the rate).
         """
         if self.first_frame_at is None or self.last_frame_at is None or self.received < 2:
             return None
-        if self.first_stream_time is not None and self.last_stream_time is not None:
-            span = self.last_stream_time - self.first_stream_time
-            if span > 0:
-                return (self.received - 1) / span
+        if self.stream_steps and self.stream_span > 0:
+            return self.stream_steps / self.stream_span
         return (self.received - 1) / max(self.last_frame_at - self.first_frame_at, 1e-9)
+
+    @property
+    def unprocessed(self) -> int:
+        """Frames received but neither processed nor dropped: those still queued when the consumer stopped."""
+        return max(0, self.received - self.delivered - self.dropped)
 
     @property
     def processed_fps(self) -> float | None:

@@ -25,6 +25,8 @@ def summary_line(source: Any) -> str:
         text += f" ({stats.processed_fps:.1f} frames/s)"
     if source.realtime:
         text += f", dropped {stats.dropped} (--realtime)"
+    if stats.ended_by is not None and stats.unprocessed:  # received = processed + dropped + these
+        text += f", {stats.unprocessed} still queued when it stopped"
     return text + f"; ended by: {stats.ended_by or 'running'}"
 
 
