@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import unicodedata
 from pathlib import Path
 from typing import Any
 
@@ -123,6 +124,18 @@ def check_output_folder(path: str | os.PathLike[str], flag: str) -> Path:
     return folder
 
 
+def _shown(char: str) -> str:
+    # C*: control, format (U+202E), surrogate, private and unassigned; Zl / Zp break a line like a newline does.
+    category = unicodedata.category(char)
+    return char.encode("unicode_escape").decode() if category[0] == "C" or category in ("Zl", "Zp") else char
+
+
+def printable(text: object) -> str:
+    """``text`` safe to print on a terminal: control and formatting characters (ESC, a newline, the right-to-left
+    override U+202E, ...) are shown as their escapes, so that a file or folder name cannot rewrite the screen."""
+    return "".join(_shown(char) for char in str(text))
+
+
 class LazyHelp(str):
     """A help text rendered only when argparse prints it, by ``render()``.
 
@@ -142,4 +155,4 @@ class LazyHelp(str):
         return self.render() % params
 
 
-__all__ = ["LazyHelp", "check_output_folder", "load_config_argument", "positive_int"]
+__all__ = ["LazyHelp", "check_output_folder", "load_config_argument", "positive_int", "printable"]

@@ -12,7 +12,7 @@ import logging
 import sys
 import traceback
 
-from .arguments import apply_threads
+from .arguments import apply_threads, printable
 
 # subcommand -> module in this package exposing ``add_arguments(parser)`` and ``run(args) -> int``.
 SUBCOMMANDS = {
@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     except USER_ERRORS as error:
         if args.debug:
             traceback.print_exc()
-        message = " ".join(str(error).split()) or type(error).__name__  # one line, whatever the library wrote
+        # One line, whatever the library wrote, and no raw control character of a user's path on the terminal.
+        message = printable(" ".join(str(error).split()) or type(error).__name__)
         print(f"streamcache-vggt {args.command}: error: {message}", file=sys.stderr)
         return 2
 

@@ -21,7 +21,7 @@ from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .arguments import LazyHelp, add_device_arguments, add_threads_argument, positive_int
+from .arguments import LazyHelp, add_device_arguments, add_threads_argument, positive_int, printable
 from .live_input import LIVE_INPUT_HELP, add_live_arguments, live_fields, live_summary, open_input
 
 if TYPE_CHECKING:
@@ -212,6 +212,8 @@ class StopSignals:
 def run(args: argparse.Namespace) -> int:
     from .reconstruct_many import expand_inputs, run_many
 
+    if not str(args.out).strip():  # Path("") is the current folder: an empty --out would write there unasked
+        raise ValueError("--out is empty; expected an output folder (pass --out . for the current folder)")
     try:
         inputs = expand_inputs([args.input, *getattr(args, "more_inputs", [])])
         if inputs is not None:
@@ -355,15 +357,15 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     elif outcome.error is not None:
         print(f"stopped by an error after {outcome.frames} frames: the outputs hold them (see the error below)")
     print(f"peak cache memory: {format_bytes(outcome.peak_cache_bytes)} ({outcome.peak_cache_bytes:,} bytes)")
-    print(f"wrote {len(outcome.files)} files under {run.out_dir}:")
+    print(f"wrote {len(outcome.files)} files under {printable(run.out_dir)}:")
     for line in _summarise_files(outcome.files, run.out_dir):
-        print(f"  {line}")
+        print(f"  {printable(line)}")
     if recorder is not None:
-        print(f"  Rerun recording: {args.rerun}")
+        print(f"  Rerun recording: {printable(args.rerun)}")
     for name, message in outcome.failures.items():
-        print(f"streamcache-vggt reconstruct: error: the {name} export failed: {message}", file=sys.stderr)
+        print(f"streamcache-vggt reconstruct: error: the {name} export failed: {printable(message)}", file=sys.stderr)
     if outcome.error is not None:
-        print(f"streamcache-vggt reconstruct: error: {outcome.error}", file=sys.stderr)
+        print(f"streamcache-vggt reconstruct: error: {printable(outcome.error)}", file=sys.stderr)
     if stop.received:
         return EXIT_INTERRUPTED, outcome
     return (2 if outcome.failures or outcome.error is not None else 0), outcome

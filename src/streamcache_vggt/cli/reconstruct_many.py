@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..frame_sources import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, natural_sort_key
+from .arguments import printable
 
 if TYPE_CHECKING:
     from ..exports.run import RunOutcome
@@ -142,7 +143,7 @@ def _run_one(args: argparse.Namespace, run_one: RunOne, spec: str, out: Path, de
     try:
         code, outcome = run_one(video_args)
     except (ValueError, OSError, ImportError, RuntimeError) as error:  # bad input, unreadable video, failed model
-        print(f"streamcache-vggt reconstruct: error: {spec}: {error}", file=sys.stderr)
+        print(f"streamcache-vggt reconstruct: error: {printable(spec)}: {printable(error)}", file=sys.stderr)
         frames, seconds, peak_cache_bytes = 0, time.perf_counter() - started, 0
         status = _status(2, str(error))
     else:
@@ -180,7 +181,7 @@ def run_many(args: argparse.Namespace, inputs: list[str], run_one: RunOne) -> in
             record = {"input": inputs[index], "output": names[index], "frames": 0, "seconds": 0.0}
             records.append({**record, "peak_cache_bytes": 0, "status": "not started (interrupted)"})
             continue
-        print(f"[process {state.process_index}] video {index + 1}/{len(inputs)}: {inputs[index]}", flush=True)
+        print(f"[process {state.process_index}] video {index + 1}/{len(inputs)}: {printable(inputs[index])}", flush=True)
         record = _run_one(args, run_one, inputs[index], out_dir / names[index], device)
         records.append({**record, "index": index, "process": state.process_index})
         interrupted = record["status"] == "interrupted"
@@ -191,7 +192,7 @@ def run_many(args: argparse.Namespace, inputs: list[str], run_one: RunOne) -> in
         write_summary(out_dir, gathered, state.num_processes)
         failed = sum(1 for record in gathered if record["status"] != "ok")
         done = len(gathered) - failed
-        print(f"{done} of {len(gathered)} videos done, {failed} not; summary: {out_dir / SUMMARY_MARKDOWN}")
+        print(f"{done} of {len(gathered)} videos done, {failed} not; summary: {printable(out_dir / SUMMARY_MARKDOWN)}")
     state.wait_for_everyone()
     if any(record["status"] == "interrupted" for record in records):
         return EXIT_INTERRUPTED

@@ -1,0 +1,108 @@
+"""Hostile and careless inputs, round three (issue 30): each refusal is one line, exit 2, no traceback, and leaves
+``--out`` as it was.
+
+Live sources that never give a first frame, nonsense confidence thresholds, output paths that are empty or hold
+terminal control characters, budgets that are not integers or would reserve more memory than the device has, and an
+interrupted run's session whose cache settings were edited. The memory cases (huge frames in a tiny file) are in
+tests/test_hostile_frames.py, run in a subprocess under a capped address space.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from streamcache_vggt.cli.main import main
+
+OPTIONS = ["--compressor", "none", "--no-progress", "--export", "poses"]
+
+
+@pytest.fixture(scope="module")
+def model_dir(tiny_model, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("model")
+    tiny_model.save_pretrained(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("frames")
+    rows, columns = np.mgrid[0:48, 0:64]
+    for index in range(3):
+        image = np.stack([(columns * 4 + index * 9) % 256, rows * 5 % 256, (columns + rows) % 256], axis=-1)
+        Image.fromarray(image.astype(np.uint8)).save(folder / f"frame_{index}.png")
+    return folder
+
+
+def one_error(capsys, *fragments: str) -> str:
+    captured = capsys.readouterr()
+    errors = [line for line in captured.err.splitlines() if "error" in line.lower() or "Traceback" in line]
+    assert len(errors) == 1 and errors[0].startswith("streamcache-vggt "), captured.err
+    for fragment in fragments:
+        assert fragment in errors[0], errors[0]
+    return errors[0]
+
+
+def _stdin_of(monkeypatch, path: str | os.PathLike[str]) -> None:
+    handle = open(path, "rb")  # noqa: SIM115  # closed by the monkeypatch's undo below
+    monkeypatch.setattr(sys, "stdin", handle)
+    monkeypatch.setattr(handle, "buffer", handle, raising=False)
+
+
+@pytest.mark.parametrize("kind", ["closed stdin", "garbage on stdin", "no sender"])
+def test_a_live_source_that_never_delivers_leaves_out_reusable(kind, model_dir, monkeypatch, tmp_path, capsys):
+    garbage = tmp_path / "garbage.bin"
+    garbage.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    spec = "-"
+    if kind == "closed stdin":
+        _stdin_of(monkeypatch, os.devnull)
+    elif kind == "garbage on stdin":
+        _stdin_of(monkeypatch, garbage)
+    else:
+        import socket
+
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind(("127.0.0.1", 0))
+            spec = f"udp://127.0.0.1:{probe.getsockname()[1]}"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for out in (tmp_path / "o" / "x", empty):
+        for _ in range(2):  # the second run into the same folder is refused for the same reason, not a previous run
+            argv = ["reconstruct", spec, "--model", str(model_dir), "--out", str(out), "--start-timeout", "0.5"]
+            assert main([*argv, *OPTIONS]) == 2
+            error = one_error(capsys)
+            assert "previous run" not in error
+        assert not (tmp_path / "o").exists() if out != empty else list(empty.iterdir()) == []
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf", "1e400", "nan%"])
+def test_a_confidence_threshold_that_is_not_finite_is_refused(value, model_dir, frames, tmp_path, capsys):
+    out = tmp_path / "o"
+    argv = ["reconstruct", str(frames), "--model", str(model_dir), "--out", str(out), f"--conf-threshold={value}"]
+    assert main([*argv, *OPTIONS]) == 2
+    one_error(capsys, "--conf-threshold", repr(value))
+    assert not out.exists()
+
+
+def test_an_empty_out_is_refused_and_control_characters_are_never_echoed(
+    model_dir, frames, monkeypatch, tmp_path, capsys
+):
+    monkeypatch.chdir(tmp_path)  # an empty --out would have meant this folder
+    for more in ([], [str(frames)]):  # one input, and several
+        assert main(["reconstruct", str(frames), *more, "--model", str(model_dir), "--out", "", *OPTIONS]) == 2
+        one_error(capsys, "--out is empty")
+        assert list(tmp_path.iterdir()) == []
+    hostile = tmp_path / "a\x1b[2J\u202egnp.exe\nb"
+    argv = ["reconstruct", str(frames), "--model", str(model_dir), "--out", str(hostile), *OPTIONS]
+    assert main(argv) == 0
+    printed = capsys.readouterr()
+    assert "a\\x1b[2J\\u202egnp.exe\\nb" in printed.out
+    assert not any(char in printed.out + printed.err for char in "\x1b\u202e")
+    assert main(argv) == 2  # a second run: refused, the folder named with its escapes
+    error = one_error(capsys, "already holds the outputs")
+    assert "\x1b" not in error and "\u202e" not in error
