@@ -108,9 +108,12 @@ def test_the_frame_sources_and_the_live_sources_form_no_import_circle():
     graph = {
         name: {found for found in imported_modules(path) if found in modules} - {name} for name, path in modules.items()
     }
-    watched = [name for name in modules if name.endswith(".frame_sources") or ".live" in name]
+    watched = [name for name in modules if name.startswith(f"{PACKAGE}.frame_") or ".live" in name]
     assert f"{PACKAGE}.live.stream_source" in watched and f"{PACKAGE}.frame_sources" in watched
-    assert graph[f"{PACKAGE}.frame_sources"] == set()  # the hub core's factory knows no live code
+    core = {f"{PACKAGE}.{name}" for name in ("frame_sources", "frame_source_base", "frame_video", "frame_globs")}
+    assert core <= set(watched)
+    for name in core:  # the hub core's factory and sources know no live code (and nothing outside themselves)
+        assert graph[name] <= core, name
 
     def reaches(start: str, goal: str) -> bool:
         seen, todo = set(), [start]

@@ -36,7 +36,7 @@ def add_live_arguments(parser: argparse.ArgumentParser) -> None:
 
 def open_input(args: argparse.Namespace, spec: str | None = None) -> Any:
     """The frame source of ``spec`` (default ``args.input``): a file / folder / glob, or a live source."""
-    from ..frame_sources import open_frame_source
+    from ..frame_sources import DEFAULT_MAX_FRAME_PIXELS, open_frame_source
 
     live_options: dict[str, Any] = {"realtime": True} if args.realtime else {}
     for option, value in (("--stall-timeout", args.stall_timeout), ("--start-timeout", args.start_timeout)):
@@ -48,7 +48,7 @@ def open_input(args: argparse.Namespace, spec: str | None = None) -> Any:
     try:
         return open_frame_source(
             source, stride=args.stride, start=args.start, max_frames=args.max_frames, on_error=args.on_error,
-            **live_options,
+            max_frame_pixels=getattr(args, "max_frame_pixels", DEFAULT_MAX_FRAME_PIXELS), **live_options,
         )  # fmt: skip
     except ValueError as error:
         if live_options and "apply to live sources" in str(error):  # name the flags, not the keyword arguments

@@ -27,6 +27,8 @@ from .live_input import LIVE_INPUT_HELP, add_live_arguments, live_fields, live_s
 if TYPE_CHECKING:
     from ..exports.run import RunOutcome
 
+#: `frame_sources.DEFAULT_MAX_FRAME_PIXELS` (not imported here: the parser is built without the frame sources).
+DEFAULT_MAX_FRAME_PIXELS = 8192 * 4320
 HELP = "stream a video / image folder through a (Stream)VGGT model and export point clouds, cameras and depth"
 DEFAULT_EXPORTS = "ply,poses"
 DEFAULT_MAX_POINTS = 1_000_000
@@ -90,6 +92,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    parser.add_argument(
+        "--max-frame-pixels",
+        type=positive_int,
+        default=DEFAULT_MAX_FRAME_PIXELS,
+        metavar="PIXELS",
+        help=f"refuse an input whose frames have more pixels than this, before decoding one (default "
+        f"{DEFAULT_MAX_FRAME_PIXELS:,}: 8K video, 8192 x 4320); frames are shrunk to the model's input size as they "
+        "are decoded",
+    )
     add_live_arguments(parser)
     add_device_arguments(parser)
     add_threads_argument(parser)

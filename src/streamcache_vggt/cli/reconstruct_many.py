@@ -181,7 +181,8 @@ def run_many(args: argparse.Namespace, inputs: list[str], run_one: RunOne) -> in
             record = {"input": inputs[index], "output": names[index], "frames": 0, "seconds": 0.0}
             records.append({**record, "peak_cache_bytes": 0, "status": "not started (interrupted)"})
             continue
-        print(f"[process {state.process_index}] video {index + 1}/{len(inputs)}: {printable(inputs[index])}", flush=True)
+        shown = printable(inputs[index])
+        print(f"[process {state.process_index}] video {index + 1}/{len(inputs)}: {shown}", flush=True)
         record = _run_one(args, run_one, inputs[index], out_dir / names[index], device)
         records.append({**record, "index": index, "process": state.process_index})
         interrupted = record["status"] == "interrupted"

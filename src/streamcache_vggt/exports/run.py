@@ -29,7 +29,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..frame_sources import FrameSource
+from PIL import Image
+
+from ..frame_sources import FrameReducer, FrameSource
 from .streaming import StreamingExport, check_output_dir
 
 if TYPE_CHECKING:
@@ -290,6 +292,8 @@ class ReconstructionRun:
         if not isinstance(frames, (str, os.PathLike, FrameSource)):
             frames = iter(frames)  # a list would make the pipeline eager: progress must move frame by frame
         pipe = StreamingReconstructionPipeline(model=model, image_processor=processor, device=model.device)
+        if isinstance(frames, FrameSource):  # memory follows the model's input size, not the source's resolution
+            frames.reduce_frames(model_input_reducer(pipe.image_processor))
         source_options = {} if on_error is None else {"on_error": on_error}
         autocast_dtype = torch.float32 if dtype is None else dtype
         try:
@@ -376,6 +380,27 @@ class ReconstructionRun:
         )
 
 
+def model_input_reducer(processor: Any) -> FrameReducer:
+    """A frame reducer (`FrameSource.reduce_frames`) that resizes a frame to the size ``processor`` resizes it to.
+
+    The processor's own resize then finds the frame at its size and copies it, so that its output is bit for bit the
+    one of the full frame, while a source of 8K frames queues frames of the model's size. Frames that are not RGB
+    are left alone (the processor converts them before it resizes), and so are frames it would enlarge.
+    """
+    resample = getattr(processor, "resample", None)
+    resample = Image.Resampling.BICUBIC if resample is None else resample
+
+    def reduce(image: Image.Image) -> Image.Image:
+        if image.mode != "RGB":
+            return image
+        height, width = processor.get_resized_size(image.height, image.width)
+        if width * height >= image.width * image.height:
+            return image
+        return image.resize((width, height), resample)
+
+    return reduce
+
+
 def _torch_dtype(name: str | None) -> torch.dtype | None:
     if not name:
         return None
@@ -391,4 +416,11 @@ def _frames_after(source: Any, index: int, done: int) -> Any:
     return source.after(index, done)
 
 
-__all__ = ["RUN_STATE_FILENAME", "SESSION_FILENAME", "ReconstructionRun", "RunOutcome", "format_bytes"]
+__all__ = [
+    "RUN_STATE_FILENAME",
+    "SESSION_FILENAME",
+    "ReconstructionRun",
+    "RunOutcome",
+    "format_bytes",
+    "model_input_reducer",
+]

@@ -46,7 +46,8 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-from ..frame_sources import Frame, FrameSource, _import_av
+from ..frame_source_base import DEFAULT_MAX_FRAME_PIXELS, Frame, FrameSource, FrameTooLarge, check_frame_size
+from ..frame_video import import_av
 from .frame_queue import DEFAULT_REALTIME_QUEUE_SIZE, POLL_SECONDS, FrameQueue, LiveStats
 
 logger = logging.getLogger(__name__)
@@ -163,8 +164,9 @@ class LiveFrameSource(FrameSource):
         queue_size: int | None = None,
         format: str | None = None,
         options: dict[str, str] | None = None,
+        max_frame_pixels: int = DEFAULT_MAX_FRAME_PIXELS,
     ) -> None:
-        super().__init__(stride=stride, start=start, max_frames=max_frames)
+        super().__init__(stride=stride, start=start, max_frames=max_frames, max_frame_pixels=max_frame_pixels)
         if not is_live_source(spec):
             raise ValueError(
                 f"{spec!r} is not a live source; expected '-' (standard input), a network URL "
@@ -178,7 +180,7 @@ class LiveFrameSource(FrameSource):
             queue_size = DEFAULT_REALTIME_QUEUE_SIZE if realtime else DEFAULT_QUEUE_SIZE
         if not isinstance(queue_size, int) or queue_size < 1:
             raise ValueError(f"`queue_size` must be an integer >= 1, got {queue_size!r}.")
-        _import_av()  # fail now, not in the decoding thread, when PyAV is missing
+        import_av()  # fail now, not in the decoding thread, when PyAV is missing
         self.spec = spec
         self.realtime = realtime
         self.stall_timeout = float(stall_timeout)
@@ -207,10 +209,11 @@ class LiveFrameSource(FrameSource):
         remaining = None if self.max_frames is None else self.max_frames - done
         if remaining is not None and remaining <= 0:
             return None
-        return LiveFrameSource(
+        rest = LiveFrameSource(
             self.spec, self.stride, 0, remaining, self.realtime, self.stall_timeout, self.start_timeout,
             self.queue_size, self.format, self.options,
         )  # fmt: skip
+        return self._carry_limits(rest)
 
     def request_stop(self) -> None:
         """End the current iteration soon (from any thread): the consumer gets the frames already queued."""
@@ -238,7 +241,15 @@ class LiveFrameSource(FrameSource):
         )
 
     def _decode(self, queue: FrameQueue) -> None:
-        av = _import_av()
+        """The decoding thread: whatever happens in it ends the consumer's iteration with that error, never a stall."""
+        try:
+            self._decode_into(queue)
+        except Exception as error:  # MemoryError included: a dead thread would otherwise read as a stalled stream
+            reason = f"{type(error).__name__}: {error}" if str(error) else type(error).__name__
+            queue.close(ValueError(f"the decoding thread of live source {self.spec!r} failed: {reason}"))
+
+    def _decode_into(self, queue: FrameQueue) -> None:
+        av = import_av()
         selected = 0
         error: BaseException | None = None
         try:
@@ -251,11 +262,14 @@ class LiveFrameSource(FrameSource):
             else:
                 queue.close(ValueError(f"Cannot open live source {self.spec!r}: {open_error}"))
             return
+        what = f"live source {self.spec!r}"
         try:
             with container:
                 if not container.streams.video:
                     raise ValueError(f"live source {self.spec!r} has no video stream")
                 stream = container.streams.video[0]
+                # The size the stream declares (0 where the probe did not find it): refused before the first decode.
+                check_frame_size(stream.codec_context.width, stream.codec_context.height, self.max_frame_pixels, what)
                 # Slice threads, not frame threads: a frame-threaded decoder holds back one frame per thread (15
                 # frames of latency on 16 cores, and the frames before a stall until the stream ends).
                 stream.thread_type = "SLICE"
@@ -263,10 +277,12 @@ class LiveFrameSource(FrameSource):
                     if self._stop.is_set():
                         self.stats.ended_by = self.stats.ended_by or "stopped"
                         break
+                    # Every frame too (a stream may change its resolution), before it is converted to RGB.
+                    check_frame_size(video_frame.width, video_frame.height, self.max_frame_pixels, what)
                     if index < self.start or (index - self.start) % self.stride:
                         continue
                     frame = Frame(
-                        image=video_frame.to_image(),
+                        image=self._reduced(video_frame.to_image()),  # queued at the model's size, not the source's
                         index=index,
                         name=f"{self.label}_{index:06d}",
                         timestamp=None if video_frame.time is None else float(video_frame.time),
@@ -281,6 +297,8 @@ class LiveFrameSource(FrameSource):
                     if self._pipe is not None and self._pipe.timed_out and not self._stop.is_set():
                         error = self._read_timed_out(selected)
                     self.stats.ended_by = self.stats.ended_by or ("stopped" if self._stop.is_set() else "end of stream")
+        except FrameTooLarge as too_large:
+            error = too_large  # never a silent end of stream: the run ends with it
         except (av.error.FFmpegError, OSError, ValueError) as decode_error:
             if self._stop.is_set():
                 self.stats.ended_by = self.stats.ended_by or "stopped"
@@ -354,6 +372,8 @@ class LiveFrameSource(FrameSource):
                 if self._stop.is_set():
                     self.stats.ended_by = self.stats.ended_by or "stopped"
                     return
+                if not decoder.is_alive() and not queue.closed:  # cannot happen (`_decode` closes it): never a stall
+                    raise ValueError(f"the decoding thread of live source {self.spec!r} ended without a word")
                 last = self.stats.last_frame_at
                 if last is None and time.perf_counter() - waiting_since > start_timeout:
                     self.stats.ended_by = "no frame"
@@ -374,7 +394,12 @@ LIVE_OPTIONS = ("realtime", "stall_timeout", "start_timeout", "queue_size", "for
 
 
 def open_live_source(
-    spec: str, stride: int = 1, start: int = 0, max_frames: int | None = None, **options: Any
+    spec: str,
+    stride: int = 1,
+    start: int = 0,
+    max_frames: int | None = None,
+    max_frame_pixels: int = DEFAULT_MAX_FRAME_PIXELS,
+    **options: Any,
 ) -> LiveFrameSource:
     """How `open_frame_source` opens the specs `is_live_source` claims (registered by ``import streamcache_vggt``)."""
     unknown = sorted(set(options) - set(LIVE_OPTIONS))
@@ -382,7 +407,7 @@ def open_live_source(
         raise ValueError(
             f"unknown live source option(s) {', '.join(unknown)}; expected some of {', '.join(LIVE_OPTIONS)}"
         )
-    return LiveFrameSource(spec, stride, start, max_frames, **options)
+    return LiveFrameSource(spec, stride, start, max_frames, max_frame_pixels=max_frame_pixels, **options)
 
 
 __all__ = [
