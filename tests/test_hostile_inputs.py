@@ -106,3 +106,57 @@ def test_an_empty_out_is_refused_and_control_characters_are_never_echoed(
     assert main(argv) == 2  # a second run: refused, the folder named with its escapes
     error = one_error(capsys, "already holds the outputs")
     assert "\x1b" not in error and "\u202e" not in error
+
+
+@pytest.mark.parametrize("budget", ["1000000000000", "1e12"])
+def test_a_budget_whose_static_buffers_exceed_the_device_is_refused_before_allocating(
+    budget, model_dir, frames, tiny_model, tmp_path, capsys
+):
+    out = tmp_path / "o"
+    argv = ["reconstruct", str(frames), "--model", str(model_dir), "--out", str(out), "--budget", budget]
+    argv += ["--budget-allocation", "uniform", "--compile", "--compressor", "evict", "--no-progress"]
+    assert main(argv) == 2  # under the 5 GiB address-space cap of the memory tests this would die allocating
+    error = one_error(capsys, "--budget 1,000,000,000,000 with --compile (uniform allocation) would reserve")
+    config = tiny_model.config
+    layers = len(tiny_model.new_session(compressor="evict").cache.layers)  # the global attention layers
+    tokens_per_frame = config.patch_start_idx + (42 // config.patch_size) * (56 // config.patch_size)
+    expected = layers * 2 * (10**12 // layers + tokens_per_frame) * config.embed_dim * 4  # keys + values, float32
+    assert f"{expected:,} bytes of static cache buffers" in error
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "budget, expected",
+    [("big", "'big'; expected an integer"), (None, "None; expected an integer"), (1.5, "1.5; expected an integer"),
+     (True, "True; expected an integer"), (1e30, "expected a positive number of tokens <= 2**48")],
+)  # fmt: skip
+def test_a_config_json_budget_that_is_not_a_token_count_is_one_line(
+    budget, expected, model_dir, frames, tmp_path, capsys
+):
+    import json
+    import shutil
+
+    edited = tmp_path / "model"
+    shutil.copytree(model_dir, edited)
+    config = json.loads((edited / "config.json").read_text())
+    config["cache_config"]["budget"] = budget
+    (edited / "config.json").write_text(json.dumps(config))
+    out = tmp_path / "o"
+    argv = ["reconstruct", str(frames), "--model", str(edited), "--out", str(out), "--no-progress"]
+    assert main([*argv, "--budget-allocation", "uniform", "--compile", "--compressor", "evict"]) == 2
+    one_error(capsys, "config.json: Invalid value for `budget`", expected)
+    assert not out.exists()
+
+
+def test_a_whole_float_budget_in_a_config_json_is_a_token_count(model_dir, frames, tmp_path, capsys):
+    import json
+    import shutil
+
+    edited = tmp_path / "model"
+    shutil.copytree(model_dir, edited)
+    config = json.loads((edited / "config.json").read_text())
+    config["cache_config"]["budget"] = 2e5  # was a `zeros(): got float` traceback
+    (edited / "config.json").write_text(json.dumps(config))
+    argv = ["reconstruct", str(frames), "--model", str(edited), "--out", str(tmp_path / "o"), "--compressor", "evict"]
+    assert main([*argv, "--no-progress", "--export", "poses"]) == 0
+    assert "compressor evict" in capsys.readouterr().out

@@ -37,6 +37,29 @@ def _require(condition: bool, field: str, message: str) -> None:
         raise ValueError(f"Invalid value for `{field}`: {message}")
 
 
+#: The largest token count a budget may name: buffers are indexed with int64, and no device holds 2**48 tokens.
+MAX_TOKENS = 2**48
+
+
+def _whole_number(config: object, field: str, allow_none: bool = False) -> None:
+    """Check that ``config.<field>`` is an integer, or a float that is one (a JSON ``1e6``), and store it as an int.
+
+    A ``config.json`` may hold anything: a string, ``null``, ``1e12`` written as a float, ``true``. Without this
+    check they reached the cache as ``'>' not supported`` or ``zeros(): got float`` tracebacks.
+    """
+    value = getattr(config, field)
+    if value is None and allow_none:
+        return
+    if isinstance(value, float) and value.is_integer():  # NaN and inf are not integers
+        value = int(value)
+        object.__setattr__(config, field, value)
+    _require(
+        isinstance(value, int) and not isinstance(value, bool),
+        field,
+        f"{value!r}; expected an integer{' or None' if allow_none else ''} (a whole float such as 1e6 is accepted)",
+    )
+
+
 @strict
 class StreamCacheConfig(PreTrainedConfig):
     r"""
@@ -102,9 +125,14 @@ class StreamCacheConfig(PreTrainedConfig):
             "camera_cache_mode",
             f"{self.camera_cache_mode!r}; known: {list(CAMERA_CACHE_MODES)}",
         )
-        _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
+        for name in ("budget", "track_window", "clces_window", "anchor_max", "anchor_min_interval"):
+            _whole_number(self, name)
+        _whole_number(self, "camera_budget", allow_none=True)
         _require(
-            self.camera_budget is None or self.camera_budget > 0,
+            0 < self.budget <= MAX_TOKENS, "budget", f"{self.budget}; expected a positive number of tokens <= 2**48"
+        )
+        _require(
+            self.camera_budget is None or 0 < self.camera_budget <= MAX_TOKENS,
             "camera_budget",
             f"{self.camera_budget}; expected a positive number or None (scale with the model)",
         )

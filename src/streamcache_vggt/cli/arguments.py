@@ -25,6 +25,21 @@ def positive_int(value: str) -> int:
     return number
 
 
+def token_count(value: str) -> int:
+    """A positive whole number of tokens, written as an integer or as a float that is one (``2e5``)."""
+    try:
+        number = float(value) if any(char in value for char in ".eE") else int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number of tokens, got {value!r}") from None
+    if isinstance(number, float):
+        if not number.is_integer():  # NaN and inf included
+            raise argparse.ArgumentTypeError(f"expected a whole number of tokens, got {value!r}")
+        number = int(number)
+    if number < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive number of tokens, got {value!r}")
+    return number
+
+
 def add_device_arguments(parser: argparse.ArgumentParser) -> None:
     """``--device`` and ``--dtype`` as the streaming commands (``reconstruct``, ``app``) take them."""
     parser.add_argument(
@@ -155,4 +170,4 @@ class LazyHelp(str):
         return self.render() % params
 
 
-__all__ = ["LazyHelp", "check_output_folder", "load_config_argument", "positive_int", "printable"]
+__all__ = ["LazyHelp", "check_output_folder", "load_config_argument", "positive_int", "printable", "token_count"]

@@ -21,7 +21,7 @@ from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .arguments import LazyHelp, add_device_arguments, add_threads_argument, positive_int, printable
+from .arguments import LazyHelp, add_device_arguments, add_threads_argument, positive_int, printable, token_count
 from .live_input import LIVE_INPUT_HELP, add_live_arguments, live_fields, live_summary, open_input
 
 if TYPE_CHECKING:
@@ -81,7 +81,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--compressor", help="cache compressor: none, evict, merge or hybrid (default: the model's)")
-    parser.add_argument("--budget", type=int, help="cache budget in tokens, summed over the global layers")
+    parser.add_argument(
+        "--budget", type=token_count, help="cache budget in tokens, summed over the global layers (e.g. 200000 or 2e5)"
+    )
     parser.add_argument(
         "--budget-allocation",
         choices=("dynamic", "uniform"),
@@ -322,7 +324,7 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     size = input_size(args.size, model.config)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=args.mode, target_size=size)
     if not args.resume:  # a new run's cache settings must fit the model and input before --overwrite deletes anything
-        check_new_stream(model, processor, source, cache_options)
+        check_new_stream(model, processor, source, cache_options, compile=args.compile, dtype=dtype)
     session = run.begin(model, source, compile=args.compile, **cache_options)
 
     recorder = None
@@ -351,6 +353,9 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
                 recorder.close()
         outcome = run.finish()
 
+    if outcome.error is not None and not outcome.files and not stop.received:  # no frame came: nothing to report
+        print(f"streamcache-vggt reconstruct: error: {printable(outcome.error)}", file=sys.stderr)
+        return 2, outcome
     resumed = f" (resumed after {outcome.resumed_after} frames)" if outcome.resumed_after else ""
     print(
         f"reconstructed {outcome.streamed} frames{resumed} in {outcome.seconds:.2f} s "

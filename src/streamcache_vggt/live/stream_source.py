@@ -298,6 +298,7 @@ class LiveFrameSource(FrameSource):
                         error = self._read_timed_out(selected)
                     self.stats.ended_by = self.stats.ended_by or ("stopped" if self._stop.is_set() else "end of stream")
         except FrameTooLarge as too_large:
+            self.stats.ended_by = "a frame over max_frame_pixels"
             error = too_large  # never a silent end of stream: the run ends with it
         except (av.error.FFmpegError, OSError, ValueError) as decode_error:
             if self._stop.is_set():
