@@ -160,3 +160,39 @@ def test_a_whole_float_budget_in_a_config_json_is_a_token_count(model_dir, frame
     argv = ["reconstruct", str(frames), "--model", str(edited), "--out", str(tmp_path / "o"), "--compressor", "evict"]
     assert main([*argv, "--no-progress", "--export", "poses"]) == 0
     assert "compressor evict" in capsys.readouterr().out
+
+
+def test_an_interrupted_runs_session_with_edited_cache_settings_is_refused_on_resume(
+    model_dir, frames, tmp_path, capsys
+):
+    import json
+    import shutil
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    inputs = tmp_path / "in"
+    shutil.copytree(frames, inputs)
+    (inputs / "frame_3.png").write_bytes(b"not a png")  # ends the run after 3 frames, its session saved
+    out = tmp_path / "o"
+    argv = ["reconstruct", str(inputs), "--model", str(model_dir), "--out", str(out), "--no-progress"]
+    argv += ["--compressor", "evict", "--budget", "4000", "--export", "poses"]
+    assert main(argv) == 2
+    capsys.readouterr()
+    session_file = out / "frame_store" / "session.safetensors"
+    with safe_open(session_file, framework="pt") as handle:
+        metadata = json.loads(handle.metadata()["streamvggt_session"])
+        tensors = {name: handle.get_tensor(name) for name in handle.keys()}
+    assert metadata["cache_config"]["budget"] == 4000
+    before = {path.relative_to(out): path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    for field, value in (("budget", 10**12), ("compressor", "none"), ("anchor_max", 0)):
+        edited = json.loads(json.dumps(metadata))
+        edited["cache_config"][field] = value
+        save_file(tensors, session_file, metadata={"streamvggt_session": json.dumps(edited)})
+        assert main([*argv, "--resume"]) == 2
+        one_error(capsys, "--resume: the saved session", f"{field} {value!r} (session) vs")
+    save_file(tensors, session_file, metadata={"streamvggt_session": json.dumps(metadata)})
+    assert {path.relative_to(out): path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
+    shutil.copy(frames / "frame_0.png", inputs / "frame_3.png")  # the untouched session resumes
+    assert main([*argv, "--resume"]) == 0
+    assert len(json.loads((out / "poses.json").read_text())["frames"]) == 4

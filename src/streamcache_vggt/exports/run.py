@@ -224,6 +224,7 @@ class ReconstructionRun:
                 session = StreamVGGTSession.load(
                     self.session_path, model, device=model.device, dtype=saved_dtype, compile=compile
                 )
+                self._check_session_cache(session, model.new_session(**cache_options).cache_config)
                 keep = session.frames_seen
             else:
                 keep = 0
@@ -245,6 +246,22 @@ class ReconstructionRun:
             if self.remaining is None:
                 self.complete = True
         return session
+
+    def _check_session_cache(self, session: StreamVGGTSession, expected: Any) -> None:
+        """Refuse a saved session whose cache settings are not the run's: an edited file is a different run (a budget
+        raised in it would lift the cache's bound), and nothing was changed in the folder yet."""
+        saved, wanted = session.cache_config.to_dict(), expected.to_dict()
+        differing = [
+            f"{name} {saved.get(name)!r} (session) vs {wanted.get(name)!r} (run)"
+            for name in sorted(type(expected).option_names())
+            if saved.get(name) != wanted.get(name)
+        ]
+        if differing:
+            raise ValueError(
+                f"--resume: the saved session {str(self.session_path)!r} has other cache settings than the run it "
+                f"belongs to: {'; '.join(differing)}; a session edited by hand is another run: start over with "
+                "--overwrite"
+            )
 
     def _start_outputs(self, keep: int | None = None) -> dict | None:
         """Create the outputs (a new run: at its first frame) and the run state; the last kept record, if any."""
