@@ -21,7 +21,14 @@ import torch
 
 from ..cache_policies import COMPRESSORS
 from ..exports import EXPORTERS
-from .inputs import DEMO_SEQUENCE_FRAMES, InputError, open_demo_sequence, open_uploads, user_message
+from .inputs import (
+    DEFAULT_MAX_UPLOAD_BYTES,
+    DEMO_SEQUENCE_FRAMES,
+    InputError,
+    open_demo_sequence,
+    open_uploads,
+    user_message,
+)
 from .live_blocks import add_live_inputs, download_updates, wire_live
 from .runner import LAYER_TABLE_HEADERS, OFFERED_FORMATS, RunOptions, check_input_size, stream_reconstruction
 
@@ -135,6 +142,7 @@ def build_app(
     demo_sequence_selected: bool | None = None,
     work_dir: str | os.PathLike[str] | None = None,
     delete_cache: tuple[int, int] | None = (3600, 3600),
+    max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
 ):
     """Build the web demo for ``model`` as a `gradio.Blocks` (launch it, or mount it in a FastAPI app or a Space).
 
@@ -167,6 +175,9 @@ def build_app(
         directory; a folder elsewhere must be passed to ``launch(allowed_paths=[...])``.
     delete_cache : (int, int) or None
         Gradio's cache clean-up ``(every seconds, older than seconds)`` for the files the page was sent.
+    max_upload_bytes : int
+        The largest uploaded file a run takes. Pass the same to ``launch(max_file_size=...)``, so that Gradio
+        refuses a larger file before storing it (``streamcache-vggt app --max-upload-size`` does).
 
     Returns
     -------
@@ -358,7 +369,9 @@ def build_app(
                     run_dir, int(options.input_size or config.img_size), patch, options.stride, options.max_frames
                 )
             else:
-                source, notes = open_uploads(files, run_dir, stride=options.stride, max_frames=options.max_frames)
+                source, notes = open_uploads(
+                    files, run_dir, options.stride, options.max_frames, max_upload_bytes=max_upload_bytes
+                )
             total = source.num_frames
             for update in stream_reconstruction(model, source, options, run_dir, total_frames=total):
                 if update.done:

@@ -1,14 +1,16 @@
 """What the web demo streams: an uploaded video, a set of uploaded images, or the bundled demo sequence.
 
-Uploads are copied into the run's folder under their own names and opened with `open_frame_source`, exactly as
-``streamcache-vggt reconstruct`` opens its input, so a bad upload fails with the CLI's message (the run folder is
-stripped from paths, so the message names the file as the user knows it).
+Uploads are linked (or copied) into the run's folder under their own names and opened with `open_frame_source`,
+exactly as ``streamcache-vggt reconstruct`` opens its input, so a bad upload fails with the CLI's message (the run
+folder is stripped from paths, so the message names the file as the user knows it). A file over the upload limit
+(`DEFAULT_MAX_UPLOAD_BYTES`, ``--max-upload-size``) is refused.
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import re
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
@@ -41,13 +43,40 @@ def user_message(error: BaseException, run_dir: str | os.PathLike[str]) -> str:
     return text
 
 
+#: The largest upload the page takes (``--max-upload-size``): Gradio refuses a larger file before storing it
+#: (``launch(max_file_size=...)``), and `open_uploads` refuses one it is handed (a page mounted elsewhere).
+DEFAULT_MAX_UPLOAD_BYTES = 500 * 10**6
+_SIZE_UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "kib": 2**10, "mib": 2**20, "gib": 2**30}
+
+
+def parse_size(text: str) -> int:
+    """``"500MB"``, ``"2GiB"``, ``"1000000"`` -> bytes (decimal kB / MB / GB, binary KiB / MiB / GiB)."""
+    match = re.fullmatch(r"\s*([0-9]+(?:\.[0-9]+)?)\s*([A-Za-z]*)\s*", str(text))
+    unit = match.group(2).lower() if match else ""
+    if match is None or unit not in _SIZE_UNITS:
+        raise ValueError(f"expected a size such as 500MB, 2GiB or a number of bytes, got {text!r}")
+    size = int(float(match.group(1)) * _SIZE_UNITS[unit])
+    if size < 1:
+        raise ValueError(f"expected a size of at least 1 byte, got {text!r}")
+    return size
+
+
+def _place(upload: Path, target: Path) -> None:
+    # A hard link where the file system allows it: the run reads the upload without storing it a second time.
+    try:
+        os.link(upload, target)
+    except OSError:
+        shutil.copyfile(upload, target)
+
+
 def open_uploads(
     uploads: Sequence[str | os.PathLike[str]] | None,
     run_dir: str | os.PathLike[str],
     stride: int = 1,
     max_frames: int | None = None,
+    max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
 ) -> tuple[FrameSource, list[str]]:
-    """Copy the uploaded files into ``run_dir/input`` and open them as one frame source.
+    """Link (or copy) the uploaded files into ``run_dir/input`` and open them as one frame source.
 
     One file: opened like the CLI's input (a video by its extension, else an image). Several files: images only,
     streamed in natural order of their names (like an image folder given to the CLI); files without an image
@@ -61,7 +90,7 @@ def open_uploads(
     Raises
     ------
     InputError
-        Nothing uploaded, several videos, or a video among images.
+        Nothing uploaded, a file over ``max_upload_bytes``, several videos, or a video among images.
     ValueError, FileNotFoundError
         From `open_frame_source` (unreadable video, no image, bad stride, ...), as the CLI raises them.
     """
@@ -78,10 +107,17 @@ def open_uploads(
             f"Upload either one video or a set of images, not both or several videos (got {len(paths)} files, "
             f"videos: {', '.join(videos)})."
         )
+    sizes = [path.stat().st_size if path.is_file() else 0 for path in paths]
+    too_large = [f"{name} ({size:,} bytes)" for name, size in zip(names, sizes) if size > max_upload_bytes]
+    if too_large:
+        raise InputError(
+            f"Uploads are limited to {max_upload_bytes:,} bytes a file (--max-upload-size); too large: "
+            f"{', '.join(too_large)}."
+        )
     input_dir = Path(run_dir) / "input"
     input_dir.mkdir(parents=True, exist_ok=True)
     for path, name in zip(paths, names):
-        shutil.copyfile(path, input_dir / name)
+        _place(path, input_dir / name)
     if len(paths) == 1:
         return open_frame_source(input_dir / names[0], stride=stride, max_frames=max_frames), []
     ignored = sorted(name for name in names if Path(name).suffix.lower() not in IMAGE_EXTENSIONS)
@@ -136,11 +172,13 @@ def open_demo_sequence(
 
 
 __all__ = [
+    "DEFAULT_MAX_UPLOAD_BYTES",
     "DEMO_SEQUENCE_FRAMES",
     "InputError",
     "demo_sequence",
     "demo_sequence_size",
     "open_demo_sequence",
     "open_uploads",
+    "parse_size",
     "user_message",
 ]

@@ -18,6 +18,7 @@ import torch  # noqa: E402
 
 from streamcache_vggt import StreamVGGTModel  # noqa: E402
 from streamcache_vggt.app import build_app  # noqa: E402
+from streamcache_vggt.app.inputs import DEFAULT_MAX_UPLOAD_BYTES  # noqa: E402
 
 MODEL = os.environ.get("STREAMCACHE_VGGT_MODEL", {model_id!r})
 DEVICE = torch.accelerator.current_accelerator() if torch.accelerator.is_available() else torch.device("cpu")
@@ -26,7 +27,7 @@ model = StreamVGGTModel.from_pretrained(MODEL).to(DEVICE).eval()
 demo = build_app(model, title={title!r})
 
 if __name__ == "__main__":
-    demo.queue().launch()
+    demo.queue().launch(max_file_size=DEFAULT_MAX_UPLOAD_BYTES)  # Gradio refuses larger uploads before storing them
 '''
 
 

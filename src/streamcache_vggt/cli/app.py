@@ -38,6 +38,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-concurrent-runs", type=int, default=1, help="runs using the model at once (default 1; others wait)"
     )
+    parser.add_argument(
+        "--max-upload-size",
+        default="500MB",
+        metavar="SIZE",
+        help="largest file a client may upload, e.g. 500MB (default) or 2GiB: Gradio refuses a larger one before "
+        "storing it",
+    )
     parser.add_argument("--config", help="official checkpoint's architecture: JSON file or object (default VGGT-1B)")
     parser.add_argument("--revision", help="Hub revision of --model")
 
@@ -57,6 +64,12 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
     if args.max_concurrent_runs < 1:
         raise ValueError(f"--max-concurrent-runs must be >= 1, got {args.max_concurrent_runs}")
+    from ..app.inputs import parse_size
+
+    try:
+        max_upload_bytes = parse_size(args.max_upload_size)
+    except ValueError as error:
+        raise ValueError(f"--max-upload-size: {error}") from None
     # Gradio's usage statistics and update check would call out to the internet; the demo works offline.
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     from ..app.blocks import _import_gradio, build_app
@@ -72,11 +85,14 @@ def _run(args: argparse.Namespace) -> int:
         dtype=args.dtype,
         max_frames_limit=args.max_frames,
         max_concurrent_runs=args.max_concurrent_runs,
+        max_upload_bytes=max_upload_bytes,
     )
     print(f"serving {args.model} on {device.type}, {args.dtype} (Ctrl+C to stop)", flush=True)
     with StopOnTerminate() as stop:
         try:
-            blocks.queue().launch(server_name=args.host, server_port=args.port, share=args.share)
+            blocks.queue().launch(
+                server_name=args.host, server_port=args.port, share=args.share, max_file_size=max_upload_bytes
+            )
         except KeyboardInterrupt:  # a signal before Gradio's own loop took over
             pass
     return EXIT_TERMINATED if stop.received else 0
