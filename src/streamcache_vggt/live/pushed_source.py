@@ -8,6 +8,8 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+from PIL import Image
+
 from ..frame_sources import Frame, FrameSource
 from .frame_queue import DEFAULT_REALTIME_QUEUE_SIZE, POLL_SECONDS, FrameQueue, LiveStats
 
@@ -61,6 +63,8 @@ class PushedFrameSource(FrameSource):
             return
         index = self.stats.received
         self.stats.count_received(time.perf_counter(), timestamp)
+        if isinstance(image, Image.Image):  # queued at the model's size (`reduce_frames`), not the camera's
+            image = self._reduced(image)
         frame = Frame(image=image, index=index, name=f"{self.name}_{index:06d}", timestamp=timestamp)
         self.stats.dropped += self._queue.put(frame, drop_oldest=self.realtime, stop=self._stop)
 
