@@ -136,6 +136,39 @@ def test_uploads_are_limited_in_size_and_linked_not_copied(model, monkeypatch, t
     assert source.num_frames == 1 and stored.stat().st_ino == upload.stat().st_ino  # the upload, not a copy
 
 
+def test_gradio_refuses_an_upload_over_the_limit_before_storing_it(model, monkeypatch, tmp_path):
+    import urllib.error
+    import urllib.request
+    import uuid
+
+    from streamcache_vggt.app import build_app
+
+    monkeypatch.setenv("GRADIO_ANALYTICS_ENABLED", "False")
+    blocks = build_app(model, work_dir=tmp_path / "work", max_upload_bytes=1000)
+    _, url, _ = blocks.queue().launch(
+        server_name="127.0.0.1", server_port=free_port(), prevent_thread_lock=True, quiet=True, max_file_size=1000
+    )
+
+    def upload(size: int) -> int:
+        boundary = uuid.uuid4().hex
+        head = f'--{boundary}\r\nContent-Disposition: form-data; name="files"; filename="clip.mp4"\r\n\r\n'
+        body = head.encode() + b"\0" * size + f"\r\n--{boundary}--\r\n".encode()
+        request = urllib.request.Request(
+            url + "gradio_api/upload", data=body, headers={"Content-Type": f"multipart/form-data; boundary={boundary}"}
+        )
+        try:
+            with urllib.request.urlopen(request, timeout=30) as response:
+                return response.status
+        except urllib.error.HTTPError as error:
+            return error.code
+
+    try:
+        assert upload(1000) == 200
+        assert upload(1001) == 413  # the 2 GB POST of issue 30 was accepted and kept for an hour
+    finally:
+        blocks.close()
+
+
 def test_cli_reports_a_missing_model_in_one_line(tmp_path, capsys):
     assert main(["app", "--model", str(tmp_path / "missing-model")]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
