@@ -2,9 +2,10 @@
 
 Layers, bottom to top: the flat hub core (the top level: what the registered classes import, copied to the Hub by
 ``trust_remote_code`` export) < the tools on it in `hub/` (`checkpoints` < `conversion` < `loading`, `export`,
-`import_hooks`) < `exports/`, `eval/`, `training/`, `app/` < `cli/`. Nothing imports `cli/`; the top level holds the
-hub core and nothing else (besides the package's ``__init__.py``). The package's import graph has no circle, type-only
-(``if TYPE_CHECKING:``) and function-local imports included: a circle shows code in the wrong module.
+`import_hooks`) and the live frame sources in `live/` < `exports/`, `eval/`, `training/`, `app/` < `cli/`. Nothing
+imports `cli/`; the top level holds the hub core and nothing else (besides the package's ``__init__.py``). The
+package's import graph has no circle, type-only (``if TYPE_CHECKING:``) and function-local imports included: a circle
+shows code in the wrong module.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from streamcache_vggt.hub.export import hub_code_files
 
 PACKAGE_DIR = Path(streamcache_vggt.__file__).resolve().parent
 PACKAGE = "streamcache_vggt"
-SUBPACKAGES = ("app", "cli", "eval", "exports", "hub", "training")
+SUBPACKAGES = ("app", "cli", "eval", "exports", "hub", "live", "training")
 
 
 def imported_modules(path: Path, package_dir: Path = PACKAGE_DIR) -> set[str]:
@@ -123,19 +124,10 @@ def _short(circle: frozenset[str]) -> list[str]:
     return sorted(name.removeprefix(PACKAGE + ".") for name in circle)
 
 
-#: Circles other engineers remove in parallel branches (issue 28: cache_layers <-> cache_pool and
-#: cache_persistence <-> cache_streamvggt, the storage work; frame_sources <-> live_sources <-> live_queue, the
-#: frame-source work). The lead removes this allow-list when the branches are merged: it must end up empty.
-KNOWN_CIRCLES_BEING_REMOVED = {
-    frozenset({f"{PACKAGE}.frame_sources", f"{PACKAGE}.live_sources", f"{PACKAGE}.live_queue"}),
-}
-
-
 def test_the_package_import_graph_has_no_circle():
     graph = import_graph()
     assert len(graph) > 40 and f"{PACKAGE}.stream_session" in graph[f"{PACKAGE}.stream_loop"]  # the scan read edges
-    unexpected = import_circles(graph) - KNOWN_CIRCLES_BEING_REMOVED
-    assert [_short(circle) for circle in sorted(unexpected, key=sorted)] == []
+    assert [_short(circle) for circle in sorted(import_circles(graph), key=sorted)] == []
 
 
 def test_the_model_and_its_streaming_modules_import_one_way():
@@ -218,22 +210,35 @@ def test_the_tools_live_in_hub_and_no_old_module_name_imports():
             importlib.import_module(f"{PACKAGE}.{old}")
 
 
-def test_no_module_is_over_600_lines():
-    files = sorted(PACKAGE_DIR.rglob("*.py"))
-    lengths = {str(path.relative_to(PACKAGE_DIR)): len(path.read_text().splitlines()) for path in files}
+#: Split for issue 31 (the versions work merges next); the lead empties this set when it lands.
+KNOWN_MODULES_OVER_500_BEING_SPLIT = {"configuration_streamvggt.py"}
+
+
+def _line_counts(folder: Path, root: Path) -> dict[str, int]:
+    return {str(path.relative_to(root)): len(path.read_text().splitlines()) for path in sorted(folder.rglob("*.py"))}
+
+
+def test_no_module_is_over_500_lines_and_no_test_file_over_600():
+    # eval/fidelity.py, eval/metrics/recon.py, exports/reconstruction.py, eval/scene_renderer.py and cache_layers.py
+    # were split by concept for issue 28 (their public names still import from where they did); live_sources.py
+    # became the live/ subpackage.
+    lengths = _line_counts(PACKAGE_DIR, PACKAGE_DIR)
     assert len(lengths) > 40 and "cli/main.py" in lengths
-    assert {name: count for name, count in lengths.items() if count > 600} == {}
-
-
-#: Modules other engineers split in parallel branches (issue 28: the cache storage, the live sources, the config);
-#: the lead removes this allow-list when the branches are merged, so that no module is over 500 lines.
-KNOWN_MODULES_OVER_500_BEING_SPLIT = {"configuration_streamvggt.py", "live_sources.py"}
-
-
-def test_no_module_is_over_500_lines():
-    # eval/fidelity.py, eval/metrics/recon.py, exports/reconstruction.py and eval/scene_renderer.py were split by
-    # concept for issue 28 (their public names still import from where they did).
-    files = PACKAGE_DIR.rglob("*.py")
-    lengths = {str(path.relative_to(PACKAGE_DIR)): len(path.read_text().splitlines()) for path in files}
     over = {name: count for name, count in lengths.items() if count > 500}
-    assert len(lengths) > 40 and set(over) - KNOWN_MODULES_OVER_500_BEING_SPLIT == set(), over
+    assert set(over) - KNOWN_MODULES_OVER_500_BEING_SPLIT == set(), over
+    tests_dir = Path(__file__).resolve().parent
+    test_lengths = _line_counts(tests_dir, tests_dir)
+    test_lengths = {name: count for name, count in test_lengths.items() if "node_modules" not in name}
+    assert len(test_lengths) > 40
+    assert {name: count for name, count in test_lengths.items() if count > 600} == {}
+
+
+def test_the_hub_cores_frame_sources_know_no_live_code():
+    # One factory (`open_frame_source`) in the hub core; the live sources of `live/` register with it from above, so
+    # the frame modules import only each other (type-only imports included) and an exported model carries no capture
+    # code.
+    graph = import_graph()
+    core = {f"{PACKAGE}.{name}" for name in ("frame_sources", "frame_source_base", "frame_video", "frame_globs")}
+    assert core <= set(graph) and f"{PACKAGE}.live.stream_source" in graph
+    for name in core:
+        assert graph[name] <= core, name

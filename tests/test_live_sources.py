@@ -28,8 +28,7 @@ from streamcache_vggt.eval.synthetic_stream import send_stream
 from streamcache_vggt.exports import StreamingExport
 from streamcache_vggt.exports.run import ReconstructionRun
 from streamcache_vggt.frame_sources import open_frame_source
-from streamcache_vggt.live_queue import LiveStats
-from streamcache_vggt.live_sources import LiveFrameSource, PushedFrameSource, is_live_source, open_source
+from streamcache_vggt.live import LiveFrameSource, LiveStats, PushedFrameSource, is_live_source, summary_line
 
 NUM_FRAMES = 24
 FPS = 30.0
@@ -299,6 +298,24 @@ def test_the_source_rate_comes_from_the_stream_timestamps_where_it_has_them():
     assert untimed.source_fps == pytest.approx(10.0)
 
 
+def test_a_looped_or_restarted_stream_clock_keeps_the_source_rate_and_the_counts_add_up():
+    looped = LiveStats()
+    for index in range(100):  # 25 frames/s, its clock back to 0 every 10 frames (a looped file)
+        looped.count_received(50.0 + index / 25, (index % 10) / 25)
+    assert looped.source_fps == pytest.approx(25.0)  # last - first timestamp gave 9 frames in 0.36 s per lap
+    restarted = LiveStats()
+    for index in range(50):  # 25 frames/s, the clock restarted at a resolution change after 25 frames
+        restarted.count_received(10.0 + index / 25, (index % 25) / 25)
+    assert restarted.source_fps == pytest.approx(25.0)  # not 50: the second half covers the same timestamps
+    stopped = LiveStats(received=12, delivered=7, dropped=3, ended_by="stopped")
+    assert stopped.unprocessed == 2
+    source = PushedFrameSource(realtime=True)
+    source.stats = stopped
+    assert "received 12 frames, processed 7, dropped 3 (--realtime), 2 still queued when it stopped" in summary_line(
+        source
+    )
+
+
 def test_request_stop_ends_the_iteration(frames, writers):
     port = _free_port()
     writers(f"tcp://127.0.0.1:{port}", frames, fps=10.0)
@@ -363,9 +380,9 @@ def test_is_live_source(spec, live):
     assert is_live_source(spec) is live
 
 
-def test_open_frame_source_and_open_source_route_live_specs(tmp_path):
+def test_open_frame_source_routes_live_specs_with_their_options(tmp_path):
     assert isinstance(open_frame_source("udp://127.0.0.1:5000"), LiveFrameSource)
-    source = open_source("-", stride=2, realtime=True, stall_timeout=2.0)
+    source = open_frame_source("-", stride=2, realtime=True, stall_timeout=2.0)
     assert isinstance(source, LiveFrameSource) and source.realtime and source.queue_size == 1 and source.stride == 2
     with pytest.raises(ValueError, match="is not a live source"):
         LiveFrameSource("clip.mp4")

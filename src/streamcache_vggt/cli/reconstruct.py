@@ -21,12 +21,14 @@ from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .arguments import LazyHelp, add_device_arguments, add_threads_argument, positive_int
+from .arguments import LazyHelp, add_device_arguments, add_threads_argument, positive_int, printable, token_count
 from .live_input import LIVE_INPUT_HELP, add_live_arguments, live_fields, live_summary, open_input
 
 if TYPE_CHECKING:
     from ..exports.run import RunOutcome
 
+#: `frame_sources.DEFAULT_MAX_FRAME_PIXELS` (not imported here: the parser is built without the frame sources).
+DEFAULT_MAX_FRAME_PIXELS = 8192 * 4320
 HELP = "stream a video / image folder through a (Stream)VGGT model and export point clouds, cameras and depth"
 DEFAULT_EXPORTS = "ply,poses"
 DEFAULT_MAX_POINTS = 1_000_000
@@ -79,7 +81,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--compressor", help="cache compressor: none, evict, merge or hybrid (default: the model's)")
-    parser.add_argument("--budget", type=int, help="cache budget in tokens, summed over the global layers")
+    parser.add_argument(
+        "--budget", type=token_count, help="cache budget in tokens, summed over the global layers (e.g. 200000 or 2e5)"
+    )
     parser.add_argument(
         "--budget-allocation",
         choices=("dynamic", "uniform"),
@@ -90,6 +94,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    parser.add_argument(
+        "--max-frame-pixels",
+        type=positive_int,
+        default=DEFAULT_MAX_FRAME_PIXELS,
+        metavar="PIXELS",
+        help=f"refuse an input whose frames have more pixels than this, before decoding one (default "
+        f"{DEFAULT_MAX_FRAME_PIXELS:,}: 8K video, 8192 x 4320); frames are shrunk to the model's input size as they "
+        "are decoded",
+    )
     add_live_arguments(parser)
     add_device_arguments(parser)
     add_threads_argument(parser)
@@ -212,6 +225,8 @@ class StopSignals:
 def run(args: argparse.Namespace) -> int:
     from .reconstruct_many import expand_inputs, run_many
 
+    if not str(args.out).strip():  # Path("") is the current folder: an empty --out would write there unasked
+        raise ValueError("--out is empty; expected an output folder (pass --out . for the current folder)")
     try:
         inputs = expand_inputs([args.input, *getattr(args, "more_inputs", [])])
         if inputs is not None:
@@ -309,7 +324,7 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     size = input_size(args.size, model.config)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=args.mode, target_size=size)
     if not args.resume:  # a new run's cache settings must fit the model and input before --overwrite deletes anything
-        check_new_stream(model, processor, source, cache_options)
+        check_new_stream(model, processor, source, cache_options, compile=args.compile, dtype=dtype)
     session = run.begin(model, source, compile=args.compile, **cache_options)
 
     recorder = None
@@ -338,6 +353,9 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
                 recorder.close()
         outcome = run.finish()
 
+    if outcome.error is not None and not outcome.files and not stop.received:  # no frame came: nothing to report
+        print(f"streamcache-vggt reconstruct: error: {printable(outcome.error)}", file=sys.stderr)
+        return 2, outcome
     resumed = f" (resumed after {outcome.resumed_after} frames)" if outcome.resumed_after else ""
     print(
         f"reconstructed {outcome.streamed} frames{resumed} in {outcome.seconds:.2f} s "
@@ -355,15 +373,15 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     elif outcome.error is not None:
         print(f"stopped by an error after {outcome.frames} frames: the outputs hold them (see the error below)")
     print(f"peak cache memory: {format_bytes(outcome.peak_cache_bytes)} ({outcome.peak_cache_bytes:,} bytes)")
-    print(f"wrote {len(outcome.files)} files under {run.out_dir}:")
+    print(f"wrote {len(outcome.files)} files under {printable(run.out_dir)}:")
     for line in _summarise_files(outcome.files, run.out_dir):
-        print(f"  {line}")
+        print(f"  {printable(line)}")
     if recorder is not None:
-        print(f"  Rerun recording: {args.rerun}")
+        print(f"  Rerun recording: {printable(args.rerun)}")
     for name, message in outcome.failures.items():
-        print(f"streamcache-vggt reconstruct: error: the {name} export failed: {message}", file=sys.stderr)
+        print(f"streamcache-vggt reconstruct: error: the {name} export failed: {printable(message)}", file=sys.stderr)
     if outcome.error is not None:
-        print(f"streamcache-vggt reconstruct: error: {outcome.error}", file=sys.stderr)
+        print(f"streamcache-vggt reconstruct: error: {printable(outcome.error)}", file=sys.stderr)
     if stop.received:
         return EXIT_INTERRUPTED, outcome
     return (2 if outcome.failures or outcome.error is not None else 0), outcome

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..frame_sources import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, natural_sort_key
+from .arguments import printable
 
 if TYPE_CHECKING:
     from ..exports.run import RunOutcome
@@ -31,6 +32,8 @@ RunOne = Callable[[argparse.Namespace], "tuple[int, RunOutcome]"]
 
 SUMMARY_JSON = "summary.json"
 SUMMARY_MARKDOWN = "summary.md"
+#: The files a many-input run writes at the top of --out (the summary and its temporary file): no input's folder.
+SUMMARY_FILES = (SUMMARY_JSON, SUMMARY_JSON + ".tmp", SUMMARY_MARKDOWN)
 LIST_SUFFIX = ".txt"
 EXIT_INTERRUPTED = 130
 
@@ -87,9 +90,13 @@ def expand_inputs(specs: list[str]) -> list[str] | None:
 
 
 def output_names(inputs: list[str]) -> list[str]:
-    """One folder name per input: the file stem (URLs: host and path), made unique by a ``-2``, ``-3``, ... suffix."""
+    """One folder name per input: the file stem (URLs: host and path), made unique by a ``-2``, ``-3``, ... suffix.
+
+    Names never take the run summary's files (a video ``summary.json.mp4`` goes to ``summary.json-2/``), and are unique
+    ignoring case, so that two inputs never share a folder on a case-insensitive file system either.
+    """
     names: list[str] = []
-    used: set[str] = set()
+    used: set[str] = {name.lower() for name in SUMMARY_FILES}
     for spec in inputs:
         if "://" in spec:
             base = spec.split("://", 1)[1].rstrip("/")
@@ -99,10 +106,10 @@ def output_names(inputs: list[str]) -> list[str]:
             base = Path(spec).stem or Path(spec).name
         base = re.sub(r"[^A-Za-z0-9._-]+", "_", base).strip("._") or "input"
         name, count = base, 1
-        while name in used:
+        while name.lower() in used:
             count += 1
             name = f"{base}-{count}"
-        used.add(name)
+        used.add(name.lower())
         names.append(name)
     return names
 
@@ -136,7 +143,7 @@ def _run_one(args: argparse.Namespace, run_one: RunOne, spec: str, out: Path, de
     try:
         code, outcome = run_one(video_args)
     except (ValueError, OSError, ImportError, RuntimeError) as error:  # bad input, unreadable video, failed model
-        print(f"streamcache-vggt reconstruct: error: {spec}: {error}", file=sys.stderr)
+        print(f"streamcache-vggt reconstruct: error: {printable(spec)}: {printable(error)}", file=sys.stderr)
         frames, seconds, peak_cache_bytes = 0, time.perf_counter() - started, 0
         status = _status(2, str(error))
     else:
@@ -174,7 +181,8 @@ def run_many(args: argparse.Namespace, inputs: list[str], run_one: RunOne) -> in
             record = {"input": inputs[index], "output": names[index], "frames": 0, "seconds": 0.0}
             records.append({**record, "peak_cache_bytes": 0, "status": "not started (interrupted)"})
             continue
-        print(f"[process {state.process_index}] video {index + 1}/{len(inputs)}: {inputs[index]}", flush=True)
+        shown = printable(inputs[index])
+        print(f"[process {state.process_index}] video {index + 1}/{len(inputs)}: {shown}", flush=True)
         record = _run_one(args, run_one, inputs[index], out_dir / names[index], device)
         records.append({**record, "index": index, "process": state.process_index})
         interrupted = record["status"] == "interrupted"
@@ -185,7 +193,7 @@ def run_many(args: argparse.Namespace, inputs: list[str], run_one: RunOne) -> in
         write_summary(out_dir, gathered, state.num_processes)
         failed = sum(1 for record in gathered if record["status"] != "ok")
         done = len(gathered) - failed
-        print(f"{done} of {len(gathered)} videos done, {failed} not; summary: {out_dir / SUMMARY_MARKDOWN}")
+        print(f"{done} of {len(gathered)} videos done, {failed} not; summary: {printable(out_dir / SUMMARY_MARKDOWN)}")
     state.wait_for_everyone()
     if any(record["status"] == "interrupted" for record in records):
         return EXIT_INTERRUPTED
@@ -195,7 +203,7 @@ def run_many(args: argparse.Namespace, inputs: list[str], run_one: RunOne) -> in
 def write_summary(out_dir: Path, records: list[dict[str, Any]], num_processes: int) -> None:
     """``summary.json`` (the records) and ``summary.md`` (a table) in ``out_dir``."""
     summary = {"processes": num_processes, "videos": records}
-    temporary = out_dir / (SUMMARY_JSON + ".tmp")
+    temporary = out_dir / SUMMARY_FILES[1]
     temporary.write_text(json.dumps(summary, indent=2))
     os.replace(temporary, out_dir / SUMMARY_JSON)
     lines = [

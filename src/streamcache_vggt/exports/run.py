@@ -29,7 +29,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..frame_sources import FrameSource
+from PIL import Image
+
+from ..frame_sources import FrameReducer, FrameSource
 from .streaming import StreamingExport, check_output_dir
 
 if TYPE_CHECKING:
@@ -130,6 +132,7 @@ class ReconstructionRun:
         self.stop_requested = False
         self._saved_state: dict[str, Any] | None = None
         self._overwrite = False
+        self._outputs_started = False
         self._started: float | None = None
         self._seconds = 0.0
 
@@ -221,25 +224,53 @@ class ReconstructionRun:
                 session = model.load_session(
                     self.session_path, device=model.device, dtype=saved_dtype, compile=compile
                 )
+                self._check_session_cache(session, model.new_session(**cache_options).cache_config)
                 keep = session.frames_seen
             else:
                 keep = 0
                 logger.warning("no saved session in the run folder: starting again from the first frame")
-        elif self._overwrite:
-            self.export.clean()
         if session is None:
             session = model.new_session(compile=compile, **cache_options)
-        last = self.export.start(resume_frames=keep)
+        self.session = session
+        self.remaining = source
+        if state is None:
+            # A new run writes nothing (and --overwrite deletes nothing) before its first frame: a source that never
+            # gives one (a live stream that is not running, garbage on standard input) leaves the folder as it was.
+            return session
+        last = self._start_outputs(keep)
         self.resumed_after = self.export.frames
-        self.complete = bool(state and state["complete"])
-        self._write_state(self.complete)
+        self.complete = bool(state["complete"])
         self.remaining = None if self.complete else source
         if last is not None and not self.complete:
             self.remaining = _frames_after(source, last["source_index"], self.resumed_after)
             if self.remaining is None:
                 self.complete = True
-        self.session = session
         return session
+
+    def _check_session_cache(self, session: StreamVGGTSession, expected: Any) -> None:
+        """Refuse a saved session whose cache settings are not the run's: an edited file is a different run (a budget
+        raised in it would lift the cache's bound), and nothing was changed in the folder yet."""
+        saved, wanted = session.cache_config.to_dict(), expected.to_dict()
+        differing = [
+            f"{name} {saved.get(name)!r} (session) vs {wanted.get(name)!r} (run)"
+            for name in sorted(type(expected).option_names())
+            if saved.get(name) != wanted.get(name)
+        ]
+        if differing:
+            raise ValueError(
+                f"--resume: the saved session {str(self.session_path)!r} has other cache settings than the run it "
+                f"belongs to: {'; '.join(differing)}; a session edited by hand is another run: start over with "
+                "--overwrite"
+            )
+
+    def _start_outputs(self, keep: int | None = None) -> dict | None:
+        """Create the outputs (a new run: at its first frame) and the run state; the last kept record, if any."""
+        if self._saved_state is None and self._overwrite:
+            self.export.clean()
+        last = self.export.start(resume_frames=keep)
+        self._write_state(bool(self._saved_state and self._saved_state["complete"]))
+        self._outputs_started = True
+        return last
 
     @property
     def total_frames(self) -> int | None:
@@ -278,6 +309,8 @@ class ReconstructionRun:
         if not isinstance(frames, (str, os.PathLike, FrameSource)):
             frames = iter(frames)  # a list would make the pipeline eager: progress must move frame by frame
         pipe = StreamingReconstructionPipeline(model=model, image_processor=processor, device=model.device)
+        if isinstance(frames, FrameSource):  # memory follows the model's input size, not the source's resolution
+            frames.reduce_frames(model_input_reducer(pipe.image_processor))
         source_options = {} if on_error is None else {"on_error": on_error}
         autocast_dtype = torch.float32 if dtype is None else dtype
         try:
@@ -289,8 +322,11 @@ class ReconstructionRun:
                     with autocast_context(model.device, autocast_dtype):
                         result = next(results, None)
                     if result is None:
-                        self.complete = not self.stop_requested  # a source ended by a stop stays resumable
+                        # A source ended by a stop stays resumable; one that gave no frame leaves nothing to complete.
+                        self.complete = not self.stop_requested and self._outputs_started
                         return
+                    if not self._outputs_started:
+                        self._start_outputs()
                     self.export.add_frame(result)
                 except (ValueError, OSError) as error:  # a bad frame mid-stream: keep and export the frames done
                     self.error = error
@@ -330,6 +366,17 @@ class ReconstructionRun:
         if self._started is not None and not self._seconds:
             self._seconds = time.perf_counter() - self._started
         session = self.session
+        if not self._outputs_started:  # no frame arrived: nothing was written, nothing is
+            return RunOutcome(
+                frames=0,
+                streamed=0,
+                resumed_after=0,
+                seconds=self._seconds,
+                peak_cache_bytes=0,
+                compressor=None if session is None else session.cache_config.compressor,
+                complete=False,
+                error=self.error,
+            )
         if self.complete:
             self._write_state(complete=True)
             self.session_path.unlink(missing_ok=True)  # nothing left to resume
@@ -350,6 +397,27 @@ class ReconstructionRun:
         )
 
 
+def model_input_reducer(processor: Any) -> FrameReducer:
+    """A frame reducer (`FrameSource.reduce_frames`) that resizes a frame to the size ``processor`` resizes it to.
+
+    The processor's own resize then finds the frame at its size and copies it, so that its output is bit for bit the
+    one of the full frame, while a source of 8K frames queues frames of the model's size. Frames that are not RGB
+    are left alone (the processor converts them before it resizes), and so are frames it would enlarge.
+    """
+    resample = getattr(processor, "resample", None)
+    resample = Image.Resampling.BICUBIC if resample is None else resample
+
+    def reduce(image: Image.Image) -> Image.Image:
+        if image.mode != "RGB":
+            return image
+        height, width = processor.get_resized_size(image.height, image.width)
+        if width * height >= image.width * image.height:
+            return image
+        return image.resize((width, height), resample)
+
+    return reduce
+
+
 def _torch_dtype(name: str | None) -> torch.dtype | None:
     if not name:
         return None
@@ -365,4 +433,11 @@ def _frames_after(source: Any, index: int, done: int) -> Any:
     return source.after(index, done)
 
 
-__all__ = ["RUN_STATE_FILENAME", "SESSION_FILENAME", "ReconstructionRun", "RunOutcome", "format_bytes"]
+__all__ = [
+    "RUN_STATE_FILENAME",
+    "SESSION_FILENAME",
+    "ReconstructionRun",
+    "RunOutcome",
+    "format_bytes",
+    "model_input_reducer",
+]

@@ -46,8 +46,9 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-from .frame_sources import Frame, FrameSource, _import_av
-from .live_queue import POLL_SECONDS, FrameQueue, LiveStats
+from ..frame_source_base import DEFAULT_MAX_FRAME_PIXELS, Frame, FrameSource, FrameTooLarge, check_frame_size
+from ..frame_video import import_av
+from .frame_queue import DEFAULT_REALTIME_QUEUE_SIZE, POLL_SECONDS, FrameQueue, LiveStats
 
 logger = logging.getLogger(__name__)
 
@@ -59,8 +60,6 @@ DEFAULT_STALL_TIMEOUT = 10.0
 #: The wait for the first frame: long enough to start the sender after the reader (which listens first).
 DEFAULT_START_TIMEOUT = 60.0
 DEFAULT_QUEUE_SIZE = 8
-#: Frames waiting for the model in real-time mode: the newest only, so the model never works on stale frames.
-DEFAULT_REALTIME_QUEUE_SIZE = 1
 # Demuxer options that make FFmpeg start on the first frames instead of analysing seconds of a live stream
 # (not `fflags=nobuffer`: it discards the frames read while probing).
 _LOW_LATENCY_OPTIONS = {"probesize": "32768", "analyzeduration": "1"}
@@ -165,8 +164,9 @@ class LiveFrameSource(FrameSource):
         queue_size: int | None = None,
         format: str | None = None,
         options: dict[str, str] | None = None,
+        max_frame_pixels: int = DEFAULT_MAX_FRAME_PIXELS,
     ) -> None:
-        super().__init__(stride=stride, start=start, max_frames=max_frames)
+        super().__init__(stride=stride, start=start, max_frames=max_frames, max_frame_pixels=max_frame_pixels)
         if not is_live_source(spec):
             raise ValueError(
                 f"{spec!r} is not a live source; expected '-' (standard input), a network URL "
@@ -180,7 +180,7 @@ class LiveFrameSource(FrameSource):
             queue_size = DEFAULT_REALTIME_QUEUE_SIZE if realtime else DEFAULT_QUEUE_SIZE
         if not isinstance(queue_size, int) or queue_size < 1:
             raise ValueError(f"`queue_size` must be an integer >= 1, got {queue_size!r}.")
-        _import_av()  # fail now, not in the decoding thread, when PyAV is missing
+        import_av()  # fail now, not in the decoding thread, when PyAV is missing
         self.spec = spec
         self.realtime = realtime
         self.stall_timeout = float(stall_timeout)
@@ -209,10 +209,11 @@ class LiveFrameSource(FrameSource):
         remaining = None if self.max_frames is None else self.max_frames - done
         if remaining is not None and remaining <= 0:
             return None
-        return LiveFrameSource(
+        rest = LiveFrameSource(
             self.spec, self.stride, 0, remaining, self.realtime, self.stall_timeout, self.start_timeout,
             self.queue_size, self.format, self.options,
         )  # fmt: skip
+        return self._carry_limits(rest)
 
     def request_stop(self) -> None:
         """End the current iteration soon (from any thread): the consumer gets the frames already queued."""
@@ -240,7 +241,15 @@ class LiveFrameSource(FrameSource):
         )
 
     def _decode(self, queue: FrameQueue) -> None:
-        av = _import_av()
+        """The decoding thread: whatever happens in it ends the consumer's iteration with that error, never a stall."""
+        try:
+            self._decode_into(queue)
+        except Exception as error:  # MemoryError included: a dead thread would otherwise read as a stalled stream
+            reason = f"{type(error).__name__}: {error}" if str(error) else type(error).__name__
+            queue.close(ValueError(f"the decoding thread of live source {self.spec!r} failed: {reason}"))
+
+    def _decode_into(self, queue: FrameQueue) -> None:
+        av = import_av()
         selected = 0
         error: BaseException | None = None
         try:
@@ -253,11 +262,14 @@ class LiveFrameSource(FrameSource):
             else:
                 queue.close(ValueError(f"Cannot open live source {self.spec!r}: {open_error}"))
             return
+        what = f"live source {self.spec!r}"
         try:
             with container:
                 if not container.streams.video:
                     raise ValueError(f"live source {self.spec!r} has no video stream")
                 stream = container.streams.video[0]
+                # The size the stream declares (0 where the probe did not find it): refused before the first decode.
+                check_frame_size(stream.codec_context.width, stream.codec_context.height, self.max_frame_pixels, what)
                 # Slice threads, not frame threads: a frame-threaded decoder holds back one frame per thread (15
                 # frames of latency on 16 cores, and the frames before a stall until the stream ends).
                 stream.thread_type = "SLICE"
@@ -265,10 +277,12 @@ class LiveFrameSource(FrameSource):
                     if self._stop.is_set():
                         self.stats.ended_by = self.stats.ended_by or "stopped"
                         break
+                    # Every frame too (a stream may change its resolution), before it is converted to RGB.
+                    check_frame_size(video_frame.width, video_frame.height, self.max_frame_pixels, what)
                     if index < self.start or (index - self.start) % self.stride:
                         continue
                     frame = Frame(
-                        image=video_frame.to_image(),
+                        image=self._reduced(video_frame.to_image()),  # queued at the model's size, not the source's
                         index=index,
                         name=f"{self.label}_{index:06d}",
                         timestamp=None if video_frame.time is None else float(video_frame.time),
@@ -283,6 +297,9 @@ class LiveFrameSource(FrameSource):
                     if self._pipe is not None and self._pipe.timed_out and not self._stop.is_set():
                         error = self._read_timed_out(selected)
                     self.stats.ended_by = self.stats.ended_by or ("stopped" if self._stop.is_set() else "end of stream")
+        except FrameTooLarge as too_large:
+            self.stats.ended_by = "a frame over max_frame_pixels"
+            error = too_large  # never a silent end of stream: the run ends with it
         except (av.error.FFmpegError, OSError, ValueError) as decode_error:
             if self._stop.is_set():
                 self.stats.ended_by = self.stats.ended_by or "stopped"
@@ -356,6 +373,8 @@ class LiveFrameSource(FrameSource):
                 if self._stop.is_set():
                     self.stats.ended_by = self.stats.ended_by or "stopped"
                     return
+                if not decoder.is_alive() and not queue.closed:  # cannot happen (`_decode` closes it): never a stall
+                    raise ValueError(f"the decoding thread of live source {self.spec!r} ended without a word")
                 last = self.stats.last_frame_at
                 if last is None and time.perf_counter() - waiting_since > start_timeout:
                     self.stats.ended_by = "no frame"
@@ -371,162 +390,34 @@ class LiveFrameSource(FrameSource):
                 self.stats.ended_by = "stopped"
 
 
-class PushedFrameSource(FrameSource):
-    """Frames pushed by the caller (a browser's camera, a robot's image callback), read by one consumer.
-
-    `push` never waits in real-time mode (default): when the consumer is still busy, the oldest waiting frame is
-    dropped and counted, so the consumer always gets the newest one. `close` ends the stream after the frames already
-    queued; so does ``max_frames`` delivered frames, or ``stall_timeout`` seconds without a push.
-
-    Parameters
-    ----------
-    name : str
-        Prefix of the frame names (``"<name>_<index:06d>"``).
-    realtime : bool, default True
-        Drop the oldest waiting frame when the queue is full; otherwise `push` waits for room.
-    queue_size : int, default 1
-        Frames waiting for the consumer.
-    max_frames : int, optional
-        End the stream after this many delivered frames.
-    stall_timeout : float, optional
-        End the stream when nothing was pushed for this many seconds (after the first push).
-    """
-
-    def __init__(
-        self,
-        name: str = "frame",
-        realtime: bool = True,
-        queue_size: int = DEFAULT_REALTIME_QUEUE_SIZE,
-        max_frames: int | None = None,
-        stall_timeout: float | None = None,
-    ) -> None:
-        super().__init__(max_frames=max_frames)
-        if not isinstance(queue_size, int) or queue_size < 1:
-            raise ValueError(f"`queue_size` must be an integer >= 1, got {queue_size!r}.")
-        self.name = name
-        self.realtime = realtime
-        self.stall_timeout = stall_timeout
-        self.stats = LiveStats()
-        self._queue = FrameQueue(queue_size)
-        self._stop = threading.Event()
-
-    @property
-    def closed(self) -> bool:
-        return self._queue.closed
-
-    def push(self, image: Any, timestamp: float | None = None) -> None:
-        """Queue one frame (a PIL image, or anything the pipeline takes); ignored once the stream is closed."""
-        if self._queue.closed:
-            return
-        index = self.stats.received
-        self.stats.count_received(time.perf_counter(), timestamp)
-        frame = Frame(image=image, index=index, name=f"{self.name}_{index:06d}", timestamp=timestamp)
-        self.stats.dropped += self._queue.put(frame, drop_oldest=self.realtime, stop=self._stop)
-
-    def close(self, reason: str = "closed") -> None:
-        """End the stream once the queued frames are consumed."""
-        if not self._queue.closed:
-            self.stats.ended_by = self.stats.ended_by or reason
-            self._queue.close()
-            self._stop.set()
-
-    def request_stop(self) -> None:
-        """End the stream from any thread (the consumer stops): as `close`, ended by ``"stopped"``."""
-        self.close("stopped")
-
-    def after(self, index: int, done: int) -> FrameSource | None:
-        raise ValueError("a pushed frame source cannot be resumed")
-
-    def iter_frames(self) -> Iterator[Frame]:
-        try:
-            while True:
-                if self.max_frames is not None and self.stats.delivered >= self.max_frames:
-                    self.close("max frames")
-                    return
-                frame = self._queue.get(POLL_SECONDS)
-                if frame is not None:
-                    self.stats.delivered += 1
-                    yield frame
-                    self.stats.finished_at = time.perf_counter()
-                    continue
-                if self._queue.closed and not len(self._queue):
-                    return
-                last = self.stats.last_frame_at
-                if self.stall_timeout is not None and last is not None:
-                    if time.perf_counter() - last > self.stall_timeout:
-                        self.close("stalled")
-        finally:
-            self.close("stopped")
+#: `LiveFrameSource` options that `open_frame_source` passes on for a live spec (and refuses for a file).
+LIVE_OPTIONS = ("realtime", "stall_timeout", "start_timeout", "queue_size", "format", "options")
 
 
-def progress_fields(source: LiveFrameSource | PushedFrameSource) -> dict[str, int]:
-    """Fields for a progress bar: frames received and, in real-time mode, dropped so far."""
-    values = {"received": source.stats.received}
-    if source.realtime:
-        values["dropped"] = source.stats.dropped
-    return values
-
-
-def summary_line(source: LiveFrameSource | PushedFrameSource) -> str:
-    """One line about a finished (or running) live source: received / processed / dropped and why it ended."""
-    stats = source.stats
-    rate = stats.source_fps
-    text = f"live source: received {stats.received} frames"
-    if rate is not None:
-        text += f" ({rate:.1f} frames/s)"
-    text += f", processed {stats.delivered}"
-    if stats.processed_fps is not None:
-        text += f" ({stats.processed_fps:.1f} frames/s)"
-    if source.realtime:
-        text += f", dropped {stats.dropped} (--realtime)"
-    return text + f"; ended by: {stats.ended_by or 'running'}"
-
-
-def open_source(
-    spec: Any,
+def open_live_source(
+    spec: str,
     stride: int = 1,
     start: int = 0,
     max_frames: int | None = None,
-    on_error: str = "raise",
-    realtime: bool = False,
-    stall_timeout: float | None = None,
-    start_timeout: float | None = None,
-) -> FrameSource:
-    """`open_frame_source` for files and folders, `LiveFrameSource` for live specs (`is_live_source`).
-
-    ``realtime`` and the timeouts (``None``: the defaults) apply to live sources only; passing them with a file is
-    an error.
-    """
-    from .frame_sources import open_frame_source
-
-    if is_live_source(spec):
-        return LiveFrameSource(
-            spec,
-            stride,
-            start,
-            max_frames,
-            realtime=realtime,
-            stall_timeout=DEFAULT_STALL_TIMEOUT if stall_timeout is None else stall_timeout,
-            start_timeout=DEFAULT_START_TIMEOUT if start_timeout is None else start_timeout,
-        )
-    if realtime or stall_timeout is not None or start_timeout is not None:
+    max_frame_pixels: int = DEFAULT_MAX_FRAME_PIXELS,
+    **options: Any,
+) -> LiveFrameSource:
+    """How `open_frame_source` opens the specs `is_live_source` claims (registered by ``import streamcache_vggt``)."""
+    unknown = sorted(set(options) - set(LIVE_OPTIONS))
+    if unknown:
         raise ValueError(
-            "--realtime, --stall-timeout and --start-timeout apply to live sources ('-', a stream URL or a camera), "
-            f"not to {spec!r}"
+            f"unknown live source option(s) {', '.join(unknown)}; expected some of {', '.join(LIVE_OPTIONS)}"
         )
-    return open_frame_source(spec, stride=stride, start=start, max_frames=max_frames, on_error=on_error)
+    return LiveFrameSource(spec, stride, start, max_frames, max_frame_pixels=max_frame_pixels, **options)
 
 
 __all__ = [
     "CAPTURE_FORMATS",
     "DEFAULT_START_TIMEOUT",
     "DEFAULT_STALL_TIMEOUT",
+    "LIVE_OPTIONS",
     "NETWORK_SCHEMES",
     "LiveFrameSource",
-    "LiveStats",
-    "PushedFrameSource",
     "is_live_source",
-    "open_source",
-    "progress_fields",
-    "summary_line",
+    "open_live_source",
 ]
