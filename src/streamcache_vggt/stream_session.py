@@ -229,6 +229,16 @@ class StreamVGGTSession:
         metadata, _ = _read_session_file(os.fspath(path), with_tensors=False)
         return metadata.get("model_signature")
 
+    @staticmethod
+    def saved_cache_config(path: str | os.PathLike) -> dict[str, Any]:
+        """The cache settings (`StreamCacheConfig` fields) stored in a session file, as saved; reads the header
+        only, so a caller can compare them with what it expects before anything is restored. Raises a `ValueError`
+        naming the file when it is not a readable session."""
+        path = os.fspath(path)
+        metadata, _ = _read_session_file(path, with_tensors=False)
+        check_metadata_layout(path, metadata)
+        return dict(metadata["cache_config"])
+
 
 def restore_session(
     path: str | os.PathLike[str],

@@ -37,6 +37,7 @@ from .streaming import StreamingExport, check_output_dir
 if TYPE_CHECKING:
     import torch
 
+    from ..configuration_streamvggt import StreamCacheConfig
     from ..modeling_streamvggt import StreamVGGTModel
     from ..stream_session import StreamVGGTSession
 
@@ -209,6 +210,7 @@ class ReconstructionRun:
         session with ``cache_options`` (`StreamCacheConfig` fields) and ``compile``. Returns the session (its cache
         can be configured before the first frame, e.g. ``session.cache.triage_layer``).
         """
+        from ..stream_loop import resolve_cache_config
         from ..stream_session import StreamVGGTSession
 
         self.model = model
@@ -219,12 +221,14 @@ class ReconstructionRun:
             if state["complete"]:
                 keep = self.export.store.count_records()
             elif self.session_path.is_file():
+                # The saved cache settings are compared with the run's before the session is restored (nothing
+                # is allocated for a file that claims another budget).
+                self._check_session_cache(resolve_cache_config(model.config.cache_config, **cache_options))
                 signature = StreamVGGTSession.saved_signature(self.session_path) or {}
                 saved_dtype = _torch_dtype(signature.get("dtype"))
                 session = model.load_session(
                     self.session_path, device=model.device, dtype=saved_dtype, compile=compile
                 )
-                self._check_session_cache(session, model.new_session(**cache_options).cache_config)
                 keep = session.frames_seen
             else:
                 keep = 0
@@ -247,10 +251,17 @@ class ReconstructionRun:
                 self.complete = True
         return session
 
-    def _check_session_cache(self, session: StreamVGGTSession, expected: Any) -> None:
+    def _check_session_cache(self, expected: StreamCacheConfig) -> None:
         """Refuse a saved session whose cache settings are not the run's: an edited file is a different run (a budget
         raised in it would lift the cache's bound), and nothing was changed in the folder yet."""
-        saved, wanted = session.cache_config.to_dict(), expected.to_dict()
+        from ..configuration_streamvggt import StreamCacheConfig
+        from ..stream_session import StreamVGGTSession
+
+        try:  # normalised as the session would restore it (defaults filled, types as the config keeps them)
+            saved = StreamCacheConfig.from_options(StreamVGGTSession.saved_cache_config(self.session_path)).to_dict()
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"--resume: the saved session {str(self.session_path)!r}: {error}") from error
+        wanted = expected.to_dict()
         differing = [
             f"{name} {saved.get(name)!r} (session) vs {wanted.get(name)!r} (run)"
             for name in sorted(type(expected).option_names())
