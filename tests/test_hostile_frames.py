@@ -77,9 +77,10 @@ CAPPED_RUN = textwrap.dedent(
     import json, resource, sys
     resource.setrlimit(resource.RLIMIT_AS, ({limit}, {limit}))
     from streamcache_vggt.cli.main import main
+    imported = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
     code = main(json.loads(sys.argv[1]))
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
-    print(json.dumps({{"code": code, "peak": peak}}))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    print(json.dumps({{"code": code, "peak": peak, "imported": imported}}))
     """
 )
 
@@ -127,7 +128,10 @@ def test_a_tiny_file_of_huge_frames_keeps_every_frame_in_bounded_memory(through,
     assert result["code"] == 0, result["stderr"][-2000:]
     frames = json.loads((tmp_path / "o" / "poses.json").read_text())["frames"]
     assert len(frames) == HUGE_FRAMES  # nothing silently lost
-    assert result["peak"] < PEAK_RSS_BYTES, f"peak RSS {result['peak'] / 2**30:.2f} GiB"
+    assert result["peak"] < PEAK_RSS_BYTES, (
+        f"peak RSS {result['peak'] / 2**30:.2f} GiB ({result['imported'] / 2**30:.2f} GiB after the imports); "
+        f"the model's config: {(model_dir / 'config.json').read_text()[:3000]}"
+    )
 
 
 def _stdin_of(monkeypatch, path: Path) -> None:
