@@ -112,31 +112,50 @@ def test_unknown_policy_names_are_refused_when_a_cache_is_built(tiny_model, kwar
         tiny_model.new_session(**kwargs)
 
 
-def test_the_configuration_module_imports_nothing_of_the_package(tmp_path):
-    # transformers' configuration_*.py files are leaves; so is ours: loaded alone (as trust_remote_code loads it,
-    # with no sibling file to import), it adds no module beyond what transformers' PreTrainedConfig imports.
-    source = Path(streamcache_vggt.configuration_streamvggt.__file__)
+# The configuration leaves: the config modules and the transformers compatibility module they share.
+CONFIG_LEAVES = ("configuration_streamvggt", "configuration_stream_cache", "transformers_compat")
+
+
+def test_the_configuration_modules_import_nothing_else_of_the_package(tmp_path):
+    # transformers' configuration_*.py files are leaves; so are ours: loaded alone (as trust_remote_code loads them,
+    # with only each other beside them), they add no module beyond what transformers' PreTrainedConfig imports.
     package = tmp_path / "leaf_package"
     package.mkdir()
-    shutil.copy(source, package / source.name)
+    package_dir = Path(streamcache_vggt.configuration_streamvggt.__file__).parent
+    for name in CONFIG_LEAVES:
+        shutil.copy(package_dir / f"{name}.py", package / f"{name}.py")
     script = f"""
-import importlib.util, sys, types
+import importlib, sys, types
 import huggingface_hub.dataclasses, transformers.configuration_utils
 before = set(sys.modules)
 package = types.ModuleType("leaf_package"); package.__path__ = [{str(package)!r}]; sys.modules["leaf_package"] = package
-spec = importlib.util.spec_from_file_location("leaf_package.configuration_streamvggt", {str(package / source.name)!r})
-module = importlib.util.module_from_spec(spec); sys.modules[spec.name] = module; spec.loader.exec_module(module)
+module = importlib.import_module("leaf_package.configuration_streamvggt")
 config = module.StreamVGGTConfig(cache_config={{"compressor": "registered_later", "budget": 5000}})
-print(config.cache_config.compressor)
+print(config.cache_config.compressor, type(config.cache_config).__module__)
 print(sorted(set(sys.modules) - before))
 print(sorted(name for name in sys.modules if name.startswith("streamcache_vggt")))
 """
     completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert completed.returncode == 0, completed.stderr
     compressor, added, package_modules = completed.stdout.strip().splitlines()
-    assert compressor == "registered_later"
-    assert added == "['leaf_package', 'leaf_package.configuration_streamvggt']"
+    assert compressor == "registered_later leaf_package.configuration_stream_cache"
+    assert added == str(sorted(["leaf_package"] + [f"leaf_package.{name}" for name in CONFIG_LEAVES]))
     assert package_modules == "[]"
+
+
+def test_the_cache_config_is_importable_from_both_modules():
+    # The split keeps the public import path: `configuration_streamvggt` re-exports what moved.
+    from streamcache_vggt.configuration_stream_cache import DEFAULT_CAMERA_FRAMES, StreamCacheConfig
+    from streamcache_vggt.configuration_streamvggt import DEFAULT_CAMERA_FRAMES as reexported_frames
+    from streamcache_vggt.configuration_streamvggt import StreamCacheConfig as reexported
+
+    assert reexported is StreamCacheConfig and reexported_frames == DEFAULT_CAMERA_FRAMES == 256
+    assert streamcache_vggt.StreamCacheConfig is StreamCacheConfig
+
+
+def test_a_sub_config_of_the_wrong_type_is_a_one_line_error():
+    with pytest.raises(TypeError, match="Invalid value for `cache_config`: a list; expected a StreamCacheConfig"):
+        StreamVGGTConfig(cache_config=[1, 2])
 
 
 def test_a_saved_config_naming_a_later_registered_policy_loads(tiny_model, tmp_path):

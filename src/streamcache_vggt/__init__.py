@@ -83,9 +83,9 @@ def _register_model(module: ModuleType) -> None:
 
 
 def _register_image_processor(module: ModuleType) -> None:
-    from transformers import AutoImageProcessor
+    from .transformers_compat import auto_image_processor_class
 
-    AutoImageProcessor.register(
+    auto_image_processor_class().register(
         StreamVGGTConfig, image_processor_classes={"pil": module.StreamVGGTImageProcessor}, exist_ok=True
     )
 

@@ -5,10 +5,9 @@
 The public field names are flat and named as VGGT users know them; modules receive only the small settings
 objects they need (see the ``*_settings`` properties), never the whole config.
 
-This module is a leaf, like transformers' ``configuration_*.py`` files: it imports nothing of its package, so
-loading a config imports no compressor, scorer, cache or model module. The cache policy names it stores
-(``compressor``, ``scorer``, ``budget_allocation``) are validated by their registries when a cache is built
-(`cache_policies.check_policy_names`), so a saved config naming a policy that a plugin registers later still loads.
+This module is a leaf, like transformers' ``configuration_*.py`` files: it imports only its sibling configuration
+module (`configuration_stream_cache`, which holds `StreamCacheConfig`; re-exported here) and the transformers
+compatibility module, so loading a config imports no compressor, scorer, cache or model module.
 """
 
 from __future__ import annotations
@@ -17,119 +16,13 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from huggingface_hub.dataclasses import strict
-from transformers.configuration_utils import PreTrainedConfig, SubConfigSpec
+from transformers.configuration_utils import PreTrainedConfig
+
+from .configuration_stream_cache import CAMERA_CACHE_MODES, DEFAULT_CAMERA_FRAMES, StreamCacheConfig, require
+from .transformers_compat import build_sub_config, declare_sub_configs
 
 if TYPE_CHECKING:
     from .loss_vggt import LossSettings
-
-# Frames every camera-head cache keeps when `camera_budget` is None: the total then scales with the model's camera
-# head (iterations x trunk blocks caches). One camera entry per frame is tiny next to a frame of global tokens
-# (VGGT-1B: 256 frames x 16 caches = 33 MB in bf16, 4 % of the default global budget); see docs/cache.md.
-DEFAULT_CAMERA_FRAMES = 256
-
-# How the camera head's caches are laid out (a closed set, unlike the registered cache policies): `cache_camera.py`.
-CAMERA_CACHE_MODES = ("exact", "reference")
-
-
-def _require(condition: bool, field: str, message: str) -> None:
-    """Raise a `ValueError` that names the offending field (configs never use `assert`)."""
-    if not condition:
-        raise ValueError(f"Invalid value for `{field}`: {message}")
-
-
-@strict
-class StreamCacheConfig(PreTrainedConfig):
-    r"""
-    How the streaming KV cache of the global blocks and the camera head is bounded (see `docs/cache.md`).
-
-    compressor (`str`, defaults to `"hybrid"`): `"none"` (unbounded), `"evict"`, `"merge"` or `"hybrid"` (HCC), or
-        any other name registered in `COMPRESSORS`.
-    scorer (`str`, defaults to `"clces"`): token scorer, `"ffn"` (FFN-residual magnitude) or `"clces"` (or any name
-        registered in `SCORERS`).
-    budget (`int`, defaults to 200000): total stored tokens summed over the global layers.
-    budget_allocation (`str`, defaults to `"dynamic"`): `"uniform"` or `"dynamic"` per-layer split (or any name
-        registered in `BUDGET_ALLOCATORS`).
-    budget_temperature (`float`, defaults to 0.5): softmax temperature of the dynamic allocation.
-    clces_window (`int`, defaults to 5): number of previous global layers in the rank-consistency window.
-    clces_lambda (`float`, defaults to 0.5): strength of the consistency boost (0 reproduces `"ffn"`).
-    spatial_alpha (`float`, defaults to 0.5): weight of the 3x3 binomial smoothing of patch scores.
-    hybrid_beta (`float`, defaults to 0.5): weight of new-token scores against old-token key diversity.
-    merge_ratio (`float`, defaults to 0.15): fraction of the tokens leaving the cache that are merged (hybrid).
-    merge_into_protected (`bool`, defaults to `False`): whether protected tokens may be merge targets.
-    anchor_tau (`float`, defaults to 0.2): coverage below which a frame becomes a history anchor.
-    anchor_eta (`float`, defaults to 0.05): fraction of an anchor's tokens protected (by depth confidence).
-    anchor_max (`int`, defaults to 3): maximum number of history anchors (0 disables dynamic anchors).
-    anchor_min_interval (`int`, defaults to 100): minimum number of frames between two anchors.
-    camera_budget (`int`, *optional*, defaults to 384): tokens over all camera-head caches (`camera_budget //
-        num_caches` each; 384 is the default fixed by design/cache.md §11). `None` scales with the model instead: every
-        camera cache keeps `DEFAULT_CAMERA_FRAMES` (256) frames (see docs/cache.md, camera-cache study).
-    track_window (`int`, defaults to 16): frames the streaming tracker sees per step (query frame included); the
-        window bounds tracking memory.
-    camera_cache_mode (`str`, defaults to `"exact"`): `"exact"` (one camera cache per refinement iteration,
-        streaming equals the batch causal forward) or `"reference"` (upstream StreamVGGT behaviour: one cache per
-        trunk block shared by all iterations, to reproduce published numbers).
-    """
-
-    model_type = "streamvggt_cache"
-    base_config_key = "cache_config"
-
-    compressor: str = "hybrid"
-    scorer: str = "clces"
-    budget: int = 200_000
-    budget_allocation: str = "dynamic"
-    budget_temperature: float = 0.5
-    clces_window: int = 5
-    clces_lambda: float = 0.5
-    spatial_alpha: float = 0.5
-    hybrid_beta: float = 0.5
-    merge_ratio: float = 0.15
-    merge_into_protected: bool = False
-    anchor_tau: float = 0.2
-    anchor_eta: float = 0.05
-    anchor_max: int = 3
-    anchor_min_interval: int = 100
-    camera_budget: int | None = 384
-    track_window: int = 16
-    camera_cache_mode: str = "exact"
-
-    def __post_init__(self, **kwargs):
-        # Policy names are checked by their registries when a cache is built (see the module docstring).
-        for name in ("compressor", "scorer", "budget_allocation"):
-            value = getattr(self, name)
-            _require(bool(value), name, f"{value!r}; expected the name of a registered policy")
-        _require(
-            self.camera_cache_mode in CAMERA_CACHE_MODES,
-            "camera_cache_mode",
-            f"{self.camera_cache_mode!r}; known: {list(CAMERA_CACHE_MODES)}",
-        )
-        _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
-        _require(
-            self.camera_budget is None or self.camera_budget > 0,
-            "camera_budget",
-            f"{self.camera_budget}; expected a positive number or None (scale with the model)",
-        )
-        _require(self.track_window >= 2, "track_window", f"{self.track_window}; expected >= 2 (query frame + one)")
-        _require(self.budget_temperature > 0, "budget_temperature", f"{self.budget_temperature}; expected > 0")
-        _require(self.clces_window >= 1, "clces_window", f"{self.clces_window}; expected >= 1")
-        _require(self.clces_lambda >= 0, "clces_lambda", f"{self.clces_lambda}; expected >= 0")
-        for name in ("spatial_alpha", "hybrid_beta", "merge_ratio", "anchor_tau", "anchor_eta"):
-            value = getattr(self, name)
-            _require(0.0 <= value <= 1.0, name, f"{value}; expected a value in [0, 1]")
-        _require(self.anchor_max >= 0, "anchor_max", f"{self.anchor_max}; expected >= 0 (0 disables anchors)")
-        _require(self.anchor_min_interval >= 1, "anchor_min_interval", f"{self.anchor_min_interval}; expected >= 1")
-        super().__post_init__(**kwargs)
-
-    @classmethod
-    def option_names(cls) -> frozenset[str]:
-        """Names accepted as cache options (the dataclass fields; ``model_type`` is the class's own)."""
-        return frozenset(cls.__dataclass_fields__) - {"model_type"}
-
-    @classmethod
-    def from_options(cls, values: dict) -> "StreamCacheConfig":
-        """Build from a dict such as ``to_dict()`` output, ignoring entries that are not options."""
-        names = cls.option_names()
-        return cls(**{key: value for key, value in values.items() if key in names})
-
 
 # ----------------------------------------------------------------------------------------------------------------
 # Small frozen settings handed to the modules (each module gets only what it needs).
@@ -229,6 +122,7 @@ class DPTHeadSettings:
     frames_chunk_size: int = 8
 
 
+@declare_sub_configs(cache_config=StreamCacheConfig)
 @strict
 class StreamVGGTConfig(PreTrainedConfig):
     r"""
@@ -283,7 +177,6 @@ class StreamVGGTConfig(PreTrainedConfig):
     """
 
     model_type = "streamvggt"
-    sub_configs_defaults = {"cache_config": SubConfigSpec(config_class=StreamCacheConfig)}
 
     img_size: int = 518
     patch_size: int = 14
@@ -343,6 +236,7 @@ class StreamVGGTConfig(PreTrainedConfig):
         self.dpt_out_channels = list(self.dpt_out_channels or [256, 512, 1024, 1024])
         self.dpt_intermediate_layer_idx = list(self.dpt_intermediate_layer_idx or [4, 11, 17, 23])
         self._validate_network()
+        self.cache_config = build_sub_config(StreamCacheConfig, self.cache_config, "cache_config")
         super().__post_init__(**kwargs)
 
     @property
@@ -358,69 +252,69 @@ class StreamVGGTConfig(PreTrainedConfig):
                      "patch_embed_num_heads", "patch_embed_img_size", "camera_trunk_depth", "camera_num_heads",
                      "camera_iterations", "dpt_features", "track_features", "track_hidden_size", "track_iters",
                      "track_corr_levels"):
-            _require(getattr(self, name) > 0, name, f"{getattr(self, name)}; expected a positive integer")
-        _require(self.num_register_tokens >= 0, "num_register_tokens", f"{self.num_register_tokens}; expected >= 0")
-        _require(self.track_corr_radius >= 0, "track_corr_radius", f"{self.track_corr_radius}; expected >= 0")
-        _require(
+            require(getattr(self, name) > 0, name, f"{getattr(self, name)}; expected a positive integer")
+        require(self.num_register_tokens >= 0, "num_register_tokens", f"{self.num_register_tokens}; expected >= 0")
+        require(self.track_corr_radius >= 0, "track_corr_radius", f"{self.track_corr_radius}; expected >= 0")
+        require(
             self.embed_dim % self.num_heads == 0,
             "num_heads",
             f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}",
         )
         head_dim = self.embed_dim // self.num_heads
-        _require(
+        require(
             head_dim % 4 == 0,
             "num_heads",
             f"head_dim = embed_dim / num_heads = {head_dim} must be divisible by 4 for the 2D RoPE "
             "(two halves, each rotated in pairs)",
         )
-        _require(
+        require(
             self.embed_dim % self.patch_embed_num_heads == 0,
             "patch_embed_num_heads",
             f"embed_dim {self.embed_dim} is not divisible by patch_embed_num_heads {self.patch_embed_num_heads}",
         )
-        _require(
+        require(
             (2 * self.embed_dim) % self.camera_num_heads == 0,
             "camera_num_heads",
             f"camera head width 2*embed_dim = {2 * self.embed_dim} is not divisible by {self.camera_num_heads}",
         )
-        _require(
+        require(
             self.img_size % self.patch_size == 0,
             "img_size",
             f"{self.img_size} is not a multiple of patch_size {self.patch_size} (frames must tile into patches)",
         )
-        _require(
+        require(
             self.patch_embed_img_size % self.patch_size == 0,
             "patch_embed_img_size",
             f"{self.patch_embed_img_size} is not a multiple of patch_size {self.patch_size}",
         )
-        _require(
+        require(
             len(self._dpt_channels) == 4 and all(c > 0 for c in self._dpt_channels),
             "dpt_out_channels",
             f"{self.dpt_out_channels}; expected 4 positive channel counts (one per DPT stage)",
         )
-        _require(
+        require(
             len(self._dpt_layers) == 4,
             "dpt_intermediate_layer_idx",
             f"{self.dpt_intermediate_layer_idx}; expected 4 aggregator layer indices",
         )
         for index in self._dpt_layers:
-            _require(
+            require(
                 0 <= index < self.depth,
                 "dpt_intermediate_layer_idx",
                 f"index {index} is outside the aggregator's {self.depth} layers (valid: 0..{self.depth - 1})",
             )
-        _require(self.dpt_features % 2 == 0, "dpt_features", f"{self.dpt_features}; expected an even number")
+        require(self.dpt_features % 2 == 0, "dpt_features", f"{self.dpt_features}; expected an even number")
         for name in ("loss_camera_weight", "loss_depth_weight", "loss_point_weight", "loss_camera_fov_weight",
                      "loss_gradient_weight", "loss_conf_gamma", "loss_conf_alpha", "layer_scale_init",
                      "special_token_init_std", "initializer_range"):
-            _require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected >= 0")
-        _require(
+            require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected >= 0")
+        require(
             self.dpt_frames_chunk_size >= 1, "dpt_frames_chunk_size", f"{self.dpt_frames_chunk_size}; expected >= 1"
         )
-        _require(0 < self.loss_camera_gamma <= 1, "loss_camera_gamma", f"{self.loss_camera_gamma}; expected in (0, 1]")
-        _require(0 <= self.loss_quantile <= 1, "loss_quantile", f"{self.loss_quantile}; expected in [0, 1]")
-        _require(self.loss_gradient_scales >= 1, "loss_gradient_scales", f"{self.loss_gradient_scales}; expected >= 1")
-        _require(
+        require(0 < self.loss_camera_gamma <= 1, "loss_camera_gamma", f"{self.loss_camera_gamma}; expected in (0, 1]")
+        require(0 <= self.loss_quantile <= 1, "loss_quantile", f"{self.loss_quantile}; expected in [0, 1]")
+        require(self.loss_gradient_scales >= 1, "loss_gradient_scales", f"{self.loss_gradient_scales}; expected >= 1")
+        require(
             self.loss_min_valid_pixels >= 0, "loss_min_valid_pixels", f"{self.loss_min_valid_pixels}; expected >= 0"
         )
 
@@ -523,6 +417,8 @@ class StreamVGGTConfig(PreTrainedConfig):
 
 
 __all__ = [
+    "CAMERA_CACHE_MODES",
+    "DEFAULT_CAMERA_FRAMES",
     "AggregatorSettings",
     "BackboneSettings",
     "CameraHeadSettings",

@@ -173,7 +173,7 @@ def _prepare_model(config: EvaluationConfig, model: StreamVGGTModel | None, devi
             raise ValueError("Pass a model object or `model` (a folder, Hub repo id or checkpoint) in the config.")
         model = load_model(config.model, device, config.torch_dtype)
     elif model.device != device or model.dtype != config.torch_dtype:
-        model.to(device=device, dtype=config.torch_dtype)  # type: ignore[call-arg]  # transformers' untyped `to`
+        model.to(device=device, dtype=config.torch_dtype)
     model.eval()  # no-op for loaded models; dropout-free inference for a model passed in training mode
     return model
 

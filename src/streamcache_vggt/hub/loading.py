@@ -334,7 +334,7 @@ def load_model(
         ) from None
     if missing:
         logger.warning(f"{len(missing)} weight(s) missing from {location} were initialised: {', '.join(missing[:5])}")
-    model.to(target_device)  # type: ignore[arg-type]  # transformers wraps `to` in an untyped decorator
+    model.to(target_device)
     return model.eval()
 
 

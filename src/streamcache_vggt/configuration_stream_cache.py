@@ -1,0 +1,125 @@
+"""The streaming KV cache's configuration: `StreamCacheConfig`, the sub-config `StreamVGGTConfig.cache_config` holds.
+
+A leaf like every ``configuration_*.py`` module (see `configuration_streamvggt`): it imports nothing of its package
+besides the transformers compatibility module, so loading a config imports no compressor, scorer, cache or model.
+The cache policy names it stores (``compressor``, ``scorer``, ``budget_allocation``) are validated by their
+registries when a cache is built (`cache_policies.check_policy_names`), so a saved config naming a policy that a
+plugin registers later still loads.
+"""
+
+from __future__ import annotations
+
+from huggingface_hub.dataclasses import strict
+from transformers.configuration_utils import PreTrainedConfig
+
+# Frames every camera-head cache keeps when `camera_budget` is None: the total then scales with the model's camera
+# head (iterations x trunk blocks caches). One camera entry per frame is tiny next to a frame of global tokens
+# (VGGT-1B: 256 frames x 16 caches = 33 MB in bf16, 4 % of the default global budget); see docs/cache.md.
+DEFAULT_CAMERA_FRAMES = 256
+
+# How the camera head's caches are laid out (a closed set, unlike the registered cache policies): `cache_camera.py`.
+CAMERA_CACHE_MODES = ("exact", "reference")
+
+
+def require(condition: bool, field: str, message: str) -> None:
+    """Raise a `ValueError` that names the offending field (configs never use `assert`)."""
+    if not condition:
+        raise ValueError(f"Invalid value for `{field}`: {message}")
+
+
+@strict
+class StreamCacheConfig(PreTrainedConfig):
+    r"""
+    How the streaming KV cache of the global blocks and the camera head is bounded (see `docs/cache.md`).
+
+    compressor (`str`, defaults to `"hybrid"`): `"none"` (unbounded), `"evict"`, `"merge"` or `"hybrid"` (HCC), or
+        any other name registered in `COMPRESSORS`.
+    scorer (`str`, defaults to `"clces"`): token scorer, `"ffn"` (FFN-residual magnitude) or `"clces"` (or any name
+        registered in `SCORERS`).
+    budget (`int`, defaults to 200000): total stored tokens summed over the global layers.
+    budget_allocation (`str`, defaults to `"dynamic"`): `"uniform"` or `"dynamic"` per-layer split (or any name
+        registered in `BUDGET_ALLOCATORS`).
+    budget_temperature (`float`, defaults to 0.5): softmax temperature of the dynamic allocation.
+    clces_window (`int`, defaults to 5): number of previous global layers in the rank-consistency window.
+    clces_lambda (`float`, defaults to 0.5): strength of the consistency boost (0 reproduces `"ffn"`).
+    spatial_alpha (`float`, defaults to 0.5): weight of the 3x3 binomial smoothing of patch scores.
+    hybrid_beta (`float`, defaults to 0.5): weight of new-token scores against old-token key diversity.
+    merge_ratio (`float`, defaults to 0.15): fraction of the tokens leaving the cache that are merged (hybrid).
+    merge_into_protected (`bool`, defaults to `False`): whether protected tokens may be merge targets.
+    anchor_tau (`float`, defaults to 0.2): coverage below which a frame becomes a history anchor.
+    anchor_eta (`float`, defaults to 0.05): fraction of an anchor's tokens protected (by depth confidence).
+    anchor_max (`int`, defaults to 3): maximum number of history anchors (0 disables dynamic anchors).
+    anchor_min_interval (`int`, defaults to 100): minimum number of frames between two anchors.
+    camera_budget (`int`, *optional*, defaults to 384): tokens over all camera-head caches (`camera_budget //
+        num_caches` each; 384 is the default fixed by design/cache.md §11). `None` scales with the model instead: every
+        camera cache keeps `DEFAULT_CAMERA_FRAMES` (256) frames (see docs/cache.md, camera-cache study).
+    track_window (`int`, defaults to 16): frames the streaming tracker sees per step (query frame included); the
+        window bounds tracking memory.
+    camera_cache_mode (`str`, defaults to `"exact"`): `"exact"` (one camera cache per refinement iteration,
+        streaming equals the batch causal forward) or `"reference"` (upstream StreamVGGT behaviour: one cache per
+        trunk block shared by all iterations, to reproduce published numbers).
+    """
+
+    model_type = "streamvggt_cache"
+    base_config_key = "cache_config"
+
+    compressor: str = "hybrid"
+    scorer: str = "clces"
+    budget: int = 200_000
+    budget_allocation: str = "dynamic"
+    budget_temperature: float = 0.5
+    clces_window: int = 5
+    clces_lambda: float = 0.5
+    spatial_alpha: float = 0.5
+    hybrid_beta: float = 0.5
+    merge_ratio: float = 0.15
+    merge_into_protected: bool = False
+    anchor_tau: float = 0.2
+    anchor_eta: float = 0.05
+    anchor_max: int = 3
+    anchor_min_interval: int = 100
+    camera_budget: int | None = 384
+    track_window: int = 16
+    camera_cache_mode: str = "exact"
+
+    def __post_init__(self, **kwargs):
+        # Policy names are checked by their registries when a cache is built (see the module docstring).
+        for name in ("compressor", "scorer", "budget_allocation"):
+            value = getattr(self, name)
+            require(bool(value), name, f"{value!r}; expected the name of a registered policy")
+        require(
+            self.camera_cache_mode in CAMERA_CACHE_MODES,
+            "camera_cache_mode",
+            f"{self.camera_cache_mode!r}; known: {list(CAMERA_CACHE_MODES)}",
+        )
+        require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
+        require(
+            self.camera_budget is None or self.camera_budget > 0,
+            "camera_budget",
+            f"{self.camera_budget}; expected a positive number or None (scale with the model)",
+        )
+        require(self.track_window >= 2, "track_window", f"{self.track_window}; expected >= 2 (query frame + one)")
+        require(self.budget_temperature > 0, "budget_temperature", f"{self.budget_temperature}; expected > 0")
+        require(self.clces_window >= 1, "clces_window", f"{self.clces_window}; expected >= 1")
+        require(self.clces_lambda >= 0, "clces_lambda", f"{self.clces_lambda}; expected >= 0")
+        for name in ("spatial_alpha", "hybrid_beta", "merge_ratio", "anchor_tau", "anchor_eta"):
+            value = getattr(self, name)
+            require(0.0 <= value <= 1.0, name, f"{value}; expected a value in [0, 1]")
+        require(self.anchor_max >= 0, "anchor_max", f"{self.anchor_max}; expected >= 0 (0 disables anchors)")
+        require(self.anchor_min_interval >= 1, "anchor_min_interval", f"{self.anchor_min_interval}; expected >= 1")
+        super().__post_init__(**kwargs)
+
+    @classmethod
+    def option_names(cls) -> frozenset[str]:
+        """Names accepted as cache options (the dataclass fields; ``model_type`` is the class's own)."""
+        return frozenset(cls.__dataclass_fields__) - {"model_type"}
+
+    @classmethod
+    def from_options(cls, values: dict) -> "StreamCacheConfig":
+        """Build from a dict such as ``to_dict()`` output, ignoring entries that are not options."""
+        names = cls.option_names()
+        return cls(**{key: value for key, value in values.items() if key in names})
+
+
+
+__all__ = ["CAMERA_CACHE_MODES", "DEFAULT_CAMERA_FRAMES", "StreamCacheConfig", "require"]
