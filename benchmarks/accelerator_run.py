@@ -34,12 +34,11 @@ The throughput stages pass ``--time-budget`` (their limit less a margin), so a s
 the frames it did. ``--dry-run`` runs the same stages and outputs on the CPU with tiny sizes and a few steps
 (``tests/test_accelerator_run.py`` runs it), so that the script cannot rot while no accelerator is lent.
 
-Packages: the package needs transformers >= 5.27 (and huggingface_hub >= 2.4), newer than the accelerator image
-this was written for; ``--wheelhouse DIR`` installs the wheels in DIR (``benchmarks/accelerator_wheels.sh`` fetches
-them here, where the registry is reachable) into a temporary folder first. A package still missing or too old is
-reported in summary.json and the run stops there, in seconds. See docs/performance.md, "The accelerator run".
+Packages: the package supports the accelerator image's own (transformers 5.17, huggingface_hub 1.33, torch 2.11 when
+last read; README, "Supported versions"), so nothing is carried. A package still missing or outside the supported
+range is reported in summary.json and the run stops there, in seconds. See docs/performance.md, "The accelerator run".
 
-    python benchmarks/accelerator_run.py --wheelhouse .whl          # on the accelerator machine
+    python benchmarks/accelerator_run.py                            # on the accelerator machine
     python benchmarks/accelerator_run.py --dry-run --out /tmp/dry    # anywhere, CPU, about a minute
 """
 
@@ -435,22 +434,6 @@ def requirement_problems() -> list[str]:
     return problems
 
 
-def install_wheelhouse(wheelhouse: Path, log: Callable[[str], None]) -> Path:
-    """``pip install --no-index --no-deps --target`` of every wheel in ``wheelhouse``; returns the target, which is
-    put first on ``sys.path`` (and ``PYTHONPATH`` for any subprocess)."""
-    wheels = sorted(str(path) for path in wheelhouse.glob("*.whl"))
-    if not wheels:
-        raise SystemExit(f"accelerator_run.py: error: --wheelhouse {wheelhouse} holds no .whl file")
-    target = Path(tempfile.mkdtemp(prefix="accelerator_site_"))
-    command = [sys.executable, "-m", "pip", "install", "-q", "--no-index", "--no-deps", "--no-compile",
-               "--no-cache-dir", "--upgrade", "--target", str(target), *wheels]
-    log(f"installing {len(wheels)} wheel(s) from {wheelhouse} into {target}")
-    subprocess.run(command, check=True, timeout=300)
-    sys.path.insert(0, str(target))
-    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(target), os.environ.get("PYTHONPATH")]))
-    return target
-
-
 # --- running stages ------------------------------------------------------------------------------------------------
 
 
@@ -675,7 +658,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--stages", help=f"comma-separated subset of: {', '.join(STAGE_NAMES)}")
     parser.add_argument("--fidelity", choices=("if-pose", "always", "never"),
                         help="when to run the fidelity stage (default: if-pose; the dry run: always)")
-    parser.add_argument("--wheelhouse", type=Path, help="install these wheels first (benchmarks/accelerator_wheels.sh)")
     parser.add_argument("--max-file-mib", type=float, default=15.0, help="largest file written to the output folder")
     args = parser.parse_args(argv)
     if args.stages:
@@ -688,8 +670,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.total_seconds = 300.0 if args.dry_run else 540.0
     if not args.total_seconds > 0 or not args.train_seconds > 0:
         parser.error("--total-seconds and --train-seconds must be positive")
-    if args.wheelhouse is not None and not args.wheelhouse.is_dir():
-        parser.error(f"--wheelhouse {args.wheelhouse} is not a folder")
     if args.fidelity is None:
         args.fidelity = "always" if args.dry_run else "if-pose"
     return args
@@ -734,12 +714,6 @@ def main(argv: list[str] | None = None) -> int:
 
     log(f"accelerator run{' (dry run)' if args.dry_run else ''}: out {out}, work {work}, "
         f"{args.total_seconds:.0f} s in all")
-    if args.wheelhouse is not None:
-        try:
-            summary["site"] = str(install_wheelhouse(args.wheelhouse, log))
-        except (subprocess.CalledProcessError, subprocess.TimeoutExpired, OSError) as error:
-            summary["problems"].append(f"installing the wheels of {args.wheelhouse} failed: {error}")
-            log(summary["problems"][-1])  # go on: the packages already there may do
     summary["problems"] += requirement_problems()
     try:  # fail in seconds, with a clear message, when the package does not import (the stages import it again)
         import torch  # noqa: F401
@@ -749,8 +723,8 @@ def main(argv: list[str] | None = None) -> int:
         from streamcache_vggt.cli import main as _cli  # noqa: F401
         from streamcache_vggt.training import StreamVGGTTrainer  # noqa: F401
     except Exception as error:  # noqa: BLE001 - reported in the summary, then the run stops
-        summary["problems"].append(f"cannot import the package: {type(error).__name__}: {error}. Carry newer "
-                                   "packages as wheels: benchmarks/accelerator_wheels.sh, then --wheelhouse .whl")
+        summary["problems"].append(f"cannot import the package: {type(error).__name__}: {error} (supported "
+                                   "versions: README)")
         summary["finished"] = "stopped: the package does not import"
         log(summary["problems"][-1])
         write_summary()

@@ -165,14 +165,14 @@ def test_requirement_problems_name_what_is_missing_or_too_old(runner, monkeypatc
 
     def version(name: str) -> str:
         if name == "transformers":
-            return "5.17.0"  # what the accelerator image held in 2026-11
+            return "5.16.1"  # below the supported range (the accelerator image's 5.17.0 is its floor)
         if name == "accelerate":
             raise metadata.PackageNotFoundError(name)
         return real(name)
 
     monkeypatch.setattr(metadata, "version", version)
     problems = runner.requirement_problems()
-    assert "transformers 5.17.0 does not satisfy <6,>=5.27" in problems
+    assert "transformers 5.16.1 does not satisfy <6,>=5.17" in problems
     assert "accelerate is missing (needs >=1.10)" in problems
     assert len(problems) == 2
 

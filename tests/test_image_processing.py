@@ -11,9 +11,14 @@ import pytest
 import torch
 from PIL import Image
 from safetensors.torch import load_file
-from transformers import AutoImageProcessor, PreTrainedConfig
+from transformers import PreTrainedConfig
 
 from streamcache_vggt.image_processing_streamvggt import StreamVGGTImageProcessor
+from streamcache_vggt.transformers_compat import auto_image_processor_class
+
+# transformers' AutoImageProcessor itself: 5.17 without torchvision exports a placeholder under the top-level name
+# (README, supported versions); on every release it is the same class.
+AutoImageProcessor = auto_image_processor_class()
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "preprocess"
 TOLERANCE = 1 / 255  # fixture README: exact, or at most 1/255

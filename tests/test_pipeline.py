@@ -9,7 +9,7 @@ import pytest
 import torch
 from default_compressors import synthetic_stream
 from PIL import Image
-from transformers import AutoImageProcessor, pipeline
+from transformers import pipeline
 from transformers.pipelines import PIPELINE_REGISTRY
 
 from streamcache_vggt import (
@@ -18,6 +18,11 @@ from streamcache_vggt import (
     StreamVGGTImageProcessor,
     StreamVGGTModel,
 )
+from streamcache_vggt.transformers_compat import auto_image_processor_class
+
+# transformers' AutoImageProcessor itself: 5.17 without torchvision exports a placeholder under the top-level name
+# (README, supported versions); on every release it is the same class.
+AutoImageProcessor = auto_image_processor_class()
 
 FIELDS = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics", "pose_enc")
 UNBOUNDED = {"compressor": "none"}  # the tiny model's default compressor may not be built yet
