@@ -22,6 +22,7 @@ from default_compressors import (
     layer_floor,
     synthetic_stream,
 )
+from float_budget import FLOAT32_ACCURACY, assert_float32_accurate, camera_bounds
 
 from streamcache_vggt.cache_token_meta import TokenMeta
 from streamcache_vggt.model_blocks import Block
@@ -425,18 +426,48 @@ def test_a_resumed_session_continues_compiled(fresh_model, stream, tmp_path):
 
 
 @pytest.mark.slow
-def test_pipeline_compile_gives_the_eager_results(fresh_model, stream):
+def test_pipeline_compile_gives_the_eager_results(fresh_model, tiny_config, fixture_weights, stream):
+    """Eager and compiled (static shapes) are each float32-accurate: within the float32 budget of a float64 run of the
+    same pipeline (`float_budget`: the derivation, and why a bound relative to the focal length alone failed on
+    AVX-512 kernels). Within it of the exact result, the two are within twice it of each other on any CPU."""
     from streamcache_vggt import StreamingReconstructionPipeline
 
-    pipe = StreamingReconstructionPipeline(model=fresh_model, device=torch.device("cpu"))
-    frames = [stream[0, t] for t in range(6)]
-    names = ("depth", "depth_conf", "world_points", "extrinsics", "intrinsics")
-    eager = list(pipe(frames, return_tensors="pt", **options("hybrid")))
+    names = ("depth", "depth_conf", "world_points", "extrinsics", "intrinsics", "pose_enc")
+
+    def streamed(model, dtype, **extra) -> list[dict]:
+        pipe = StreamingReconstructionPipeline(model=model, device=torch.device("cpu"))
+        frames = [stream[0, t].to(dtype) for t in range(6)]
+        results = list(pipe(frames, return_tensors="pt", **options("hybrid"), **extra))
+        return [{name: result[name] for name in names} for result in results], pipe
+
+    eager, _ = streamed(fresh_model, torch.float32)
     counter = _compile_counter(CAPTURE)
-    compiled = list(pipe(frames, return_tensors="pt", compile={"backend": counter}, **options("hybrid")))
+    compiled, pipe = streamed(fresh_model, torch.float32, compile={"backend": counter})
     assert counter.frame_count == 1 and pipe.session.compile and pipe.session.cache.static_shapes
-    _assert_close([{n: r[n] for n in names} for r in compiled], [{n: r[n] for n in names} for r in eager], 1e-5,
-                  "pipeline compiled vs eager")
+    # the model runs in float64; the pipeline hands its results out as float32 (a rounding of u = 6e-8, relative)
+    exact, exact_pipe = streamed(load_tiny_model(tiny_config, fixture_weights).double(), torch.float64)
+    assert exact_pipe.model.dtype == torch.float64 and exact_pipe.session.cache.layers[0].keys.dtype == torch.float64
+    image_size = tuple(stream.shape[-2:])
+    assert_float32_accurate(eager, exact, image_size, "pipeline eager vs float64")
+    assert_float32_accurate(compiled, exact, image_size, "pipeline compiled vs float64")
+
+
+def test_the_camera_budget_follows_the_field_of_view():
+    """The propagated bound of `float_budget`: a narrow field of view amplifies the focal length's relative error by
+    1/sin(fov), a wide one does not; constant entries get only the conversion's rounding."""
+    width = height = 56
+    narrow, wide = torch.zeros(9, dtype=torch.float64), torch.zeros(9, dtype=torch.float64)
+    narrow[6] = wide[6] = 1.0  # identity rotation
+    narrow[7:] = 0.2
+    wide[7:] = math.pi / 2
+    for encoding in (narrow, wide):
+        bounds = camera_bounds(encoding, (height, width))
+        focal = (width / 2) / math.tan(encoding[8].item() / 2)
+        delta = FLOAT32_ACCURACY * max(1.0, encoding.abs().max().item())  # the encoding's budget
+        expected = focal * delta / math.sin(encoding[8].item())  # df = f dfov / sin(fov)
+        assert bounds["intrinsics"][0, 0].item() == pytest.approx(expected + 16 * 2.0**-24 * focal, rel=1e-9)
+        assert bounds["intrinsics"][0, 2].item() == pytest.approx(16 * 2.0**-24 * width / 2, rel=1e-12)
+    assert camera_bounds(narrow, (height, width))["intrinsics"][0, 0] / (width / 2 / math.tan(0.1)) > 4.9e-5
 
 
 # ------------------------------------------------------------------------------------------------------------------
