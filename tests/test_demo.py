@@ -66,7 +66,10 @@ def test_demo_command_end_to_end(tmp_path) -> None:
     assert main(["demo", "--out", str(out), "--frames", "8", "--no-progress"]) == 0
     for name in ("demo.png", "metrics.json", "points.ply", "poses.json", "trajectory_tum.txt"):
         assert (out / name).is_file(), name
-    assert len(list((out / "depth").glob("frame_????.npy"))) == 8
+    # the exports' default names, frame_<index:06d> (docs/exports.md)
+    depth_files = sorted(path.name for path in (out / "depth").glob("frame_*.npy"))
+    assert depth_files[:3] == ["frame_000000.npy", "frame_000000_conf.npy", "frame_000001.npy"]
+    assert len(list((out / "depth").glob("frame_??????.npy"))) == 8
     report = json.loads((out / "metrics.json").read_text())
     assert report["frames"] == 8 and report["seed"] >= 1_000_000  # a held-out scene
     assert report["compressor"] == "hybrid"  # the model's default bounded cache

@@ -1,4 +1,4 @@
-"""Image processor for (Stream)VGGT: the official VGGT preprocessing as a transformers 5.27 PIL-backend processor.
+"""Image processor for (Stream)VGGT: the official VGGT preprocessing as a transformers 5.x PIL-backend processor.
 
 It reproduces `load_and_preprocess_images` of facebookresearch/vggt (`vggt/utils/load_fn.py` @ 44b3afb) bit for bit:
 

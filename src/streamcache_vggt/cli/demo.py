@@ -107,8 +107,8 @@ def _run(args: argparse.Namespace) -> int:
             f"the model saw {stacked['depth'].shape[2:4]} frames but the scene is {sequence.depths.shape[1:]}; "
             "the demo needs a model whose input size matches its rendering (img_size multiple of 7 patches)"
         )
-    recon = Reconstruction.from_outputs(stacked, np.stack(collected["image"]),
-                                        frame_names=[f"frame_{i:04d}" for i in range(len(sequence))])
+    # the exports' default names (frame_<index:06d>, docs/exports.md), as every other command writes them
+    recon = Reconstruction.from_outputs(stacked, np.stack(collected["image"]))
     out_dir = Path(args.out)
     files = export_reconstruction(recon, out_dir, formats=formats)
 

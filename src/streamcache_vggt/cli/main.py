@@ -17,6 +17,7 @@ from .arguments import apply_threads
 # subcommand -> module in this package exposing ``add_arguments(parser)`` and ``run(args) -> int``.
 SUBCOMMANDS = {
     "convert": "convert",
+    "export-hub": "export_hub",
     "reconstruct": "reconstruct",
     "eval": "evaluate",
     "train": "train",

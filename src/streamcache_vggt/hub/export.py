@@ -241,10 +241,20 @@ streamcache-vggt reconstruct video.mp4 --model <this folder or repo> --out out/ 
 
 ## Licence
 
-The weights keep the licence of the checkpoint they were converted from (VGGT License v1 for VGGT-1B,
-non-commercial; VGGT-1B-Commercial's licence for that checkpoint; CC BY-NC-SA 4.0 for StreamVGGT). The code is
-Apache-2.0.
+{licence_text(license, base_model)}
 """
+
+
+def licence_text(license: str | None, base_model: str | None) -> str:
+    """The card's licence section, agreeing with its metadata: the ``license`` given is the weights' licence."""
+    source = f" They come from `{base_model}`; its licence must allow that one." if base_model else ""
+    if license:
+        return f"The weights are released under `{license}` (this card's `license`).{source} The code is Apache-2.0."
+    return (
+        "The weights keep the licence of the checkpoint they come from (VGGT License v1 for VGGT-1B, non-commercial; "
+        "VGGT-1B-Commercial's licence for that checkpoint; CC BY-NC-SA 4.0 for StreamVGGT; the package's demo model "
+        "is Apache-2.0, see its model card). The code is Apache-2.0."
+    )
 
 
 def write_space_app(out_dir: str | os.PathLike[str], model_id: str, **options) -> list[Path]:
