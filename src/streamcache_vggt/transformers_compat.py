@@ -3,9 +3,9 @@
 The package runs on transformers 5.17 to the newest 5.x. Where an API it uses is newer than 5.17, this module uses
 it where present and the older way where not; no other module tests for a transformers feature.
 
-- **Sub-configs.** transformers 5.2x (after 5.17) declares a composite config's sub-configs as
-  ``sub_configs_defaults = {key: SubConfigSpec(...)}`` and builds them in `PreTrainedConfig.__post_init__`; 5.17
-  reads the older ``sub_configs = {key: ConfigClass}`` and leaves building them to the composite config.
+- **Sub-configs.** transformers 5.20 and newer declare a composite config's sub-configs as
+  ``sub_configs_defaults = {key: SubConfigSpec(...)}`` and build them in `PreTrainedConfig.__post_init__`; 5.17 to
+  5.19 read the older ``sub_configs = {key: ConfigClass}`` and leave building them to the composite config.
   `declare_sub_configs` writes whichever the installed release reads, and `build_sub_config` builds the sub-config
   itself on every release (a newer base class then finds an instance and keeps it), so a config behaves the same
   on both.
@@ -24,11 +24,11 @@ from typing import Any, TypeVar
 
 from transformers.configuration_utils import PreTrainedConfig
 
-try:  # transformers after 5.17
+try:  # transformers 5.20 and newer
     from transformers.configuration_utils import SubConfigSpec
 
     HAS_SUB_CONFIG_SPEC = True
-except ImportError:  # transformers 5.17: composite configs declare `sub_configs` and build them themselves
+except ImportError:  # transformers 5.17-5.19: composite configs declare `sub_configs` and build them themselves
     HAS_SUB_CONFIG_SPEC = False
 
 ConfigType = TypeVar("ConfigType", bound=type)
