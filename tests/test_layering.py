@@ -210,22 +210,18 @@ def test_the_tools_live_in_hub_and_no_old_module_name_imports():
             importlib.import_module(f"{PACKAGE}.{old}")
 
 
-#: Split for issue 31 (the versions work merges next); the lead empties this set when it lands.
-KNOWN_MODULES_OVER_500_BEING_SPLIT = {"configuration_streamvggt.py"}
-
-
 def _line_counts(folder: Path, root: Path) -> dict[str, int]:
     return {str(path.relative_to(root)): len(path.read_text().splitlines()) for path in sorted(folder.rglob("*.py"))}
 
 
 def test_no_module_is_over_500_lines_and_no_test_file_over_600():
     # eval/fidelity.py, eval/metrics/recon.py, exports/reconstruction.py, eval/scene_renderer.py and cache_layers.py
-    # were split by concept for issue 28 (their public names still import from where they did); live_sources.py
-    # became the live/ subpackage.
+    # and configuration_streamvggt.py were split by concept for issues 28 and 31 (their public names still import
+    # from where they did); live_sources.py became the live/ subpackage.
     lengths = _line_counts(PACKAGE_DIR, PACKAGE_DIR)
     assert len(lengths) > 40 and "cli/main.py" in lengths
     over = {name: count for name, count in lengths.items() if count > 500}
-    assert set(over) - KNOWN_MODULES_OVER_500_BEING_SPLIT == set(), over
+    assert over == {}
     tests_dir = Path(__file__).resolve().parent
     test_lengths = _line_counts(tests_dir, tests_dir)
     test_lengths = {name: count for name, count in test_lengths.items() if "node_modules" not in name}
