@@ -77,10 +77,16 @@ CAPPED_RUN = textwrap.dedent(
     import json, resource, sys
     resource.setrlimit(resource.RLIMIT_AS, ({limit}, {limit}))
     from streamcache_vggt.cli.main import main
-    imported = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+
+    def peak_rss():
+        # VmHWM, this process's own high-water mark: getrusage's ru_maxrss survives execve on Linux, so it also
+        # reports the peak of the process that started this one (a pytest worker of 1.6 GB read as 1.65 GiB here).
+        with open("/proc/self/status") as status:
+            return next(int(line.split()[1]) * 1024 for line in status if line.startswith("VmHWM:"))
+
+    imported = peak_rss()
     code = main(json.loads(sys.argv[1]))
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(json.dumps({{"code": code, "peak": peak, "imported": imported}}))
+    print(json.dumps({{"code": code, "peak": peak_rss(), "imported": imported}}))
     """
 )
 
