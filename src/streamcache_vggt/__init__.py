@@ -43,6 +43,7 @@ _LAZY_EXPORTS = {
     "load_state_dict_file": "hub.checkpoints",
     "open_frame_source": "frame_sources",
     "pose_encoding_to_extrinsics_intrinsics": "geometry",
+    "upstream_cache_config": "upstream_presets",
 }
 
 if TYPE_CHECKING:
@@ -60,6 +61,7 @@ if TYPE_CHECKING:
     from .outputs import StreamVGGTOutput
     from .pipeline_streamvggt import STREAMING_RECONSTRUCTION_TASK, StreamingReconstructionPipeline
     from .stream_session import StreamVGGTSession
+    from .upstream_presets import upstream_cache_config
 
 
 def __getattr__(name: str) -> Any:
@@ -132,4 +134,5 @@ __all__ = [
     "load_state_dict_file",
     "open_frame_source",
     "pose_encoding_to_extrinsics_intrinsics",
+    "upstream_cache_config",
 ]

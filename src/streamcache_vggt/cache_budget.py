@@ -250,10 +250,59 @@ class DynamicBudgetAllocator(BudgetAllocator):
         return floor + math.floor(spare * share) + 1  # +1: float rounding of the softmax at the boundary
 
 
+@BUDGET_ALLOCATORS.register("softmax")
+class SoftmaxBudgetAllocator(BudgetAllocator):
+    """``B_l = int(B * softmax_l((1 - s_l) / T))`` with no floor (the OVGGT and InfiniteVGGT codes).
+
+    ``s_l`` is layer ``l``'s score at its last compression (0 before its first: an equal split), and the budgets
+    are computed in float32 and truncated toward zero, as the upstream ``_calculate_dynamic_budgets`` does (so they
+    sum to at most ``B``). Where the upstream codes crash — a layer's budget below the protected first frame (a
+    negative split size) — a layer's budget is raised to the first frame's ``P`` tokens: it then keeps frame 0 and
+    evicts every other token.
+
+    The scores are similarities in ``[-1, 1]`` (`score_key_diversity`), so ``(1 - s_l) / T`` lies in ``[0, 2 / T]``
+    and no layer gets more than ``B / (1 + (L - 1) exp(-2 / T))``, which sizes the buffers.
+    """
+
+    def __init__(self, budget: int, num_layers: int, anchor_max: int = 3, anchor_eta: float = 0.05,
+                 temperature: float = 0.5):
+        super().__init__(budget, num_layers, anchor_max, anchor_eta)
+        self.temperature = temperature
+
+    @classmethod
+    def from_cache_config(cls, cache_config: StreamCacheConfig, num_layers: int) -> "SoftmaxBudgetAllocator":
+        return cls(cache_config.budget, num_layers, cache_config.anchor_max, cache_config.anchor_eta,
+                   temperature=cache_config.budget_temperature)
+
+    def configure(self, tokens_per_frame: int, grid_size: tuple[int, int]) -> None:
+        """The floor is the first frame; the equal first split must hold it."""
+        if self.budget // self.num_layers < tokens_per_frame:
+            raise ValueError(
+                f"cache budget {self.budget} is too small for this stream: the first split gives every one of the "
+                f"{self.num_layers} global layers {self.budget // self.num_layers} tokens, fewer than the "
+                f"{tokens_per_frame} tokens of frame 0; expected budget >= {self.num_layers * tokens_per_frame}"
+            )
+        self.floor = tokens_per_frame
+        self.reallocate()
+
+    def split(self, floor: int) -> list[int]:
+        scores = torch.zeros(self.num_layers, dtype=torch.float32)
+        if self._scores is not None and self._observed is not None:
+            scores = torch.where(self._observed.cpu(), self._scores.cpu().float(), scores)
+        proportions = torch.softmax((1.0 - scores) / self.temperature, dim=0)
+        budgets = (proportions * self.budget).int().tolist()
+        return [max(budget, floor) for budget in budgets]
+
+    def max_layer_budget(self) -> int:
+        share = 1.0 / (1.0 + (self.num_layers - 1) * math.exp(-2.0 / self.temperature))
+        return max(math.floor(self.budget * share) + 1, self._configured_floor())  # +1: float32 rounding
+
+
 __all__ = [
     "BUDGET_ALLOCATORS",
     "BudgetAllocator",
     "DynamicBudgetAllocator",
+    "SoftmaxBudgetAllocator",
     "UniformBudgetAllocator",
     "anchor_share",
 ]

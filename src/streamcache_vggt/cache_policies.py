@@ -1,7 +1,7 @@
 """The cache policies that ship with the package, by registry.
 
-Importing this module registers every built-in compressor (``none``, ``evict``, ``merge``, ``hybrid``), scorer
-(``ffn``, ``clces``) and budget allocation (``uniform``, ``dynamic``). A cache validates the names of its
+Importing this module registers every built-in compressor (``none``, ``evict``, ``merge``, ``hybrid``, ``window``),
+scorer (``ffn``, ``clces``, ``key_diversity``) and budget allocation (``uniform``, ``dynamic``, ``softmax``). A cache validates the names of its
 `StreamCacheConfig` against these registries when it is built (`check_policy_names`; the config itself imports
 none of them). A policy defined elsewhere registers itself with the same decorator and is then accepted
 by name like the built-in ones (`docs/cache.md`, "Adding a policy").
@@ -11,14 +11,16 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from .cache_budget import BUDGET_ALLOCATORS, DynamicBudgetAllocator, UniformBudgetAllocator
+from .cache_budget import BUDGET_ALLOCATORS, DynamicBudgetAllocator, SoftmaxBudgetAllocator, UniformBudgetAllocator
 from .compress_base import COMPRESSORS, NoCompressor
 from .compress_evict import EvictCompressor
 from .compress_hybrid import HybridCompressor
 from .compress_merge import MergeCompressor
+from .compress_window import WindowCompressor
 from .score_base import SCORERS
 from .score_clces import CLCESScorer
 from .score_ffn_norm import FFNNormScorer
+from .score_key_diversity import KeyDiversityScorer
 
 if TYPE_CHECKING:
     from .configuration_streamvggt import StreamCacheConfig
@@ -28,10 +30,13 @@ BUILTIN_POLICIES = (
     EvictCompressor,
     MergeCompressor,
     HybridCompressor,
+    WindowCompressor,
     FFNNormScorer,
     CLCESScorer,
+    KeyDiversityScorer,
     UniformBudgetAllocator,
     DynamicBudgetAllocator,
+    SoftmaxBudgetAllocator,
 )
 
 #: The cache config fields that name a registered policy, with their registry.

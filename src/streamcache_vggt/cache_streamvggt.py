@@ -25,6 +25,7 @@ from transformers.cache_utils import Cache
 from .cache_budget import BUDGET_ALLOCATORS, BudgetAllocator
 from .cache_camera import StreamCameraCache
 from .cache_layer_growing import GrowingLayer
+from .cache_layer_per_head import PerHeadLayer
 from .cache_layer_pooled import PooledLayer
 from .cache_layer_static import StaticWindowLayer
 from .cache_layers import StreamCacheLayer
@@ -78,6 +79,7 @@ class StreamVGGTCache(Cache):
         self.budgets: BudgetAllocator = BUDGET_ALLOCATORS.from_cache_config(
             self.cache_config.budget_allocation, self.cache_config, config.depth
         )
+        self._check_upstream_options(static_shapes)
         self.static_shapes = static_shapes
         #: The global layers' shared storage (eager bounded caches, from the first frame on).
         self.pool: SharedKVPool | None = None
@@ -99,9 +101,36 @@ class StreamVGGTCache(Cache):
         #: What the last step did (`last_stats`, the triage map of `triage_layer`): `cache_statistics.py`.
         self.statistics = StepStatistics()
 
+    @property
+    def per_head(self) -> bool:
+        return self.cache_config.head_selection == "per_head"
+
+    @property
+    def compresses_before_attention(self) -> bool:
+        return self.cache_config.compression_order == "before_attention"
+
+    def _check_upstream_options(self, static_shapes: bool) -> None:
+        """Refuse combinations of the ordering / head-selection options that cannot run, before anything is built."""
+        config = self.cache_config
+        if self.compresses_before_attention and not (self.ranker.ranks_by_keys or self.compressor.ranks_itself):
+            raise ValueError(
+                f'compression_order="before_attention" ranks before the block has computed any FFN score, so it needs '
+                f'scorer="key_diversity" or compressor="window"; got scorer={config.scorer!r}, '
+                f"compressor={config.compressor!r}"
+            )
+        if self.per_head:
+            if not self.compressor.selects_per_head:
+                raise ValueError(
+                    f'head_selection="per_head" keeps a different set per head, which only evicting compressors can '
+                    f'do; got compressor={config.compressor!r} (use "evict" or "window")'
+                )
+            if static_shapes:
+                raise ValueError('head_selection="per_head" runs with eager storage only; expected static_shapes=False')
+
     def enable_static_shapes(self) -> None:
         """Switch to static shapes (`torch.compile`); a cache that already holds frames keeps its tokens and
         capacities (its stored counts move to the device)."""
+        self._check_upstream_options(static_shapes=True)
         self.static_shapes = True
         for index, layer in enumerate(self.layers):
             if layer.bounded and not isinstance(layer, StaticWindowLayer):
@@ -117,7 +146,7 @@ class StreamVGGTCache(Cache):
     @property
     def needs_scores(self) -> bool:
         """Whether the global blocks must hand their FFN scores to `compress` (``none`` computes no scores)."""
-        return self.compressor.bounded
+        return self.compressor.bounded and not self.compresses_before_attention and not self.ranker.ranks_by_keys
 
     # -- the step protocol used by the model ----------------------------------------------------------------------
 
@@ -137,6 +166,11 @@ class StreamVGGTCache(Cache):
         if self.cache_config.camera_cache_mode == "reference" and frames != 1:
             raise ValueError(
                 f'camera_cache_mode="reference" streams one frame per call (as upstream StreamVGGT), got {frames}'
+            )
+        if self.compresses_before_attention and frames != 1:
+            raise ValueError(
+                f'compression_order="before_attention" streams one frame per call (its compressed cache has no '
+                f"frame-causal order among a step's frames), got {frames}"
             )
         if self.frames_seen == 0 and self.compressor.bounded:
             patch = self.config.patch_size
@@ -171,6 +205,7 @@ class StreamVGGTCache(Cache):
             raise RuntimeError("StreamVGGTCache.begin_step called before check_step (the model calls both)")
         tokens_per_frame = patch_start_idx + grid_height * grid_width
         self._step_tokens = num_frames * tokens_per_frame
+        self.tokens_per_frame = tokens_per_frame  # before the storage is built: per-head layers write identities
         if self.compressor.bounded:
             if self.frames_seen == 0:
                 self._build_bounded_storage(self._step_tokens, num_frames)
@@ -229,6 +264,15 @@ class StreamVGGTCache(Cache):
             self.pool = None
             self.layers[:] = [StaticWindowLayer(capacity, min_budget) for capacity in reservations]
             return
+        if self.per_head:  # only a per-head policy pays for per-head identities (shared selection keeps the pool)
+            self.pool = None
+            per_frame = self.tokens_per_frame or 1
+            self.layers[:] = [PerHeadLayer(capacity, min_budget, per_frame) for capacity in reservations]
+            return
+        if self.compresses_before_attention:  # the block attends to the filled prefix own buffers keep after compaction
+            self.pool = None
+            self.layers[:] = [GrowingLayer(capacity, min_budget) for capacity in reservations]
+            return
         pool = self.pool = SharedKVPool(len(self.layers))
         members = range(len(self.layers)) if pool_members is None else pool_members
         self.layers[:] = [
@@ -259,7 +303,53 @@ class StreamVGGTCache(Cache):
         layer = self.layers[layer_idx]
         if layer.pool is not None and not layer.is_initialized and not layer.pool.accepts(key_states):
             layer = self._leave_pool(layer_idx)
-        return layer.update(key_states, value_states, token_meta=meta, num_frames=self._step_frames)
+        keys, values = layer.update(key_states, value_states, token_meta=meta, num_frames=self._step_frames)
+        if self.compresses_before_attention and self._step_budgets is not None:
+            # As the OVGGT and InfiniteVGGT codes: compress with the new frame's keys in, then attend to what is left.
+            self._compress_by_keys(layer_idx, layer, self._step_budgets[layer_idx])
+            length = layer.length
+            return layer.keys[:, :, :length], layer.values[:, :, :length]
+        return keys, values
+
+    def _compress_by_keys(self, layer_idx: int, layer: StreamCacheLayer, budget: int | torch.Tensor) -> None:
+        """Compress layer ``layer_idx`` ranked by its keys (`key_diversity`) or by the compressor itself (`window`),
+        per head where the policy selects per head; no FFN score is read."""
+        stored = layer.filled
+        if isinstance(stored, int) and isinstance(budget, int) and stored <= budget:
+            self._record_step(layer_idx, layer, None, budget, float("nan"))
+            return
+        extent = layer.extent
+        keys, protected = layer.keys[:, :, :extent], layer.meta.protected[:, :extent]
+        if self.compressor.ranks_itself:
+            result = self.compressor.compress(layer, None, budget)
+            self._record_step(layer_idx, layer, result, budget, float("nan"))
+            return
+        ranking, layer_score = self.ranker.rank_keys(keys, protected, self.per_head)
+        self.budgets.observe(layer_idx, layer_score)
+        if self.per_head:
+            assert isinstance(layer, PerHeadLayer) and isinstance(budget, int)
+            result = self.compressor.compress_per_head(layer, ranking, budget)
+        else:
+            result = self.compressor.compress(layer, ranking, budget)
+        self._record_step(layer_idx, layer, result, budget, layer_score)
+
+    def token_identities(self, layer_idx: int) -> torch.Tensor:
+        """``[B, heads, N]`` int64 ``frame * tokens_per_frame + token`` of every token global layer ``layer_idx``
+        stores, in cache order (`docs/cache.md`, "Token identities"); every head the same with shared selection.
+
+        A merged token carries its target's identity. Works for every storage strategy (a pooled segment is read
+        where it lies, a static window up to its stored count).
+        """
+        layer = self.layers[layer_idx]
+        if not layer.is_initialized or self.tokens_per_frame is None:
+            return torch.empty(self.num_streams or 0, self.config.num_heads, 0, dtype=torch.long)
+        if isinstance(layer, PerHeadLayer):
+            return layer.token_identities().clone()
+        held = layer.export_tokens()
+        assert held is not None
+        keys, _, meta = held
+        identities = meta.frame.long() * self.tokens_per_frame + meta.token.long()  # [B, N]
+        return identities.unsqueeze(1).expand(-1, keys.shape[1], -1).clone()
 
     def attention_mask(self, layer_idx: int) -> torch.Tensor | None:
         """The mask (True = attend) of the last `update` of layer ``layer_idx`` over what it returned, or `None`."""
@@ -280,6 +370,13 @@ class StreamVGGTCache(Cache):
         """
         layer = self.layers[layer_idx]
         budget = self.layer_budget(layer_idx) if self.compressor.bounded else None
+        if budget is not None and self.compresses_before_attention:
+            layer.finish_step()  # compressed in `update`, before the block attended
+            return
+        if budget is not None and (self.ranker.ranks_by_keys or self.compressor.ranks_itself):
+            self._compress_by_keys(layer_idx, layer, budget)
+            layer.finish_step()
+            return
         if raw_scores is None or budget is None:
             layer.finish_step()
             self._record_step(layer_idx, layer, None, None, float("nan"))

@@ -17,6 +17,7 @@ import torch
 from .registry import Registry
 
 if TYPE_CHECKING:
+    from .cache_layer_per_head import PerHeadLayer
     from .cache_protocols import CompressibleLayer
     from .configuration_streamvggt import StreamCacheConfig
 
@@ -84,6 +85,10 @@ class Compressor:
     #: Whether the policy bounds the cache at all (``none`` does not).
     bounded: bool = True
     merge_into_protected: bool = False
+    #: Whether the policy can keep a different set per head (``head_selection="per_head"``): evicting ones only.
+    selects_per_head: bool = False
+    #: Whether the policy ignores the ranking and decides from the tokens' metadata alone (``window``).
+    ranks_itself: bool = False
 
     @classmethod
     def from_cache_config(cls: type[CompressorT], cache_config: StreamCacheConfig) -> CompressorT:
@@ -134,6 +139,22 @@ class Compressor:
             labels = torch.where(valid, labels, EMPTY).to(torch.int8)
         new_count = torch.clamp(stored, max=budget) if isinstance(stored, torch.Tensor) else min(stored, budget)
         layer.keep_slots(keep, new_count, max_movers=layer.max_out(budget))
+        return TriageResult(labels=labels)
+
+
+    def compress_per_head(self, layer: PerHeadLayer, ranking: torch.Tensor, budget: int) -> TriageResult | None:
+        """Per-head eviction: every head keeps its own top ``budget`` slots of ``ranking [B, H, extent]`` (protected
+        slots at ``+inf``, so kept by every head), in slot order; the labels are head 0's."""
+        if not self.selects_per_head:
+            raise ValueError(f"compressor {type(self).__name__} cannot select per head (it merges)")
+        stored = layer.filled
+        if stored <= budget:
+            return None
+        keep = rank_slots(ranking) < budget  # [B, H, extent]
+        protected = layer.meta.protected[:, : ranking.shape[-1]].clone()  # read before the compaction moves it
+        labels = torch.where(keep[:, 0], RETAINED, EVICTED)
+        labels = torch.where(protected, PROTECTED, labels).to(torch.int8)
+        layer.keep_heads(keep, min(stored, budget))
         return TriageResult(labels=labels)
 
 

@@ -11,7 +11,9 @@ from .compress_base import COMPRESSORS, Compressor
 @COMPRESSORS.register("evict")
 @dataclass
 class EvictCompressor(Compressor):
-    """Keep the top ``B_l`` tokens by ranking score; evict the rest."""
+    """Keep the top ``B_l`` tokens by ranking score; evict the rest (per head too: `Compressor.compress_per_head`)."""
+
+    selects_per_head = True
 
     def merge_count(self, num_out: Any) -> Any:
         return 0

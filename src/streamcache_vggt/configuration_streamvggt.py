@@ -29,6 +29,9 @@ DEFAULT_CAMERA_FRAMES = 256
 
 # How the camera head's caches are laid out (a closed set, unlike the registered cache policies): `cache_camera.py`.
 CAMERA_CACHE_MODES = ("exact", "reference")
+#: When a global layer compresses, and whether its heads share one selection (issue 29 options).
+COMPRESSION_ORDERS = ("after_attention", "before_attention")
+HEAD_SELECTIONS = ("shared", "per_head")
 
 
 def _require(condition: bool, field: str, message: str) -> None:
@@ -68,6 +71,16 @@ class StreamCacheConfig(PreTrainedConfig):
     camera_cache_mode (`str`, defaults to `"exact"`): `"exact"` (one camera cache per refinement iteration,
         streaming equals the batch causal forward) or `"reference"` (upstream StreamVGGT behaviour: one cache per
         trunk block shared by all iterations, to reproduce published numbers).
+
+    Upstream-policy options (issue 29; `docs/cache.md`, "Published policies"), usable with any policy:
+
+    compression_order (`str`, defaults to `"after_attention"`): when a global layer is brought back to its budget:
+        `"after_attention"` (the new frame attends to everything, then the layer compresses, ranked by the block's
+        own FFN scores) or `"before_attention"` (as the OVGGT and InfiniteVGGT codes: the new frame's keys are
+        appended, the layer compresses, then the frame attends to what is left; one frame per step).
+    head_selection (`str`, defaults to `"shared"`): `"shared"` (one kept set for all heads of a layer) or
+        `"per_head"` (each head keeps its own tokens, ranked by its own keys; the `"evict"` and `"window"`
+        compressors, eager storage).
     """
 
     model_type = "streamvggt_cache"
@@ -91,6 +104,10 @@ class StreamCacheConfig(PreTrainedConfig):
     camera_budget: int | None = 384
     track_window: int = 16
     camera_cache_mode: str = "exact"
+    # -- issue 29: upstream-policy options (kept together: see docs/cache.md, "Published policies") -------------
+    compression_order: str = "after_attention"
+    head_selection: str = "shared"
+    # -- end of the issue 29 options ---------------------------------------------------------------------------
 
     def __post_init__(self, **kwargs):
         # Policy names are checked by their registries when a cache is built (see the module docstring).
@@ -102,6 +119,8 @@ class StreamCacheConfig(PreTrainedConfig):
             "camera_cache_mode",
             f"{self.camera_cache_mode!r}; known: {list(CAMERA_CACHE_MODES)}",
         )
+        for name, known in (("compression_order", COMPRESSION_ORDERS), ("head_selection", HEAD_SELECTIONS)):
+            _require(getattr(self, name) in known, name, f"{getattr(self, name)!r}; known: {list(known)}")
         _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
         _require(
             self.camera_budget is None or self.camera_budget > 0,

@@ -103,6 +103,20 @@ class TokenRanker:
         ranking = hybrid_ranking(new_scores, diversity, is_new, excluded, self.hybrid_beta)
         return ranking if valid is None else torch.where(valid, ranking, float("-inf"))
 
+    @property
+    def ranks_by_keys(self) -> bool:
+        """Whether the scorer ranks from the stored keys alone (`key_diversity`), reading no FFN score."""
+        return bool(getattr(self.scorer, "ranks_by_keys", False))
+
+    def rank_keys(
+        self, keys: torch.Tensor, protected: torch.Tensor, per_head: bool
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The key-based scorer's ranking (``[B, H, T]`` per head, else ``[B, T]``) and the layer's score."""
+        rank_keys = getattr(self.scorer, "rank_keys", None)
+        if rank_keys is None:
+            raise RuntimeError(f"scorer {type(self.scorer).__name__} does not rank by keys")
+        return rank_keys(keys, protected, per_head)
+
     @staticmethod
     def rank_by_diversity(
         keys: torch.Tensor, protected: torch.Tensor, valid: torch.Tensor | None = None

@@ -1,0 +1,72 @@
+"""`upstream_cache_config`: the published streaming memory policies as cache configs of this package.
+
+Each preset takes the upstream code's own argument names and defaults and returns a `StreamCacheConfig` built from
+the package's named options (`docs/cache.md`, "Published policies"): nothing is copied from the upstream codes, the
+presets only choose options that any policy can use.
+
+* ``"streamvggt"`` (StreamVGGT): no policy, every token kept, the camera cache shared by the refinement iterations
+  as upstream's streaming code does.
+* ``"infinitevggt"`` (x2zz007/InfiniteVGGT @ 0217633): ``total_budget`` tokens over the global layers, split by
+  ``int(total * softmax((1 - last_scores) / 0.5))`` (``budget_allocation="softmax"``); frame 0 kept; each head keeps
+  the keys least similar to its mean normalised key (``scorer="key_diversity"``, ``head_selection="per_head"``,
+  ``compressor="evict"``); compression runs before the new frame attends (``compression_order=
+  "before_attention"``); the camera caches are unbounded (upstream has no camera policy) and there are no history
+  anchors.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from .configuration_streamvggt import StreamCacheConfig
+
+#: A camera budget no stream reaches: the upstream codes bound no camera cache (`camera_budget` must be a number
+#: for a bounded policy; the camera caches only grow by one entry per trunk block and frame).
+UNBOUNDED_CAMERA_BUDGET = 2**40
+
+
+def _streamvggt() -> StreamCacheConfig:
+    return StreamCacheConfig(compressor="none", camera_cache_mode="reference", anchor_max=0)
+
+
+def _infinitevggt(total_budget: int = 1_200_000) -> StreamCacheConfig:
+    if isinstance(total_budget, bool) or not isinstance(total_budget, int) or total_budget <= 0:
+        raise ValueError(f"infinitevggt: total_budget={total_budget!r}; expected a positive number of tokens")
+    return StreamCacheConfig(
+        compressor="evict",
+        scorer="key_diversity",
+        budget=total_budget,
+        budget_allocation="softmax",
+        budget_temperature=0.5,
+        head_selection="per_head",
+        compression_order="before_attention",
+        anchor_max=0,
+        camera_budget=UNBOUNDED_CAMERA_BUDGET,
+        camera_cache_mode="reference",
+    )
+
+
+#: The presets by upstream name, each with the upstream arguments it accepts.
+PRESETS: dict[str, tuple[Callable[..., StreamCacheConfig], tuple[str, ...]]] = {
+    "streamvggt": (_streamvggt, ()),
+    "infinitevggt": (_infinitevggt, ("total_budget",)),
+}
+
+
+def upstream_cache_config(name: str, **kwargs: Any) -> StreamCacheConfig:
+    """The cache config that reproduces the upstream code ``name`` called with ``kwargs`` (its own argument names).
+
+    Use it as ``session = model.new_session(upstream_cache_config("infinitevggt", total_budget=272))`` and stream
+    with ``model.stream(frames, session=session)``. An unknown ``name`` or argument is refused with the known ones.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown upstream policy {name!r}; known: {sorted(PRESETS)}")
+    build, arguments = PRESETS[name]
+    unknown = sorted(set(kwargs) - set(arguments))
+    if unknown:
+        raise TypeError(f"upstream policy {name!r} got unknown argument(s) {unknown}; known: {list(arguments)}")
+    return build(**kwargs)
+
+
+__all__ = ["PRESETS", "UNBOUNDED_CAMERA_BUDGET", "upstream_cache_config"]
