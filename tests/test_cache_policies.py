@@ -31,8 +31,9 @@ def test_config_names_are_validated_by_the_registries(tiny_model):
         with pytest.raises(ValueError, match=f"`{field}`") as error:
             StreamVGGTCache(tiny_model.config, StreamCacheConfig(**{field: "not-registered"}))
         assert str(registry.names()) in str(error.value)  # the message lists what is known
-    assert {"none", "evict", "merge", "hybrid"} <= set(COMPRESSORS.names())
-    assert {"ffn", "clces"} <= set(SCORERS.names()) and BUDGET_ALLOCATORS.names() == ["dynamic", "uniform"]
+    assert {"none", "evict", "merge", "hybrid", "window"} <= set(COMPRESSORS.names())
+    assert {"ffn", "clces", "key_diversity"} <= set(SCORERS.names())
+    assert BUDGET_ALLOCATORS.names() == ["dynamic", "softmax", "uniform"]
 
 
 # -- a compressor and a scorer defined here, registered by name, nothing else edited ---------------------------------

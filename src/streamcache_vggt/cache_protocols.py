@@ -56,6 +56,9 @@ class CompressibleLayer(Protocol):
     def filled(self) -> int | torch.Tensor: ...
 
     @property
+    def extent(self) -> int: ...
+
+    @property
     def keys(self) -> torch.Tensor: ...
 
     @property

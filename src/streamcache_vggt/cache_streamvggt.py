@@ -31,6 +31,7 @@ from .cache_layer_static import StaticWindowLayer
 from .cache_layers import StreamCacheLayer
 from .cache_policies import COMPRESSORS, check_policy_names
 from .cache_pool import SharedKVPool
+from .cache_selection import check_selection_options, compress_without_ffn_scores, token_identities
 from .cache_sizing import reservation
 from .cache_statistics import LayerStats, StepStatistics
 from .cache_token_meta import TokenMeta
@@ -79,7 +80,7 @@ class StreamVGGTCache(Cache):
         self.budgets: BudgetAllocator = BUDGET_ALLOCATORS.from_cache_config(
             self.cache_config.budget_allocation, self.cache_config, config.depth
         )
-        self._check_upstream_options(static_shapes)
+        check_selection_options(self.cache_config, self.compressor, self.ranker, static_shapes)
         self.static_shapes = static_shapes
         #: The global layers' shared storage (eager bounded caches, from the first frame on).
         self.pool: SharedKVPool | None = None
@@ -109,28 +110,10 @@ class StreamVGGTCache(Cache):
     def compresses_before_attention(self) -> bool:
         return self.cache_config.compression_order == "before_attention"
 
-    def _check_upstream_options(self, static_shapes: bool) -> None:
-        """Refuse combinations of the ordering / head-selection options that cannot run, before anything is built."""
-        config = self.cache_config
-        if self.compresses_before_attention and not (self.ranker.ranks_by_keys or self.compressor.ranks_itself):
-            raise ValueError(
-                f'compression_order="before_attention" ranks before the block has computed any FFN score, so it needs '
-                f'scorer="key_diversity" or compressor="window"; got scorer={config.scorer!r}, '
-                f"compressor={config.compressor!r}"
-            )
-        if self.per_head:
-            if not self.compressor.selects_per_head:
-                raise ValueError(
-                    f'head_selection="per_head" keeps a different set per head, which only evicting compressors can '
-                    f'do; got compressor={config.compressor!r} (use "evict" or "window")'
-                )
-            if static_shapes:
-                raise ValueError('head_selection="per_head" runs with eager storage only; expected static_shapes=False')
-
     def enable_static_shapes(self) -> None:
         """Switch to static shapes (`torch.compile`); a cache that already holds frames keeps its tokens and
         capacities (its stored counts move to the device)."""
-        self._check_upstream_options(static_shapes=True)
+        check_selection_options(self.cache_config, self.compressor, self.ranker, static_shapes=True)
         self.static_shapes = True
         for index, layer in enumerate(self.layers):
             if layer.bounded and not isinstance(layer, StaticWindowLayer):
@@ -306,50 +289,21 @@ class StreamVGGTCache(Cache):
         keys, values = layer.update(key_states, value_states, token_meta=meta, num_frames=self._step_frames)
         if self.compresses_before_attention and self._step_budgets is not None:
             # As the OVGGT and InfiniteVGGT codes: compress with the new frame's keys in, then attend to what is left.
-            self._compress_by_keys(layer_idx, layer, self._step_budgets[layer_idx])
+            self._compress_without_ffn_scores(layer_idx, layer, self._step_budgets[layer_idx])
             length = layer.length
             return layer.keys[:, :, :length], layer.values[:, :, :length]
         return keys, values
 
-    def _compress_by_keys(self, layer_idx: int, layer: StreamCacheLayer, budget: int | torch.Tensor) -> None:
-        """Compress layer ``layer_idx`` ranked by its keys (`key_diversity`) or by the compressor itself (`window`),
-        per head where the policy selects per head; no FFN score is read."""
-        stored = layer.filled
-        if isinstance(stored, int) and isinstance(budget, int) and stored <= budget:
-            self._record_step(layer_idx, layer, None, budget, float("nan"))
-            return
-        extent = layer.extent
-        keys, protected = layer.keys[:, :, :extent], layer.meta.protected[:, :extent]
-        if self.compressor.ranks_itself:
-            result = self.compressor.compress(layer, None, budget)
-            self._record_step(layer_idx, layer, result, budget, float("nan"))
-            return
-        ranking, layer_score = self.ranker.rank_keys(keys, protected, self.per_head)
-        self.budgets.observe(layer_idx, layer_score)
-        if self.per_head:
-            assert isinstance(layer, PerHeadLayer) and isinstance(budget, int)
-            result = self.compressor.compress_per_head(layer, ranking, budget)
-        else:
-            result = self.compressor.compress(layer, ranking, budget)
-        self._record_step(layer_idx, layer, result, budget, layer_score)
+    def _compress_without_ffn_scores(self, layer_idx: int, layer: StreamCacheLayer, budget: int | torch.Tensor) -> None:
+        result, budget_score = compress_without_ffn_scores(layer, self.compressor, self.ranker, budget, self.per_head)
+        if budget_score is not None:
+            self.budgets.observe(layer_idx, budget_score)
+        self._record_step(layer_idx, layer, result, budget, float("nan") if budget_score is None else budget_score)
 
     def token_identities(self, layer_idx: int) -> torch.Tensor:
         """``[B, heads, N]`` int64 ``frame * tokens_per_frame + token`` of every token global layer ``layer_idx``
-        stores, in cache order (`docs/cache.md`, "Token identities"); every head the same with shared selection.
-
-        A merged token carries its target's identity. Works for every storage strategy (a pooled segment is read
-        where it lies, a static window up to its stored count).
-        """
-        layer = self.layers[layer_idx]
-        if not layer.is_initialized or self.tokens_per_frame is None:
-            return torch.empty(self.num_streams or 0, self.config.num_heads, 0, dtype=torch.long)
-        if isinstance(layer, PerHeadLayer):
-            return layer.token_identities().clone()
-        held = layer.export_tokens()
-        assert held is not None
-        keys, _, meta = held
-        identities = meta.frame.long() * self.tokens_per_frame + meta.token.long()  # [B, N]
-        return identities.unsqueeze(1).expand(-1, keys.shape[1], -1).clone()
+        stores, in cache order (`docs/cache.md`, "Token identities"); all heads alike with shared selection."""
+        return token_identities(self.layers[layer_idx], self.tokens_per_frame, self.num_streams, self.config.num_heads)
 
     def attention_mask(self, layer_idx: int) -> torch.Tensor | None:
         """The mask (True = attend) of the last `update` of layer ``layer_idx`` over what it returned, or `None`."""
@@ -374,7 +328,7 @@ class StreamVGGTCache(Cache):
             layer.finish_step()  # compressed in `update`, before the block attended
             return
         if budget is not None and (self.ranker.ranks_by_keys or self.compressor.ranks_itself):
-            self._compress_by_keys(layer_idx, layer, budget)
+            self._compress_without_ffn_scores(layer_idx, layer, budget)
             layer.finish_step()
             return
         if raw_scores is None or budget is None:

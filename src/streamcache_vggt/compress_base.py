@@ -142,6 +142,10 @@ class Compressor:
         return TriageResult(labels=labels)
 
 
+    def compress_unranked(self, layer: CompressibleLayer, budget: int | torch.Tensor) -> TriageResult | None:
+        """Compress with no ranking, for a policy that decides from the tokens' metadata (`ranks_itself`)."""
+        raise ValueError(f"compressor {type(self).__name__} needs a ranking (it does not rank by itself)")
+
     def compress_per_head(self, layer: PerHeadLayer, ranking: torch.Tensor, budget: int) -> TriageResult | None:
         """Per-head eviction: every head keeps its own top ``budget`` slots of ``ranking [B, H, extent]`` (protected
         slots at ``+inf``, so kept by every head), in slot order; the labels are head 0's."""

@@ -32,14 +32,17 @@ class WindowCompressor(Compressor):
         return 0
 
     def compress(
-        self, layer: CompressibleLayer, ranking: torch.Tensor | None, budget: int | torch.Tensor
+        self, layer: CompressibleLayer, ranking: torch.Tensor, budget: int | torch.Tensor
     ) -> TriageResult | None:
+        """The ranking handed in is ignored (see `compress_unranked`)."""
+        return self.compress_unranked(layer, budget)
+
+    def compress_unranked(self, layer: CompressibleLayer, budget: int | torch.Tensor) -> TriageResult | None:
         stored = layer.filled
         if isinstance(stored, int) and isinstance(budget, int) and stored <= budget:
             return None
         meta = layer.meta
-        extent = meta.protected.shape[1] if ranking is None else ranking.shape[-1]
-        extent = min(extent, layer.keys.shape[2])
+        extent = layer.extent
         frames, tokens = meta.frame[:, :extent], meta.token[:, :extent]
         protected = meta.protected[:, :extent]
         valid = layer.valid_slots()

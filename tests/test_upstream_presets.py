@@ -1,0 +1,131 @@
+"""The published policies as presets (`upstream_cache_config`), each against its upstream code's fixture.
+
+`tests/fixtures/policies_tiny/<code>/` holds the upstream code streaming 24 frames through its own inference loop on
+the parity_tiny model and weights (README: commits, hyper-parameters, tolerance). Every float output must be within
+the README's ``1e-4 * max(1, max|ref|)`` at every frame; budgets, counts and the identity of every token each global
+layer and head holds after every frame must be exactly the upstream ones.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from conftest import FIXTURES_DIR, assert_matches_reference, require_fixture
+from safetensors.torch import load_file
+
+from streamcache_vggt import StreamCacheConfig, upstream_cache_config
+from streamcache_vggt.upstream_presets import UNBOUNDED_CAMERA_BUDGET
+
+OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+POLICIES_DIR = FIXTURES_DIR / "policies_tiny"
+
+
+def policy_fixture(code: str) -> tuple[dict, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    folder = require_fixture(POLICIES_DIR / code)
+    config = json.loads(require_fixture(folder / "config.json").read_text())
+    inputs = load_file(require_fixture(folder / "inputs.safetensors"))
+    expected = load_file(require_fixture(folder / "expected.safetensors"))
+    return config, inputs, expected
+
+
+@pytest.fixture(scope="module")
+def infinitevggt():
+    return policy_fixture("infinitevggt")
+
+
+def stream_recording(model, images, session):
+    """Stream frame by frame; per frame: the outputs, budgets, counts and every layer's token identities."""
+    outputs, budgets, counts, identities, kv = [], [], [], [], {}
+    cache = session.cache
+    with torch.no_grad():
+        for index in range(images.shape[1]):
+            outputs.append(model(images[:, index : index + 1], session=session))
+            budgets.append(list(cache.budgets.budgets) if cache.compressor.bounded else None)
+            counts.append(cache.stored_tokens())
+            identities.append([cache.token_identities(layer) for layer in range(len(cache.layers))])
+            kv[index] = [(layer.stored_keys().clone(), layer.stored_values().clone()) for layer in cache.layers]
+    return outputs, budgets, counts, identities, kv
+
+
+def test_infinitevggt_preset_reproduces_the_upstream_streaming(tiny_model, infinitevggt, single_thread):
+    config, inputs, expected = infinitevggt
+    total_budget = config["policy"]["global_total_budget_tokens"]["value"]
+    session = tiny_model.new_session(upstream_cache_config("infinitevggt", total_budget=total_budget))
+    outputs, budgets, counts, identities, kv = stream_recording(tiny_model, inputs["images"], session)
+    frames = inputs["images"].shape[1]
+    for name in OUTPUTS:
+        reference = expected[f"stream.{name}"]
+        for index in range(frames):  # every frame within the README's bound of the whole tensor
+            assert_matches_reference(
+                getattr(outputs[index], name)[:, 0], reference[:, index], f"stream.{name} frame {index}"
+            )
+    assert torch.tensor(budgets).tolist() == expected["cache.global.budget"].tolist()
+    assert torch.tensor(counts).tolist() == expected["cache.global.count"].tolist()
+    reference_ids = expected["cache.global.ids"]  # [S, L, H, max], padded with -1
+    for index in range(frames):
+        for layer, count in enumerate(counts[index]):
+            assert identities[index][layer].shape == (1, 2, count)
+            assert identities[index][layer][0].tolist() == reference_ids[index, layer, :, :count].tolist(), (
+                f"frame {index} layer {layer}"
+            )
+            assert (reference_ids[index, layer, :, count:] == -1).all()
+    # The heads keep different tokens (per-head selection is exercised, not just allowed).
+    assert identities[-1][0][0, 0].tolist() != identities[-1][0][0, 1].tolist()
+    for index in (4, 10, 23):
+        for layer, (keys, values) in enumerate(kv[index]):
+            assert_matches_reference(keys, expected[f"cache.frame{index}.keys.global.{layer}"], f"keys {index}/{layer}")
+            assert_matches_reference(
+                values, expected[f"cache.frame{index}.values.global.{layer}"], f"values {index}/{layer}"
+            )
+    # The camera caches are unbounded (upstream has no camera policy): one entry per iteration and frame.
+    assert session.cache.camera.stored_tokens() == expected["cache.camera.count"][-1].tolist()
+
+
+def test_infinitevggt_policy_off_is_the_unbounded_reference(tiny_model, infinitevggt, single_thread):
+    """The fixture's policy-off run (total_budget 1e9) equals this package's streamvggt preset."""
+    _, inputs, expected = infinitevggt
+    session = tiny_model.new_session(upstream_cache_config("streamvggt"))
+    outputs, _, counts, _, _ = stream_recording(tiny_model, inputs["images"], session)
+    for name in OUTPUTS:
+        mine = torch.cat([getattr(output, name) for output in outputs], dim=1)
+        assert_matches_reference(mine, expected[f"off.{name}"], f"off.{name}")
+    assert torch.tensor(counts).tolist() == expected["off.cache.global.count"].tolist()
+
+
+def test_presets_are_cache_configs_built_from_named_options():
+    config = upstream_cache_config("infinitevggt", total_budget=272)
+    assert isinstance(config, StreamCacheConfig)
+    assert (config.compressor, config.scorer, config.budget_allocation) == ("evict", "key_diversity", "softmax")
+    assert (config.head_selection, config.compression_order) == ("per_head", "before_attention")
+    assert (config.budget, config.anchor_max, config.camera_budget) == (272, 0, UNBOUNDED_CAMERA_BUDGET)
+    assert upstream_cache_config("infinitevggt").budget == 1_200_000  # the upstream constructor's default
+    assert upstream_cache_config("streamvggt").compressor == "none"
+
+
+def test_unknown_presets_and_arguments_are_refused_with_the_known_ones():
+    with pytest.raises(ValueError, match=r"unknown upstream policy 'infinite'; known: \['infinitevggt', 'streamvggt'"):
+        upstream_cache_config("infinite")
+    with pytest.raises(TypeError, match=r"unknown argument\(s\) \['budget'\]; known: \['total_budget'\]"):
+        upstream_cache_config("infinitevggt", budget=100)
+    with pytest.raises(ValueError, match="total_budget=0; expected a positive number"):
+        upstream_cache_config("infinitevggt", total_budget=0)
+
+
+def test_a_before_attention_ordering_needs_a_ranking_without_ffn_scores(tiny_model):
+    with pytest.raises(ValueError, match='compression_order="before_attention" ranks before .* got scorer=\'clces\''):
+        tiny_model.new_session(StreamCacheConfig(compressor="evict", compression_order="before_attention"))
+    with pytest.raises(ValueError, match='head_selection="per_head" .* got compressor=\'merge\''):
+        tiny_model.new_session(StreamCacheConfig(compressor="merge", head_selection="per_head"))
+    with pytest.raises(ValueError, match="known: \\['after_attention', 'before_attention'\\]"):
+        StreamCacheConfig(compression_order="later")
+
+
+def test_per_head_sessions_are_refused_when_saved(tiny_model, infinitevggt, tmp_path):
+    _, inputs, _ = infinitevggt
+    session = tiny_model.new_session(upstream_cache_config("infinitevggt", total_budget=272))
+    with torch.no_grad():
+        tiny_model(inputs["images"][:, :1], session=session)
+    with pytest.raises(ValueError, match='head_selection="per_head" cannot be saved'):
+        session.save(tmp_path / "session.safetensors")
