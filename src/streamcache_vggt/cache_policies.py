@@ -1,12 +1,12 @@
 """The cache policies that ship with the package, by registry.
 
 Importing this module registers every built-in compressor (``none``, ``evict``, ``merge``, ``hybrid``, ``window``),
-scorer (``ffn``, ``clces``, ``key_diversity``) and budget allocation (``uniform``, ``dynamic``, ``softmax``). A cache
-validates the names of its `StreamCacheConfig` against these registries when it is built (`check_policy_names`; the
-config itself imports none of them). A policy defined elsewhere registers itself with the same decorator and is
-then accepted by name like the built-in ones (`docs/cache.md`, "Adding a policy"). The published codes' policies
-are presets of these parts (`upstream_presets.upstream_cache_config`, re-exported here so that remote code ships
-them).
+scorer (``ffn``, ``clces``, ``key_diversity``, ``repr_shift``) and budget allocation (``uniform``, ``dynamic``,
+``softmax``). A cache validates the names of its `StreamCacheConfig` against these registries when it is built
+(`check_policy_names`; the config itself imports none of them). A policy defined elsewhere registers itself with
+the same decorator and is then accepted by name like the built-in ones (`docs/cache.md`, "Adding a policy"). The
+published codes' policies are presets of these parts (`upstream_presets.upstream_cache_config`, re-exported here
+so that remote code ships them).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from .score_base import SCORERS
 from .score_clces import CLCESScorer
 from .score_ffn_norm import FFNNormScorer
 from .score_key_diversity import KeyDiversityScorer
+from .score_repr_shift import ReprShiftScorer
 from .upstream_presets import upstream_cache_config
 
 if TYPE_CHECKING:
@@ -37,6 +38,7 @@ BUILTIN_POLICIES = (
     FFNNormScorer,
     CLCESScorer,
     KeyDiversityScorer,
+    ReprShiftScorer,
     UniformBudgetAllocator,
     DynamicBudgetAllocator,
     SoftmaxBudgetAllocator,

@@ -43,13 +43,32 @@ def check_selection_options(
             raise ValueError('head_selection="per_head" runs with eager storage only; expected static_shapes=False')
 
 
+def prefix_length(config: StreamCacheConfig, frame_index: int, tokens_per_frame: int) -> int | None:
+    """With ``protection="prefix"``, the protected prefix for stream frame ``frame_index``: frame 0's ``P`` tokens
+    plus ``int(n * P * prefix_anchor_keep_ratio)`` for the ``n`` history anchors registered so far (one every
+    ``prefix_anchor_interval`` frames, from that frame on, at most ``prefix_max_anchors``); `None` otherwise."""
+    if config.protection != "prefix":
+        return None
+    interval = config.prefix_anchor_interval
+    anchors = min(frame_index // interval, config.prefix_max_anchors) if interval > 0 else 0
+    return tokens_per_frame + int(anchors * tokens_per_frame * config.prefix_anchor_keep_ratio)
+
+
 def compress_without_ffn_scores(
-    layer: StreamCacheLayer, compressor: Compressor, ranker: TokenRanker, budget: int | torch.Tensor, per_head: bool
+    layer: StreamCacheLayer,
+    compressor: Compressor,
+    ranker: TokenRanker,
+    budget: int | torch.Tensor,
+    per_head: bool,
+    prefix: int | None = None,
+    new_scores: torch.Tensor | None = None,
 ) -> tuple[TriageResult | None, torch.Tensor | None]:
     """Bring ``layer`` back to ``budget``, ranked by its keys or by the compressor itself, per head if ``per_head``.
 
-    Returns the triage (`None` when nothing left) and the layer's score for the budget allocation (`None` when the
-    layer did not compress or the compressor ranked by itself).
+    ``prefix`` (``protection="prefix"``) protects the first slots in cache order instead of the flagged tokens; a
+    budget at or below the protected count keeps the protected tokens only. ``new_scores [B, extent]`` are the
+    previous layer's scores of this step's tokens at their slots (``repr_shift``). Returns the triage (`None` when
+    nothing left) and the layer's score for the budget allocation (`None` when the layer did not rank).
     """
     stored = layer.filled
     if isinstance(stored, int) and isinstance(budget, int) and stored <= budget:
@@ -58,8 +77,15 @@ def compress_without_ffn_scores(
         return compressor.compress_unranked(layer, budget), None
     extent = layer.extent
     keys, protected = layer.keys[:, :, :extent], layer.meta.protected[:, :extent]
-    ranking, layer_score = ranker.rank_keys(keys, protected, per_head)
-    if per_head:
+    if prefix is not None:
+        protected = (torch.arange(extent, device=keys.device) < prefix).unsqueeze(0).expand_as(protected)
+    protected_count = int(protected[0].sum())
+    if isinstance(budget, int) and budget <= protected_count:  # no room for a candidate: keep what is protected
+        only_protected = torch.where(protected, float("inf"), 0.0)
+        return compressor.compress(layer, only_protected, protected_count), None
+    is_new = layer.new_slots().expand_as(protected) if new_scores is not None else None
+    ranking, layer_score = ranker.rank_keys(keys, protected, per_head, new_scores, is_new)
+    if ranking.dim() == 3:
         if not isinstance(layer, PerHeadLayer) or not isinstance(budget, int):
             raise RuntimeError("per-head selection needs eager per-head storage (StreamVGGTCache builds it)")
         return compressor.compress_per_head(layer, ranking, budget), layer_score
@@ -87,4 +113,4 @@ def token_identities(
     return identities.unsqueeze(1).expand(-1, keys.shape[1], -1).clone()
 
 
-__all__ = ["check_selection_options", "compress_without_ffn_scores", "token_identities"]
+__all__ = ["check_selection_options", "compress_without_ffn_scores", "prefix_length", "token_identities"]

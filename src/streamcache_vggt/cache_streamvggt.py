@@ -31,7 +31,7 @@ from .cache_layer_static import StaticWindowLayer
 from .cache_layers import StreamCacheLayer
 from .cache_policies import COMPRESSORS, check_policy_names
 from .cache_pool import SharedKVPool
-from .cache_selection import check_selection_options, compress_without_ffn_scores, token_identities
+from .cache_selection import check_selection_options, compress_without_ffn_scores, prefix_length, token_identities
 from .cache_sizing import reservation
 from .cache_statistics import LayerStats, StepStatistics
 from .cache_token_meta import TokenMeta
@@ -99,6 +99,9 @@ class StreamVGGTCache(Cache):
         self._step_meta: TokenMeta | None = None
         self._step_budgets: list[int] | torch.Tensor | None = None
         self._step_tokens = 0
+        #: The previous global layer's smoothed FFN scores of this step (``repr_shift``), and the protected prefix.
+        self._previous_layer_scores: torch.Tensor | None = None
+        self._prefix_length: int | None = None
         #: What the last step did (`last_stats`, the triage map of `triage_layer`): `cache_statistics.py`.
         self.statistics = StepStatistics()
 
@@ -129,7 +132,11 @@ class StreamVGGTCache(Cache):
     @property
     def needs_scores(self) -> bool:
         """Whether the global blocks must hand their FFN scores to `compress` (``none`` computes no scores)."""
-        return self.compressor.bounded and not self.compresses_before_attention and not self.ranker.ranks_by_keys
+        if not self.compressor.bounded:
+            return False
+        if self.ranker.reads_previous_layer_scores:
+            return True  # the next layer ranks its new tokens by this layer's FFN scores
+        return not self.compresses_before_attention and not self.ranker.ranks_by_keys
 
     # -- the step protocol used by the model ----------------------------------------------------------------------
 
@@ -189,6 +196,8 @@ class StreamVGGTCache(Cache):
         tokens_per_frame = patch_start_idx + grid_height * grid_width
         self._step_tokens = num_frames * tokens_per_frame
         self.tokens_per_frame = tokens_per_frame  # before the storage is built: per-head layers write identities
+        self._previous_layer_scores = None
+        self._prefix_length = prefix_length(self.cache_config, self.frames_seen, tokens_per_frame)
         if self.compressor.bounded:
             if self.frames_seen == 0:
                 self._build_bounded_storage(self._step_tokens, num_frames)
@@ -295,7 +304,11 @@ class StreamVGGTCache(Cache):
         return keys, values
 
     def _compress_without_ffn_scores(self, layer_idx: int, layer: StreamCacheLayer, budget: int | torch.Tensor) -> None:
-        result, budget_score = compress_without_ffn_scores(layer, self.compressor, self.ranker, budget, self.per_head)
+        new_scores = self._previous_layer_scores
+        result, budget_score = compress_without_ffn_scores(
+            layer, self.compressor, self.ranker, budget, self.per_head, self._prefix_length,
+            None if new_scores is None else layer.place_new(new_scores),
+        )
         if budget_score is not None:
             self.budgets.observe(layer_idx, budget_score)
         self._record_step(layer_idx, layer, result, budget, float("nan") if budget_score is None else budget_score)
@@ -326,6 +339,8 @@ class StreamVGGTCache(Cache):
         budget = self.layer_budget(layer_idx) if self.compressor.bounded else None
         if budget is not None and self.compresses_before_attention:
             layer.finish_step()  # compressed in `update`, before the block attended
+            if raw_scores is not None and self.ranker.reads_previous_layer_scores:
+                self._previous_layer_scores = self.ranker.new_token_scores(layer_idx, raw_scores)  # the next layer's
             return
         if budget is not None and (self.ranker.ranks_by_keys or self.compressor.ranks_itself):
             self._compress_without_ffn_scores(layer_idx, layer, budget)

@@ -32,6 +32,7 @@ CAMERA_CACHE_MODES = ("exact", "reference")
 #: When a global layer compresses, and whether its heads share one selection (issue 29 options).
 COMPRESSION_ORDERS = ("after_attention", "before_attention")
 HEAD_SELECTIONS = ("shared", "per_head")
+PROTECTIONS = ("tokens", "prefix")
 
 
 def _require(condition: bool, field: str, message: str) -> None:
@@ -81,6 +82,14 @@ class StreamCacheConfig(PreTrainedConfig):
     head_selection (`str`, defaults to `"shared"`): `"shared"` (one kept set for all heads of a layer) or
         `"per_head"` (each head keeps its own tokens, ranked by its own keys; the `"evict"` and `"window"`
         compressors, eager storage).
+    protection (`str`, defaults to `"tokens"`): what a layer never evicts: `"tokens"` (the tokens flagged protected:
+        frame 0 and the dynamic anchors' tokens) or `"prefix"` (OVGGT: the first `P + int(n * P *
+        prefix_anchor_keep_ratio)` slots in cache order, `n` the fixed-interval history anchors registered so far).
+    prefix_anchor_interval (`int`, defaults to 0): with `"prefix"` protection, a history anchor registers every
+        this many frames (0: none, the prefix is frame 0).
+    prefix_max_anchors (`int`, defaults to 3): the most history anchors the prefix counts.
+    prefix_anchor_keep_ratio (`float`, defaults to 0.05): the share of a frame's tokens each history anchor adds to
+        the prefix.
     """
 
     model_type = "streamvggt_cache"
@@ -107,6 +116,10 @@ class StreamCacheConfig(PreTrainedConfig):
     # -- issue 29: upstream-policy options (kept together: see docs/cache.md, "Published policies") -------------
     compression_order: str = "after_attention"
     head_selection: str = "shared"
+    protection: str = "tokens"
+    prefix_anchor_interval: int = 0
+    prefix_max_anchors: int = 3
+    prefix_anchor_keep_ratio: float = 0.05
     # -- end of the issue 29 options ---------------------------------------------------------------------------
 
     def __post_init__(self, **kwargs):
@@ -119,8 +132,11 @@ class StreamCacheConfig(PreTrainedConfig):
             "camera_cache_mode",
             f"{self.camera_cache_mode!r}; known: {list(CAMERA_CACHE_MODES)}",
         )
-        for name, known in (("compression_order", COMPRESSION_ORDERS), ("head_selection", HEAD_SELECTIONS)):
+        for name, known in (("compression_order", COMPRESSION_ORDERS), ("head_selection", HEAD_SELECTIONS),
+                            ("protection", PROTECTIONS)):
             _require(getattr(self, name) in known, name, f"{getattr(self, name)!r}; known: {list(known)}")
+        for name in ("prefix_anchor_interval", "prefix_max_anchors"):
+            _require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected >= 0")
         _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
         _require(
             self.camera_budget is None or self.camera_budget > 0,
@@ -131,7 +147,8 @@ class StreamCacheConfig(PreTrainedConfig):
         _require(self.budget_temperature > 0, "budget_temperature", f"{self.budget_temperature}; expected > 0")
         _require(self.clces_window >= 1, "clces_window", f"{self.clces_window}; expected >= 1")
         _require(self.clces_lambda >= 0, "clces_lambda", f"{self.clces_lambda}; expected >= 0")
-        for name in ("spatial_alpha", "hybrid_beta", "merge_ratio", "anchor_tau", "anchor_eta"):
+        for name in ("spatial_alpha", "hybrid_beta", "merge_ratio", "anchor_tau", "anchor_eta",
+                     "prefix_anchor_keep_ratio"):
             value = getattr(self, name)
             _require(0.0 <= value <= 1.0, name, f"{value}; expected a value in [0, 1]")
         _require(self.anchor_max >= 0, "anchor_max", f"{self.anchor_max}; expected >= 0 (0 disables anchors)")

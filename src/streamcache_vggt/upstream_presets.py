@@ -47,10 +47,75 @@ def _infinitevggt(total_budget: int = 1_200_000) -> StreamCacheConfig:
     )
 
 
+#: A camera budget at or above this is "lifted" (the fixture's camera-unbounded runs pass 1e9).
+LIFTED_CAMERA_BUDGET = 10**9
+OVGGT_EVICTION_STRATEGIES = {"repr_shift_spatial": True, "repr_shift": False}  # -> whether patch scores are smoothed
+OVGGT_ANCHOR_STRATEGIES = ("fixed_interval", "none")
+
+
+def _ovggt(
+    total_budget: int = 200_000,
+    camera_budget: int = 384,
+    eviction_strategy: str = "repr_shift_spatial",
+    spatial_alpha: float = 0.5,
+    importance_weight: float = 0.5,
+    intra_frame_keep_ratio: float = 1.0,
+    history_anchor_strategy: str = "coverage",
+    anchor_interval: int = 250,
+    max_anchors: int = 3,
+    anchor_keep_ratio: float = 0.05,
+    coverage_threshold: float = 0.2,
+) -> StreamCacheConfig:
+    if isinstance(total_budget, bool) or not isinstance(total_budget, int) or total_budget <= 0:
+        raise ValueError(f"ovggt: total_budget={total_budget!r}; expected a positive number of tokens")
+    if eviction_strategy not in OVGGT_EVICTION_STRATEGIES:
+        raise ValueError(f"ovggt: eviction_strategy={eviction_strategy!r}; known: {list(OVGGT_EVICTION_STRATEGIES)}")
+    if intra_frame_keep_ratio != 1.0:
+        raise ValueError(
+            f"ovggt: intra_frame_keep_ratio={intra_frame_keep_ratio!r}; only 1.0 (upstream's default, the two-stage "
+            "path off) is reproduced"
+        )
+    if history_anchor_strategy not in OVGGT_ANCHOR_STRATEGIES:
+        raise ValueError(
+            f"ovggt: history_anchor_strategy={history_anchor_strategy!r} cannot be reproduced (upstream's 'coverage' "
+            f"samples pixels with torch.randperm); expected one of {list(OVGGT_ANCHOR_STRATEGIES)}"
+        )
+    if camera_budget < LIFTED_CAMERA_BUDGET:
+        raise ValueError(
+            f"ovggt: camera_budget={camera_budget!r}; OVGGT's camera-trunk eviction is not reproduced yet (its "
+            f"prefix reordering and exact score ties, docs/cache.md), so the camera budget must be lifted: expected "
+            f"camera_budget >= {LIFTED_CAMERA_BUDGET}"
+        )
+    return StreamCacheConfig(
+        compressor="evict",
+        scorer="repr_shift",
+        budget=total_budget,
+        budget_allocation="softmax",
+        budget_temperature=0.5,
+        spatial_alpha=spatial_alpha if OVGGT_EVICTION_STRATEGIES[eviction_strategy] else 0.0,
+        hybrid_beta=importance_weight,
+        head_selection="per_head",  # layer 0 (no previous layer's scores) selects per head; the others share one
+        compression_order="before_attention",
+        protection="prefix",
+        prefix_anchor_interval=anchor_interval if history_anchor_strategy == "fixed_interval" else 0,
+        prefix_max_anchors=max_anchors,
+        prefix_anchor_keep_ratio=anchor_keep_ratio,
+        anchor_max=0,
+        camera_budget=UNBOUNDED_CAMERA_BUDGET,
+        camera_cache_mode="reference",
+    )
+
+
 #: The presets by upstream name, each with the upstream arguments it accepts.
 PRESETS: dict[str, tuple[Callable[..., StreamCacheConfig], tuple[str, ...]]] = {
     "streamvggt": (_streamvggt, ()),
     "infinitevggt": (_infinitevggt, ("total_budget",)),
+    "ovggt": (
+        _ovggt,
+        ("total_budget", "camera_budget", "eviction_strategy", "spatial_alpha", "importance_weight",
+         "intra_frame_keep_ratio", "history_anchor_strategy", "anchor_interval", "max_anchors", "anchor_keep_ratio",
+         "coverage_threshold"),
+    ),
 }
 
 
@@ -69,4 +134,4 @@ def upstream_cache_config(name: str, **kwargs: Any) -> StreamCacheConfig:
     return build(**kwargs)
 
 
-__all__ = ["PRESETS", "UNBOUNDED_CAMERA_BUDGET", "upstream_cache_config"]
+__all__ = ["LIFTED_CAMERA_BUDGET", "PRESETS", "UNBOUNDED_CAMERA_BUDGET", "upstream_cache_config"]
