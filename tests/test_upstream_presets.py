@@ -16,7 +16,7 @@ from conftest import FIXTURES_DIR, assert_matches_reference, require_fixture
 from safetensors.torch import load_file
 
 from streamcache_vggt import StreamCacheConfig, upstream_cache_config
-from streamcache_vggt.upstream_presets import UNBOUNDED_CAMERA_BUDGET
+from streamcache_vggt.upstream_presets import LIFTED_CAMERA_BUDGET, UNBOUNDED_CAMERA_BUDGET
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 POLICIES_DIR = FIXTURES_DIR / "policies_tiny"
@@ -33,6 +33,31 @@ def policy_fixture(code: str) -> tuple[dict, dict[str, torch.Tensor], dict[str, 
 @pytest.fixture(scope="module")
 def infinitevggt():
     return policy_fixture("infinitevggt")
+
+
+@pytest.fixture(scope="module")
+def ovggt():
+    return policy_fixture("ovggt")
+
+
+def ovggt_arguments(config: dict, **overrides) -> dict:
+    """The fixture's OVGGT arguments by their upstream names (config.json `policy`)."""
+    policy = config["policy"]
+    arguments = {
+        "total_budget": policy["global_total_budget_tokens"]["value"],
+        "camera_budget": policy["camera_total_budget_tokens"]["value"],
+        "eviction_strategy": policy["scoring_new_tokens"]["value"],
+        "spatial_alpha": policy["spatial_smoothing_weight"]["value"],
+        "importance_weight": policy["new_token_weight"]["value"],
+        "intra_frame_keep_ratio": policy["intra_frame_keep_ratio"]["value"],
+        "history_anchor_strategy": policy["history_anchor_strategy"]["value"],
+        "anchor_interval": policy["anchor_interval_frames"]["value"],
+        "max_anchors": policy["max_history_anchors"]["value"],
+        "anchor_keep_ratio": policy["anchor_keep_ratio"]["value"],
+        "coverage_threshold": policy["coverage_threshold"]["value"],
+    }
+    arguments.update(overrides)
+    return arguments
 
 
 def stream_recording(model, images, session):
@@ -83,6 +108,83 @@ def test_infinitevggt_preset_reproduces_the_upstream_streaming(tiny_model, infin
     assert session.cache.camera.stored_tokens() == expected["cache.camera.count"][-1].tolist()
 
 
+def test_ovggt_preset_reproduces_the_upstream_streaming_with_the_camera_budget_lifted(
+    tiny_model, ovggt, single_thread
+):
+    """Global policy on, camera trunk unbounded (the README's tie-free reference, `stream_camfree.*`): depth, points
+    and the global caches do not depend on the camera head (byte-identical upstream), the pose is compared with the
+    camera-unbounded run at every frame and with the camera-budget run before its first tied frame."""
+    config, inputs, expected = ovggt
+    arguments = ovggt_arguments(config, camera_budget=LIFTED_CAMERA_BUDGET)
+    session = tiny_model.new_session(upstream_cache_config("ovggt", **arguments))
+    outputs, budgets, counts, identities, kv = stream_recording(tiny_model, inputs["images"], session)
+    frames = inputs["images"].shape[1]
+    ties = expected["topk.boundary_ties_per_frame"]
+    first_tied = int(ties.nonzero()[0, 0])
+    assert first_tied == 16 and ties[:first_tied].sum() == 0
+    for name in OUTPUTS:
+        reference = expected[f"stream_camfree.{name}" if name == "pose_enc" else f"stream.{name}"]
+        for index in range(frames):
+            assert_matches_reference(
+                getattr(outputs[index], name)[:, 0], reference[:, index], f"{name} frame {index}"
+            )
+    for index in range(first_tied):
+        assert_matches_reference(outputs[index].pose_enc[:, 0], expected["stream.pose_enc"][:, index], f"pose {index}")
+    pose_list = torch.stack([torch.cat([o.pose_enc_list[j] for o in outputs], 1) for j in range(4)])
+    assert_matches_reference(pose_list, expected["stream_camfree.pose_enc_list"], "stream_camfree.pose_enc_list")
+    assert torch.tensor(budgets).tolist() == expected["cache.global.budget"].tolist()
+    assert torch.tensor(counts).tolist() == expected["cache.global.count"].tolist()
+    reference_ids = expected["cache.global.ids"]
+    for index in range(frames):
+        for layer, count in enumerate(counts[index]):
+            assert identities[index][layer][0].tolist() == reference_ids[index, layer, :, :count].tolist(), (
+                f"frame {index} layer {layer}"
+            )
+            # The protected prefix (frame 0, then the oldest survivors) is the first slots of every head.
+            prefix = int(expected["cache.global.protected"][index])
+            assert identities[index][layer][0, :, : min(prefix, count)].tolist() == (
+                reference_ids[index, layer, :, : min(prefix, count)].tolist()
+            )
+    # Layer 0 selects per head (no previous layer's scores), layers 1-3 share one selection.
+    final = identities[-1]
+    assert final[0][0, 0].tolist() != final[0][0, 1].tolist()
+    assert all(final[layer][0, 0].tolist() == final[layer][0, 1].tolist() for layer in (1, 2, 3))
+    for index in (4, 10, 23):
+        for layer, (keys, values) in enumerate(kv[index]):
+            assert_matches_reference(keys, expected[f"cache.frame{index}.keys.global.{layer}"], f"keys {index}/{layer}")
+            assert_matches_reference(
+                values, expected[f"cache.frame{index}.values.global.{layer}"], f"values {index}/{layer}"
+            )
+    assert session.cache.camera.stored_tokens() == expected["stream_camfree.cache.camera.count"][-1].tolist()
+
+
+def test_ovggt_prefix_grows_with_the_fixed_interval_anchors(tiny_model, ovggt):
+    from streamcache_vggt.cache_selection import prefix_length
+
+    config, _, expected = ovggt
+    cache_config = upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=LIFTED_CAMERA_BUDGET))
+    assert [prefix_length(cache_config, s, 17) for s in range(24)] == expected["cache.global.protected"].tolist()
+
+
+def test_ovggt_settings_that_are_not_reproduced_are_refused_before_streaming(ovggt):
+    config, _, _ = ovggt
+    for camera_budget in (64, 256, 384):  # 64 crashes upstream (a negative split size); none is reproduced yet
+        with pytest.raises(ValueError, match=f"camera_budget={camera_budget}; OVGGT's camera-trunk eviction"):
+            upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=camera_budget))
+    with pytest.raises(ValueError, match="history_anchor_strategy='coverage' cannot be reproduced"):
+        upstream_cache_config("ovggt", camera_budget=LIFTED_CAMERA_BUDGET)  # upstream's default anchors
+    with pytest.raises(ValueError, match="intra_frame_keep_ratio=0.5; only 1.0"):
+        upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=LIFTED_CAMERA_BUDGET,
+                                                          intra_frame_keep_ratio=0.5))
+    strategies = r"eviction_strategy='baseline'; known: \['repr_shift_spatial', 'repr_shift'\]"
+    with pytest.raises(ValueError, match=strategies):
+        upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=LIFTED_CAMERA_BUDGET,
+                                                          eviction_strategy="baseline"))
+    arguments = r"unknown argument\(s\) \['budget'\]; known: \['total_budget', 'camera_budget'"
+    with pytest.raises(TypeError, match=arguments):
+        upstream_cache_config("ovggt", budget=10)
+
+
 def test_infinitevggt_policy_off_is_the_unbounded_reference(tiny_model, infinitevggt, single_thread):
     """The fixture's policy-off run (total_budget 1e9) equals this package's streamvggt preset."""
     _, inputs, expected = infinitevggt
@@ -105,7 +207,8 @@ def test_presets_are_cache_configs_built_from_named_options():
 
 
 def test_unknown_presets_and_arguments_are_refused_with_the_known_ones():
-    with pytest.raises(ValueError, match=r"unknown upstream policy 'infinite'; known: \['infinitevggt', 'streamvggt'"):
+    known = r"unknown upstream policy 'infinite'; known: \['infinitevggt', 'ovggt', 'streamvggt'\]"
+    with pytest.raises(ValueError, match=known):
         upstream_cache_config("infinite")
     with pytest.raises(TypeError, match=r"unknown argument\(s\) \['budget'\]; known: \['total_budget'\]"):
         upstream_cache_config("infinitevggt", budget=100)
