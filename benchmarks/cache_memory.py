@@ -31,6 +31,16 @@ class Setting:
     options: dict
     upstream_mb: float | None  # issue 21's measurement of the upstream code
     static: bool = False
+    #: Options only this checkout knows (the issue-29 presets): not run for ``--compare-src``.
+    new_options: bool = False
+
+
+def preset_options(name: str, **arguments) -> dict:
+    """The cache options of an upstream preset (`upstream_cache_config`), as `new_session` overrides."""
+    from streamcache_vggt import StreamCacheConfig, upstream_cache_config
+
+    values = upstream_cache_config(name, **arguments).to_dict()
+    return {key: value for key, value in values.items() if key in StreamCacheConfig.option_names()}
 
 
 BOUNDED = dict(compressor="hybrid", budget=2720)
@@ -45,6 +55,14 @@ SETTINGS = (
             dict(BOUNDED, budget_allocation="dynamic"), 1.78, static=True),
     Setting("bounded, uniform, static shapes (compile=True)", "tiny", (140, 112), 40,
             dict(BOUNDED, budget_allocation="uniform"), 1.78, static=True),
+    # Issue 29: the presets at the same budget (per-head storage, own buffers; camera caches unbounded as upstream).
+    Setting("infinitevggt preset, total_budget 2,720, eager", "tiny", (140, 112), 40,
+            preset_options("infinitevggt", total_budget=2720), None, new_options=True),
+    Setting("ovggt preset, total_budget 2,720, camera lifted, fixed-interval anchors, eager", "tiny", (140, 112), 40,
+            preset_options("ovggt", total_budget=2720, camera_budget=10**9, history_anchor_strategy="fixed_interval",
+                           anchor_interval=10), None, new_options=True),
+    Setting("window, budget 2,720, uniform, eager", "tiny", (140, 112), 40,
+            dict(compressor="window", budget=2720, budget_allocation="uniform"), None, new_options=True),
 )
 
 
@@ -95,6 +113,8 @@ def main() -> None:
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for setting in rows:
         for name, package in packages:
+            if setting.new_options and package is not streamcache_vggt:
+                continue
             result = measure(package, setting, args.seed)
             mb, stored_mb = result["bytes"] / 1e6, result["stored_kv"] / 1e6
             upstream = setting.upstream_mb

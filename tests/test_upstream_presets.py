@@ -232,3 +232,27 @@ def test_per_head_sessions_are_refused_when_saved(tiny_model, infinitevggt, tmp_
         tiny_model(inputs["images"][:, :1], session=session)
     with pytest.raises(ValueError, match='head_selection="per_head" cannot be saved'):
         session.save(tmp_path / "session.safetensors")
+
+
+def test_softmax_allocation_is_the_upstream_split_and_never_drops_frame_zero(ovggt):
+    from streamcache_vggt.cache_budget import SoftmaxBudgetAllocator
+
+    _, _, expected = ovggt
+    allocator = SoftmaxBudgetAllocator(272, 4)
+    allocator.configure(17, (3, 4))
+    assert allocator.budgets == [68] * 4  # no layer observed yet: the equal split
+    for frame in range(4, 23):  # the upstream last_scores after frame s give the budgets of frame s + 1
+        for layer, score in enumerate(expected["cache.global.last_scores"][frame].tolist()):
+            allocator.observe(layer, score)
+        allocator.reallocate()
+        assert allocator.budgets == expected["cache.global.budget"][frame + 1].tolist(), frame
+        assert max(allocator.budgets) <= allocator.max_layer_budget() and sum(allocator.budgets) <= 272
+    small = SoftmaxBudgetAllocator(68, 4)
+    small.configure(17, (3, 4))
+    for layer, score in enumerate([-1.0, 1.0, 1.0, 1.0]):  # weights e^4 : 1 : 1 : 1, so 68 * 1/(e^4 + 3) < 2
+        small.observe(layer, score)
+    small.reallocate()
+    first = int(torch.softmax(torch.tensor([4.0, 0.0, 0.0, 0.0]), dim=0)[0] * 68)
+    assert small.budgets == [first, 17, 17, 17]  # raised to frame 0 where upstream would crash
+    with pytest.raises(ValueError, match="fewer than the 17 tokens of frame 0; expected budget >= 68"):
+        SoftmaxBudgetAllocator(67, 4).configure(17, (3, 4))

@@ -126,3 +126,15 @@ def test_window_ordering_decides_what_the_new_frame_sees(tiny_model, images, sin
         assert torch.equal(outputs["after_attention"][index], outputs["before_attention"][index])
     after, before = outputs["after_attention"][first_compressed], outputs["before_attention"][first_compressed]
     assert not torch.allclose(after, before)
+
+
+def test_before_attention_streams_one_frame_per_call_and_per_head_storage_is_eager(tiny_model, images):
+    config = StreamCacheConfig(compressor="window", budget=WINDOW_BUDGET, budget_allocation="uniform", anchor_max=0,
+                               compression_order="before_attention")
+    session = tiny_model.new_session(config)
+    with pytest.raises(ValueError, match='compression_order="before_attention" streams one frame per call.* got 2'):
+        tiny_model(images[:, :2], session=session)
+    assert session.cache.frames_seen == 0  # refused before any state changed
+    per_head = tiny_model.new_session(StreamCacheConfig(compressor="evict", head_selection="per_head"))
+    with pytest.raises(ValueError, match='head_selection="per_head" runs with eager storage only'):
+        per_head.cache.enable_static_shapes()
