@@ -132,11 +132,6 @@ class StreamCacheConfig(PreTrainedConfig):
             "camera_cache_mode",
             f"{self.camera_cache_mode!r}; known: {list(CAMERA_CACHE_MODES)}",
         )
-        for name, known in (("compression_order", COMPRESSION_ORDERS), ("head_selection", HEAD_SELECTIONS),
-                            ("protection", PROTECTIONS)):
-            _require(getattr(self, name) in known, name, f"{getattr(self, name)!r}; known: {list(known)}")
-        for name in ("prefix_anchor_interval", "prefix_max_anchors"):
-            _require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected >= 0")
         _require(self.budget > 0, "budget", f"{self.budget}; expected a positive number of tokens")
         _require(
             self.camera_budget is None or self.camera_budget > 0,
@@ -147,12 +142,21 @@ class StreamCacheConfig(PreTrainedConfig):
         _require(self.budget_temperature > 0, "budget_temperature", f"{self.budget_temperature}; expected > 0")
         _require(self.clces_window >= 1, "clces_window", f"{self.clces_window}; expected >= 1")
         _require(self.clces_lambda >= 0, "clces_lambda", f"{self.clces_lambda}; expected >= 0")
-        for name in ("spatial_alpha", "hybrid_beta", "merge_ratio", "anchor_tau", "anchor_eta",
-                     "prefix_anchor_keep_ratio"):
+        for name in ("spatial_alpha", "hybrid_beta", "merge_ratio", "anchor_tau", "anchor_eta"):
             value = getattr(self, name)
             _require(0.0 <= value <= 1.0, name, f"{value}; expected a value in [0, 1]")
         _require(self.anchor_max >= 0, "anchor_max", f"{self.anchor_max}; expected >= 0 (0 disables anchors)")
         _require(self.anchor_min_interval >= 1, "anchor_min_interval", f"{self.anchor_min_interval}; expected >= 1")
+        # -- issue 29: upstream-policy options -------------------------------------------------------------------
+        for name, known in (("compression_order", COMPRESSION_ORDERS), ("head_selection", HEAD_SELECTIONS),
+                            ("protection", PROTECTIONS)):
+            _require(getattr(self, name) in known, name, f"{getattr(self, name)!r}; known: {list(known)}")
+        for name in ("prefix_anchor_interval", "prefix_max_anchors"):
+            value = getattr(self, name)
+            _require(isinstance(value, int) and not isinstance(value, bool) and value >= 0, name,
+                     f"{value!r}; expected an integer >= 0")
+        _require(0.0 <= self.prefix_anchor_keep_ratio <= 1.0, "prefix_anchor_keep_ratio",
+                 f"{self.prefix_anchor_keep_ratio}; expected a value in [0, 1]")
         super().__post_init__(**kwargs)
 
     @classmethod
