@@ -286,6 +286,9 @@ def run(args) -> dict:
                 # `stream(compile=True)` refuses an unbounded cache: it grows, so every step would compile again.
                 skipped.append(f"{mode} / {compressor}: not run ({mode} needs a bounded cache)")
                 continue
+            if mode in ("compiled", "static") and compressor in PRESET_VARIANTS:
+                skipped.append(f"{mode} / {compressor}: not run (per-head selection is eager only)")
+                continue
             if mode == "static" and not native_compile:
                 skipped.append(f"{mode} / {compressor}: not run (this checkout has no static-shape cache)")
                 continue
@@ -294,12 +297,13 @@ def run(args) -> dict:
     if args.compare_src:
         before = import_package_copy(args.compare_src)
         models["before"] = build_model(args.size, device, args.seed, package=before, weights=model.state_dict())
-        variants = [Variant("eager", compressor, "before") for compressor in args.compressors] + variants
+        known_before = [compressor for compressor in args.compressors if compressor in BASE_COMPRESSORS]
+        variants = [Variant("eager", compressor, "before") for compressor in known_before] + variants
     twins: dict[str, object] = {}
     streams = {}
     for variant in variants:
-        options: dict = {"compressor": variant.compressor, "budget": budget}
-        if args.budget_allocation is not None:
+        options: dict = variant_options(variant.compressor, budget)
+        if args.budget_allocation is not None and variant.compressor not in PRESET_VARIANTS:
             options["budget_allocation"] = args.budget_allocation
         target = models[variant.checkout]
         if variant.mode == "compiled":
@@ -463,6 +467,7 @@ def markdown(result: dict) -> str:
         )
     rows = {row["variant"]: row for row in result["summary"]}
     pairs = [(name, name.replace("after: ", "before: ", 1)) for name in rows if name.startswith("after: eager")]
+    pairs = [(after, before) for after, before in pairs if before in rows]  # a preset has no "before" variant
     if pairs:
         lines += [
             "",
@@ -560,6 +565,25 @@ def _resolution(value: str) -> tuple[int, int]:
     return int(parts[0]), int(parts[1])
 
 
+#: The compressors every checkout since issue 14 knows (the ``--compare-src`` variants), and the issue-29 presets run
+#: as variants at the same budget: their upstream arguments, ``total_budget`` being the run's budget.
+BASE_COMPRESSORS = ("none", "evict", "merge", "hybrid")
+PRESET_VARIANTS = {
+    "infinitevggt": {},
+    "ovggt": {"camera_budget": 10**9, "history_anchor_strategy": "fixed_interval", "anchor_interval": 10},
+}
+
+
+def variant_options(compressor: str, budget: int) -> dict:
+    """The `new_session` options of a ``--compressors`` entry: a compressor name, or an upstream preset's options."""
+    if compressor not in PRESET_VARIANTS:
+        return {"compressor": compressor, "budget": budget}
+    from streamcache_vggt import StreamCacheConfig, upstream_cache_config
+
+    config = upstream_cache_config(compressor, total_budget=budget, **PRESET_VARIANTS[compressor])
+    return {key: value for key, value in config.to_dict().items() if key in StreamCacheConfig.option_names()}
+
+
 def _names(allowed: tuple[str, ...]) -> Callable[[str], list[str]]:
     def parse(value: str) -> list[str]:
         names = [name.strip() for name in value.split(",") if name.strip()]
@@ -581,7 +605,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     parser.add_argument("--dtype", choices=tuple(DTYPES), default="float32")
     parser.add_argument("--device", default="auto", help="auto (the accelerator if any, else cpu), cpu, cuda, npu, ...")
-    parser.add_argument("--compressors", type=_names(("none", "evict", "merge", "hybrid")), default=["none", "hybrid"])
+    parser.add_argument("--compressors", type=_names((*BASE_COMPRESSORS, "window", *PRESET_VARIANTS)),
+                        default=["none", "hybrid"])
     parser.add_argument("--budget", type=int, help="cache budget in tokens (default: 8 frames per global layer)")
     parser.add_argument(
         "--budget-allocation", choices=("uniform", "dynamic"), help="split of the budget over the layers (default: "
