@@ -234,7 +234,7 @@ def test_per_head_sessions_are_refused_when_saved(tiny_model, infinitevggt, tmp_
         session.save(tmp_path / "session.safetensors")
 
 
-def test_softmax_allocation_is_the_upstream_split_and_never_drops_frame_zero(ovggt):
+def test_softmax_allocation_is_the_upstream_split(ovggt):
     from streamcache_vggt.cache_budget import SoftmaxBudgetAllocator
 
     _, _, expected = ovggt
@@ -247,12 +247,25 @@ def test_softmax_allocation_is_the_upstream_split_and_never_drops_frame_zero(ovg
         allocator.reallocate()
         assert allocator.budgets == expected["cache.global.budget"][frame + 1].tolist(), frame
         assert max(allocator.budgets) <= allocator.max_layer_budget() and sum(allocator.budgets) <= 272
-    small = SoftmaxBudgetAllocator(68, 4)
-    small.configure(17, (3, 4))
-    for layer, score in enumerate([-1.0, 1.0, 1.0, 1.0]):  # weights e^4 : 1 : 1 : 1, so 68 * 1/(e^4 + 3) < 2
-        small.observe(layer, score)
-    small.reallocate()
-    first = int(torch.softmax(torch.tensor([4.0, 0.0, 0.0, 0.0]), dim=0)[0] * 68)
-    assert small.budgets == [first, 17, 17, 17]  # raised to frame 0 where upstream would crash
-    with pytest.raises(ValueError, match="fewer than the 17 tokens of frame 0; expected budget >= 68"):
-        SoftmaxBudgetAllocator(67, 4).configure(17, (3, 4))
+    extreme = SoftmaxBudgetAllocator(68, 4)
+    extreme.configure(17, (3, 4))
+    for layer, score in enumerate([-1.0, 1.0, 1.0, 1.0]):  # weights e^4 : 1 : 1 : 1, the largest share there is
+        extreme.observe(layer, score)
+    extreme.reallocate()
+    shares = torch.softmax(torch.tensor([4.0, 0.0, 0.0, 0.0]), dim=0) * 68
+    assert extreme.budgets == shares.int().tolist() == [64, 1, 1, 1]
+    assert extreme.max_layer_budget() >= 64
+
+
+def test_a_budget_below_the_protected_tokens_keeps_them_only(tiny_model, infinitevggt, single_thread):
+    """Where InfiniteVGGT's code crashes (a layer budget below frame 0: a negative top-k), every layer keeps
+    frame 0 and the new frame attends to it alone."""
+    _, inputs, _ = infinitevggt
+    session = tiny_model.new_session(upstream_cache_config("infinitevggt", total_budget=40))  # 10 per layer
+    with torch.no_grad():
+        for index in range(3):
+            tiny_model(inputs["images"][:, index : index + 1], session=session)
+            assert session.cache.budgets.budgets == [10] * 4
+            assert session.cache.stored_tokens() == [17] * 4
+            for layer in range(4):
+                assert session.cache.token_identities(layer)[0].tolist() == [list(range(17))] * 2

@@ -256,12 +256,13 @@ class SoftmaxBudgetAllocator(BudgetAllocator):
 
     ``s_l`` is layer ``l``'s score at its last compression (0 before its first: an equal split), and the budgets
     are computed in float32 and truncated toward zero, as the upstream ``_calculate_dynamic_budgets`` does (so they
-    sum to at most ``B``). Where the upstream codes crash — a layer's budget below the protected first frame (a
-    negative split size) — a layer's budget is raised to the first frame's ``P`` tokens: it then keeps frame 0 and
-    evicts every other token.
+    sum to at most ``B``). A budget may fall below what a layer protects; the layer then keeps its protected tokens
+    only (`cache_selection.compress_without_ffn_scores`) — where the InfiniteVGGT code crashes (a negative top-k) and
+    OVGGT's keeps its prefix.
 
-    The scores are similarities in ``[-1, 1]`` (`score_key_diversity`), so ``(1 - s_l) / T`` lies in ``[0, 2 / T]``
-    and no layer gets more than ``B / (1 + (L - 1) exp(-2 / T))``, which sizes the buffers.
+    The scores are similarities or scores in ``[-1, 1]`` (`score_key_diversity`, `score_repr_shift`), so
+    ``(1 - s_l) / T`` lies in ``[0, 2 / T]`` and no layer gets more than ``B / (1 + (L - 1) exp(-2 / T))``, which
+    sizes the buffers.
     """
 
     def __init__(self, budget: int, num_layers: int, anchor_max: int = 3, anchor_eta: float = 0.05,
@@ -275,14 +276,8 @@ class SoftmaxBudgetAllocator(BudgetAllocator):
                    temperature=cache_config.budget_temperature)
 
     def configure(self, tokens_per_frame: int, grid_size: tuple[int, int]) -> None:
-        """The floor is the first frame; the equal first split must hold it."""
-        if self.budget // self.num_layers < tokens_per_frame:
-            raise ValueError(
-                f"cache budget {self.budget} is too small for this stream: the first split gives every one of the "
-                f"{self.num_layers} global layers {self.budget // self.num_layers} tokens, fewer than the "
-                f"{tokens_per_frame} tokens of frame 0; expected budget >= {self.num_layers * tokens_per_frame}"
-            )
-        self.floor = tokens_per_frame
+        """No floor to check: any budget runs (a layer below its protected tokens keeps those only)."""
+        self.floor = 0
         self.reallocate()
 
     def split(self, floor: int) -> list[int]:
@@ -290,12 +285,11 @@ class SoftmaxBudgetAllocator(BudgetAllocator):
         if self._scores is not None and self._observed is not None:
             scores = torch.where(self._observed.cpu(), self._scores.cpu().float(), scores)
         proportions = torch.softmax((1.0 - scores) / self.temperature, dim=0)
-        budgets = (proportions * self.budget).int().tolist()
-        return [max(budget, floor) for budget in budgets]
+        return (proportions * self.budget).int().tolist()
 
     def max_layer_budget(self) -> int:
         share = 1.0 / (1.0 + (self.num_layers - 1) * math.exp(-2.0 / self.temperature))
-        return max(math.floor(self.budget * share) + 1, self._configured_floor())  # +1: float32 rounding
+        return math.floor(self.budget * share) + 1  # +1: float32 rounding at the boundary
 
 
 __all__ = [
