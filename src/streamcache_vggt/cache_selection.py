@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from .cache_layer_growing import GrowingLayer
 from .cache_layer_per_head import PerHeadLayer
 
 if TYPE_CHECKING:
@@ -43,6 +44,22 @@ def check_selection_options(
             raise ValueError('head_selection="per_head" runs with eager storage only; expected static_shapes=False')
 
 
+def own_buffer_layers(
+    config: StreamCacheConfig, reservations: list[int], min_budget: int, tokens_per_frame: int
+) -> list[StreamCacheLayer] | None:
+    """The eager bounded layers of a policy that cannot use the shared pool, `None` for the others.
+
+    Per-head selection needs per-head identities (`PerHeadLayer`; only such a policy pays for them: shared selection
+    keeps the pool). Compressing before attention needs the survivors where the block reads them, the filled
+    prefix of own buffers (`GrowingLayer` keeps them at the front; a pooled layer keeps them at the end).
+    """
+    if config.head_selection == "per_head":
+        return [PerHeadLayer(capacity, min_budget, tokens_per_frame) for capacity in reservations]
+    if config.compression_order == "before_attention":
+        return [GrowingLayer(capacity, min_budget) for capacity in reservations]
+    return None
+
+
 def prefix_length(config: StreamCacheConfig, frame_index: int, tokens_per_frame: int) -> int | None:
     """With ``protection="prefix"``, the protected prefix for stream frame ``frame_index``: frame 0's ``P`` tokens
     plus ``int(n * P * prefix_anchor_keep_ratio)`` for the ``n`` history anchors registered so far (one every
@@ -54,16 +71,26 @@ def prefix_length(config: StreamCacheConfig, frame_index: int, tokens_per_frame:
     return tokens_per_frame + int(anchors * tokens_per_frame * config.prefix_anchor_keep_ratio)
 
 
+def check_frames_per_step(config: StreamCacheConfig, frames: int) -> None:
+    """Compressing before attention streams one frame per call: its compacted cache keeps no frame-causal order
+    among a step's frames."""
+    if config.compression_order == "before_attention" and frames != 1:
+        raise ValueError(
+            'compression_order="before_attention" streams one frame per call (its compressed cache has no '
+            f"frame-causal order among a step's frames), got {frames}"
+        )
+
+
 def compress_without_ffn_scores(
     layer: StreamCacheLayer,
     compressor: Compressor,
     ranker: TokenRanker,
     budget: int | torch.Tensor,
-    per_head: bool,
     prefix: int | None = None,
     new_scores: torch.Tensor | None = None,
 ) -> tuple[TriageResult | None, torch.Tensor | None]:
-    """Bring ``layer`` back to ``budget``, ranked by its keys or by the compressor itself, per head if ``per_head``.
+    """Bring ``layer`` back to ``budget``, ranked by its keys or by the compressor itself; per head where the layer
+    keeps per-head sets (`PerHeadLayer`, built only for ``head_selection="per_head"``).
 
     ``prefix`` (``protection="prefix"``) protects the first slots in cache order instead of the flagged tokens; a
     budget at or below the protected count keeps the protected tokens only. ``new_scores [B, extent]`` are the
@@ -84,7 +111,7 @@ def compress_without_ffn_scores(
         only_protected = torch.where(protected, float("inf"), 0.0)
         return compressor.compress(layer, only_protected, protected_count), None
     is_new = layer.new_slots().expand_as(protected) if new_scores is not None else None
-    ranking, layer_score = ranker.rank_keys(keys, protected, per_head, new_scores, is_new)
+    ranking, layer_score = ranker.rank_keys(keys, protected, isinstance(layer, PerHeadLayer), new_scores, is_new)
     if ranking.dim() == 3:
         if not isinstance(layer, PerHeadLayer) or not isinstance(budget, int):
             raise RuntimeError("per-head selection needs eager per-head storage (StreamVGGTCache builds it)")
@@ -113,4 +140,11 @@ def token_identities(
     return identities.unsqueeze(1).expand(-1, keys.shape[1], -1).clone()
 
 
-__all__ = ["check_selection_options", "compress_without_ffn_scores", "prefix_length", "token_identities"]
+__all__ = [
+    "check_frames_per_step",
+    "check_selection_options",
+    "compress_without_ffn_scores",
+    "own_buffer_layers",
+    "prefix_length",
+    "token_identities",
+]

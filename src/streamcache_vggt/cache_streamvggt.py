@@ -25,13 +25,19 @@ from transformers.cache_utils import Cache
 from .cache_budget import BUDGET_ALLOCATORS, BudgetAllocator
 from .cache_camera import StreamCameraCache
 from .cache_layer_growing import GrowingLayer
-from .cache_layer_per_head import PerHeadLayer
 from .cache_layer_pooled import PooledLayer
 from .cache_layer_static import StaticWindowLayer
 from .cache_layers import StreamCacheLayer
 from .cache_policies import COMPRESSORS, check_policy_names
 from .cache_pool import SharedKVPool
-from .cache_selection import check_selection_options, compress_without_ffn_scores, prefix_length, token_identities
+from .cache_selection import (
+    check_frames_per_step,
+    check_selection_options,
+    compress_without_ffn_scores,
+    own_buffer_layers,
+    prefix_length,
+    token_identities,
+)
 from .cache_sizing import reservation
 from .cache_statistics import LayerStats, StepStatistics
 from .cache_token_meta import TokenMeta
@@ -81,6 +87,7 @@ class StreamVGGTCache(Cache):
             self.cache_config.budget_allocation, self.cache_config, config.depth
         )
         check_selection_options(self.cache_config, self.compressor, self.ranker, static_shapes)
+        self.compresses_before_attention = self.cache_config.compression_order == "before_attention"
         self.static_shapes = static_shapes
         #: The global layers' shared storage (eager bounded caches, from the first frame on).
         self.pool: SharedKVPool | None = None
@@ -99,19 +106,10 @@ class StreamVGGTCache(Cache):
         self._step_meta: TokenMeta | None = None
         self._step_budgets: list[int] | torch.Tensor | None = None
         self._step_tokens = 0
-        #: The previous global layer's smoothed FFN scores of this step (``repr_shift``), and the protected prefix.
         self._previous_layer_scores: torch.Tensor | None = None
         self._prefix_length: int | None = None
         #: What the last step did (`last_stats`, the triage map of `triage_layer`): `cache_statistics.py`.
         self.statistics = StepStatistics()
-
-    @property
-    def per_head(self) -> bool:
-        return self.cache_config.head_selection == "per_head"
-
-    @property
-    def compresses_before_attention(self) -> bool:
-        return self.cache_config.compression_order == "before_attention"
 
     def enable_static_shapes(self) -> None:
         """Switch to static shapes (`torch.compile`); a cache that already holds frames keeps its tokens and
@@ -157,11 +155,7 @@ class StreamVGGTCache(Cache):
             raise ValueError(
                 f'camera_cache_mode="reference" streams one frame per call (as upstream StreamVGGT), got {frames}'
             )
-        if self.compresses_before_attention and frames != 1:
-            raise ValueError(
-                f'compression_order="before_attention" streams one frame per call (its compressed cache has no '
-                f"frame-causal order among a step's frames), got {frames}"
-            )
+        check_frames_per_step(self.cache_config, frames)
         if self.frames_seen == 0 and self.compressor.bounded:
             patch = self.config.patch_size
             grid = (height // patch, width // patch)
@@ -256,14 +250,10 @@ class StreamVGGTCache(Cache):
             self.pool = None
             self.layers[:] = [StaticWindowLayer(capacity, min_budget) for capacity in reservations]
             return
-        if self.per_head:  # only a per-head policy pays for per-head identities (shared selection keeps the pool)
+        own = own_buffer_layers(self.cache_config, reservations, min_budget, self.tokens_per_frame or 1)
+        if own is not None:  # a per-head or compress-before-attention policy: no pool
             self.pool = None
-            per_frame = self.tokens_per_frame or 1
-            self.layers[:] = [PerHeadLayer(capacity, min_budget, per_frame) for capacity in reservations]
-            return
-        if self.compresses_before_attention:  # the block attends to the filled prefix own buffers keep after compaction
-            self.pool = None
-            self.layers[:] = [GrowingLayer(capacity, min_budget) for capacity in reservations]
+            self.layers[:] = own
             return
         pool = self.pool = SharedKVPool(len(self.layers))
         members = range(len(self.layers)) if pool_members is None else pool_members
@@ -306,7 +296,7 @@ class StreamVGGTCache(Cache):
     def _compress_without_ffn_scores(self, layer_idx: int, layer: StreamCacheLayer, budget: int | torch.Tensor) -> None:
         new_scores = self._previous_layer_scores
         result, budget_score = compress_without_ffn_scores(
-            layer, self.compressor, self.ranker, budget, self.per_head, self._prefix_length,
+            layer, self.compressor, self.ranker, budget, self._prefix_length,
             None if new_scores is None else layer.place_new(new_scores),
         )
         if budget_score is not None:
