@@ -250,10 +250,53 @@ class DynamicBudgetAllocator(BudgetAllocator):
         return floor + math.floor(spare * share) + 1  # +1: float rounding of the softmax at the boundary
 
 
+@BUDGET_ALLOCATORS.register("softmax")
+class SoftmaxBudgetAllocator(BudgetAllocator):
+    """``B_l = int(B * softmax_l((1 - s_l) / T))`` with no floor (the OVGGT and InfiniteVGGT codes).
+
+    ``s_l`` is layer ``l``'s score at its last compression (0 before its first: an equal split), and the budgets
+    are computed in float32 and truncated toward zero, as the upstream ``_calculate_dynamic_budgets`` does (so they
+    sum to at most ``B``). A budget may fall below what a layer protects; the layer then keeps its protected tokens
+    only (`cache_selection.compress_without_ffn_scores`) — where the InfiniteVGGT code crashes (a negative top-k) and
+    OVGGT's keeps its prefix.
+
+    The scores are similarities or scores in ``[-1, 1]`` (`score_key_diversity`, `score_repr_shift`), so
+    ``(1 - s_l) / T`` lies in ``[0, 2 / T]`` and no layer gets more than ``B / (1 + (L - 1) exp(-2 / T))``, which
+    sizes the buffers.
+    """
+
+    def __init__(self, budget: int, num_layers: int, anchor_max: int = 3, anchor_eta: float = 0.05,
+                 temperature: float = 0.5):
+        super().__init__(budget, num_layers, anchor_max, anchor_eta)
+        self.temperature = temperature
+
+    @classmethod
+    def from_cache_config(cls, cache_config: StreamCacheConfig, num_layers: int) -> "SoftmaxBudgetAllocator":
+        return cls(cache_config.budget, num_layers, cache_config.anchor_max, cache_config.anchor_eta,
+                   temperature=cache_config.budget_temperature)
+
+    def configure(self, tokens_per_frame: int, grid_size: tuple[int, int]) -> None:
+        """No floor to check: any budget runs (a layer below its protected tokens keeps those only)."""
+        self.floor = 0
+        self.reallocate()
+
+    def split(self, floor: int) -> list[int]:
+        scores = torch.zeros(self.num_layers, dtype=torch.float32)
+        if self._scores is not None and self._observed is not None:
+            scores = torch.where(self._observed.cpu(), self._scores.cpu().float(), scores)
+        proportions = torch.softmax((1.0 - scores) / self.temperature, dim=0)
+        return (proportions * self.budget).int().tolist()
+
+    def max_layer_budget(self) -> int:
+        share = 1.0 / (1.0 + (self.num_layers - 1) * math.exp(-2.0 / self.temperature))
+        return math.floor(self.budget * share) + 1  # +1: float32 rounding at the boundary
+
+
 __all__ = [
     "BUDGET_ALLOCATORS",
     "BudgetAllocator",
     "DynamicBudgetAllocator",
+    "SoftmaxBudgetAllocator",
     "UniformBudgetAllocator",
     "anchor_share",
 ]

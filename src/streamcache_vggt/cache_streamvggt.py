@@ -30,6 +30,14 @@ from .cache_layer_static import StaticWindowLayer
 from .cache_layers import StreamCacheLayer
 from .cache_policies import COMPRESSORS, check_policy_names
 from .cache_pool import SharedKVPool
+from .cache_selection import (
+    check_frames_per_step,
+    check_selection_options,
+    compress_without_ffn_scores,
+    own_buffer_layers,
+    prefix_length,
+    token_identities,
+)
 from .cache_sizing import reservation
 from .cache_statistics import LayerStats, StepStatistics
 from .cache_token_meta import TokenMeta
@@ -78,6 +86,8 @@ class StreamVGGTCache(Cache):
         self.budgets: BudgetAllocator = BUDGET_ALLOCATORS.from_cache_config(
             self.cache_config.budget_allocation, self.cache_config, config.depth
         )
+        check_selection_options(self.cache_config, self.compressor, self.ranker, static_shapes)
+        self.compresses_before_attention = self.cache_config.compression_order == "before_attention"
         self.static_shapes = static_shapes
         #: The global layers' shared storage (eager bounded caches, from the first frame on).
         self.pool: SharedKVPool | None = None
@@ -96,12 +106,15 @@ class StreamVGGTCache(Cache):
         self._step_meta: TokenMeta | None = None
         self._step_budgets: list[int] | torch.Tensor | None = None
         self._step_tokens = 0
+        self._previous_layer_scores: torch.Tensor | None = None
+        self._prefix_length: int | None = None
         #: What the last step did (`last_stats`, the triage map of `triage_layer`): `cache_statistics.py`.
         self.statistics = StepStatistics()
 
     def enable_static_shapes(self) -> None:
         """Switch to static shapes (`torch.compile`); a cache that already holds frames keeps its tokens and
         capacities (its stored counts move to the device)."""
+        check_selection_options(self.cache_config, self.compressor, self.ranker, static_shapes=True)
         self.static_shapes = True
         for index, layer in enumerate(self.layers):
             if layer.bounded and not isinstance(layer, StaticWindowLayer):
@@ -117,7 +130,11 @@ class StreamVGGTCache(Cache):
     @property
     def needs_scores(self) -> bool:
         """Whether the global blocks must hand their FFN scores to `compress` (``none`` computes no scores)."""
-        return self.compressor.bounded
+        if not self.compressor.bounded:
+            return False
+        if self.ranker.reads_previous_layer_scores:
+            return True  # the next layer ranks its new tokens by this layer's FFN scores
+        return not self.compresses_before_attention and not self.ranker.ranks_by_keys
 
     # -- the step protocol used by the model ----------------------------------------------------------------------
 
@@ -138,6 +155,7 @@ class StreamVGGTCache(Cache):
             raise ValueError(
                 f'camera_cache_mode="reference" streams one frame per call (as upstream StreamVGGT), got {frames}'
             )
+        check_frames_per_step(self.cache_config, frames)
         if self.frames_seen == 0 and self.compressor.bounded:
             patch = self.config.patch_size
             grid = (height // patch, width // patch)
@@ -171,6 +189,9 @@ class StreamVGGTCache(Cache):
             raise RuntimeError("StreamVGGTCache.begin_step called before check_step (the model calls both)")
         tokens_per_frame = patch_start_idx + grid_height * grid_width
         self._step_tokens = num_frames * tokens_per_frame
+        self.tokens_per_frame = tokens_per_frame  # before the storage is built: per-head layers write identities
+        self._previous_layer_scores = None
+        self._prefix_length = prefix_length(self.cache_config, self.frames_seen, tokens_per_frame)
         if self.compressor.bounded:
             if self.frames_seen == 0:
                 self._build_bounded_storage(self._step_tokens, num_frames)
@@ -229,6 +250,11 @@ class StreamVGGTCache(Cache):
             self.pool = None
             self.layers[:] = [StaticWindowLayer(capacity, min_budget) for capacity in reservations]
             return
+        own = own_buffer_layers(self.cache_config, reservations, min_budget, self.tokens_per_frame or 1)
+        if own is not None:  # a per-head or compress-before-attention policy: no pool
+            self.pool = None
+            self.layers[:] = own
+            return
         pool = self.pool = SharedKVPool(len(self.layers))
         members = range(len(self.layers)) if pool_members is None else pool_members
         self.layers[:] = [
@@ -259,7 +285,28 @@ class StreamVGGTCache(Cache):
         layer = self.layers[layer_idx]
         if layer.pool is not None and not layer.is_initialized and not layer.pool.accepts(key_states):
             layer = self._leave_pool(layer_idx)
-        return layer.update(key_states, value_states, token_meta=meta, num_frames=self._step_frames)
+        keys, values = layer.update(key_states, value_states, token_meta=meta, num_frames=self._step_frames)
+        if self.compresses_before_attention and self._step_budgets is not None:
+            # As the OVGGT and InfiniteVGGT codes: compress with the new frame's keys in, then attend to what is left.
+            self._compress_without_ffn_scores(layer_idx, layer, self._step_budgets[layer_idx])
+            length = layer.length
+            return layer.keys[:, :, :length], layer.values[:, :, :length]
+        return keys, values
+
+    def _compress_without_ffn_scores(self, layer_idx: int, layer: StreamCacheLayer, budget: int | torch.Tensor) -> None:
+        new_scores = self._previous_layer_scores
+        result, budget_score = compress_without_ffn_scores(
+            layer, self.compressor, self.ranker, budget, self._prefix_length,
+            None if new_scores is None else layer.place_new(new_scores),
+        )
+        if budget_score is not None:
+            self.budgets.observe(layer_idx, budget_score)
+        self._record_step(layer_idx, layer, result, budget, float("nan") if budget_score is None else budget_score)
+
+    def token_identities(self, layer_idx: int) -> torch.Tensor:
+        """``[B, heads, N]`` int64 ``frame * tokens_per_frame + token`` of every token global layer ``layer_idx``
+        stores, in cache order (`docs/cache.md`, "Token identities"); all heads alike with shared selection."""
+        return token_identities(self.layers[layer_idx], self.tokens_per_frame, self.num_streams, self.config.num_heads)
 
     def attention_mask(self, layer_idx: int) -> torch.Tensor | None:
         """The mask (True = attend) of the last `update` of layer ``layer_idx`` over what it returned, or `None`."""
@@ -280,6 +327,15 @@ class StreamVGGTCache(Cache):
         """
         layer = self.layers[layer_idx]
         budget = self.layer_budget(layer_idx) if self.compressor.bounded else None
+        if budget is not None and self.compresses_before_attention:
+            layer.finish_step()  # compressed in `update`, before the block attended
+            if raw_scores is not None and self.ranker.reads_previous_layer_scores:
+                self._previous_layer_scores = self.ranker.new_token_scores(layer_idx, raw_scores)  # the next layer's
+            return
+        if budget is not None and (self.ranker.ranks_by_keys or self.compressor.ranks_itself):
+            self._compress_without_ffn_scores(layer_idx, layer, budget)
+            layer.finish_step()
+            return
         if raw_scores is None or budget is None:
             layer.finish_step()
             self._record_step(layer_idx, layer, None, None, float("nan"))

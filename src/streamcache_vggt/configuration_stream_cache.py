@@ -19,6 +19,10 @@ DEFAULT_CAMERA_FRAMES = 256
 
 # How the camera head's caches are laid out (a closed set, unlike the registered cache policies): `cache_camera.py`.
 CAMERA_CACHE_MODES = ("exact", "reference")
+#: When a global layer compresses, whether its heads share one selection, what it protects (issue 29 options).
+COMPRESSION_ORDERS = ("after_attention", "before_attention")
+HEAD_SELECTIONS = ("shared", "per_head")
+PROTECTIONS = ("tokens", "prefix")
 
 
 def require(condition: bool, field: str, message: str) -> None:
@@ -81,6 +85,24 @@ class StreamCacheConfig(PreTrainedConfig):
     camera_cache_mode (`str`, defaults to `"exact"`): `"exact"` (one camera cache per refinement iteration,
         streaming equals the batch causal forward) or `"reference"` (upstream StreamVGGT behaviour: one cache per
         trunk block shared by all iterations, to reproduce published numbers).
+
+    Upstream-policy options (issue 29; `docs/cache.md`, "Published policies"), usable with any policy:
+
+    compression_order (`str`, defaults to `"after_attention"`): when a global layer is brought back to its budget:
+        `"after_attention"` (the new frame attends to everything, then the layer compresses, ranked by the block's
+        own FFN scores) or `"before_attention"` (as the OVGGT and InfiniteVGGT codes: the new frame's keys are
+        appended, the layer compresses, then the frame attends to what is left; one frame per step).
+    head_selection (`str`, defaults to `"shared"`): `"shared"` (one kept set for all heads of a layer) or
+        `"per_head"` (each head keeps its own tokens, ranked by its own keys; the `"evict"` and `"window"`
+        compressors, eager storage).
+    protection (`str`, defaults to `"tokens"`): what a layer never evicts: `"tokens"` (the tokens flagged protected:
+        frame 0 and the dynamic anchors' tokens) or `"prefix"` (OVGGT: the first `P + int(n * P *
+        prefix_anchor_keep_ratio)` slots in cache order, `n` the fixed-interval history anchors registered so far).
+    prefix_anchor_interval (`int`, defaults to 0): with `"prefix"` protection, a history anchor registers every
+        this many frames (0: none, the prefix is frame 0).
+    prefix_max_anchors (`int`, defaults to 3): the most history anchors the prefix counts.
+    prefix_anchor_keep_ratio (`float`, defaults to 0.05): the share of a frame's tokens each history anchor adds to
+        the prefix.
     """
 
     model_type = "streamvggt_cache"
@@ -104,6 +126,14 @@ class StreamCacheConfig(PreTrainedConfig):
     camera_budget: int | None = 384
     track_window: int = 16
     camera_cache_mode: str = "exact"
+    # -- issue 29: upstream-policy options (kept together: see docs/cache.md, "Published policies") -------------
+    compression_order: str = "after_attention"
+    head_selection: str = "shared"
+    protection: str = "tokens"
+    prefix_anchor_interval: int = 0
+    prefix_max_anchors: int = 3
+    prefix_anchor_keep_ratio: float = 0.05
+    # -- end of the issue 29 options ---------------------------------------------------------------------------
 
     def __post_init__(self, **kwargs):
         # Policy names are checked by their registries when a cache is built (see the module docstring).
@@ -135,6 +165,15 @@ class StreamCacheConfig(PreTrainedConfig):
             require(0.0 <= value <= 1.0, name, f"{value}; expected a value in [0, 1]")
         require(self.anchor_max >= 0, "anchor_max", f"{self.anchor_max}; expected >= 0 (0 disables anchors)")
         require(self.anchor_min_interval >= 1, "anchor_min_interval", f"{self.anchor_min_interval}; expected >= 1")
+        # -- issue 29: upstream-policy options -------------------------------------------------------------------
+        for name, known in (("compression_order", COMPRESSION_ORDERS), ("head_selection", HEAD_SELECTIONS),
+                            ("protection", PROTECTIONS)):
+            require(getattr(self, name) in known, name, f"{getattr(self, name)!r}; known: {list(known)}")
+        for name in ("prefix_anchor_interval", "prefix_max_anchors"):
+            whole_number(self, name)
+            require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected an integer >= 0")
+        require(0.0 <= self.prefix_anchor_keep_ratio <= 1.0, "prefix_anchor_keep_ratio",
+                f"{self.prefix_anchor_keep_ratio}; expected a value in [0, 1]")
         super().__post_init__(**kwargs)
 
     @classmethod
