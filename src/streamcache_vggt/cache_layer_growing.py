@@ -55,26 +55,7 @@ class GrowingLayer(StreamCacheLayer):
             return None
         return self._step_limit if self._step_limit is not None else self.reserve_tokens
 
-    def memory_bytes(self) -> int:
-        if not self.is_initialized:
-            return 0
-        return (
-            self.keys.numel() * self.keys.element_size()
-            + self.values.numel() * self.values.element_size()
-            + self.meta.nbytes()
-        )
-
-    # -- allocation -------------------------------------------------------------------------------------------------
-
-    def allocate(
-        self, batch: int, heads: int, head_dim: int, capacity: int, like: torch.Tensor, dtype: torch.dtype | None = None
-    ) -> None:
-        """Zero-filled buffers of ``capacity`` slots on the device of ``like``, in ``dtype`` (default ``like``'s)."""
-        self.device, self.dtype = like.device, dtype if dtype is not None else like.dtype
-        self.keys = torch.zeros(batch, heads, capacity, head_dim, dtype=self.dtype, device=like.device)
-        self.values = torch.zeros(batch, heads, capacity, head_dim, dtype=self.dtype, device=like.device)
-        self.meta = TokenMeta.empty(batch, capacity, like.device)
-        self.is_initialized = True
+    # -- allocation (the buffers are made by `StreamCacheLayer.allocate`) -----------------------------------------
 
     def ensure_capacity(self, needed: int, step: int | None = None) -> None:
         """Grow the buffers so that they hold ``needed`` slots: to `grown_capacity`, capped at the limit."""

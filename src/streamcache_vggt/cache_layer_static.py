@@ -39,25 +39,12 @@ class StaticWindowLayer(StreamCacheLayer):
     def extent(self) -> int:
         return self.capacity
 
-    def memory_bytes(self) -> int:
-        if not self.is_initialized:
-            return 0
-        return (
-            self.keys.numel() * self.keys.element_size()
-            + self.values.numel() * self.values.element_size()
-            + self.meta.nbytes()
-        )
-
     def allocate(
         self, batch: int, heads: int, head_dim: int, capacity: int, like: torch.Tensor, dtype: torch.dtype | None = None
     ) -> None:
         """The zero-filled window of ``capacity`` slots on the device of ``like`` (nothing stored yet)."""
-        self.device, self.dtype = like.device, dtype if dtype is not None else like.dtype
-        self.keys = torch.zeros(batch, heads, capacity, head_dim, dtype=self.dtype, device=like.device)
-        self.values = torch.zeros(batch, heads, capacity, head_dim, dtype=self.dtype, device=like.device)
-        self.meta = TokenMeta.empty(batch, capacity, like.device)
+        super().allocate(batch, heads, head_dim, capacity, like, dtype)
         self.count = torch.zeros((), dtype=torch.long, device=like.device)
-        self.is_initialized = True
 
     def load_tokens(self, keys: torch.Tensor, values: torch.Tensor, meta: TokenMeta, capacity: int) -> None:
         """Hold exactly these stored tokens in a window of ``capacity`` slots (at least the reservation): a restored

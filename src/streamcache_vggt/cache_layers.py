@@ -134,7 +134,24 @@ class StreamCacheLayer(DynamicLayer):
         raise NotImplementedError
 
     def memory_bytes(self) -> int:
-        raise NotImplementedError
+        """Bytes the layer's own buffers hold (allocated capacity, not only the filled part)."""
+        if not self.is_initialized:
+            return 0
+        return (
+            self.keys.numel() * self.keys.element_size()
+            + self.values.numel() * self.values.element_size()
+            + self.meta.nbytes()
+        )
+
+    def allocate(
+        self, batch: int, heads: int, head_dim: int, capacity: int, like: torch.Tensor, dtype: torch.dtype | None = None
+    ) -> None:
+        """Zero-filled own buffers of ``capacity`` slots on ``like``'s device, in ``dtype`` (default: ``like``'s)."""
+        self.device, self.dtype = like.device, dtype if dtype is not None else like.dtype
+        self.keys = torch.zeros(batch, heads, capacity, head_dim, dtype=self.dtype, device=like.device)
+        self.values = torch.zeros(batch, heads, capacity, head_dim, dtype=self.dtype, device=like.device)
+        self.meta = TokenMeta.empty(batch, capacity, like.device)
+        self.is_initialized = True
 
     def bytes_per_slot(self) -> int:
         """Bytes one slot of one stream holds: its key and value (all heads) plus its metadata."""
