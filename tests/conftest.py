@@ -147,3 +147,12 @@ def load_tiny_model(config: StreamVGGTConfig, weights: dict[str, torch.Tensor]) 
 def tiny_model(tiny_config, fixture_weights) -> StreamVGGTModel:
     """The fixture model (official-layout weights, fp32, eval mode). Do not mutate it in tests."""
     return load_tiny_model(tiny_config, fixture_weights)
+
+
+@pytest.fixture(scope="module")
+def model_dir(tiny_model, tmp_path_factory) -> Path:
+    """The fixture model saved as a model folder (what `--model` takes); a module may override it (the app's tests
+    save a model with a fixed field of view)."""
+    path = tmp_path_factory.mktemp("model")
+    tiny_model.save_pretrained(path)
+    return path

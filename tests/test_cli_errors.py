@@ -52,13 +52,6 @@ def tiny_config_file(tiny_config, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def model_dir(tiny_model, tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("model")
-    tiny_model.save_pretrained(path)
-    return path
-
-
-@pytest.fixture(scope="module")
 def frames(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("frames")
     rows, columns = np.mgrid[0:HEIGHT, 0:WIDTH]

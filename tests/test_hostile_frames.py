@@ -51,13 +51,6 @@ def write_black_video(path: Path, size: tuple[int, int], frames: int, container:
 
 
 @pytest.fixture(scope="module")
-def model_dir(tiny_model, tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("model")
-    tiny_model.save_pretrained(path)
-    return path
-
-
-@pytest.fixture(scope="module")
 def huge_stream(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("huge") / "bomb.ts"
     write_black_video(path, HUGE, HUGE_FRAMES, container="mpegts")

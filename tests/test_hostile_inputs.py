@@ -23,13 +23,6 @@ OPTIONS = ["--compressor", "none", "--no-progress", "--export", "poses"]
 
 
 @pytest.fixture(scope="module")
-def model_dir(tiny_model, tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("model")
-    tiny_model.save_pretrained(path)
-    return path
-
-
-@pytest.fixture(scope="module")
 def frames(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("frames")
     rows, columns = np.mgrid[0:48, 0:64]

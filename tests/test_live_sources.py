@@ -46,13 +46,6 @@ def frames():
     return make_sequence(num_frames=NUM_FRAMES, height=48, width=64, seed=3).images
 
 
-@pytest.fixture(scope="module")
-def model_dir(tiny_model, tmp_path_factory):
-    path = tmp_path_factory.mktemp("model")
-    tiny_model.save_pretrained(path)
-    return path
-
-
 def _free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as sock:
         sock.bind(("127.0.0.1", 0))

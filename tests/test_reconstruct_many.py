@@ -38,13 +38,6 @@ def write_video(path, seed: int) -> None:
 
 
 @pytest.fixture(scope="module")
-def model_dir(tiny_model, tmp_path_factory):
-    path = tmp_path_factory.mktemp("model")
-    tiny_model.save_pretrained(path)
-    return path
-
-
-@pytest.fixture(scope="module")
 def videos(tmp_path_factory):
     """Three rendered videos and one that is not a video at all (``broken.mp4``), in one folder."""
     folder = tmp_path_factory.mktemp("videos")
