@@ -51,8 +51,16 @@ ScorerT = TypeVar("ScorerT", bound="TokenScorer")
 class TokenScorer:
     """Interface: ``enhance(raw [B, S, P], context) -> [B, S, P]``, higher = keep.
 
-    A scorer with parameters overrides `from_cache_config` to read them from the `StreamCacheConfig`.
+    A scorer with parameters overrides `from_cache_config` to read them from the `StreamCacheConfig`. A scorer that
+    ranks a layer's slots from its stored keys (`key_diversity`, `repr_shift`) sets `ranks_by_keys` and implements
+    `rank_keys`; one that also reads the previous layer's FFN scores of the new tokens sets
+    `reads_previous_layer_scores`.
     """
+
+    #: Whether the ranking comes from the stored keys (`rank_keys`), not from this layer's FFN scores.
+    ranks_by_keys: bool = False
+    #: Whether `rank_keys` takes the previous layer's scores of the new tokens (``new_scores``, ``is_new``).
+    reads_previous_layer_scores: bool = False
 
     @classmethod
     def from_cache_config(cls: type[ScorerT], cache_config: StreamCacheConfig) -> ScorerT:
@@ -61,6 +69,18 @@ class TokenScorer:
 
     def enhance(self, raw_scores: torch.Tensor, context: ScoringContext) -> torch.Tensor:
         raise NotImplementedError
+
+    def rank_keys(
+        self,
+        keys: torch.Tensor,
+        protected: torch.Tensor,
+        per_head: bool,
+        new_scores: torch.Tensor | None = None,
+        is_new: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(ranking, layer_score)`` of a layer's slots from its keys ``[B, H, T, D]`` (scorers that set
+        `ranks_by_keys`): the ranking ``[B, H, T]`` per head, else ``[B, T]``, protected slots at ``+inf``."""
+        raise RuntimeError(f"scorer {type(self).__name__} does not rank by keys")
 
 
 def normalised_ranks(scores: torch.Tensor) -> torch.Tensor:

@@ -61,10 +61,16 @@ class KeyDiversityScorer(TokenScorer):
         return raw_scores
 
     def rank_keys(
-        self, keys: torch.Tensor, protected: torch.Tensor, per_head: bool
+        self,
+        keys: torch.Tensor,
+        protected: torch.Tensor,
+        per_head: bool,
+        new_scores: torch.Tensor | None = None,
+        is_new: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(ranking, layer_score)``: ranking ``[B, H, T]`` (``per_head``) or ``[B, T]``, higher = keep, protected
-        tokens at ``+inf``; the layer's mean candidate similarity (a 0-d tensor)."""
+        tokens at ``+inf``; the layer's mean candidate similarity (a 0-d tensor). The keys alone decide: the new
+        tokens' scores are not read."""
         candidates = ~protected
         similarity = similarity_to_mean_key(keys, candidates)
         layer_score = mean_candidate_similarity(similarity, candidates)

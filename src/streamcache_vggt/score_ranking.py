@@ -106,12 +106,12 @@ class TokenRanker:
     @property
     def ranks_by_keys(self) -> bool:
         """Whether the scorer ranks from the stored keys alone (`key_diversity`), reading no FFN score."""
-        return bool(getattr(self.scorer, "ranks_by_keys", False))
+        return self.scorer.ranks_by_keys
 
     @property
     def reads_previous_layer_scores(self) -> bool:
         """Whether the scorer ranks a layer's new tokens by the previous layer's FFN scores (`repr_shift`)."""
-        return bool(getattr(self.scorer, "reads_previous_layer_scores", False))
+        return self.scorer.reads_previous_layer_scores
 
     def rank_keys(
         self,
@@ -124,12 +124,7 @@ class TokenRanker:
         """The key-based scorer's ranking (``[B, H, T]`` per head, else ``[B, T]``) and the layer's score;
         ``new_scores [B, T]`` at the slots ``is_new`` are the previous layer's scores of the new tokens, for a scorer
         that reads them."""
-        rank_keys = getattr(self.scorer, "rank_keys", None)
-        if rank_keys is None:
-            raise RuntimeError(f"scorer {type(self.scorer).__name__} does not rank by keys")
-        if self.reads_previous_layer_scores:
-            return rank_keys(keys, protected, per_head, new_scores, is_new)
-        return rank_keys(keys, protected, per_head)
+        return self.scorer.rank_keys(keys, protected, per_head, new_scores, is_new)
 
     @staticmethod
     def rank_by_diversity(
