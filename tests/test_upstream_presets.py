@@ -168,9 +168,8 @@ def test_ovggt_prefix_grows_with_the_fixed_interval_anchors(tiny_model, ovggt):
 
 def test_ovggt_settings_that_are_not_reproduced_are_refused_before_streaming(ovggt):
     config, _, _ = ovggt
-    for camera_budget in (64, 256, 384):  # 64 crashes upstream (a negative split size); none is reproduced yet
-        with pytest.raises(ValueError, match=f"camera_budget={camera_budget}; OVGGT's camera-trunk eviction"):
-            upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=camera_budget))
+    with pytest.raises(ValueError, match="camera_budget=0; expected a positive number of camera entries"):
+        upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=0))
     with pytest.raises(ValueError, match="history_anchor_strategy='coverage' cannot be reproduced"):
         upstream_cache_config("ovggt", camera_budget=LIFTED_CAMERA_BUDGET)  # upstream's default anchors
     with pytest.raises(ValueError, match="intra_frame_keep_ratio=0.5; only 1.0"):

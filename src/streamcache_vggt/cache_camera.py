@@ -15,6 +15,7 @@ import torch
 
 from .cache_layer_growing import GrowingLayer
 from .cache_layer_static import StaticWindowLayer
+from .cache_layers import set_frame_protection
 from .cache_token_meta import TokenMeta
 from .compress_base import Compressor
 from .configuration_streamvggt import CAMERA_CACHE_MODES
@@ -126,6 +127,12 @@ class StreamCameraCache:
             storage.keys[:, :, :extent], storage.meta.protected[:, :extent], valid
         )
         compressor.compress(storage, ranking, budget)
+
+    def set_protection(self, frames: torch.Tensor, value: bool) -> None:
+        """Protect (or release) the entries of frame ``frames[b]`` in every camera cache of stream ``b``."""
+        repeats = self.num_caches
+        every_entry = torch.ones(frames.shape[0] * repeats, 1, dtype=torch.bool, device=frames.device)
+        set_frame_protection(self.storage, frames.repeat(repeats), every_entry, value)
 
     def stored_tokens(self) -> list[int]:
         return [self.storage.length] * self.num_caches

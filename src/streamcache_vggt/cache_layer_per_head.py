@@ -98,6 +98,21 @@ class PerHeadLayer(GrowingLayer):
             tensor[:, :count] = tensor[streams, head_zero]
         self._length = count
 
+    def reorder_slots(self, order: torch.Tensor) -> None:
+        """Hold, in every head, the slots ``order [n]`` (slot positions, all heads alike) in that order: one gather
+        per buffer (OVGGT's camera cache moves entries into its protected prefix this way at an anchor)."""
+        count = order.numel()
+        self.ensure_capacity(count)
+        batch, heads, _, head_dim = self.keys.shape
+        slots = order.to(self.keys.device).view(1, 1, count)
+        gather = slots.unsqueeze(-1).expand(batch, heads, count, head_dim)
+        self.keys[:, :, :count] = self.keys.gather(2, gather)
+        self.values[:, :, :count] = self.values.gather(2, gather)
+        self.head_identity[:, :, :count] = self.head_identity.gather(2, slots.expand(batch, heads, count))
+        for _, tensor in self.meta.items():
+            tensor[:, :count] = tensor[:, slots[0, 0]]
+        self._length = count
+
     def load_tokens(self, keys: torch.Tensor, values: torch.Tensor, meta: TokenMeta, capacity: int) -> None:
         raise ValueError(
             "a per-head cache layer cannot be restored from stored tokens (its heads hold different tokens); "

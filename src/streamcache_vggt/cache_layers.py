@@ -298,4 +298,23 @@ def move_into_holes(
     layer.meta.move(streams, destination, window)
 
 
-__all__ = ["StreamCacheLayer", "compute_dtype", "move_into_holes"]
+def set_frame_protection(
+    layer: StreamCacheLayer, frames: torch.Tensor, token_mask: torch.Tensor, value: bool
+) -> None:
+    """Set the protected flag of the slots holding frame ``frames[b]``'s tokens selected by ``token_mask [B, P]``.
+
+    Works on the layer's whole extent without reading its count: a flag set on an unfilled slot is overwritten when
+    the slot is written again.
+    """
+    if not layer.is_initialized:
+        return
+    for meta in layer.meta_pieces():  # one view, or two for a pooled segment wrapping around the pool's end
+        frames = frames.to(meta.frame.device)
+        token_mask = token_mask.to(meta.frame.device)
+        in_frame = meta.frame == frames.unsqueeze(1)
+        selected = in_frame & token_mask.gather(1, meta.token.long().clamp_max(token_mask.shape[1] - 1))
+        selected &= meta.frame != 0  # frame 0 is protected forever
+        meta.protected.copy_(torch.where(selected, value, meta.protected))
+
+
+__all__ = ["StreamCacheLayer", "compute_dtype", "move_into_holes", "set_frame_protection"]

@@ -66,9 +66,15 @@ def prefix_length(config: StreamCacheConfig, frame_index: int, tokens_per_frame:
     ``prefix_anchor_interval`` frames, from that frame on, at most ``prefix_max_anchors``); `None` otherwise."""
     if config.protection != "prefix":
         return None
-    interval = config.prefix_anchor_interval
-    anchors = min(frame_index // interval, config.prefix_max_anchors) if interval > 0 else 0
+    anchors = history_anchor_count(config, frame_index)
     return tokens_per_frame + int(anchors * tokens_per_frame * config.prefix_anchor_keep_ratio)
+
+
+def history_anchor_count(config: StreamCacheConfig, frame_index: int) -> int:
+    """The fixed-interval history anchors registered up to stream frame ``frame_index`` (one every
+    ``prefix_anchor_interval`` frames from that frame on, at most ``prefix_max_anchors``; 0 without an interval)."""
+    interval = config.prefix_anchor_interval
+    return min(frame_index // interval, config.prefix_max_anchors) if interval > 0 else 0
 
 
 def check_frames_per_step(config: StreamCacheConfig, frames: int) -> None:
@@ -144,6 +150,7 @@ __all__ = [
     "check_frames_per_step",
     "check_selection_options",
     "compress_without_ffn_scores",
+    "history_anchor_count",
     "own_buffer_layers",
     "prefix_length",
     "token_identities",

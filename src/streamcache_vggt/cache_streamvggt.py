@@ -23,11 +23,11 @@ import torch
 from transformers.cache_utils import Cache
 
 from .cache_budget import BUDGET_ALLOCATORS, BudgetAllocator
-from .cache_camera import StreamCameraCache
+from .cache_camera_per_layer import camera_cache_for
 from .cache_layer_growing import GrowingLayer
 from .cache_layer_pooled import PooledLayer
 from .cache_layer_static import StaticWindowLayer
-from .cache_layers import StreamCacheLayer
+from .cache_layers import StreamCacheLayer, set_frame_protection
 from .cache_policies import COMPRESSORS, check_policy_names
 from .cache_pool import SharedKVPool
 from .cache_selection import (
@@ -78,9 +78,7 @@ class StreamVGGTCache(Cache):
         check_policy_names(resolved)  # before anything is built: a rejected config leaves nothing behind
         self.cache_config: StreamCacheConfig = resolved
         super().__init__(layers=[GrowingLayer() for _ in range(config.depth)])
-        self.camera = StreamCameraCache(
-            config.camera_trunk_depth, config.camera_iterations, self.cache_config.camera_cache_mode
-        )
+        self.camera = camera_cache_for(config.camera_trunk_depth, config.camera_iterations, self.cache_config)
         self.compressor: Compressor = COMPRESSORS.from_cache_config(self.cache_config.compressor, self.cache_config)
         self.ranker = TokenRanker.from_cache_config(self.cache_config)
         self.budgets: BudgetAllocator = BUDGET_ALLOCATORS.from_cache_config(
@@ -395,10 +393,8 @@ class StreamVGGTCache(Cache):
         ``token_mask [B, P]`` (``frames[b] = -1``: nothing for that stream); camera caches protect the frame's entries.
         """
         for layer in self.layers:
-            _set_protection(layer, frames, token_mask, True)
-        repeats = self.camera.num_caches
-        camera_mask = torch.ones(token_mask.shape[0] * repeats, 1, dtype=torch.bool, device=token_mask.device)
-        _set_protection(self.camera.storage, frames.repeat(repeats), camera_mask, True)
+            set_frame_protection(layer, frames, token_mask, True)
+        self.camera.set_protection(frames, True)
 
     def release(self, frames: torch.Tensor) -> None:
         """Make the tokens of frame ``frames[b]`` ordinary candidates again (frame 0 stays protected)."""
@@ -406,9 +402,8 @@ class StreamVGGTCache(Cache):
             return  # nothing was stored yet
         full = torch.ones(frames.shape[0], self.tokens_per_frame, dtype=torch.bool, device=frames.device)
         for layer in self.layers:
-            _set_protection(layer, frames, full, False)
-        repeats = self.camera.num_caches
-        _set_protection(self.camera.storage, frames.repeat(repeats), full[:, :1].repeat(repeats, 1), False)
+            set_frame_protection(layer, frames, full, False)
+        self.camera.set_protection(frames, False)
 
     def end_step(self, frames: int) -> None:
         """Called by the model after a successful forward: the stream advances by ``frames`` frames."""
@@ -478,23 +473,6 @@ class StreamVGGTCache(Cache):
             f"{type(self).__name__}(frames_seen={self.frames_seen}, compressor={self.cache_config.compressor!r}, "
             f"stored_tokens={self.stored_tokens()}, memory_bytes={self.memory_bytes()})"
         )
-
-
-def _set_protection(layer: StreamCacheLayer, frames: torch.Tensor, token_mask: torch.Tensor, value: bool) -> None:
-    """Set the protected flag of the slots holding frame ``frames[b]``'s tokens selected by ``token_mask [B, P]``.
-
-    Works on the layer's whole extent without reading its count: a flag set on an unfilled slot is overwritten when
-    the slot is written again.
-    """
-    if not layer.is_initialized:
-        return
-    for meta in layer.meta_pieces():  # one view, or two for a pooled segment wrapping around the pool's end
-        frames = frames.to(meta.frame.device)
-        token_mask = token_mask.to(meta.frame.device)
-        in_frame = meta.frame == frames.unsqueeze(1)
-        selected = in_frame & token_mask.gather(1, meta.token.long().clamp_max(token_mask.shape[1] - 1))
-        selected &= meta.frame != 0  # frame 0 is protected forever
-        meta.protected.copy_(torch.where(selected, value, meta.protected))
 
 
 __all__ = ["LayerStats", "StreamVGGTCache"]

@@ -23,6 +23,8 @@ CAMERA_CACHE_MODES = ("exact", "reference")
 COMPRESSION_ORDERS = ("after_attention", "before_attention")
 HEAD_SELECTIONS = ("shared", "per_head")
 PROTECTIONS = ("tokens", "prefix")
+#: How the camera budget is split over the camera caches: `cache_camera.py` (uniform) or `cache_camera_per_layer.py`.
+CAMERA_BUDGET_ALLOCATIONS = ("uniform", "softmax")
 
 
 def require(condition: bool, field: str, message: str) -> None:
@@ -103,6 +105,12 @@ class StreamCacheConfig(PreTrainedConfig):
     prefix_max_anchors (`int`, defaults to 3): the most history anchors the prefix counts.
     prefix_anchor_keep_ratio (`float`, defaults to 0.05): the share of a frame's tokens each history anchor adds to
         the prefix.
+    camera_budget_allocation (`str`, defaults to `"uniform"`): how a bounded policy splits `camera_budget` over the
+        camera caches: `"uniform"` (every cache `camera_budget // num_caches` entries, all compressed by key
+        diversity after the step) or `"softmax"` (OVGGT's camera trunk, `cache_camera_per_layer.py`: each trunk
+        block's cache gets `int(camera_budget * softmax((1 - s) / budget_temperature))` entries and compresses before
+        every attention call, protecting a prefix of one frame's entries per anchor; needs
+        `camera_cache_mode="reference"`).
     """
 
     model_type = "streamvggt_cache"
@@ -133,6 +141,7 @@ class StreamCacheConfig(PreTrainedConfig):
     prefix_anchor_interval: int = 0
     prefix_max_anchors: int = 3
     prefix_anchor_keep_ratio: float = 0.05
+    camera_budget_allocation: str = "uniform"
     # -- end of the issue 29 options ---------------------------------------------------------------------------
 
     def __post_init__(self, **kwargs):
@@ -167,13 +176,17 @@ class StreamCacheConfig(PreTrainedConfig):
         require(self.anchor_min_interval >= 1, "anchor_min_interval", f"{self.anchor_min_interval}; expected >= 1")
         # -- issue 29: upstream-policy options -------------------------------------------------------------------
         for name, known in (("compression_order", COMPRESSION_ORDERS), ("head_selection", HEAD_SELECTIONS),
-                            ("protection", PROTECTIONS)):
+                            ("protection", PROTECTIONS), ("camera_budget_allocation", CAMERA_BUDGET_ALLOCATIONS)):
             require(getattr(self, name) in known, name, f"{getattr(self, name)!r}; known: {list(known)}")
         for name in ("prefix_anchor_interval", "prefix_max_anchors"):
             whole_number(self, name)
             require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected an integer >= 0")
         require(0.0 <= self.prefix_anchor_keep_ratio <= 1.0, "prefix_anchor_keep_ratio",
                 f"{self.prefix_anchor_keep_ratio}; expected a value in [0, 1]")
+        require(self.camera_budget_allocation == "uniform" or self.camera_cache_mode == "reference",
+                "camera_budget_allocation", f"{self.camera_budget_allocation!r} splits the budget over one cache per "
+                f'trunk block shared by the iterations; expected camera_cache_mode="reference", got '
+                f"{self.camera_cache_mode!r}")
         super().__post_init__(**kwargs)
 
     @classmethod
@@ -189,4 +202,4 @@ class StreamCacheConfig(PreTrainedConfig):
 
 
 
-__all__ = ["CAMERA_CACHE_MODES", "DEFAULT_CAMERA_FRAMES", "StreamCacheConfig", "require"]
+__all__ = ["CAMERA_BUDGET_ALLOCATIONS", "CAMERA_CACHE_MODES", "DEFAULT_CAMERA_FRAMES", "StreamCacheConfig", "require"]

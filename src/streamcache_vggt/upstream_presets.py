@@ -12,6 +12,17 @@ presets only choose options that any policy can use.
   ``compressor="evict"``); compression runs before the new frame attends (``compression_order=
   "before_attention"``); the camera caches are unbounded (upstream has no camera policy) and there are no history
   anchors.
+* ``"ovggt"`` (VAISR/OVGGT @ e58ab59): ``total_budget`` tokens over the global layers split by the same softmax;
+  ``repr_shift`` (``eviction_strategy``: ``"repr_shift_spatial"`` smooths the patch scores by ``spatial_alpha``,
+  ``"repr_shift"`` does not; new tokens weighted by ``importance_weight``), global layer 0 per head; compression before
+  attention; a protected prefix grown by fixed-interval history anchors (``anchor_interval``, ``max_anchors``,
+  ``anchor_keep_ratio``). Its camera trunk too (``camera_budget_allocation="softmax"``, `cache_camera_per_layer`):
+  ``camera_budget`` entries split per trunk block by the softmax, compressed before every camera attention call, a
+  prefix of one frame's entries per anchor, reordered at each registration. Where upstream crashes (a block's camera
+  budget below its prefix while its cache is shorter, e.g. ``camera_budget=64`` on the fixture) the block keeps its
+  prefix. Refused: ``history_anchor_strategy="coverage"`` (upstream's default; it samples pixels with
+  ``torch.randperm``) and ``intra_frame_keep_ratio < 1`` (the two-stage path). Exact camera-score ties are broken
+  toward the older entry (``docs/cache.md``, "Ties in the camera trunk").
 """
 
 from __future__ import annotations
@@ -47,7 +58,7 @@ def _infinitevggt(total_budget: int = 1_200_000) -> StreamCacheConfig:
     )
 
 
-#: A camera budget at or above this is "lifted" (the fixture's camera-unbounded runs pass 1e9).
+#: The camera budget of the fixture's camera-unbounded OVGGT run (1e9: no camera cache ever reaches its share).
 LIFTED_CAMERA_BUDGET = 10**9
 OVGGT_EVICTION_STRATEGIES = {"repr_shift_spatial": True, "repr_shift": False}  # -> whether patch scores are smoothed
 OVGGT_ANCHOR_STRATEGIES = ("fixed_interval", "none")
@@ -78,14 +89,11 @@ def _ovggt(
     if history_anchor_strategy not in OVGGT_ANCHOR_STRATEGIES:
         raise ValueError(
             f"ovggt: history_anchor_strategy={history_anchor_strategy!r} cannot be reproduced (upstream's 'coverage' "
-            f"samples pixels with torch.randperm); expected one of {list(OVGGT_ANCHOR_STRATEGIES)}"
+            f"registers anchors from pixels drawn with torch.randperm, which only the same generator in the same "
+            f"order reproduces); expected one of {list(OVGGT_ANCHOR_STRATEGIES)}"
         )
-    if camera_budget < LIFTED_CAMERA_BUDGET:
-        raise ValueError(
-            f"ovggt: camera_budget={camera_budget!r}; OVGGT's camera-trunk eviction is not reproduced yet (its "
-            f"prefix reordering and exact score ties, docs/cache.md), so the camera budget must be lifted: expected "
-            f"camera_budget >= {LIFTED_CAMERA_BUDGET}"
-        )
+    if isinstance(camera_budget, bool) or not isinstance(camera_budget, int) or camera_budget <= 0:
+        raise ValueError(f"ovggt: camera_budget={camera_budget!r}; expected a positive number of camera entries")
     return StreamCacheConfig(
         compressor="evict",
         scorer="repr_shift",
@@ -101,7 +109,8 @@ def _ovggt(
         prefix_max_anchors=max_anchors,
         prefix_anchor_keep_ratio=anchor_keep_ratio,
         anchor_max=0,
-        camera_budget=UNBOUNDED_CAMERA_BUDGET,
+        camera_budget=camera_budget,
+        camera_budget_allocation="softmax",
         camera_cache_mode="reference",
     )
 
