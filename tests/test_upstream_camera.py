@@ -197,8 +197,20 @@ def test_the_camera_policy_needs_the_shared_iteration_caches_and_eager_storage(t
     with pytest.raises(ValueError, match="camera_budget_allocation.*known: \\['uniform', 'softmax'\\]"):
         StreamCacheConfig(camera_budget_allocation="dynamic")
     config = StreamCacheConfig(compressor="evict", camera_budget_allocation="softmax", camera_cache_mode="reference")
+    with pytest.raises(ValueError, match='camera_budget_allocation="softmax" runs with eager storage only'):
+        tiny_model.new_session(config, compile=True)
     camera = tiny_model.new_session(config).cache.camera
     with pytest.raises(ValueError, match="runs with eager storage only"):
         camera.reserve(64, 1, static_shapes=True)
     with pytest.raises(ValueError, match='expected camera_budget_allocation="uniform" to save'):
         camera.storage  # noqa: B018  (the session format has one camera storage)
+
+
+def test_upstream_defaults_run_but_for_the_coverage_anchors():
+    """``OVGGT()`` + ``inference(frames)``: camera budget 384 over the trunk blocks; only the coverage anchors (drawn
+    with ``torch.randperm``) are refused, with the reason."""
+    config = upstream_cache_config("ovggt", history_anchor_strategy="fixed_interval")
+    assert (config.camera_budget, config.camera_budget_allocation, config.camera_cache_mode) == (
+        384, "softmax", "reference")
+    with pytest.raises(ValueError, match="'coverage' registers anchors from pixels drawn with torch.randperm"):
+        upstream_cache_config("ovggt")

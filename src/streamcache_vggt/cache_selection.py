@@ -42,6 +42,10 @@ def check_selection_options(
             )
         if static_shapes:
             raise ValueError('head_selection="per_head" runs with eager storage only; expected static_shapes=False')
+    if config.camera_budget_allocation == "softmax" and static_shapes:
+        raise ValueError(
+            'camera_budget_allocation="softmax" runs with eager storage only; expected static_shapes=False'
+        )
 
 
 def own_buffer_layers(
