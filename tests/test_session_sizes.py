@@ -24,7 +24,7 @@ from safetensors.torch import load_file, save_file
 
 import streamcache_vggt
 from streamcache_vggt import StreamVGGTModel, StreamVGGTSession
-from streamcache_vggt.session_checks import SESSION_FORMAT_VERSION, session_checksum
+from streamcache_vggt.session_checks import READABLE_SESSION_FORMATS, SESSION_FORMAT_VERSION, session_checksum
 
 #: Address space the capped process may take beyond what the loaded model holds (the pool the file claims at
 #: 3,000,000 slots needs several times more; a correct load reads a file of a few hundred KB).
@@ -148,8 +148,22 @@ def test_a_session_of_another_format_is_refused_naming_both_formats(demo_model, 
         with pytest.raises(ValueError) as error:
             read()
         message = str(error.value)
-        assert message == (f"{path}: the session file {named}; this version of streamcache-vggt reads session format "
-                           f"{SESSION_FORMAT_VERSION} (re-create the session by streaming again)")
+        assert message == (f"{path}: the session file {named}; this version of streamcache-vggt reads session formats "
+                           "2 and 3 (re-create the session by streaming again)")
+
+
+def test_a_format_2_session_still_loads_and_resumes_as_written(demo_model, saved, tmp_path):
+    """Format 3 added only the per-head identities (format 2 could not save per-head layers): a shared-selection
+    file of format 2 is the same file with another version number, and resumes as the format-3 one does."""
+    assert SESSION_FORMAT_VERSION == 3 and READABLE_SESSION_FORMATS == (2, 3)
+    assert _metadata(saved)["format_version"] == 3
+    older = _crafted(saved, tmp_path / "format2.safetensors", lambda m: m.update(format_version=2))
+    frame = torch.rand(1, 3, 70, 98, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        expected = next(demo_model.stream([frame], session=demo_model.load_session(saved)))
+        resumed = next(demo_model.stream([frame], session=demo_model.load_session(older)))
+    for name in ("pose_enc", "depth", "world_points"):
+        assert torch.equal(getattr(resumed, name), getattr(expected, name)), name
 
 
 def test_a_session_without_a_model_signature_is_refused(demo_model, saved, tmp_path):

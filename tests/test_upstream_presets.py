@@ -225,15 +225,6 @@ def test_a_before_attention_ordering_needs_a_ranking_without_ffn_scores(tiny_mod
         StreamCacheConfig(compression_order="later")
 
 
-def test_per_head_sessions_are_refused_when_saved(tiny_model, infinitevggt, tmp_path):
-    _, inputs, _ = infinitevggt
-    session = tiny_model.new_session(upstream_cache_config("infinitevggt", total_budget=272))
-    with torch.no_grad():
-        tiny_model(inputs["images"][:, :1], session=session)
-    with pytest.raises(ValueError, match='head_selection="per_head" cannot be saved'):
-        session.save(tmp_path / "session.safetensors")
-
-
 def test_softmax_allocation_is_the_upstream_split(ovggt):
     from streamcache_vggt.cache_budget import SoftmaxBudgetAllocator
 

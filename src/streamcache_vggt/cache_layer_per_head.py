@@ -10,7 +10,8 @@ its own (`keep_heads`). Every head keeps the same *number* of tokens (the budget
 Only a policy that selects per head builds this layer (`StreamVGGTCache.use_bounded_storage`): shared selection
 keeps the pooled storage and its byte and latency numbers. The `TokenMeta` rows follow head 0's selection (masses,
 merged counts and protection are per slot; protected slots — a prefix kept by every head — sit at the same slots in
-all heads, so protection means the same in every head).
+all heads, so protection means the same in every head). A saved session stores the identities beside the keys
+(`cache_persistence`, session format 3), so a resumed per-head stream is the uninterrupted one.
 """
 
 from __future__ import annotations
@@ -98,17 +99,24 @@ class PerHeadLayer(GrowingLayer):
             tensor[:, :count] = tensor[streams, head_zero]
         self._length = count
 
-    def load_tokens(self, keys: torch.Tensor, values: torch.Tensor, meta: TokenMeta, capacity: int) -> None:
-        raise ValueError(
-            "a per-head cache layer cannot be restored from stored tokens (its heads hold different tokens); "
-            'sessions with head_selection="per_head" are not saved (stream them from the start)'
-        )
-
-    def export_tokens(self) -> tuple[torch.Tensor, torch.Tensor, TokenMeta] | None:
-        raise ValueError(
-            'sessions with head_selection="per_head" cannot be saved: each head holds different tokens, which the '
-            "session format (one token list per layer) does not describe"
-        )
+    def load_tokens(
+        self,
+        keys: torch.Tensor,
+        values: torch.Tensor,
+        meta: TokenMeta,
+        capacity: int,
+        head_identity: torch.Tensor | None = None,
+    ) -> None:
+        """Hold these stored tokens (a restored session): the keys and values of every head, the `TokenMeta` rows of
+        head 0 and ``head_identity [B, H, n]``, what each head's slots hold (the heads hold different tokens, so the
+        identities cannot be derived from the rows)."""
+        if head_identity is None:
+            raise ValueError(
+                "a per-head cache layer is restored with its heads' token identities (head_identity [B, H, n]); "
+                "got none"
+            )
+        super().load_tokens(keys, values, meta, capacity)
+        self.head_identity[:, :, : keys.shape[2]] = head_identity.to(self.head_identity.device)
 
     def stored_keys(self) -> torch.Tensor | None:
         return self.keys[:, :, : self._length] if self.is_initialized else None

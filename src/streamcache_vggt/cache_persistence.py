@@ -3,11 +3,13 @@
 Everything goes through the storage's public surface. Each global layer and the camera storage save their *stored
 tokens* (`StreamCacheLayer.export_tokens`: keys, values, metadata) under a name prefix (``global.<index>``,
 ``camera``) with their counter and sizes; the metadata also holds the stream's scalars and the budget allocator's
-state. An eager bounded cache's shared pool saves its layout (`SharedKVPool.layout`: capacity, where each segment
-starts, its members) and is restored slot for slot, so a resumed stream places, detours and repacks exactly as the
-uninterrupted one (`docs/cache.md`, "Sessions", gives the measurement behind keeping the layout). A restored cache
-chooses its layers' storage as a new one does (`StreamVGGTCache.use_bounded_storage`). `session_checks` has checked
-every number of the metadata against the model, the budget and the tensors before this module allocates anything.
+state; a per-head layer (`PerHeadLayer`) saves its heads' token identities too (``global.<index>.head_identity``,
+session format 3). An eager bounded cache's shared pool saves its layout (`SharedKVPool.layout`: capacity, where
+each segment starts, its members) and is restored slot for slot, so a resumed stream places, detours and repacks
+exactly as the uninterrupted one (`docs/cache.md`, "Sessions", gives the measurement behind keeping the layout). A
+restored cache chooses its layers' storage as a new one does (`StreamVGGTCache.use_bounded_storage`).
+`session_checks` has checked every number of the metadata against the model, the budget and the tensors before this
+module allocates anything.
 """
 
 from __future__ import annotations
@@ -16,10 +18,12 @@ from typing import Any
 
 import torch
 
+from .cache_layer_per_head import PerHeadLayer
 from .cache_layers import StreamCacheLayer
 from .cache_streamvggt import StreamVGGTCache
 from .cache_token_meta import META_FIELDS, TokenMeta
 from .configuration_streamvggt import StreamCacheConfig, StreamVGGTConfig
+from .session_checks import HEAD_IDENTITY
 
 #: The stream's scalar state, saved in the metadata.
 CACHE_SCALARS = ("frames_seen", "num_streams", "frame_size", "tokens_per_frame")
@@ -70,8 +74,8 @@ def restore_cache_state(
     if pool is not None and pooled:
         lengths = [tokens[0].shape[2] if tokens is not None else 0 for tokens in held]
         pool.prepare_restore(metadata.get("pool"), lengths, pooled[0][0])
-    for layer, layer_meta, tokens in zip(cache.layers, layers, held):
-        _import_layer(layer, layer_meta, tokens)
+    for index, (layer, layer_meta, tokens) in enumerate(zip(cache.layers, layers, held)):
+        _import_layer(layer, layer_meta, tokens, tensors.get(f"global.{index}.{HEAD_IDENTITY}"))
     camera = metadata["camera"]
     if cache.compressor.bounded and camera["reserve_tokens"]:
         cache.camera.use_storage(camera["reserve_tokens"], camera["min_budget"], static_shapes=False)
@@ -95,6 +99,8 @@ def _export_layer(layer: StreamCacheLayer, prefix: str) -> tuple[dict[str, torch
     tensors = {f"{prefix}.keys": keys.contiguous().cpu(), f"{prefix}.values": values.contiguous().cpu()}
     for name, tensor in token_meta.items():
         tensors[f"{prefix}.meta.{name}"] = tensor.contiguous().cpu()
+    if isinstance(layer, PerHeadLayer):  # each head holds its own tokens: the rows (head 0's) do not say which
+        tensors[f"{prefix}.{HEAD_IDENTITY}"] = layer.token_identities().contiguous().cpu()
     return tensors, meta
 
 
@@ -105,10 +111,17 @@ def _saved_tokens(tensors: dict[str, torch.Tensor], prefix: str, device: torch.d
     return tensors[f"{prefix}.keys"].to(device), tensors[f"{prefix}.values"].to(device), meta
 
 
-def _import_layer(layer: StreamCacheLayer, meta: dict, tokens: Tokens | None) -> None:
-    """A layer's counter and stored tokens, with its saved capacity (so resumed growth is the uninterrupted one's)."""
+def _import_layer(
+    layer: StreamCacheLayer, meta: dict, tokens: Tokens | None, head_identity: torch.Tensor | None = None
+) -> None:
+    """A layer's counter and stored tokens, with its saved capacity (so resumed growth is the uninterrupted one's);
+    a per-head layer's heads' identities with them (`session_checks` checked they are there exactly for those)."""
     layer.cumulative_length = meta["cumulative_length"]
-    if tokens is not None:
+    if tokens is None:
+        return
+    if isinstance(layer, PerHeadLayer):
+        layer.load_tokens(*tokens, capacity=meta["capacity"], head_identity=head_identity)
+    else:
         layer.load_tokens(*tokens, capacity=meta["capacity"])
 
 

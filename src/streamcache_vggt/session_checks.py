@@ -27,9 +27,17 @@ from .configuration_streamvggt import DEFAULT_CAMERA_FRAMES, StreamCacheConfig
 if TYPE_CHECKING:
     from .configuration_streamvggt import StreamVGGTConfig
 
-#: The session file format this version writes and reads (2: the checksum covers the metadata; the shared pool's
-#: layout is part of every eager bounded session).
-SESSION_FORMAT_VERSION = 2
+#: The session file format this version writes (2: the checksum covers the metadata; the shared pool's layout is part
+#: of every eager bounded session. 3: a per-head layer, ``head_selection="per_head"``, also stores its heads' token
+#: identities, `HEAD_IDENTITY`).
+SESSION_FORMAT_VERSION = 3
+#: The formats this version reads: a format-2 file is a format-3 file without per-head layers (format 2 could not
+#: save them), every other tensor and field is the same, so it loads as it is. A reader of format 2 refuses a format-3
+#: file by its version, before it meets a tensor it does not know.
+READABLE_SESSION_FORMATS = (2, 3)
+#: The tensor beside a per-head layer's keys: ``[B, H, length]`` int64 ``frame * tokens_per_frame + token`` of what
+#: each head's slots hold (the layer's `TokenMeta` rows are head 0's).
+HEAD_IDENTITY = "head_identity"
 
 
 def inconsistent(path: str, error: BaseException) -> ValueError:
@@ -43,11 +51,12 @@ def inconsistent(path: str, error: BaseException) -> ValueError:
 def check_format_version(path: str, metadata: dict[str, Any]) -> None:
     """Refuse a file of another format, naming the format it has and the one this version reads."""
     found = metadata.get("format_version")
-    if found != SESSION_FORMAT_VERSION:
+    if isinstance(found, bool) or found not in READABLE_SESSION_FORMATS:
         has = "has no format version" if found is None else f"has format {found!r}"
+        readable = " and ".join(str(version) for version in READABLE_SESSION_FORMATS)
         raise ValueError(
-            f"{path}: the session file {has}; this version of streamcache-vggt reads session format "
-            f"{SESSION_FORMAT_VERSION} (re-create the session by streaming again)"
+            f"{path}: the session file {has}; this version of streamcache-vggt reads session formats {readable} "
+            "(re-create the session by streaming again)"
         )
 
 
@@ -138,6 +147,8 @@ def _check_cache(
                 f"{cumulative / tokens_per_frame:g} frames of {tokens_per_frame} tokens"
             )
         _check_stored(layer, f"global.{index}", tensors, name, frames_seen, (num_streams, config.num_heads))
+        _check_head_identity(f"global.{index}", tensors, name, cache_config.head_selection == "per_head",
+                             frames_seen * tokens_per_frame, tokens_per_frame)
     if cache.get("pool") is not None:
         lengths = [_count(layer["length"], "cache layer length") for layer in layers]
         pool = cache["pool"]
@@ -204,6 +215,31 @@ def _check_stored(
     frames = tensors[f"{prefix}.meta.frame"]
     if frames.numel() and int(frames.max()) >= frames_seen:
         raise ValueError(f"cache frames_seen is {frames_seen}, but {name} stores tokens of frame {int(frames.max())}")
+
+
+def _check_head_identity(
+    prefix: str, tensors: dict[str, torch.Tensor], name: str, per_head: bool, seen: int, tokens_per_frame: int
+) -> None:
+    """A per-head layer's identities (`HEAD_IDENTITY`): there exactly when the saved policy selects per head and the
+    layer stores tokens, ``[B, H, length]`` int64, each a token the stream has seen, head 0 the layer's rows."""
+    identity, keys = tensors.get(f"{prefix}.{HEAD_IDENTITY}"), tensors.get(f"{prefix}.keys")
+    if not per_head or keys is None:
+        if identity is not None:
+            raise ValueError(f"{name}: the file holds {prefix}.{HEAD_IDENTITY}, but the saved cache keeps no per-head "
+                             "selection (head_selection='shared') or the layer stores no tokens")
+        return
+    expected = list(keys.shape[:3])
+    if identity is None or identity.dtype != torch.int64 or list(identity.shape) != expected:
+        found = "missing" if identity is None else f"{identity.dtype} of shape {list(identity.shape)}"
+        raise ValueError(f"{name}: {prefix}.{HEAD_IDENTITY} is {found}, expected int64 of shape {expected} "
+                         "(head_selection='per_head' saves each head's token identities)")
+    if identity.numel() and (int(identity.min()) < 0 or int(identity.max()) >= seen):
+        raise ValueError(f"{name}: {prefix}.{HEAD_IDENTITY} holds identities outside [0, {seen}), the tokens the "
+                         "stream has seen")
+    rows = tensors[f"{prefix}.meta.frame"].long() * tokens_per_frame + tensors[f"{prefix}.meta.token"].long()
+    if not torch.equal(identity[:, 0], rows):
+        raise ValueError(f"{name}: head 0 of {prefix}.{HEAD_IDENTITY} is not the layer's stored tokens "
+                         f"({prefix}.meta.frame / token)")
 
 
 def _camera_caches(config: StreamVGGTConfig, cache_mode: str | None) -> tuple[int, int]:
@@ -283,6 +319,8 @@ def _check_sizes(cache: dict[str, Any], cache_config: StreamCacheConfig, config:
 
 
 __all__ = [
+    "HEAD_IDENTITY",
+    "READABLE_SESSION_FORMATS",
     "SESSION_FORMAT_VERSION",
     "check_cache_metadata",
     "check_format_version",
