@@ -250,25 +250,38 @@ class ThroughputStage:
                 "table": (folder / record_path.name.replace(".json", ".md")).name}
 
 
-def stage_fidelity(ctx: Context, folder: Path, limit: float) -> dict:
-    model_dir = require_model(ctx)
-    fidelity = load_script("fidelity")
+#: The fidelity stage's policy comparison (`benchmarks/fidelity.py --policies`): every published policy and the
+#: package's own at equal budgets (`policy_choices` names; the presets go through `upstream_cache_config`).
+FIDELITY_POLICIES = "none,window,infinitevggt,ovggt,evict,merge,hybrid"
+
+
+def fidelity_arguments(ctx: Context, model_dir: Path, folder: Path, limit: float) -> list[str]:
+    """The `benchmarks/fidelity.py` command line of the fidelity stage (the dry run's: tiny, CPU)."""
     if ctx.dry_run:
         argv = ["--frames", "6", "--paths", "loop", "--budgets", "2", "--device", "cpu", "--threads", "1"]
     else:
-        # Frames per sequence from the time left. Unmeasured guess: 0.6 s per frame index for the 3 paths x 19 cache
-        # settings (none + 6 methods x 3 budgets) and their metrics; sequences are written as they finish.
-        frames = int(min(300, max(40, (limit - 30) / 0.6)))
+        # Frames per sequence from the time left. Unmeasured guess: 0.9 s per frame index for the 3 paths x about 29
+        # cache settings (none + 6 methods x 3 budgets + the policy comparison's window / infinitevggt / ovggt /
+        # evict / merge x 3 budgets, less the runs it shares with the methods) and their metrics.
+        frames = int(min(300, max(40, (limit - 30) / 0.9)))
         argv = ["--frames", str(frames), "--paths", "loop,sweep,return", "--budgets", "2,4,8",
                 "--device", ctx.accelerator or "cuda"]
-    argv += ["--model", str(model_dir), "--out", str(folder / "fidelity"), "--sweeps", "none", "--no-recall",
-             "--recon-backend", "numpy"]
+    return argv + ["--model", str(model_dir), "--out", str(folder / "fidelity"), "--sweeps", "none", "--no-recall",
+                   "--recon-backend", "numpy", "--policies", FIDELITY_POLICIES]
+
+
+def stage_fidelity(ctx: Context, folder: Path, limit: float) -> dict:
+    model_dir = require_model(ctx)
+    fidelity = load_script("fidelity")
+    argv = fidelity_arguments(ctx, model_dir, folder, limit)
     code = fidelity.main(argv)
     if code != 0:
         raise StageFailure(f"fidelity.py exited with {code}", {})
     results = folder / "fidelity" / "results.md"
-    return {"frames": int(argv[1]), "results": "fidelity/results.md",
-            "tables_head": results.read_text()[:2000] if results.exists() else None}
+    text = results.read_text() if results.exists() else ""
+    policies = text.split("## Memory policies at equal budgets", 1)[1].split("\n## ", 1)[0] if text else ""
+    return {"frames": int(argv[1]), "results": "fidelity/results.md", "tables_head": text[:2000] or None,
+            "policies_table": policies.strip()[:3000] or None}
 
 
 STAGES = [

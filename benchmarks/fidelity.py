@@ -3,12 +3,15 @@
 Streams long synthetic sequences (loops, back-and-forth sweeps, a return to the start) through a model once per
 cache setting — `none`, evict / hybrid with FFN and CLCES scores, merge, the OVGGT configuration, at several budgets
 (frames per layer), the paper's sweeps (merge ratio, CLCES λ and W, DAP on / off, budget allocation) and a
-camera-cache budget study — and scores depth, pose and reconstruction against the ground truth, overall and on the
-revisit frames, plus attention recall replayed on the full-cache stream. Writes ``results.md`` (the tables),
-``results.json``, ``sequences/*.json`` and two PNG plots into ``--out``. See docs/cache.md, "Fidelity".
+camera-cache budget study, and the memory policies chosen by name (``--policies``: none, window, the infinitevggt /
+ovggt presets, evict, merge, hybrid by default) at equal budgets — and scores depth, pose and reconstruction against
+the ground truth, overall and on the revisit frames, the drift from the unbounded stream, plus attention recall
+replayed on the full-cache stream. Writes ``results.md`` (the tables), ``results.json``, ``sequences/*.json`` and the
+PNG plots (``policies_vs_budget.png``: the policy comparison) into ``--out``. See docs/cache.md, "Fidelity".
 
     python benchmarks/fidelity.py --model /path/to/model --out fidelity-results
     python benchmarks/fidelity.py --model tiny --frames 60 --budgets 2,4 --sweeps none      # quick look
+    python benchmarks/fidelity.py --model demo --methods "" --sweeps none --policies default  # the policies only
     accelerate launch --multi_gpu --num_processes 2 benchmarks/fidelity.py --model ...  # sequences in parallel
 
 ``--model`` takes anything `streamcache-vggt` takes (a save_pretrained folder or Trainer checkpoint folder, a Hub
@@ -46,6 +49,25 @@ def _size(text: str) -> tuple[int, int]:
     return width, height
 
 
+def _policies(text: str) -> list[str]:
+    """``--policies``: ``default`` (none, window, infinitevggt, ovggt, evict, merge, hybrid), ``off``, or a comma
+    list of policy names (`policy_choices`: the registered compressors and the upstream presets)."""
+    from streamcache_vggt.eval.fidelity_config import DEFAULT_POLICIES
+    from streamcache_vggt.hub.policy_choices import check_policy
+
+    if text == "default":
+        return list(DEFAULT_POLICIES)
+    if text == "off":
+        return []
+    names = _names(text)
+    for name in names:
+        try:
+            check_policy(name, "--policies:")
+        except ValueError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+    return names
+
+
 def load(spec: str, device: str | None):
     if spec == "tiny":
         return tiny_model()
@@ -73,6 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default=None,
                         help="main-table rows, ';'-separated labels (default all: evict (ffn); evict (clces); merge; "
                         "hybrid (ffn); hybrid (clces); OVGGT)")
+    parser.add_argument("--policies", type=_policies, default="default",
+                        help="the policy comparison at equal budgets: 'default' (none, window, infinitevggt, ovggt, "
+                        "evict, merge, hybrid), 'off', or comma-separated names of registered compressors and "
+                        "upstream presets (streamcache-vggt reconstruct --help lists them)")
     parser.add_argument("--sweep-budget", type=float, default=4, help="budget of the sweeps and camera study")
     parser.add_argument("--sweeps", default="all",
                         help="sweeps to run: all, none, or a comma list of merge_ratio, clces_lambda, clces_window, "
@@ -80,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--camera-frames", type=lambda text: _numbers(text, int), default=[],
                         help="camera-cache study: entries per camera cache, e.g. 8,24,96,1000")
     parser.add_argument("--no-recall", action="store_true", help="skip the attention-recall replay")
-    parser.add_argument("--recall-groups", default="main,merge_ratio",
+    parser.add_argument("--recall-groups", default="main,merge_ratio,policies",
                         help="row groups replayed for attention recall (main and sweep names)")
     parser.add_argument("--recon-stride", type=int, default=5, help="frame stride of the reconstruction metrics")
     parser.add_argument("--pixel-stride", type=int, default=2, help="pixel stride of the reconstruction metrics")
@@ -104,7 +130,9 @@ def main(argv: list[str] | None = None) -> int:
             yaw_rate_deg=args.yaw_rate,
             budgets=args.budgets,
             sweep_budget=args.sweep_budget,
-            methods=None if args.methods is None else [label.strip() for label in args.methods.split(";")],
+            methods=None if args.methods is None else [label.strip() for label in args.methods.split(";")
+                                                       if label.strip()],
+            policies=args.policies,
             sweeps={"all": True, "none": False}.get(args.sweeps) if args.sweeps in ("all", "none")
             else _names(args.sweeps),
             camera_frames=args.camera_frames,

@@ -204,3 +204,25 @@ def test_without_an_accelerator_the_real_run_stops_after_the_environment(runner,
     summary = json.loads((out / "summary.json").read_text())
     assert [record["stage"] for record in summary["stages"]] == ["environment"]
     assert "no accelerator found (torch.accelerator): use --dry-run on a CPU" in summary["problems"]
+
+
+def test_the_fidelity_stage_compares_the_published_policies(runner, tiny_model, tmp_path):
+    """The stage's own code path (what the accelerator runs, on the dry run's CPU sizes): fidelity.py with the
+    policy comparison, every policy in its table; the accelerator's command line differs only in size and device."""
+    model_dir = tmp_path / "model"
+    tiny_model.save_pretrained(model_dir)
+    ctx = runner.Context(dry_run=True, work=tmp_path, train_seconds=0, train_extra=[], fidelity="always",
+                         deadline=time.monotonic() + 600, results={"train": {"result": {"model_dir": str(model_dir)}}})
+    folder = tmp_path / "stage"
+    folder.mkdir()
+    result = runner.stage_fidelity(ctx, folder, 90)
+    assert runner.FIDELITY_POLICIES == "none,window,infinitevggt,ovggt,evict,merge,hybrid"
+    rows = [line.split("|")[1:3] for line in result["policies_table"].splitlines() if line.startswith("| ")]
+    assert [[cell.strip() for cell in row] for row in rows[1:]] == [["∞", "none"]] + [
+        ["2", name] for name in runner.FIDELITY_POLICIES.split(",")[1:]
+    ]
+    accelerator = runner.fidelity_arguments(
+        runner.Context(dry_run=False, work=tmp_path, train_seconds=0, train_extra=[], fidelity="always",
+                       deadline=0.0, accelerator="cuda:0"), model_dir, folder, 300)
+    assert accelerator[accelerator.index("--policies") + 1] == runner.FIDELITY_POLICIES
+    assert accelerator[accelerator.index("--budgets") + 1] == "2,4,8" and "--no-recall" in accelerator

@@ -472,7 +472,7 @@ def _snapshot(folder: Path) -> dict[str, bytes]:
         ("--budget=300", ["cache budget 300 is too small for this stream", "budget >= 356"]),
         ("--conf-threshold=150%", ["--conf-threshold '150%'", "must lie in [0, 100], got 150.0"]),
         ("--conf-threshold=-5%", ["--conf-threshold '-5%'", "must lie in [0, 100], got -5.0"]),
-        ("--compressor=bogus", ["Invalid value for `compressor`: 'bogus'"]),
+        ("--compressor=bogus", ["--compressor 'bogus' is not a known memory policy; expected a compressor ("]),
     ],
 )
 def test_overwrite_with_a_bad_option_keeps_the_previous_run(previous_run, frames, tmp_path, capsys, option, fragments):

@@ -11,17 +11,21 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import pytest
 import torch
 
 from streamcache_vggt.eval.fidelity import (
+    DEFAULT_POLICIES,
     MAIN_METHODS,
+    POLICY_GROUP,
     FidelityConfig,
     budget_tokens,
     build_variants,
     run_fidelity,
 )
+from streamcache_vggt.hub.policy_choices import policy_options
 
 FRAMES = 12
 BIG = 20  # frames per layer: more than the stream holds
@@ -88,8 +92,10 @@ def test_tables_have_the_paper_layout(result):
     assert sorted(path.name for path in (out / "sequences").iterdir()) == ["loop-3.json", "sweep-3.json"]
     for record in outcome.records:
         assert record["num_frames"] == FRAMES and record["revisit_frames"] > 0
-        # none, 5 distinct methods at each budget (OVGGT = evict (ffn) here), 5 new merge ratios, 1 camera row.
-        assert record["distinct_runs"] == 1 + 5 * 2 + 5 + 1
+        # none, 5 distinct methods at each budget (OVGGT = evict (ffn) here), 5 new merge ratios, 1 camera row, and
+        # the policy comparison's window, infinitevggt and ovggt at each budget (its evict, merge and hybrid are the
+        # main rows evict (clces), merge and hybrid (clces): the fixture model's default scorer is clces).
+        assert record["distinct_runs"] == 1 + 5 * 2 + 5 + 1 + 3 * 2
 
 
 def test_budget_holding_the_stream_gives_exactly_none(result):
@@ -157,3 +163,55 @@ def test_cli_reports_errors_in_one_line(capsys, monkeypatch):
     assert fidelity.main(["--model", "tiny", "--paths", "spiral"]) == 2
     error = capsys.readouterr().err.strip()
     assert error.startswith("error: Unknown camera paths") and "\n" not in error
+
+
+def _policy_rows(outcome, budget):
+    return {v.label: v for v in outcome.variants if v.group == POLICY_GROUP and v.budget_frames == budget}
+
+
+def test_the_policies_are_compared_at_equal_budgets(result, tiny_model):
+    """none / window / infinitevggt / ovggt / evict / merge / hybrid: one table, one plot, the same total budget for
+    every policy (the presets' through upstream_cache_config), attention recall for each."""
+    config, outcome, out = result
+    assert config.policies == DEFAULT_POLICIES
+    rows = _rows(outcome.tables, "Memory policies at equal budgets")
+    assert rows[0][:2] == ["Budget", "Policy"] and rows[0][-4:] == ["recall", "cache recall", "cache MB", "frames/s"]
+    assert [row[:2] for row in rows[2:]] == [["∞", "none"]] + [
+        [f"{budget:g}", name] for budget in config.budgets for name in DEFAULT_POLICIES[1:]
+    ]
+    assert (out / "policies_vs_budget.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    grid = (42 // 14, 56 // 14)
+    for record in outcome.records:
+        for budget in config.budgets:
+            total = budget_tokens(tiny_model.config.cache_config, 4, budget, grid, 5)
+            for name, variant in _policy_rows(outcome, budget).items():
+                options = record["options"][variant.run_key]
+                assert options["budget"] == total, (name, budget)  # equal for every policy
+                if name in ("infinitevggt", "ovggt"):
+                    assert options == policy_options(name, total)  # the preset at that budget, nothing else
+    # Recall of the policies that only evict, read from their (per-head) token identities: a real share at 2 frames
+    # per layer, everything at a budget holding the stream (window keeps frame 0 and the latest frames).
+    for name in ("window", "infinitevggt", "ovggt"):
+        small = outcome.mean[_policy_rows(outcome, 2)[name].run_key]
+        assert 0.0 < small["recall"]["cache_recall"] < 1.0, name
+        assert small["recall"]["retained_recall"] == small["recall"]["cache_recall"], name  # nothing merged
+        assert small["drift"]["depth"] > 0, name
+    window_big = outcome.mean[_policy_rows(outcome, BIG)["window"].run_key]
+    none = _entry(outcome, "none", None)
+    assert window_big["overall"] == none["overall"] and window_big["drift"]["depth"] == 0.0
+    assert window_big["recall"]["cache_recall"] == pytest.approx(1.0, abs=1e-8)
+    # evict / merge / hybrid of the comparison are the model's own policies: the main rows' runs.
+    assert outcome.mean[_policy_rows(outcome, 2)["hybrid"].run_key] == _entry(outcome, "hybrid (clces)", 2)
+
+
+def test_a_bad_policy_is_refused_before_streaming(capsys):
+    with pytest.raises(ValueError, match=r"^`policies`: 'zip' is not a known memory policy; expected a compressor"):
+        FidelityConfig(policies=("none", "zip"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    import fidelity as benchmark
+
+    with pytest.raises(SystemExit) as exit_info:
+        benchmark.main(["--policies", "window,zip"])
+    assert exit_info.value.code == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
+    assert len(lines) == 1 and "--policies: 'zip' is not a known memory policy" in lines[0]

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import torch
 
-from ..cache_policies import COMPRESSORS
 from ..exports import EXPORTERS
+from ..hub.policy_choices import policy_names
 from .inputs import (
     DEFAULT_MAX_UPLOAD_BYTES,
     DEMO_SEQUENCE_FRAMES,
@@ -233,10 +233,12 @@ def build_app(
                     live = add_live_inputs(gr)
                 with gr.Group():
                     compressor = gr.Dropdown(
-                        [MODEL_DEFAULT, *COMPRESSORS.names()],
+                        [MODEL_DEFAULT, *policy_names()],
                         value=config.cache_config.compressor,
                         label="Compressor",
-                        info="none keeps every token; evict, merge and hybrid keep the cache within the budget",
+                        info="none keeps every token; evict, merge, hybrid and window (frame 0 + the latest frames) "
+                        "keep the cache within the budget; infinitevggt, ovggt and streamvggt are the published "
+                        "codes' policies (upstream presets, the budget as their total_budget)",
                     )
                     budget = gr.Number(
                         value=config.cache_config.budget,

@@ -25,10 +25,10 @@ from typing import Any
 import torch
 from PIL import Image
 
-from ..cache_policies import COMPRESSORS
 from ..exports import StreamingExport
 from ..exports.run import ReconstructionRun, RunOutcome, format_bytes
 from ..exports.visualization import render_triage_map
+from ..hub.policy_choices import check_policy, is_preset, policy_options
 from .figures import cache_chart, depth_image, enlarge, write_preview_glb
 from .inputs import InputError
 
@@ -46,9 +46,11 @@ class RunOptions:
     Attributes
     ----------
     compressor : str, optional
-        ``none``, ``evict``, ``merge`` or ``hybrid``; ``None`` keeps the model's default.
+        The memory policy: a registered compressor (``none``, ``evict``, ``merge``, ``hybrid``, ``window``) or an
+        upstream preset (``infinitevggt``, ``ovggt``, ``streamvggt``; `policy_choices`); ``None`` keeps the model's.
     budget : int, optional
-        Cache budget in tokens, summed over the global layers; ``None`` keeps the model's default.
+        Cache budget in tokens, summed over the global layers (a preset's ``total_budget``); ``None`` keeps the
+        model's.
     stride : int
         Use every ``stride``-th frame.
     max_frames : int, optional
@@ -83,8 +85,11 @@ class RunOptions:
     dtype: torch.dtype = torch.float32
 
     def __post_init__(self) -> None:
-        if self.compressor is not None and self.compressor not in COMPRESSORS:
-            raise InputError(f"Unknown compressor {self.compressor!r}; choose one of {', '.join(COMPRESSORS.names())}.")
+        if self.compressor is not None:
+            try:
+                check_policy(self.compressor, "compressor")
+            except ValueError as error:
+                raise InputError(f"{error}.") from None
         if self.budget is not None and self.budget < 1:
             raise InputError(f"The cache budget must be a positive number of tokens, got {self.budget}.")
         if self.refresh_every < 1:
@@ -92,8 +97,12 @@ class RunOptions:
         if self.preview_max_points < 1:
             raise InputError(f"`preview_max_points` must be >= 1, got {self.preview_max_points}.")
 
-    def cache_options(self) -> dict[str, Any]:
-        return {name: getattr(self, name) for name in ("compressor", "budget") if getattr(self, name) is not None}
+    def cache_options(self, model_budget: int | None = None) -> dict[str, Any]:
+        """The session's cache options: the compressor and budget over the model's settings, or a preset's every
+        option with the budget (default ``model_budget``, the model's) as its total."""
+        if self.compressor is None:
+            return {} if self.budget is None else {"budget": self.budget}
+        return policy_options(self.compressor, self.budget, model_budget)
 
 
 @dataclass
@@ -232,14 +241,16 @@ def stream_reconstruction(
     exports_dir = run_dir / "exports"
     run = ReconstructionRun(StreamingExport(exports_dir, OFFERED_FORMATS, options.conf_threshold))
     run.open()
-    session = run.begin(model, frames, **options.cache_options())
+    session = run.begin(model, frames, **options.cache_options(model.config.cache_config.budget))
     cache = session.cache
     num_layers = len(cache.layers)
     triage_layer = num_layers // 2 if options.triage_layer is None else options.triage_layer
     if not 0 <= triage_layer < num_layers:
         raise InputError(f"The triage layer must be in [0, {num_layers - 1}], got {triage_layer}.")
     cache.triage_layer = triage_layer
-    compressor = session.cache_config.compressor
+    compressor = options.compressor if options.compressor and is_preset(options.compressor) else (
+        session.cache_config.compressor
+    )
     budget_text = f", budget {session.cache_config.budget} tokens" if cache.compressor.bounded else ""
 
     # The 3D preview's points and cameras (the exports are written by the run, frame by frame).

@@ -43,6 +43,12 @@ def _dataset_help() -> str:
     return f"registry name: {dataset_names()}"
 
 
+def _policy_help() -> str:
+    from ..hub.policy_choices import policy_help  # the registered compressors (plug-ins included) and the presets
+
+    return f"memory policy: {policy_help()} (default: the model's); a preset sets every cache option as upstream"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, help=LazyHelp("registry name", _dataset_help))
     parser.add_argument("--root", help="dataset root folder (not needed for synthetic)")
@@ -50,8 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--model", required=True, help="save_pretrained folder, Hub repo id or official checkpoint file"
     )
     parser.add_argument("--out", default=None, help="output folder (default: eval-results/<dataset>)")
-    parser.add_argument("--compressor", help="cache compressor: none, evict, merge, hybrid (default: the model's)")
-    parser.add_argument("--budget", type=positive_int, help="cache token budget (default: the model's)")
+    parser.add_argument("--compressor", metavar="POLICY", help=LazyHelp("memory policy", _policy_help))
+    parser.add_argument(
+        "--budget", type=positive_int, help="cache token budget, a preset's total_budget (default: the model's)"
+    )
     parser.add_argument(
         "--cache-option", action="append", type=_key_value, default=[], metavar="KEY=VALUE",
         help="further StreamCacheConfig field, e.g. camera_cache_mode=reference (repeatable)",

@@ -55,6 +55,15 @@ RESUME_SETTINGS = (
 )
 
 
+def _policy_help() -> str:
+    from ..hub.policy_choices import policy_help  # the registered compressors (plug-ins included) and the presets
+
+    return (
+        f"memory policy: {policy_help()}; a preset sets every cache option as the upstream code does, with --budget "
+        "as its total_budget (default: the model's compressor and budget; docs/cli.md)"
+    )
+
+
 def _export_help() -> str:
     from ..exports import formats_help  # the registered formats, plug-ins included
 
@@ -80,7 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "lch01/StreamVGGT or facebook/VGGT-1B, or a local .pt/.pth/.safetensors file; converted once and cached)",
     )
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--compressor", help="cache compressor: none, evict, merge or hybrid (default: the model's)")
+    parser.add_argument("--compressor", metavar="POLICY", help=LazyHelp("memory policy", _policy_help))
     parser.add_argument(
         "--budget", type=token_count, help="cache budget in tokens, summed over the global layers (e.g. 200000 or 2e5)"
     )
@@ -89,7 +98,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("dynamic", "uniform"),
         help="split of --budget over the global layers: dynamic (OVGGT's score-driven split; --compile then sizes "
         "every layer for its largest share) or uniform (budget / layers each: the tightest --compile step); "
-        "default: the model's",
+        "default: the model's (a preset sets its own)",
     )
     parser.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
     parser.add_argument("--start", type=int, default=0, help="index of the first frame to use (default 0)")
@@ -267,14 +276,53 @@ def _check_numbers(args: argparse.Namespace) -> None:
     if args.voxel_size is not None and not args.voxel_size > 0:
         raise ValueError(f"--voxel-size must be > 0, got {args.voxel_size}")
     if args.compressor is not None:
-        from ..cache_policies import compressor_bounds_the_cache
+        check_policy_choice(args.compressor, args.budget, args.budget_allocation, args.compile)
 
-        bounded = compressor_bounds_the_cache(args.compressor)  # an unknown name fails here, before the model loads
-        if args.compile and not bounded:
+
+def check_policy_choice(name: str, budget: int | None, budget_allocation: str | None, compile: bool) -> None:
+    """Refuse, before the model loads, an unknown ``--compressor``, a preset with ``--budget-allocation`` (the preset
+    sets its own) or a budget it refuses, and a ``--compile`` the policy cannot run."""
+    from ..hub.policy_choices import is_preset, policy_bounds_the_cache, policy_options
+
+    bounded = policy_bounds_the_cache(name)  # an unknown name fails here, naming every choice
+    if is_preset(name):
+        if budget_allocation is not None:
             raise ValueError(
-                f"--compile needs a bounded cache (--compressor evict, merge or hybrid): with --compressor "
-                f"{args.compressor} the cache grows every frame and every step would be compiled again"
+                f"--budget-allocation {budget_allocation} cannot be combined with --compressor {name}: the upstream "
+                "preset sets its own allocation (leave --budget-allocation out)"
             )
+        options = policy_options(name, budget)  # a budget the preset refuses fails here
+        if compile and options.get("head_selection") == "per_head":
+            raise ValueError(
+                f"--compile runs shared selection only: --compressor {name} selects per head (eager storage); "
+                "stream it without --compile"
+            )
+    if compile and not bounded:
+        raise ValueError(
+            f"--compile needs a bounded cache (--compressor evict, merge, hybrid or window): with --compressor "
+            f"{name} the cache grows every frame and every step would be compiled again"
+        )
+
+
+def cache_options_of(args: argparse.Namespace, model_budget: int | None) -> dict[str, Any]:
+    """The cache options of ``--compressor`` / ``--budget`` / ``--budget-allocation`` as the pipeline takes them: a
+    preset's every option (``--budget`` or the model's budget as its total), or the given fields over the model's."""
+    from ..hub.policy_choices import is_preset, policy_options
+
+    if args.compressor is not None and is_preset(args.compressor):
+        return policy_options(args.compressor, args.budget, model_budget)
+    return {
+        name: getattr(args, name)
+        for name in ("compressor", "budget", "budget_allocation")
+        if getattr(args, name) is not None
+    }
+
+
+def _policy_name(chosen: str | None, compressor: str | None) -> str:
+    """The policy for the summary line: a preset by its name and compressor (``infinitevggt (evict)``)."""
+    if compressor is None:
+        return "-"
+    return compressor if chosen in (None, compressor) else f"{chosen} ({compressor})"
 
 
 def _format_options(args: argparse.Namespace, formats: list[str]) -> dict[str, dict[str, Any]]:
@@ -305,11 +353,6 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     _check_numbers(args)
     device, dtype = resolve_device(args.device), parse_dtype(args.dtype)
     source = open_input(args)
-    cache_options = {
-        name: getattr(args, name)
-        for name in ("compressor", "budget", "budget_allocation")
-        if getattr(args, name) is not None
-    }
     if args.rerun:
         from ..exports import check_output_dir
         from .live_view import require_rerun
@@ -323,6 +366,7 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     model = load_model(args.model, device=device, config=load_config_argument(args.config), revision=args.revision)
     size = input_size(args.size, model.config)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=args.mode, target_size=size)
+    cache_options = cache_options_of(args, model.config.cache_config.budget)
     if not args.resume:  # a new run's cache settings must fit the model and input before --overwrite deletes anything
         check_new_stream(model, processor, source, cache_options, compile=args.compile, dtype=dtype)
     session = run.begin(model, source, compile=args.compile, **cache_options)
@@ -360,7 +404,7 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     print(
         f"reconstructed {outcome.streamed} frames{resumed} in {outcome.seconds:.2f} s "
         f"({outcome.streamed / max(outcome.seconds, 1e-9):.2f} frames/s mean) on {device.type}, {args.dtype}, "
-        f"compressor {outcome.compressor or '-'}"
+        f"compressor {_policy_name(args.compressor, outcome.compressor)}"
     )
     live_line = live_summary(run.remaining)
     if live_line is not None:

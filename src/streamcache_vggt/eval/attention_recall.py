@@ -18,7 +18,16 @@ A token the compressor **merged** counts as kept as long as the token it was mer
 lives on in the target); an evicted token, or one merged into a token later evicted, is dropped. The merge target
 is the retained token with the highest head-averaged key cosine (`docs/cache.md`, "Merging"), recomputed here from
 the shadow layer's keys before the triage (the compressors do not report it). Both numbers are 1 when nothing is
-dropped. Only the public streaming protocol of `StreamVGGTCache` (``check_step`` / ``begin_step`` / ``update`` /
+dropped.
+
+A policy that selects **per head**, compresses **before attention** (the ``infinitevggt`` / ``ovggt`` presets,
+`docs/cache.md` "Published policies") or picks its tokens itself (``window``) only evicts, so its shadow needs no
+ownership: what it keeps is what it stores,
+read per head from its token identities (``cache.token_identities``). Its recall is measured where the policy's own
+frame attends: for an after-attention policy on what the shadow holds before the step (as above), for a
+before-attention one after the shadow's update, which compresses first — the set the frame would attend to.
+
+Only the public streaming protocol of `StreamVGGTCache` (``check_step`` / ``begin_step`` / ``update`` /
 ``compress`` / ``end_step``), its ``compressor`` strategy object and forward hooks on the global blocks are used.
 
 Shape symbols: ``B`` streams (1 here), ``H`` heads, ``P`` tokens per frame, ``T`` stored tokens, ``D`` head dim.
@@ -94,6 +103,23 @@ class ShadowCache:
     cache_recall_sum: list[float] = field(default_factory=list)
     retained_recall_sum: list[float] = field(default_factory=list)
     frames_measured: list[int] = field(default_factory=list)
+    #: Kept tokens read from the shadow's token identities, per head (no ownership: the policy only evicts).
+    by_identity: bool = False
+    before_attention: bool = False
+
+    def add_recall(self, layer: int, recall: float, cache_recall: float, retained_recall: float) -> None:
+        self.recall_sum[layer] += recall
+        self.cache_recall_sum[layer] += cache_recall
+        self.retained_recall_sum[layer] += retained_recall
+        self.frames_measured[layer] += 1
+
+    def stored_mask(self, layer: int, ids: torch.Tensor) -> torch.Tensor:
+        """``[H, T]`` whether each head of the shadow's layer stores original token ``ids [T]``."""
+        identities = self.cache.token_identities(layer)[0]  # [H, N]
+        size = int(max(int(ids.max()), int(identities.max()) if identities.numel() else 0)) + 1
+        table = torch.zeros(identities.shape[0], size, dtype=torch.bool, device=identities.device)
+        table.scatter_(1, identities, True)
+        return table[:, ids.to(identities.device)]
 
     def token_ids(self, frames: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         return frames.long() * self.tokens_per_frame + tokens.long()
@@ -137,6 +163,16 @@ class ShadowCache:
         return owner >= 0, owner == ids
 
 
+def _add_identity_recall(shadow: ShadowCache, layer: int, past_weights: torch.Tensor, ids: torch.Tensor) -> None:
+    """Recall of an evict-only shadow from the tokens each of its heads stores: ``past_weights [1, H, N, T]`` over
+    the past tokens ``ids [T]`` (nothing is merged, so retained recall is cache recall)."""
+    kept = shadow.stored_mask(layer, ids).to(past_weights.dtype)  # [H, T]
+    kept_mass = torch.einsum("hnt,ht->hn", past_weights[0], kept)
+    dropped_mass = torch.einsum("hnt,ht->hn", past_weights[0], 1.0 - kept)
+    cache_recall = float((kept_mass / (kept_mass + dropped_mass).clamp_min(1e-30)).mean())
+    shadow.add_recall(layer, 1.0 - float(dropped_mass.mean()), cache_recall, cache_recall)
+
+
 class AttentionRecall:
     """Attach to a model streaming with the full cache; replays ``configs`` and accumulates attention recall.
 
@@ -158,6 +194,9 @@ class AttentionRecall:
         self._handles: list[Any] = []
         self._queries: dict[int, torch.Tensor] = {}
         self._full_cache: StreamVGGTCache | None = None
+        # Per layer, this step's past attention weights [1, H, N, T] and their token ids, for the shadows that
+        # compress before attention (measured once their update has compressed).
+        self._pending: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
     # -- hooks ------------------------------------------------------------------------------------------------------
 
@@ -190,8 +229,12 @@ class AttentionRecall:
                 cache_recall_sum=[0.0] * depth,
                 retained_recall_sum=[0.0] * depth,
                 frames_measured=[0] * depth,
+                by_identity=cache_config.head_selection == "per_head" or cache.compresses_before_attention
+                or cache.compressor.ranks_itself,
+                before_attention=cache.compresses_before_attention,
             )
-            cache.compressor = cast(Compressor, _RecordingCompressor(cache.compressor, shadow))
+            if not shadow.by_identity:  # ownership through the triage labels (merges included)
+                cache.compressor = cast(Compressor, _RecordingCompressor(cache.compressor, shadow))
             self.shadows.append(shadow)
         self._full_cache = full_cache
 
@@ -238,10 +281,18 @@ class AttentionRecall:
             past_weights = weights[..., :past]
             meta = layer.meta
             ids = self.shadows[0].token_ids(meta.frame[0, :past], meta.token[0, :past]) if self.shadows else None
-            # One matmul for every shadow, columns (kept, retained, dropped) per shadow. The past mass is kept +
-            # dropped (not a separate sum), so nothing dropped gives exactly 1 whatever the float rounding.
-            columns = []
+            if ids is None:
+                return
+            owned = [shadow for shadow in self.shadows if not shadow.by_identity]
             for shadow in self.shadows:
+                if shadow.by_identity and not shadow.before_attention:
+                    _add_identity_recall(shadow, index, past_weights, ids)
+            if any(shadow.before_attention for shadow in self.shadows):
+                self._pending[index] = (past_weights, ids)
+            # One matmul for every owning shadow, columns (kept, retained, dropped) per shadow. The past mass is
+            # kept + dropped (not a separate sum), so nothing dropped gives exactly 1 whatever the float rounding.
+            columns = []
+            for shadow in owned:
                 kept, retained = shadow.kept_mask(index, ids)
                 columns += [kept, retained, ~kept]
             if not columns:
@@ -252,11 +303,9 @@ class AttentionRecall:
             recall = 1.0 - dropped_mass.mean(dim=(0, 1, 2))
             cache_recall = (kept_mass / past_mass).mean(dim=(0, 1, 2))
             retained_recall = (retained_mass / past_mass).mean(dim=(0, 1, 2))
-            for position, shadow in enumerate(self.shadows):
-                shadow.recall_sum[index] += float(recall[position])
-                shadow.cache_recall_sum[index] += float(cache_recall[position])
-                shadow.retained_recall_sum[index] += float(retained_recall[position])
-                shadow.frames_measured[index] += 1
+            for position, shadow in enumerate(owned):
+                shadow.add_recall(index, float(recall[position]), float(cache_recall[position]),
+                                  float(retained_recall[position]))
 
         return hook
 
@@ -270,10 +319,13 @@ class AttentionRecall:
             values = layer.values[:, :, end - new_tokens : end]
             frames = layer.meta.frame[:, end - new_tokens : end]
             tokens = layer.meta.token[:, end - new_tokens : end]
+            pending = self._pending.pop(index, None)
             for shadow in self.shadows:
                 shadow.add_tokens(index, shadow.token_ids(frames[0], tokens[0]))
                 shadow.cache.update(keys, values, index)
                 shadow.current_layer = index
+                if shadow.before_attention and pending is not None:  # its update compressed: what the frame sees
+                    _add_identity_recall(shadow, index, *pending)
                 shadow.cache.compress(index, raw_scores)
 
         return hook

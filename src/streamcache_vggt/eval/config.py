@@ -8,6 +8,7 @@ from typing import Any, Literal
 import torch
 
 from ..hub.loading import parse_dtype
+from ..hub.policy_choices import check_policy, is_preset, policy_options
 from .registry import METRIC_GROUPS, get_dataset_class
 
 __all__ = ["EvaluationConfig"]
@@ -32,9 +33,11 @@ class EvaluationConfig:
     out_dir : str
         Output folder (``sequences/*.json``, ``results.json``, ``results.md``).
     compressor, budget : optional
-        Cache compressor and token budget (``StreamCacheConfig`` fields); ``None`` keeps the model's setting.
+        The memory policy (a registered compressor, or an upstream preset: ``infinitevggt``, ``ovggt``,
+        ``streamvggt``, `policy_choices`) and the token budget (a preset's ``total_budget``); ``None`` keeps the
+        model's setting.
     cache_options : dict
-        Further ``StreamCacheConfig`` fields (``camera_cache_mode``, ``scorer``, ...).
+        Further ``StreamCacheConfig`` fields (``camera_cache_mode``, ``scorer``, ...), over the policy's.
     frames : int, optional
         Frame cap per sequence: the loader's ``max_frames``.
     stride : int, optional
@@ -127,14 +130,20 @@ class EvaluationConfig:
         for key in ("compressor", "budget"):
             if key in self.cache_options:
                 raise ValueError(f"Pass `{key}` as its own option, not inside `cache_options`.")
+        if self.compressor is not None:
+            check_policy(self.compressor, "`compressor`")  # an unknown name fails here, naming every choice
 
     @property
     def torch_dtype(self) -> torch.dtype:
         """The ``torch.dtype`` of :attr:`dtype`."""
         return parse_dtype(self.dtype)
 
-    def cache_overrides(self) -> dict[str, Any]:
-        """``StreamCacheConfig`` fields set by this run (``None`` values keep the model's setting)."""
+    def cache_overrides(self, model_budget: int | None = None) -> dict[str, Any]:
+        """``StreamCacheConfig`` fields set by this run (``None`` values keep the model's setting); a preset sets
+        all of its options, with ``budget`` (else ``model_budget``, the model's) as its total, under
+        ``cache_options``."""
+        if self.compressor is not None and is_preset(self.compressor):
+            return {**policy_options(self.compressor, self.budget, model_budget), **self.cache_options}
         overrides = dict(self.cache_options)
         if self.compressor is not None:
             overrides["compressor"] = self.compressor

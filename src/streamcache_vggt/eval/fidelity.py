@@ -3,7 +3,9 @@
 :func:`run_fidelity` streams every long sequence (:mod:`.long_sequences`) through a model once per cache setting —
 ``none``, ``evict`` / ``hybrid`` with the FFN and CLCES scorers, ``merge``, the OVGGT configuration, at several
 budgets, plus the paper's sweeps (``merge_ratio``, ``clces_lambda``, ``clces_window``, DAP on / off, budget
-allocation) and a camera-cache budget study — and scores each run against the ground truth:
+allocation), a camera-cache budget study and the policy comparison (the memory policies by name — ``none``,
+``window``, the ``infinitevggt`` / ``ovggt`` presets, ``evict``, ``merge``, ``hybrid`` — at equal budgets) — and
+scores each run against the ground truth:
 
 * video depth: Abs Rel and δ < 1.25 after one median-free L1 scale per video (the evaluation protocol's ``scale``);
 * camera pose: ATE (Sim(3)-aligned RMSE), RPE translation and rotation (consecutive frames);
@@ -44,7 +46,9 @@ from .fidelity_config import (
     _METRICS,
     _SWEEP_BASE,
     CAMERA_GROUP,
+    DEFAULT_POLICIES,
     MAIN_METHODS,
+    POLICY_GROUP,
     SWEEPS,
     FidelityConfig,
     FidelityResult,
@@ -63,7 +67,9 @@ from .sequence import cam2world_from_extrinsics
 
 __all__ = [
     "CAMERA_GROUP",
+    "DEFAULT_POLICIES",
     "MAIN_METHODS",
+    "POLICY_GROUP",
     "SWEEPS",
     "FidelityConfig",
     "FidelityResult",
@@ -193,10 +199,20 @@ def _relative_drift(mine: Mapping[str, np.ndarray], reference: Mapping[str, np.n
 
 
 def _resolved_options(model, variant: Variant, grid: tuple[int, int], num_frames: int) -> dict[str, Any]:
-    """Cache overrides of a variant for ``model``: its options plus ``budget`` / ``camera_budget`` in tokens."""
+    """Cache overrides of a variant for ``model``: its options plus ``budget`` / ``camera_budget`` in tokens.
+
+    A policy-comparison row's budget comes from the model's cache settings, the same total for every policy; a
+    preset's options are the preset's at that budget (`policy_choices.policy_options`)."""
+    from ..hub.policy_choices import policy_options
     from ..stream_loop import resolve_cache_config
 
     options = dict(variant.options)
+    if variant.group == POLICY_GROUP:
+        if variant.budget_frames is None:
+            return options
+        total = budget_tokens(model.config.cache_config, model.config.depth, variant.budget_frames, grid,
+                              model.config.patch_start_idx)
+        return policy_options(variant.preset, total) if variant.preset else options | {"budget": total}
     resolved = resolve_cache_config(model.config.cache_config, None, **options)
     if variant.budget_frames is not None:
         options["budget"] = budget_tokens(
@@ -349,7 +365,8 @@ def run_fidelity(config: FidelityConfig, model, state=None) -> FidelityResult:
         device = torch.device("cpu")  # as the evaluation runner: "cpu:0" and "cpu" must give the same numbers
     model = model.to(device).eval()
     width, height = config.image_size or default_image_size(model.config)
-    variants = build_variants(config.budgets, config.sweep_budget, config.sweeps, config.camera_frames, config.methods)
+    variants = build_variants(config.budgets, config.sweep_budget, config.sweeps, config.camera_frames, config.methods,
+                              config.policies)
     specs = config.sequence_specs()
     out_dir = Path(config.out_dir) if config.out_dir is not None else None
     _check_settings(model, variants, (height, width), config.num_frames)
@@ -381,9 +398,12 @@ def run_fidelity(config: FidelityConfig, model, state=None) -> FidelityResult:
     mean = aggregate(records)
     patch = model.config.patch_size
     grid = (height // patch, width // patch)
-    resolved = _resolved_options(model, next(v for v in variants if v.label == _SWEEP_BASE), grid, config.num_frames)
+    base = Variant(_SWEEP_BASE, "main", config.sweep_budget, tuple(sorted(MAIN_METHODS[_SWEEP_BASE].items())))
+    resolved = _resolved_options(model, base, grid, config.num_frames)  # whether or not the main rows ran
     caches, entries = _camera_caches(model.config, model.config.cache_config)
     camera_budget = model.config.cache_config.camera_budget
+    policy_tokens = [budget_tokens(model.config.cache_config, model.config.depth, budget, grid,
+                                   model.config.patch_start_idx) for budget in config.budgets]
     camera_frames = DEFAULT_CAMERA_FRAMES if camera_budget is None else camera_budget // (caches * entries)
     settings = {
         "model": getattr(model, "name_or_path", "") or type(model).__name__,
@@ -395,6 +415,9 @@ def run_fidelity(config: FidelityConfig, model, state=None) -> FidelityResult:
         "budgets (frames per layer)": ", ".join(f"{b:g}" for b in config.budgets),
         "sweep budget (frames per layer)": config.sweep_budget,
         f"budget of {config.sweep_budget:g} frames (tokens)": resolved.get("budget"),
+        "policy comparison (tokens, every policy)": ", ".join(
+            f"{budget:g} frames: {tokens:,}" for budget, tokens in zip(config.budgets, policy_tokens)
+        ) if config.policies else "not run",
         "camera caches": f"{caches} caches x {entries} entries per frame, camera_budget {camera_budget} "
         f"(= {camera_frames} frames each) unless a camera-study row says otherwise",
         "reconstruction": f"every {config.recon_stride}th frame, every {config.pixel_stride}th pixel, Umeyama Sim(3) "

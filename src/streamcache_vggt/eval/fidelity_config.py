@@ -7,6 +7,11 @@ Budgets are given in **frames per layer**: a budget of ``f`` frames gives every 
 history anchors' protected tokens need, so ``f`` counts frame 0 plus ``f - 1`` frames of free room), and the total
 ``budget`` is ``L`` times that. Camera caches get ``camera_frames`` entries each when a study row says so, else the
 model's ``camera_budget``.
+
+The **policy comparison** (group ``"policies"``) streams memory policies chosen by name (`policy_choices`: the
+registered compressors and the upstream presets) at *equal* budgets: every policy's total ``budget`` is computed from
+the model's cache settings (its anchor room included), whatever the policy protects, and a preset gets it as its
+``total_budget`` through `upstream_cache_config`. The presets keep their camera caches unbounded, as upstream.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from typing import Any
 
 from ..cache_budget import anchor_share
 from ..configuration_streamvggt import StreamCacheConfig
+from ..hub.policy_choices import check_policy, is_preset, preset_options
 from .long_sequences import REVISIT_PATHS
 
 #: The compared settings (cache overrides on top of the model's cache config).
@@ -50,6 +56,10 @@ SWEEPS: tuple[tuple[str, str, tuple[Any, ...]], ...] = (
     ("budget_allocation", "budget_allocation", ("dynamic", "uniform")),
 )
 CAMERA_GROUP = "camera_budget"
+#: The policy comparison: the memory policies compared at equal budgets, by `policy_choices` name (``none``, the
+#: full cache, is the shared unbounded row of every table).
+POLICY_GROUP = "policies"
+DEFAULT_POLICIES = ("none", "window", "infinitevggt", "ovggt", "evict", "merge", "hybrid")
 _SWEEP_BASE = "hybrid (clces)"
 _METRICS = ("Abs Rel", "δ < 1.25", "ATE", "RPE_trans", "RPE_rot_deg", "acc", "comp", "nc")
 _HEADERS = {
@@ -81,6 +91,9 @@ class Variant:
         Sorted ``(name, value)`` cache overrides (budget and camera budget excluded).
     camera_frames : int, optional
         Entries per camera cache (``None``: the model's ``camera_budget``).
+    preset : str, optional
+        The upstream preset of a policy-comparison row: its options are rebuilt by `upstream_cache_config` at the
+        row's budget (``options`` shows them without the budget).
     """
 
     label: str
@@ -88,12 +101,14 @@ class Variant:
     budget_frames: float | None
     options: tuple[tuple[str, Any], ...]
     camera_frames: int | None = None
+    preset: str | None = None
 
     @property
     def run_key(self) -> str:
         """Identity of the streamed setting: rows with equal keys share one run."""
         options = ",".join(f"{key}={value}" for key, value in self.options)
-        return f"{options}|budget={self.budget_frames}|camera={self.camera_frames}"
+        preset = "" if self.preset is None else f"|preset={self.preset}"
+        return f"{options}|budget={self.budget_frames}|camera={self.camera_frames}{preset}"
 
     @property
     def bounded(self) -> bool:
@@ -106,9 +121,11 @@ def build_variants(
     sweeps: bool | Sequence[str] = True,
     camera_frames: Sequence[int] = (),
     methods: Sequence[str] | None = None,
+    policies: Sequence[str] = (),
 ) -> list[Variant]:
     """Every row: ``none``, :data:`MAIN_METHODS` x ``budgets``, the :data:`SWEEPS` (all, none, or the named
-    groups) and the camera study. ``methods`` restricts the main rows to some labels of :data:`MAIN_METHODS`."""
+    groups), the camera study and the policy comparison (``policies`` x ``budgets``, :data:`POLICY_GROUP`).
+    ``methods`` restricts the main rows to some labels of :data:`MAIN_METHODS`."""
     methods = list(MAIN_METHODS) if methods is None else list(methods)
     unknown_methods = sorted(set(methods) - set(MAIN_METHODS))
     if unknown_methods:
@@ -130,6 +147,23 @@ def build_variants(
                 label = {"dap": "DAP " + ("on" if value else "off")}.get(group, f"{option} = {value}")
                 rows.append(variant(label, group, sweep_budget, base | {option: value}))
     rows += [variant(str(frames), CAMERA_GROUP, sweep_budget, base, frames) for frames in camera_frames]
+    rows += policy_variants(budgets, policies)
+    return rows
+
+
+def policy_variants(budgets: Sequence[float], policies: Sequence[str]) -> list[Variant]:
+    """The policy comparison's rows: each bounded policy at every budget, an unbounded one (``none``,
+    ``streamvggt``) once."""
+    rows = []
+    for name in policies:
+        check_policy(name, "policies:")
+        if is_preset(name):
+            options = {key: value for key, value in preset_options(name, None).items() if key != "budget"}
+            preset: str | None = name
+        else:
+            options, preset = {"compressor": name}, None
+        sizes = [None] if options["compressor"] == "none" else list(budgets)
+        rows += [Variant(name, POLICY_GROUP, budget, tuple(sorted(options.items())), None, preset) for budget in sizes]
     return rows
 
 
@@ -175,6 +209,9 @@ class FidelityConfig:
         Run the paper's sweeps (``True``: all; or the group names of :data:`SWEEPS`).
     camera_frames : sequence of int
         Entries per camera cache for the camera-budget study (empty: no study).
+    policies : sequence of str
+        The policy comparison: memory policies by `policy_choices` name (default :data:`DEFAULT_POLICIES`; empty:
+        none), each at every budget of ``budgets``, all with the same total budget.
     attention_recall : bool
         Replay bounded settings on the full-cache run and measure attention recall.
     recall_groups : sequence of str
@@ -203,8 +240,9 @@ class FidelityConfig:
     methods: Sequence[str] | None = None
     sweeps: bool | Sequence[str] = True
     camera_frames: Sequence[int] = ()
+    policies: Sequence[str] = DEFAULT_POLICIES
     attention_recall: bool = True
-    recall_groups: Sequence[str] = ("main", "merge_ratio")
+    recall_groups: Sequence[str] = ("main", "merge_ratio", POLICY_GROUP)
     recon_stride: int = 5
     pixel_stride: int = 2
     recon_backend: str = "open3d"
@@ -228,6 +266,8 @@ class FidelityConfig:
             raise ValueError(f"`camera_frames` must be positive, got {list(self.camera_frames)}.")
         if self.recon_stride < 1 or self.pixel_stride < 1:
             raise ValueError("`recon_stride` and `pixel_stride` must be >= 1.")
+        for name in self.policies:
+            check_policy(name, "`policies`:")
 
     def sequence_specs(self) -> list[tuple[str, int]]:
         return [(path, int(seed)) for seed in self.seeds for path in self.paths]

@@ -1,9 +1,10 @@
 """The report of the cache-fidelity benchmark (`fidelity`): the Markdown tables and the PNG plots.
 
 `format_tables` lays the averaged metrics (`fidelity.aggregate`) out like the seed paper's ablations, one row per
-cache setting: the compressor tables (all frames, revisit frames, relative to ``none``), attention recall, the sweeps
-and the camera-cache study. `write_plots` draws the error against the budget and the per-frame error curves. Both
-read the averaged metrics only, so they can be re-run on a saved ``results.json``.
+cache setting: the compressor tables (all frames, revisit frames, relative to ``none``), attention recall, the sweeps,
+the camera-cache study and the policy comparison at equal budgets. `write_plots` draws the error against the budget,
+the per-frame error curves and the policy comparison (error, drift and attention recall against the budget, one line
+per policy). Both read the averaged metrics only, so they can be re-run on a saved ``results.json``.
 """
 
 from __future__ import annotations
@@ -15,7 +16,16 @@ from typing import Any
 
 import numpy as np
 
-from .fidelity_config import _DRIFT_FIELDS, _HEADERS, _METRICS, _SWEEP_BASE, CAMERA_GROUP, MAIN_METHODS, Variant
+from .fidelity_config import (
+    _DRIFT_FIELDS,
+    _HEADERS,
+    _METRICS,
+    _SWEEP_BASE,
+    CAMERA_GROUP,
+    MAIN_METHODS,
+    POLICY_GROUP,
+    Variant,
+)
 
 __all__ = ["format_tables", "write_plots"]
 
@@ -41,6 +51,24 @@ def _metric_table(rows: Sequence[Variant], mean: Mapping[str, Any], part: str, f
     for variant in rows:
         metrics = mean[variant.run_key][part]
         cells = [_budget_cell(variant), variant.label] + [_cell(metrics[metric]) for metric in _METRICS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _policy_table(rows: Sequence[Variant], mean: Mapping[str, Any], reference: Mapping[str, Any]) -> list[str]:
+    headers = ["Budget", "Policy", "Abs Rel ↓", "ATE ↓", "Acc ↓", "Abs Rel (rev) ↓", "ATE (rev) ↓", "Abs Rel vs none",
+               "depth drift", "pose drift", "recall", "cache recall", "cache MB", "frames/s"]
+    lines = ["| " + " | ".join(headers) + " |", "|:--|:--|" + "--:|" * (len(headers) - 2)]
+    for variant in sorted(rows, key=lambda row: (row.budget_frames is not None, row.budget_frames or 0)):
+        entry = mean[variant.run_key]
+        recall = entry.get("recall") or {}
+        cells = [_budget_cell(variant), variant.label]
+        cells += [_cell(entry["overall"][metric]) for metric in ("Abs Rel", "ATE", "acc")]
+        cells += [_cell(entry["revisit"][metric]) for metric in ("Abs Rel", "ATE")]
+        cells += [_percent(entry["overall"]["Abs Rel"], reference["overall"]["Abs Rel"])]
+        cells += [_cell(entry["drift"][name]) for name in ("depth", "pose_enc")]
+        cells += [_cell(recall.get("recall"), 3), _cell(recall.get("cache_recall"), 3)]
+        cells += [f"{entry['peak_cache_bytes'] / 1e6:.2f}", _cell(entry.get("fps"), 1)]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -106,6 +134,14 @@ def format_tables(variants: Sequence[Variant], mean: Mapping[str, Any], settings
                 body.append("| " + variant.label + " | " + " | ".join(f"{value:.3f}" for value in values) + " |")
             section(f"Cache recall per global layer ({sweep_budget:g} frames per layer)", body)
 
+    policies = [variant for variant in variants if variant.group == POLICY_GROUP]
+    if policies:
+        section("Memory policies at equal budgets", _policy_table(policies, mean, reference),
+                "Every policy at the same total budget (tokens: the settings above); `none` is the full cache. Error "
+                "against the ground truth, drift = ‖x − x_none‖ / ‖x_none‖ of the raw outputs (the error against the "
+                "unbounded stream), recall / cache recall as above (– where not replayed). The presets keep their "
+                "camera caches unbounded, as the upstream codes do.")
+
     titles = {
         "merge_ratio": "Merge ratio r_m (hybrid, CLCES)",
         "clces_lambda": "CLCES strength λ (hybrid)",
@@ -135,15 +171,20 @@ def format_tables(variants: Sequence[Variant], mean: Mapping[str, Any], settings
 
 def write_plots(variants: Sequence[Variant], mean: Mapping[str, Any], out_dir: Path,
                 revisit: Sequence[bool] | None, sweep_budget: float) -> list[str]:
-    """``error_vs_budget.png`` (per compressor) and ``error_over_frames.png`` (at the sweep budget)."""
+    """``error_vs_budget.png`` (per compressor) and ``error_over_frames.png`` (at the sweep budget), when the main
+    table has bounded rows, and ``policies_vs_budget.png`` when the policy comparison ran."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     main = [variant for variant in variants if variant.group == "main"]
-    none = next(variant for variant in main if not variant.bounded)
+    policies = [variant for variant in variants if variant.group == POLICY_GROUP]
+    paths = [_policy_plot(plt, policies, mean, out_dir / "policies_vs_budget.png")] if policies else []
     budgets = sorted({float(v.budget_frames) for v in main if v.bounded and v.budget_frames is not None})
+    if not budgets:
+        return [str(path) for path in paths]
+    none = next(variant for variant in main if not variant.bounded)
     panels = [("overall", "Abs Rel", "depth Abs Rel"), ("overall", "ATE", "ATE"), ("revisit", "ATE", "ATE, revisits"),
               ("overall", "acc", "Acc")]
     figure, axes = plt.subplots(1, len(panels), figsize=(13, 3.2), dpi=80)
@@ -164,8 +205,8 @@ def write_plots(variants: Sequence[Variant], mean: Mapping[str, Any], out_dir: P
         axis.set_title(title)
     axes[0].legend(fontsize=7)
     figure.tight_layout()
-    paths = [out_dir / "error_vs_budget.png"]
-    figure.savefig(paths[0])
+    paths.append(out_dir / "error_vs_budget.png")
+    figure.savefig(paths[-1])
     plt.close(figure)
 
     figure, axes = plt.subplots(2, 1, figsize=(10, 5), dpi=80, sharex=True)
@@ -188,6 +229,41 @@ def write_plots(variants: Sequence[Variant], mean: Mapping[str, Any], out_dir: P
     axes[0].legend(fontsize=7, ncol=4)
     figure.tight_layout()
     paths.append(out_dir / "error_over_frames.png")
-    figure.savefig(paths[1])
+    figure.savefig(paths[-1])
     plt.close(figure)
     return [str(path) for path in paths]
+
+
+def _policy_plot(plt, rows: Sequence[Variant], mean: Mapping[str, Any], path: Path) -> Path:
+    """``policies_vs_budget.png``: per policy against the budget, depth Abs Rel, ATE on the revisits, the depth
+    drift from ``none`` and the cache recall (an unbounded policy as a horizontal line)."""
+    budgets = sorted({float(v.budget_frames) for v in rows if v.budget_frames is not None})
+    panels = [(("overall", "Abs Rel"), "depth Abs Rel"), (("revisit", "ATE"), "ATE, revisits"),
+              (("drift", "depth"), "depth drift from none"), (("recall", "cache_recall"), "cache recall")]
+    figure, axes = plt.subplots(1, len(panels), figsize=(14, 3.4), dpi=80)
+    labels = list(dict.fromkeys(variant.label for variant in rows))
+    for axis, ((part, metric), title) in zip(axes, panels):
+        for label in labels:
+            matches = {v.budget_frames: v for v in rows if v.label == label}
+            if None in matches:  # unbounded: the full cache's value at every budget
+                value = (mean[matches[None].run_key].get(part) or {}).get(metric)
+                if part == "recall" and value is None:
+                    value = 1.0  # nothing dropped
+                if value is not None:
+                    axis.axhline(value, color="black", linestyle=":", label=f"{label} (unbounded)")
+                continue
+            values = []
+            for budget in budgets:
+                entry = mean[matches[budget].run_key] if budget in matches else {}
+                value = (entry.get(part) or {}).get(metric)
+                values.append(np.nan if value is None else value)
+            axis.plot(budgets, values, marker="o", label=label)
+        axis.set_xscale("log", base=2)
+        axis.set_xticks(budgets, [f"{b:g}" for b in budgets])
+        axis.set_xlabel("budget (frames per layer, equal for all)")
+        axis.set_title(title)
+    axes[0].legend(fontsize=7)
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, cast
 
+from ..hub.policy_choices import model_budget
 from .config import EvaluationConfig
 from .datasets.base import BaseSequenceDataset
 from .registry import get_dataset_class
@@ -128,6 +129,6 @@ def run_signature(
             "evaluation": protocol,
             "model": model_id,
             "dtype": str(config.torch_dtype).removeprefix("torch."),
-            "cache": cache_settings(model, config.cache_overrides()),
+            "cache": cache_settings(model, config.cache_overrides(model_budget(model))),
         }
     )

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from ..hub.loading import load_model, resolve_device
+from ..hub.policy_choices import model_budget
 from .config import EvaluationConfig
 from .datasets.base import BaseSequenceDataset
 from .distributed import broadcast, gather, process_state
@@ -203,7 +204,7 @@ def _evaluate_pending(
     Returns the sequences evaluated, those that failed (name -> message) and this process's own records.
     """
     out_dir = Path(config.out_dir)
-    cache_overrides = config.cache_overrides()
+    cache_overrides = config.cache_overrides(model_budget(model))
     evaluated: list[str] = []
     failed: dict[str, str] = {}
     own_records: list[dict[str, Any]] = []
