@@ -226,3 +226,16 @@ def test_eval_streams_with_the_chosen_preset(model_dir, tmp_path, capsys, sessio
     assert main([*argv[:8], "bogus"]) == 2
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(lines) == 1 and "`compressor` 'bogus' is not a known memory policy" in lines[0]
+
+
+def test_demo_takes_a_preset_and_refuses_a_bad_choice(tmp_path, capsys, sessions, single_thread):
+    out = tmp_path / "demo"
+    argv = ["demo", "--out", str(out), "--frames", "3", "--no-progress", "--export", "poses", "--compressor", "ovggt"]
+    assert main(argv) == 0
+    config = sessions[-1].cache_config
+    assert (config.scorer, config.protection, config.budget) == ("repr_shift", "prefix", 1280)  # the model's budget
+    assert json.loads((out / "metrics.json").read_text())["budget"] == 1280
+    capsys.readouterr()
+    assert main([*argv[:-1], "zip"]) == 2  # refused before the model loads
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "--compressor 'zip' is not a known memory policy" in lines[0]

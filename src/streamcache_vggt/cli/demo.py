@@ -28,7 +28,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default="demo", help="model to run (default: the shipped demo model)")
     parser.add_argument("--seed", type=int, help="scene seed (default: a held-out seed the demo model never saw)")
     parser.add_argument("--frames", type=int, default=32, help="frames to stream (default 32)")
-    parser.add_argument("--compressor", help="cache compressor (default: the model's, a bounded hybrid cache)")
+    parser.add_argument(
+        "--compressor",
+        metavar="POLICY",
+        help="memory policy: a registered compressor or an upstream preset, as reconstruct --compressor takes it "
+        "(default: the model's, a bounded hybrid cache)",
+    )
     parser.add_argument("--budget", type=int, help="cache budget in tokens (default: the model's)")
     parser.add_argument("--export", default=DEFAULT_EXPORTS, help=f"export formats (default {DEFAULT_EXPORTS})")
     parser.add_argument("--device", default="cpu", help="cpu (default), cuda:0, ...")
@@ -66,6 +71,10 @@ def _run(args: argparse.Namespace) -> int:
     seed = HELD_OUT_SEED_BASE + DEFAULT_SEED_OFFSET if args.seed is None else args.seed
     if args.seed is not None and args.seed < HELD_OUT_SEED_BASE:
         print(f"note: seed {args.seed} is in the training range (< {HELD_OUT_SEED_BASE}); not a held-out scene")
+    if args.compressor is not None:
+        from ..hub.policy_choices import check_policy
+
+        check_policy(args.compressor)  # before the model loads: one line naming every choice
     device = resolve_device(args.device)
     model = load_model(args.model, device=device)
     config = model.config
@@ -77,7 +86,11 @@ def _run(args: argparse.Namespace) -> int:
 
     processor = StreamVGGTImageProcessor.from_model_config(config)
     pipe = StreamingReconstructionPipeline(model=model, image_processor=processor, device=device)
-    cache_options = {name: getattr(args, name) for name in ("compressor", "budget") if getattr(args, name) is not None}
+    from ..hub.policy_choices import model_budget, policy_options
+
+    cache_options = (
+        {} if args.budget is None else {"budget": args.budget}
+    ) if args.compressor is None else policy_options(args.compressor, args.budget, model_budget(model))
     fields = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics")
     collected: dict[str, list] = {name: [] for name in (*fields, "image")}
     bar = None

@@ -91,21 +91,22 @@ def format_tables(variants: Sequence[Variant], mean: Mapping[str, Any], settings
     section("Compression strategy, revisit frames", _metric_table(main, mean, "revisit", ""),
             "The same runs scored on the revisit frames only (alignment fitted on the whole sequence).")
 
-    body = ["| Budget | Method | Abs Rel | ATE | Acc | Abs Rel (revisit) | ATE (revisit) | depth drift | points drift "
-            "| pose drift |", "|:--|:--|--:|--:|--:|--:|--:|--:|--:|--:|"]
-    for variant in main:
-        if not variant.bounded:
-            continue
-        entry = mean[variant.run_key]
-        cells = [_budget_cell(variant), variant.label]
-        cells += [_percent(entry["overall"][m], reference["overall"][m]) for m in ("Abs Rel", "ATE", "acc")]
-        cells += [_percent(entry["revisit"][m], reference["revisit"][m]) for m in ("Abs Rel", "ATE")]
-        cells += [_cell(entry["drift"][name]) for name in _DRIFT_FIELDS]
-        body.append("| " + " | ".join(cells) + " |")
-    section("Relative to `none`", body, "Change of the error metrics against the full cache (positive = worse), and "
-            "the relative L2 drift ‖x − x_none‖ / ‖x_none‖ of the raw outputs over the whole stream.")
+    if any(variant.bounded for variant in main):  # the main table has compressor rows (not only `none`)
+        body = ["| Budget | Method | Abs Rel | ATE | Acc | Abs Rel (revisit) | ATE (revisit) | depth drift "
+                "| points drift | pose drift |", "|:--|:--|--:|--:|--:|--:|--:|--:|--:|--:|"]
+        for variant in main:
+            if not variant.bounded:
+                continue
+            entry = mean[variant.run_key]
+            cells = [_budget_cell(variant), variant.label]
+            cells += [_percent(entry["overall"][m], reference["overall"][m]) for m in ("Abs Rel", "ATE", "acc")]
+            cells += [_percent(entry["revisit"][m], reference["revisit"][m]) for m in ("Abs Rel", "ATE")]
+            cells += [_cell(entry["drift"][name]) for name in _DRIFT_FIELDS]
+            body.append("| " + " | ".join(cells) + " |")
+        section("Relative to `none`", body, "Change of the error metrics against the full cache (positive = worse), "
+                "and the relative L2 drift ‖x − x_none‖ / ‖x_none‖ of the raw outputs over the whole stream.")
 
-    recall_rows = [variant for variant in variants if variant.bounded and "recall" in mean[variant.run_key]]
+    recall_rows = [variant for variant in main if variant.bounded and "recall" in mean[variant.run_key]]
     if recall_rows:
         budgets = sorted({float(v.budget_frames) for v in main if v.bounded and v.budget_frames is not None})
         body = ["| Method | " + " | ".join(f"{b:g} frames" for b in budgets) + " |",
