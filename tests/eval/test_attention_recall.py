@@ -78,3 +78,32 @@ def test_recall_needs_the_full_cache_stream(tiny_model):
     recall = AttentionRecall(tiny_model, {"evict": _config(tiny_model, compressor="evict", budget=10**6)})
     with recall, pytest.raises(ValueError, match="stream with compressor='none'"):
         next(iter(tiny_model.stream(_frames()[:1], compressor="evict", budget=10**6)))
+
+
+def test_recall_from_token_identities_is_the_ownership_recall_of_an_evicting_policy(tiny_model, monkeypatch):
+    """The per-head / before-attention / window shadows read what they keep from their token identities; for a policy
+    that only evicts, that is what ownership says: one evict config measured both ways gives the same recall, up to
+    the float32 rounding of two orders of summing at most ``FRAMES * 17`` weights of at most 1."""
+    from float_budget import UNIT_ROUNDOFF
+
+    tokens = 5 + 12
+    config = _config(tiny_model, compressor="evict", scorer="ffn", budget=tiny_model.config.depth * (2 * tokens + 6))
+    recall = AttentionRecall(tiny_model, {"ownership": config, "identities": config})
+    original = recall._new_shadows
+
+    def with_one_identity_shadow(full_cache):
+        original(full_cache)
+        shadow = recall.shadows[1]
+        shadow.by_identity = True
+        shadow.cache.compressor = shadow.cache.compressor.inner  # no ownership bookkeeping for this one
+
+    monkeypatch.setattr(recall, "_new_shadows", with_one_identity_shadow)
+    with recall:
+        for output in tiny_model.stream(_frames(), compressor="none"):
+            recall.after_frame(output)
+    results = recall.results()
+    owned, identified = results["ownership"], results["identities"]
+    assert 0.0 < owned["cache_recall"] < 1.0 and identified["frames"] == owned["frames"] == FRAMES - 1
+    bound = 2 * FRAMES * tokens * UNIT_ROUNDOFF
+    for key in ("per_layer", "per_layer_cache", "per_layer_retained"):
+        assert identified[key] == pytest.approx(owned[key], abs=bound, rel=0), key
