@@ -162,6 +162,7 @@ class UpstreamRecorder:
         self.in_camera = False
         self.ties = {"global": set(), "camera": set()}
         self.frames: list[dict] = []
+        self.anchor_frames: list[int] = []  # history anchors registered (upstream's `register_anchor` calls)
         self._install()
 
     def _install(self) -> None:
@@ -290,10 +291,21 @@ def run_upstream(args, cfg, weights, images) -> UpstreamRecorder:
         }
     original = torch.topk
     torch.topk = partial(recorder.topk, original)
+    manager = getattr(sys.modules.get(f"{PACKAGES[args.upstream]}.utils.history_anchor"), "HistoryAnchorManager", None)
+    register = getattr(manager, "register_anchor", None)
+    if register is not None:
+
+        def register_anchor(self, frame_idx):
+            recorder.anchor_frames.append(frame_idx)
+            return register(self, frame_idx)
+
+        manager.register_anchor = register_anchor
     try:
         torch.manual_seed(args.rng_seed)
         with torch.no_grad():
             model.inference(frames, frame_writer=recorder.frame_writer, cache_results=False, **kwargs)
     finally:
         torch.topk = original
+        if register is not None:
+            manager.register_anchor = register
     return recorder

@@ -105,7 +105,7 @@ def random_sequence(args: argparse.Namespace, height: int, width: int) -> torch.
 # --- our side ------------------------------------------------------------------------------------------------------
 
 
-def run_ours(args, cfg, weights, images) -> list[dict]:
+def run_ours(args, cfg, weights, images) -> tuple[list[dict], list[int]]:
     sys.path.insert(0, str(FIXTURES.parents[1]))
     from conftest import config_from_fixture  # noqa: E402  (benchmarks are scripts, not package code)
 
@@ -134,7 +134,12 @@ def run_ours(args, cfg, weights, images) -> list[dict]:
                     "camera_budgets": list(getattr(camera, "layer_budgets", None) or []) or None,
                 }
             )
-    return frames
+    interval = cache.cache_config.prefix_anchor_interval
+    if cache.prefix_anchors is not None:
+        anchors = list(cache.prefix_anchors.registered_frames)
+    else:  # fixed interval: every interval-th frame registers (FIFO beyond the cap)
+        anchors = list(range(interval, images.shape[1], interval)) if interval > 0 else []
+    return frames, anchors
 
 
 # --- comparison ----------------------------------------------------------------------------------------------------
@@ -148,7 +153,7 @@ def _mark(index: int, ok: bool, limit: int) -> str:
     return "tied: equal" if ok else "tied: differ"
 
 
-def compare(args, recorder: UpstreamRecorder, ours: list[dict]) -> int:
+def compare(args, recorder: UpstreamRecorder, ours: list[dict], our_anchors: list[int]) -> int:
     theirs = recorder.frames
     frames = len(theirs)
     camera_tie = min(recorder.ties["camera"], default=frames)
@@ -218,6 +223,14 @@ def compare(args, recorder: UpstreamRecorder, ours: list[dict]) -> int:
             f"{_mark(index, camera_budgets, pose_scope):>14} | {_mark(index, camera_ids, pose_scope):>12} | "
             f"{counts}{tied}"
         )
+    judged = [frame for frame in recorder.anchor_frames if frame < pose_scope]
+    anchors_equal = judged == [frame for frame in our_anchors if frame < pose_scope]
+    print(
+        f"history anchors registered: upstream {recorder.anchor_frames}, preset {our_anchors} "
+        f"({'equal' if anchors_equal else 'DIFFERENT'} on frames < {pose_scope})"
+    )
+    if not anchors_equal:
+        failures.append("history anchor registrations")
     print("worst err/tol per output: " + ", ".join(f"{name} {value:.3e}" for name, value in worst.items()))
     if failures:
         print(f"MISMATCH ({len(failures)}): " + "; ".join(failures[:20]))
@@ -237,9 +250,11 @@ def main(argv: list[str] | None = None) -> int:
     height, width = cfg["inputs"]["height"], cfg["inputs"]["width"]
     weights = tiny_weights(args.weights_seed)
     images = random_sequence(args, height, width)
-    ours = run_ours(args, cfg, weights, images)  # first: a refused setting stops before the upstream import
+    ours, our_anchors = run_ours(
+        args, cfg, weights, images
+    )  # first: a refused setting stops before the upstream import
     recorder = run_upstream(args, cfg, weights, images)
-    return compare(args, recorder, ours)
+    return compare(args, recorder, ours, our_anchors)
 
 
 if __name__ == "__main__":

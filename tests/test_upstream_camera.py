@@ -206,11 +206,10 @@ def test_the_camera_policy_needs_the_shared_iteration_caches_and_eager_storage(t
         camera.storage  # noqa: B018  (the session format has one camera storage)
 
 
-def test_upstream_defaults_run_but_for_the_coverage_anchors():
-    """``OVGGT()`` + ``inference(frames)``: camera budget 384 over the trunk blocks; only the coverage anchors (drawn
-    with ``torch.randperm``) are refused, with the reason."""
-    config = upstream_cache_config("ovggt", history_anchor_strategy="fixed_interval")
+def test_upstream_defaults_build():
+    """``OVGGT()`` + ``inference(frames)``: camera budget 384 over the trunk blocks, coverage anchors (threshold 0.2,
+    `test_prefix_coverage.py`)."""
+    config = upstream_cache_config("ovggt")
     assert (config.camera_budget, config.camera_budget_allocation, config.camera_cache_mode) == (
         384, "softmax", "reference")
-    with pytest.raises(ValueError, match="'coverage' registers anchors from pixels drawn with torch.randperm"):
-        upstream_cache_config("ovggt")
+    assert (config.prefix_anchor_coverage, config.prefix_anchor_keep_ratio, config.budget) == (0.2, 0.05, 200_000)

@@ -170,8 +170,8 @@ def test_ovggt_settings_that_are_not_reproduced_are_refused_before_streaming(ovg
     config, _, _ = ovggt
     with pytest.raises(ValueError, match="camera_budget=0; expected a positive number of camera entries"):
         upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=0))
-    with pytest.raises(ValueError, match="history_anchor_strategy='coverage' cannot be reproduced"):
-        upstream_cache_config("ovggt", camera_budget=LIFTED_CAMERA_BUDGET)  # upstream's default anchors
+    with pytest.raises(ValueError, match=r"history_anchor_strategy='adaptive'; known: \['coverage', 'fixed_interval'"):
+        upstream_cache_config("ovggt", history_anchor_strategy="adaptive")
     with pytest.raises(ValueError, match="intra_frame_keep_ratio=0.5; only 1.0"):
         upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=LIFTED_CAMERA_BUDGET,
                                                           intra_frame_keep_ratio=0.5))

@@ -30,6 +30,7 @@ import torch
 from .cache_budget import SoftmaxBudgetAllocator
 from .cache_camera import StreamCameraCache
 from .cache_layer_per_head import PerHeadLayer
+from .cache_prefix_anchors import CoverageAnchors
 from .cache_selection import compress_without_ffn_scores, history_anchor_count
 from .cache_token_meta import TokenMeta
 from .compress_base import Compressor
@@ -88,8 +89,12 @@ class PerLayerCameraCache:
 
     mode = "reference"
 
-    def __init__(self, trunk_depth: int, iterations: int, cache_config: StreamCacheConfig):
+    def __init__(
+        self, trunk_depth: int, iterations: int, cache_config: StreamCacheConfig,
+        prefix_anchors: CoverageAnchors | None = None,
+    ):
         self.trunk_depth = trunk_depth
+        self.prefix_anchors = prefix_anchors  # the global cache's coverage anchors (shared: one count for both)
         self.iterations = iterations
         self.num_caches = trunk_depth
         self.cache_config = cache_config
@@ -123,7 +128,7 @@ class PerLayerCameraCache:
     def prefix(self, frame_index: int) -> int:
         """The protected entries of every cache while frame ``frame_index`` streams (frame 0's plus one frame's per
         history anchor)."""
-        return self.iterations * (1 + history_anchor_count(self.cache_config, frame_index))
+        return self.iterations * (1 + history_anchor_count(self.cache_config, frame_index, self.prefix_anchors))
 
     @property
     def layer_budgets(self) -> list[int]:
@@ -203,8 +208,14 @@ class PerLayerCameraCache:
         interval = self.cache_config.prefix_anchor_interval
         if interval <= 0 or frame == 0 or frame % interval != 0:
             return
-        prefix = self.prefix(frame)
-        fifo = frame // interval > self.cache_config.prefix_max_anchors
+        self._reorder(self.prefix(frame), frame // interval > self.cache_config.prefix_max_anchors)
+
+    def register_prefix_anchor(self, fifo: bool) -> None:
+        """A coverage anchor registered after the last frame (`CoverageAnchors.after_frame`, which counted it): its
+        entries move into the prefix at once (upstream's ``sync_anchor_change`` after its coverage decision)."""
+        self._reorder(self.prefix(self.frames_seen), fifo)
+
+    def _reorder(self, prefix: int, fifo: bool) -> None:
         for layer in self.layers:
             if layer.length > prefix:
                 layer.reorder_slots(anchor_reordering(layer.length, prefix, self.iterations, fifo))
@@ -236,12 +247,12 @@ class PerLayerCameraCache:
 
 
 def camera_cache_for(
-    trunk_depth: int, iterations: int, cache_config: StreamCacheConfig
+    trunk_depth: int, iterations: int, cache_config: StreamCacheConfig, prefix_anchors: CoverageAnchors | None = None
 ) -> StreamCameraCache | PerLayerCameraCache:
-    """The camera caches a config asks for: per-layer budgets (``camera_budget_allocation="softmax"``) or the uniform
-    split in one storage (the default)."""
+    """The camera caches a config asks for: per-layer budgets (``camera_budget_allocation="softmax"``, protecting the
+    prefix of ``prefix_anchors``' count when given) or the uniform split in one storage (the default)."""
     if cache_config.camera_budget_allocation == "softmax":
-        return PerLayerCameraCache(trunk_depth, iterations, cache_config)
+        return PerLayerCameraCache(trunk_depth, iterations, cache_config, prefix_anchors)
     return StreamCameraCache(trunk_depth, iterations, cache_config.camera_cache_mode)
 
 

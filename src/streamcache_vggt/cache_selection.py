@@ -19,6 +19,7 @@ from .cache_layer_per_head import PerHeadLayer
 
 if TYPE_CHECKING:
     from .cache_layers import StreamCacheLayer
+    from .cache_prefix_anchors import CoverageAnchors
     from .compress_base import Compressor, TriageResult
     from .configuration_streamvggt import StreamCacheConfig
     from .score_ranking import TokenRanker
@@ -64,19 +65,25 @@ def own_buffer_layers(
     return None
 
 
-def prefix_length(config: StreamCacheConfig, frame_index: int, tokens_per_frame: int) -> int | None:
+def prefix_length(
+    config: StreamCacheConfig, frame_index: int, tokens_per_frame: int, anchors: CoverageAnchors | None = None
+) -> int | None:
     """With ``protection="prefix"``, the protected prefix for stream frame ``frame_index``: frame 0's ``P`` tokens
     plus ``int(n * P * prefix_anchor_keep_ratio)`` for the ``n`` history anchors registered so far (one every
-    ``prefix_anchor_interval`` frames, from that frame on, at most ``prefix_max_anchors``); `None` otherwise."""
+    ``prefix_anchor_interval`` frames, from that frame on, or the coverage ``anchors``' count; at most
+    ``prefix_max_anchors``); `None` otherwise."""
     if config.protection != "prefix":
         return None
-    anchors = history_anchor_count(config, frame_index)
-    return tokens_per_frame + int(anchors * tokens_per_frame * config.prefix_anchor_keep_ratio)
+    count = history_anchor_count(config, frame_index, anchors)
+    return tokens_per_frame + int(count * tokens_per_frame * config.prefix_anchor_keep_ratio)
 
 
-def history_anchor_count(config: StreamCacheConfig, frame_index: int) -> int:
-    """The fixed-interval history anchors registered up to stream frame ``frame_index`` (one every
-    ``prefix_anchor_interval`` frames from that frame on, at most ``prefix_max_anchors``; 0 without an interval)."""
+def history_anchor_count(config: StreamCacheConfig, frame_index: int, anchors: CoverageAnchors | None = None) -> int:
+    """The history anchors registered before stream frame ``frame_index`` streams: the coverage ``anchors``' count,
+    else the fixed-interval ones (one every ``prefix_anchor_interval`` frames from that frame on, at most
+    ``prefix_max_anchors``; 0 without an interval)."""
+    if anchors is not None:
+        return anchors.registered
     interval = config.prefix_anchor_interval
     return min(frame_index // interval, config.prefix_max_anchors) if interval > 0 else 0
 

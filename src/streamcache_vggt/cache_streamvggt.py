@@ -30,6 +30,7 @@ from .cache_layer_static import StaticWindowLayer
 from .cache_layers import StreamCacheLayer, set_frame_protection
 from .cache_policies import COMPRESSORS, check_policy_names
 from .cache_pool import SharedKVPool
+from .cache_prefix_anchors import prefix_anchors_for
 from .cache_selection import (
     check_frames_per_step,
     check_selection_options,
@@ -78,7 +79,9 @@ class StreamVGGTCache(Cache):
         check_policy_names(resolved)  # before anything is built: a rejected config leaves nothing behind
         self.cache_config: StreamCacheConfig = resolved
         super().__init__(layers=[GrowingLayer() for _ in range(config.depth)])
-        self.camera = camera_cache_for(config.camera_trunk_depth, config.camera_iterations, self.cache_config)
+        c = self.cache_config
+        self.prefix_anchors = prefix_anchors_for(c.prefix_anchor_coverage, c.protection, c.prefix_max_anchors)
+        self.camera = camera_cache_for(config.camera_trunk_depth, config.camera_iterations, c, self.prefix_anchors)
         self.compressor: Compressor = COMPRESSORS.from_cache_config(self.cache_config.compressor, self.cache_config)
         self.ranker = TokenRanker.from_cache_config(self.cache_config)
         self.budgets: BudgetAllocator = BUDGET_ALLOCATORS.from_cache_config(
@@ -154,6 +157,8 @@ class StreamVGGTCache(Cache):
                 f'camera_cache_mode="reference" streams one frame per call (as upstream StreamVGGT), got {frames}'
             )
         check_frames_per_step(self.cache_config, frames)
+        if self.prefix_anchors is not None:
+            self.prefix_anchors.check_batch(batch)
         if self.frames_seen == 0 and self.compressor.bounded:
             patch = self.config.patch_size
             grid = (height // patch, width // patch)
@@ -189,7 +194,7 @@ class StreamVGGTCache(Cache):
         self._step_tokens = num_frames * tokens_per_frame
         self.tokens_per_frame = tokens_per_frame  # before the storage is built: per-head layers write identities
         self._previous_layer_scores = None
-        self._prefix_length = prefix_length(self.cache_config, self.frames_seen, tokens_per_frame)
+        self._prefix_length = prefix_length(self.cache_config, self.frames_seen, tokens_per_frame, self.prefix_anchors)
         if self.compressor.bounded:
             if self.frames_seen == 0:
                 self._build_bounded_storage(self._step_tokens, num_frames)
@@ -444,6 +449,8 @@ class StreamVGGTCache(Cache):
     def reset(self) -> None:
         self.layers[:] = [GrowingLayer() for _ in self.layers]  # the next stream sizes its storage for its own frames
         self.camera.reset()
+        if self.prefix_anchors is not None:
+            self.prefix_anchors.reset()
         self.pool = None
         self.budgets.reset()
         self.frames_seen = 0

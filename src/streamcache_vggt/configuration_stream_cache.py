@@ -105,6 +105,11 @@ class StreamCacheConfig(PreTrainedConfig):
     prefix_max_anchors (`int`, defaults to 3): the most history anchors the prefix counts.
     prefix_anchor_keep_ratio (`float`, defaults to 0.05): the share of a frame's tokens each history anchor adds to
         the prefix.
+    prefix_anchor_coverage (`float`, defaults to 0.0): with `"prefix"` protection, register history anchors by
+        coverage instead of by interval (OVGGT's default, `cache_prefix_anchors.py`): after each frame, when less than
+        this share of the latest anchor's depth pixels (sampled with `torch.randperm` on torch's default generator, as
+        upstream) projects into the frame's predicted camera, the frame becomes an anchor (0: off; one stream per
+        session; excludes `prefix_anchor_interval`).
     camera_budget_allocation (`str`, defaults to `"uniform"`): how a bounded policy splits `camera_budget` over the
         camera caches: `"uniform"` (every cache `camera_budget // num_caches` entries, all compressed by key
         diversity after the step) or `"softmax"` (OVGGT's camera trunk, `cache_camera_per_layer.py`: each trunk
@@ -141,6 +146,7 @@ class StreamCacheConfig(PreTrainedConfig):
     prefix_anchor_interval: int = 0
     prefix_max_anchors: int = 3
     prefix_anchor_keep_ratio: float = 0.05
+    prefix_anchor_coverage: float = 0.0
     camera_budget_allocation: str = "uniform"
     # -- end of the issue 29 options ---------------------------------------------------------------------------
 
@@ -181,8 +187,11 @@ class StreamCacheConfig(PreTrainedConfig):
         for name in ("prefix_anchor_interval", "prefix_max_anchors"):
             whole_number(self, name)
             require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected an integer >= 0")
-        require(0.0 <= self.prefix_anchor_keep_ratio <= 1.0, "prefix_anchor_keep_ratio",
-                f"{self.prefix_anchor_keep_ratio}; expected a value in [0, 1]")
+        for name in ("prefix_anchor_keep_ratio", "prefix_anchor_coverage"):
+            require(0.0 <= getattr(self, name) <= 1.0, name, f"{getattr(self, name)}; expected a value in [0, 1]")
+        require(self.prefix_anchor_coverage == 0 or self.prefix_anchor_interval == 0, "prefix_anchor_coverage",
+                f"{self.prefix_anchor_coverage} registers anchors by coverage, prefix_anchor_interval="
+                f"{self.prefix_anchor_interval} by interval; expected one of them (the other 0)")
         require(self.camera_budget_allocation == "uniform" or self.camera_cache_mode == "reference",
                 "camera_budget_allocation", f"{self.camera_budget_allocation!r} splits the budget over one cache per "
                 f'trunk block shared by the iterations; expected camera_cache_mode="reference", got '

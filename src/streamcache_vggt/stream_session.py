@@ -166,11 +166,26 @@ class StreamVGGTSession:
 
         Anchors only matter when the cache is bounded and the model predicts depth and cameras.
         """
+        self._register_coverage_anchor(output)
         if not self.cache.compressor.bounded or output.depth is None or output.extrinsics is None:
             return
         frames = output.frame_indices.shape[0] if output.frame_indices is not None else 1
         first_frame = self.cache.frames_seen - frames  # known on the host: no read of output.frame_indices
         self.anchor_state = self.anchor_policy.after_frame(self.cache, self.anchor_state, output, first_frame)
+
+    def _register_coverage_anchor(self, output: StreamVGGTOutput) -> None:
+        """``prefix_anchor_coverage``: the frame's depth and pose decide whether it registers a history anchor
+        (`cache_prefix_anchors.py`); a registration moves its entries into the camera caches' prefix at once."""
+        anchors = self.cache.prefix_anchors
+        if anchors is None:
+            return
+        if output.depth is None or output.pose_enc is None:
+            raise ValueError("prefix_anchor_coverage reads each frame's predicted depth and pose; expected a model "
+                             "with its depth and camera heads")
+        fifo = anchors.after_frame(self.cache.frames_seen - 1, output.depth[0, -1, ..., 0], output.pose_enc[0, -1])
+        register = getattr(self.cache.camera, "register_prefix_anchor", None)
+        if fifo is not None and register is not None:  # the uniform camera split has no prefix to grow
+            register(fifo)
 
     @property
     def anchors(self) -> torch.Tensor | None:

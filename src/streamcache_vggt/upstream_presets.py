@@ -15,13 +15,14 @@ presets only choose options that any policy can use.
 * ``"ovggt"`` (VAISR/OVGGT @ e58ab59): ``total_budget`` tokens over the global layers split by the same softmax;
   ``repr_shift`` (``eviction_strategy``: ``"repr_shift_spatial"`` smooths the patch scores by ``spatial_alpha``,
   ``"repr_shift"`` does not; new tokens weighted by ``importance_weight``), global layer 0 per head; compression before
-  attention; a protected prefix grown by fixed-interval history anchors (``anchor_interval``, ``max_anchors``,
-  ``anchor_keep_ratio``). Its camera trunk too (``camera_budget_allocation="softmax"``, `cache_camera_per_layer`):
+  attention; a protected prefix grown by history anchors (``max_anchors``, ``anchor_keep_ratio``), registered by
+  coverage (upstream's default, ``coverage_threshold``: ``prefix_anchor_coverage``, `cache_prefix_anchors`, the same
+  ``torch.randperm`` draws as upstream, so equal runs need the same ``torch.manual_seed``) or every
+  ``anchor_interval`` frames. Its camera trunk too (``camera_budget_allocation="softmax"``, `cache_camera_per_layer`):
   ``camera_budget`` entries split per trunk block by the softmax, compressed before every camera attention call, a
   prefix of one frame's entries per anchor, reordered at each registration. Where upstream crashes (a block's camera
   budget below its prefix while its cache is shorter, e.g. ``camera_budget=64`` on the fixture) the block keeps its
-  prefix. Refused: ``history_anchor_strategy="coverage"`` (upstream's default; it samples pixels with
-  ``torch.randperm``) and ``intra_frame_keep_ratio < 1`` (the two-stage path). Exact camera-score ties are broken
+  prefix. Refused: ``intra_frame_keep_ratio < 1`` (the two-stage path). Exact camera-score ties are broken
   toward the older entry (``docs/cache.md``, "Ties in the camera trunk").
 """
 
@@ -61,7 +62,7 @@ def _infinitevggt(total_budget: int = 1_200_000) -> StreamCacheConfig:
 #: The camera budget of the fixture's camera-unbounded OVGGT run (1e9: no camera cache ever reaches its share).
 LIFTED_CAMERA_BUDGET = 10**9
 OVGGT_EVICTION_STRATEGIES = {"repr_shift_spatial": True, "repr_shift": False}  # -> whether patch scores are smoothed
-OVGGT_ANCHOR_STRATEGIES = ("fixed_interval", "none")
+OVGGT_ANCHOR_STRATEGIES = ("coverage", "fixed_interval", "none")
 
 
 def _ovggt(
@@ -88,10 +89,10 @@ def _ovggt(
         )
     if history_anchor_strategy not in OVGGT_ANCHOR_STRATEGIES:
         raise ValueError(
-            f"ovggt: history_anchor_strategy={history_anchor_strategy!r} cannot be reproduced (upstream's 'coverage' "
-            f"registers anchors from pixels drawn with torch.randperm, which only the same generator in the same "
-            f"order reproduces); expected one of {list(OVGGT_ANCHOR_STRATEGIES)}"
+            f"ovggt: history_anchor_strategy={history_anchor_strategy!r}; known: {list(OVGGT_ANCHOR_STRATEGIES)}"
         )
+    if history_anchor_strategy == "coverage" and not 0.0 <= coverage_threshold <= 1.0:
+        raise ValueError(f"ovggt: coverage_threshold={coverage_threshold!r}; expected a share in [0, 1]")
     if isinstance(camera_budget, bool) or not isinstance(camera_budget, int) or camera_budget <= 0:
         raise ValueError(f"ovggt: camera_budget={camera_budget!r}; expected a positive number of camera entries")
     return StreamCacheConfig(
@@ -108,6 +109,7 @@ def _ovggt(
         prefix_anchor_interval=anchor_interval if history_anchor_strategy == "fixed_interval" else 0,
         prefix_max_anchors=max_anchors,
         prefix_anchor_keep_ratio=anchor_keep_ratio,
+        prefix_anchor_coverage=coverage_threshold if history_anchor_strategy == "coverage" else 0.0,
         anchor_max=0,
         camera_budget=camera_budget,
         camera_budget_allocation="softmax",
