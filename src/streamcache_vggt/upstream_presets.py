@@ -84,8 +84,10 @@ def _ovggt(
         raise ValueError(f"ovggt: eviction_strategy={eviction_strategy!r}; known: {list(OVGGT_EVICTION_STRATEGIES)}")
     if intra_frame_keep_ratio != 1.0:
         raise ValueError(
-            f"ovggt: intra_frame_keep_ratio={intra_frame_keep_ratio!r}; only 1.0 (upstream's default, the two-stage "
-            "path off) is reproduced"
+            f"ovggt: intra_frame_keep_ratio={intra_frame_keep_ratio!r} is not reproduced: upstream's two-stage path "
+            "(layers/block.py:98-205) lets each new frame attend to the whole cache, then drops all but its top "
+            "int(P * ratio) tokens by the layer's own FFN shift before the inter-frame eviction, a stage this package "
+            "does not have; expected 1.0 (upstream's default, the two-stage path off)"
         )
     if history_anchor_strategy not in OVGGT_ANCHOR_STRATEGIES:
         raise ValueError(
