@@ -163,6 +163,7 @@ class UpstreamRecorder:
         self.ties = {"global": set(), "camera": set()}
         self.frames: list[dict] = []
         self.anchor_frames: list[int] = []  # history anchors registered (upstream's `register_anchor` calls)
+        self.crash: str | None = None  # upstream's own exception, if it raised (the frames before it are compared)
         self._install()
 
     def _install(self) -> None:
@@ -303,7 +304,10 @@ def run_upstream(args, cfg, weights, images) -> UpstreamRecorder:
     try:
         torch.manual_seed(args.rng_seed)
         with torch.no_grad():
-            model.inference(frames, frame_writer=recorder.frame_writer, cache_results=False, **kwargs)
+            try:
+                model.inference(frames, frame_writer=recorder.frame_writer, cache_results=False, **kwargs)
+            except RuntimeError as error:  # e.g. its negative split once a prefix outgrows a shrunken cache
+                recorder.crash = f"frame {len(recorder.frames)}: {error}"
     finally:
         torch.topk = original
         if register is not None:

@@ -15,7 +15,9 @@ compares after every frame:
   index rule, the preset toward the older entry: ``docs/cache.md``, "Ties in the camera trunk"). The pose is
   compared up to that frame too; with ``coverage`` anchors, whose decisions read the pose, so is everything else.
 
-It prints a table and exits with status 1 on a mismatch. It is not a test: the tests never need upstream code.
+It prints a table and exits with status 1 on a mismatch, 3 when the upstream code itself raised (the frames before
+are compared: upstream crashes where a protected prefix outgrows a shrunken cache, the preset keeps the prefix). It
+is not a test: the tests never need upstream code.
 
     git --git-dir=<mirror of VAISR/OVGGT> archive e58ab59 src | tar -x -C /tmp/upstream-ovggt
     python benchmarks/upstream_parity.py --upstream ovggt --upstream-src /tmp/upstream-ovggt --seed 3 \\
@@ -156,6 +158,8 @@ def _mark(index: int, ok: bool, limit: int) -> str:
 def compare(args, recorder: UpstreamRecorder, ours: list[dict], our_anchors: list[int]) -> int:
     theirs = recorder.frames
     frames = len(theirs)
+    if recorder.crash is not None:
+        print(f"UPSTREAM CRASHED at {recorder.crash} (the preset streamed every frame); comparing the frames before")
     camera_tie = min(recorder.ties["camera"], default=frames)
     global_tie = min(recorder.ties["global"], default=frames)
     coverage = args.upstream == "ovggt" and args.history_anchor_strategy == "coverage"
@@ -239,7 +243,7 @@ def compare(args, recorder: UpstreamRecorder, ours: list[dict], our_anchors: lis
         f"PARITY: every compared output within 1e-4*max(1,max|ref|), every budget and kept identity exact "
         f"(pose and camera ids on {pose_scope} of {frames} frames, the rest on {scope})"
     )
-    return 0
+    return 3 if recorder.crash is not None else 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -172,9 +172,9 @@ def test_ovggt_settings_that_are_not_reproduced_are_refused_before_streaming(ovg
         upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=0))
     with pytest.raises(ValueError, match=r"history_anchor_strategy='adaptive'; known: \['coverage', 'fixed_interval'"):
         upstream_cache_config("ovggt", history_anchor_strategy="adaptive")
-    with pytest.raises(ValueError, match="intra_frame_keep_ratio=0.5 is not reproduced: upstream's two-stage path"):
+    with pytest.raises(ValueError, match=r"intra_frame_keep_ratio=0.0; expected a share in \(0, 1\]"):
         upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=LIFTED_CAMERA_BUDGET,
-                                                          intra_frame_keep_ratio=0.5))
+                                                          intra_frame_keep_ratio=0.0))
     strategies = r"eviction_strategy='baseline'; known: \['repr_shift_spatial', 'repr_shift'\]"
     with pytest.raises(ValueError, match=strategies):
         upstream_cache_config("ovggt", **ovggt_arguments(config, camera_budget=LIFTED_CAMERA_BUDGET,

@@ -193,6 +193,10 @@ class StreamCacheLayer(DynamicLayer):
     def _record_step(self, start: int | torch.Tensor, new_tokens: int, num_frames: int) -> None:
         self._step_start, self._step_tokens, self._step_frames = start, new_tokens, num_frames
 
+    def keep_new_tokens(self, count: int) -> None:
+        """After a compaction kept ``count`` of the step's new tokens, in order, where the step started."""
+        self._step_tokens = count
+
     # -- the step's new tokens (eager: they are the slots [start, start + n), known on the host) -------------------
 
     def attention_mask(self) -> torch.Tensor | None:

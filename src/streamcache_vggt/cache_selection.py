@@ -43,6 +43,14 @@ def check_selection_options(
             )
         if static_shapes:
             raise ValueError('head_selection="per_head" runs with eager storage only; expected static_shapes=False')
+    if config.new_frame_keep_ratio < 1 and (
+        config.compression_order != "after_attention" or config.head_selection != "per_head"
+    ):
+        raise ValueError(
+            f"new_frame_keep_ratio={config.new_frame_keep_ratio} prunes a frame after it attended, in per-head "
+            f'storage; expected compression_order="after_attention" and head_selection="per_head", got '
+            f"{config.compression_order!r} and {config.head_selection!r}"
+        )
     if config.camera_budget_allocation == "softmax" and static_shapes:
         raise ValueError(
             'camera_budget_allocation="softmax" runs with eager storage only; expected static_shapes=False'
@@ -136,6 +144,22 @@ def compress_without_ffn_scores(
     return compressor.compress(layer, ranking, budget), layer_score
 
 
+def keep_top_new_tokens(layer: StreamCacheLayer, importance: torch.Tensor, keep_ratio: float) -> torch.Tensor:
+    """OVGGT's intra-frame pruning (``layers/attention.py: intra_frame_prune``): of the step's ``n`` new tokens keep
+    the top ``max(int(n * keep_ratio), 1)`` by ``importance [B, n]``, in frame order (every old token stays);
+    returns their importance ``[B, kept]``, the new tokens' scores of the compression that follows."""
+    batch, count = importance.shape
+    keep = max(int(count * keep_ratio), 1)
+    if keep >= count:
+        return importance
+    kept = importance.argsort(dim=-1, descending=True, stable=True)[:, :keep].sort(dim=-1).values  # [B, keep]
+    chosen = torch.zeros_like(importance, dtype=torch.bool).scatter_(1, kept, True)
+    slots = ~layer.new_slots().expand(batch, -1) | (layer.place_new(chosen.float()) > 0)
+    layer.keep_slots(slots, int(layer.filled) - (count - keep))
+    layer.keep_new_tokens(keep)
+    return importance.gather(1, kept)
+
+
 def token_identities(
     layer: StreamCacheLayer, tokens_per_frame: int | None, num_streams: int | None, num_heads: int
 ) -> torch.Tensor:
@@ -159,6 +183,7 @@ def token_identities(
 
 __all__ = [
     "check_frames_per_step",
+    "keep_top_new_tokens",
     "check_selection_options",
     "compress_without_ffn_scores",
     "history_anchor_count",

@@ -35,6 +35,7 @@ from .cache_selection import (
     check_frames_per_step,
     check_selection_options,
     compress_without_ffn_scores,
+    keep_top_new_tokens,
     own_buffer_layers,
     prefix_length,
     token_identities,
@@ -133,8 +134,8 @@ class StreamVGGTCache(Cache):
         """Whether the global blocks must hand their FFN scores to `compress` (``none`` computes no scores)."""
         if not self.compressor.bounded:
             return False
-        if self.ranker.reads_previous_layer_scores:
-            return True  # the next layer ranks its new tokens by this layer's FFN scores
+        if self.ranker.reads_previous_layer_scores or self.cache_config.new_frame_keep_ratio < 1:
+            return True  # the next layer (or the two-stage pruning, this one) ranks new tokens by these scores
         return not self.compresses_before_attention and not self.ranker.ranks_by_keys
 
     # -- the step protocol used by the model ----------------------------------------------------------------------
@@ -330,6 +331,14 @@ class StreamVGGTCache(Cache):
         """
         layer = self.layers[layer_idx]
         budget = self.layer_budget(layer_idx) if self.compressor.bounded else None
+        if budget is not None and raw_scores is not None and self.cache_config.new_frame_keep_ratio < 1:
+            importance = self.ranker.new_token_scores(layer_idx, raw_scores)  # two stages, by the layer's own scores
+            if self.frames_seen > 0:  # as OVGGT: the first frame is stored whole
+                importance = keep_top_new_tokens(layer, importance, self.cache_config.new_frame_keep_ratio)
+            self._previous_layer_scores = importance  # read by `_compress_without_ffn_scores` at its slots
+            self._compress_without_ffn_scores(layer_idx, layer, budget)
+            layer.finish_step()
+            return
         if budget is not None and self.compresses_before_attention:
             layer.finish_step()  # compressed in `update`, before the block attended
             if raw_scores is not None and self.ranker.reads_previous_layer_scores:

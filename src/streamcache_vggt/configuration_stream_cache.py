@@ -110,6 +110,10 @@ class StreamCacheConfig(PreTrainedConfig):
         this share of the latest anchor's depth pixels (sampled with `torch.randperm` on torch's default generator, as
         upstream) projects into the frame's predicted camera, the frame becomes an anchor (0: off; one stream per
         session; excludes `prefix_anchor_interval`).
+    new_frame_keep_ratio (`float`, defaults to 1.0): below 1, each global layer, after its new frame attended to the
+        whole cache, keeps only the top `max(int(P * ratio), 1)` of the frame's tokens by the layer's own scores, then
+        compresses with those scores (OVGGT's two-stage `intra_frame_keep_ratio`; frames after the first;
+        `compression_order="after_attention"`, `head_selection="per_head"`, one frame per step).
     camera_budget_allocation (`str`, defaults to `"uniform"`): how a bounded policy splits `camera_budget` over the
         camera caches: `"uniform"` (every cache `camera_budget // num_caches` entries, all compressed by key
         diversity after the step) or `"softmax"` (OVGGT's camera trunk, `cache_camera_per_layer.py`: each trunk
@@ -147,6 +151,7 @@ class StreamCacheConfig(PreTrainedConfig):
     prefix_max_anchors: int = 3
     prefix_anchor_keep_ratio: float = 0.05
     prefix_anchor_coverage: float = 0.0
+    new_frame_keep_ratio: float = 1.0
     camera_budget_allocation: str = "uniform"
     # -- end of the issue 29 options ---------------------------------------------------------------------------
 
@@ -189,6 +194,8 @@ class StreamCacheConfig(PreTrainedConfig):
             require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected an integer >= 0")
         for name in ("prefix_anchor_keep_ratio", "prefix_anchor_coverage"):
             require(0.0 <= getattr(self, name) <= 1.0, name, f"{getattr(self, name)}; expected a value in [0, 1]")
+        require(0.0 < self.new_frame_keep_ratio <= 1.0, "new_frame_keep_ratio",
+                f"{self.new_frame_keep_ratio}; expected a share in (0, 1]")
         require(self.prefix_anchor_coverage == 0 or self.prefix_anchor_interval == 0, "prefix_anchor_coverage",
                 f"{self.prefix_anchor_coverage} registers anchors by coverage, prefix_anchor_interval="
                 f"{self.prefix_anchor_interval} by interval; expected one of them (the other 0)")

@@ -22,7 +22,9 @@ presets only choose options that any policy can use.
   ``camera_budget`` entries split per trunk block by the softmax, compressed before every camera attention call, a
   prefix of one frame's entries per anchor, reordered at each registration. Where upstream crashes (a block's camera
   budget below its prefix while its cache is shorter, e.g. ``camera_budget=64`` on the fixture) the block keeps its
-  prefix. Refused: ``intra_frame_keep_ratio < 1`` (the two-stage path). Exact camera-score ties are broken
+  prefix. ``intra_frame_keep_ratio < 1`` (upstream's two-stage path) attends first, keeps the frame's top share by the
+  layer's own FFN shift and evicts with it (``compression_order="after_attention"``, ``new_frame_keep_ratio``); a ratio
+  <= 0 (upstream keeps one token) is refused. Exact camera-score ties are broken
   toward the older entry (``docs/cache.md``, "Ties in the camera trunk").
 """
 
@@ -82,13 +84,8 @@ def _ovggt(
         raise ValueError(f"ovggt: total_budget={total_budget!r}; expected a positive number of tokens")
     if eviction_strategy not in OVGGT_EVICTION_STRATEGIES:
         raise ValueError(f"ovggt: eviction_strategy={eviction_strategy!r}; known: {list(OVGGT_EVICTION_STRATEGIES)}")
-    if intra_frame_keep_ratio != 1.0:
-        raise ValueError(
-            f"ovggt: intra_frame_keep_ratio={intra_frame_keep_ratio!r} is not reproduced: upstream's two-stage path "
-            "(layers/block.py:98-205) lets each new frame attend to the whole cache, then drops all but its top "
-            "int(P * ratio) tokens by the layer's own FFN shift before the inter-frame eviction, a stage this package "
-            "does not have; expected 1.0 (upstream's default, the two-stage path off)"
-        )
+    if not 0.0 < intra_frame_keep_ratio <= 1.0:
+        raise ValueError(f"ovggt: intra_frame_keep_ratio={intra_frame_keep_ratio!r}; expected a share in (0, 1]")
     if history_anchor_strategy not in OVGGT_ANCHOR_STRATEGIES:
         raise ValueError(
             f"ovggt: history_anchor_strategy={history_anchor_strategy!r}; known: {list(OVGGT_ANCHOR_STRATEGIES)}"
@@ -106,7 +103,9 @@ def _ovggt(
         spatial_alpha=spatial_alpha if OVGGT_EVICTION_STRATEGIES[eviction_strategy] else 0.0,
         hybrid_beta=importance_weight,
         head_selection="per_head",  # layer 0 (no previous layer's scores) selects per head; the others share one
-        compression_order="before_attention",
+        # upstream's two-stage path (intra_frame_keep_ratio < 1) attends first, then prunes the frame and evicts
+        compression_order="before_attention" if intra_frame_keep_ratio == 1.0 else "after_attention",
+        new_frame_keep_ratio=intra_frame_keep_ratio,
         protection="prefix",
         prefix_anchor_interval=anchor_interval if history_anchor_strategy == "fixed_interval" else 0,
         prefix_max_anchors=max_anchors,
