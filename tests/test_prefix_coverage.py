@@ -148,3 +148,16 @@ def test_coverage_anchors_stream_one_video_per_session(tiny_model):
     with pytest.raises(ValueError, match="prefix_anchor_coverage registers anchors per stream.*got batch size 2"):
         tiny_model(torch.rand(2, 1, 3, 42, 56), session=session)
     assert session.cache.frames_seen == 0
+
+
+def test_a_session_with_coverage_anchors_is_not_saved(tiny_model, tmp_path):
+    config = StreamCacheConfig(
+        compressor="evict", scorer="key_diversity", protection="prefix", budget=272, prefix_anchor_coverage=0.2
+    )
+    session = tiny_model.new_session(config)
+    with torch.no_grad():
+        tiny_model(torch.rand(1, 1, 3, 42, 56), session=session)
+    assert session.cache.prefix_anchors.reference is not None  # the state the format would lose
+    with pytest.raises(ValueError, match="prefix_anchor_coverage cannot be saved"):
+        session.save(tmp_path / "session.safetensors")
+    assert not (tmp_path / "session.safetensors").exists()

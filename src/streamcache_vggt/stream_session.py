@@ -219,6 +219,12 @@ class StreamVGGTSession:
         """
         from safetensors.torch import save_file
 
+        if self.cache.prefix_anchors is not None:
+            raise ValueError(
+                "a session with prefix_anchor_coverage cannot be saved: the session format holds neither the coverage "
+                "reference (the latest anchor's depth and pose) nor torch's generator state; expected "
+                "prefix_anchor_coverage=0"
+            )
         tensors, cache_meta = export_cache_state(self.cache)
         if self.anchor_state is not None:
             tensors.update({k: v.contiguous().cpu() for k, v in self.anchor_state.to_dict().items()})
