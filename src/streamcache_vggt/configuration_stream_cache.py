@@ -99,7 +99,8 @@ class StreamCacheConfig(PreTrainedConfig):
         compressors, eager storage).
     protection (`str`, defaults to `"tokens"`): what a layer never evicts: `"tokens"` (the tokens flagged protected:
         frame 0 and the dynamic anchors' tokens) or `"prefix"` (OVGGT: the first `P + int(n * P *
-        prefix_anchor_keep_ratio)` slots in cache order, `n` the fixed-interval history anchors registered so far).
+        prefix_anchor_keep_ratio)` slots in cache order, `n` the history anchors registered so far: by interval or by
+        coverage).
     prefix_anchor_interval (`int`, defaults to 0): with `"prefix"` protection, a history anchor registers every
         this many frames (0: none, the prefix is frame 0).
     prefix_max_anchors (`int`, defaults to 3): the most history anchors the prefix counts.
