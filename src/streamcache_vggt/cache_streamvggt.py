@@ -30,10 +30,12 @@ from .cache_layer_static import StaticWindowLayer
 from .cache_layers import StreamCacheLayer, set_frame_protection
 from .cache_policies import COMPRESSORS, check_policy_names
 from .cache_pool import SharedKVPool
+from .cache_prefix_anchors import prefix_anchors_for
 from .cache_selection import (
     check_frames_per_step,
     check_selection_options,
     compress_without_ffn_scores,
+    keep_top_new_tokens,
     own_buffer_layers,
     prefix_length,
     token_identities,
@@ -78,7 +80,9 @@ class StreamVGGTCache(Cache):
         check_policy_names(resolved)  # before anything is built: a rejected config leaves nothing behind
         self.cache_config: StreamCacheConfig = resolved
         super().__init__(layers=[GrowingLayer() for _ in range(config.depth)])
-        self.camera = camera_cache_for(config.camera_trunk_depth, config.camera_iterations, self.cache_config)
+        c = self.cache_config
+        self.prefix_anchors = prefix_anchors_for(c.prefix_anchor_coverage, c.protection, c.prefix_max_anchors)
+        self.camera = camera_cache_for(config.camera_trunk_depth, config.camera_iterations, c, self.prefix_anchors)
         self.compressor: Compressor = COMPRESSORS.from_cache_config(self.cache_config.compressor, self.cache_config)
         self.ranker = TokenRanker.from_cache_config(self.cache_config)
         self.budgets: BudgetAllocator = BUDGET_ALLOCATORS.from_cache_config(
@@ -130,8 +134,8 @@ class StreamVGGTCache(Cache):
         """Whether the global blocks must hand their FFN scores to `compress` (``none`` computes no scores)."""
         if not self.compressor.bounded:
             return False
-        if self.ranker.reads_previous_layer_scores:
-            return True  # the next layer ranks its new tokens by this layer's FFN scores
+        if self.ranker.reads_previous_layer_scores or self.cache_config.new_frame_keep_ratio < 1:
+            return True  # the next layer (or the two-stage pruning, this one) ranks new tokens by these scores
         return not self.compresses_before_attention and not self.ranker.ranks_by_keys
 
     # -- the step protocol used by the model ----------------------------------------------------------------------
@@ -154,6 +158,8 @@ class StreamVGGTCache(Cache):
                 f'camera_cache_mode="reference" streams one frame per call (as upstream StreamVGGT), got {frames}'
             )
         check_frames_per_step(self.cache_config, frames)
+        if self.prefix_anchors is not None:
+            self.prefix_anchors.check_batch(batch)
         if self.frames_seen == 0 and self.compressor.bounded:
             patch = self.config.patch_size
             grid = (height // patch, width // patch)
@@ -189,7 +195,7 @@ class StreamVGGTCache(Cache):
         self._step_tokens = num_frames * tokens_per_frame
         self.tokens_per_frame = tokens_per_frame  # before the storage is built: per-head layers write identities
         self._previous_layer_scores = None
-        self._prefix_length = prefix_length(self.cache_config, self.frames_seen, tokens_per_frame)
+        self._prefix_length = prefix_length(self.cache_config, self.frames_seen, tokens_per_frame, self.prefix_anchors)
         if self.compressor.bounded:
             if self.frames_seen == 0:
                 self._build_bounded_storage(self._step_tokens, num_frames)
@@ -325,6 +331,14 @@ class StreamVGGTCache(Cache):
         """
         layer = self.layers[layer_idx]
         budget = self.layer_budget(layer_idx) if self.compressor.bounded else None
+        if budget is not None and raw_scores is not None and self.cache_config.new_frame_keep_ratio < 1:
+            importance = self.ranker.new_token_scores(layer_idx, raw_scores)  # two stages, by the layer's own scores
+            if self.frames_seen > 0:  # as OVGGT: the first frame is stored whole
+                importance = keep_top_new_tokens(layer, importance, self.cache_config.new_frame_keep_ratio)
+            self._previous_layer_scores = importance  # read by `_compress_without_ffn_scores` at its slots
+            self._compress_without_ffn_scores(layer_idx, layer, budget)
+            layer.finish_step()
+            return
         if budget is not None and self.compresses_before_attention:
             layer.finish_step()  # compressed in `update`, before the block attended
             if raw_scores is not None and self.ranker.reads_previous_layer_scores:
@@ -444,6 +458,8 @@ class StreamVGGTCache(Cache):
     def reset(self) -> None:
         self.layers[:] = [GrowingLayer() for _ in self.layers]  # the next stream sizes its storage for its own frames
         self.camera.reset()
+        if self.prefix_anchors is not None:
+            self.prefix_anchors.reset()
         self.pool = None
         self.budgets.reset()
         self.frames_seen = 0

@@ -99,12 +99,22 @@ class StreamCacheConfig(PreTrainedConfig):
         compressors, eager storage).
     protection (`str`, defaults to `"tokens"`): what a layer never evicts: `"tokens"` (the tokens flagged protected:
         frame 0 and the dynamic anchors' tokens) or `"prefix"` (OVGGT: the first `P + int(n * P *
-        prefix_anchor_keep_ratio)` slots in cache order, `n` the fixed-interval history anchors registered so far).
+        prefix_anchor_keep_ratio)` slots in cache order, `n` the history anchors registered so far: by interval or by
+        coverage).
     prefix_anchor_interval (`int`, defaults to 0): with `"prefix"` protection, a history anchor registers every
         this many frames (0: none, the prefix is frame 0).
     prefix_max_anchors (`int`, defaults to 3): the most history anchors the prefix counts.
     prefix_anchor_keep_ratio (`float`, defaults to 0.05): the share of a frame's tokens each history anchor adds to
         the prefix.
+    prefix_anchor_coverage (`float`, defaults to 0.0): with `"prefix"` protection, register history anchors by
+        coverage instead of by interval (OVGGT's default, `cache_prefix_anchors.py`): after each frame, when less than
+        this share of the latest anchor's depth pixels (sampled with `torch.randperm` on torch's default generator, as
+        upstream) projects into the frame's predicted camera, the frame becomes an anchor (0: off; one stream per
+        session; excludes `prefix_anchor_interval`).
+    new_frame_keep_ratio (`float`, defaults to 1.0): below 1, each global layer, after its new frame attended to the
+        whole cache, keeps only the top `max(int(P * ratio), 1)` of the frame's tokens by the layer's own scores, then
+        compresses with those scores (OVGGT's two-stage `intra_frame_keep_ratio`; frames after the first;
+        `compression_order="after_attention"`, `head_selection="per_head"`, one frame per step).
     camera_budget_allocation (`str`, defaults to `"uniform"`): how a bounded policy splits `camera_budget` over the
         camera caches: `"uniform"` (every cache `camera_budget // num_caches` entries, all compressed by key
         diversity after the step) or `"softmax"` (OVGGT's camera trunk, `cache_camera_per_layer.py`: each trunk
@@ -141,6 +151,8 @@ class StreamCacheConfig(PreTrainedConfig):
     prefix_anchor_interval: int = 0
     prefix_max_anchors: int = 3
     prefix_anchor_keep_ratio: float = 0.05
+    prefix_anchor_coverage: float = 0.0
+    new_frame_keep_ratio: float = 1.0
     camera_budget_allocation: str = "uniform"
     # -- end of the issue 29 options ---------------------------------------------------------------------------
 
@@ -181,8 +193,13 @@ class StreamCacheConfig(PreTrainedConfig):
         for name in ("prefix_anchor_interval", "prefix_max_anchors"):
             whole_number(self, name)
             require(getattr(self, name) >= 0, name, f"{getattr(self, name)}; expected an integer >= 0")
-        require(0.0 <= self.prefix_anchor_keep_ratio <= 1.0, "prefix_anchor_keep_ratio",
-                f"{self.prefix_anchor_keep_ratio}; expected a value in [0, 1]")
+        for name in ("prefix_anchor_keep_ratio", "prefix_anchor_coverage"):
+            require(0.0 <= getattr(self, name) <= 1.0, name, f"{getattr(self, name)}; expected a value in [0, 1]")
+        require(0.0 < self.new_frame_keep_ratio <= 1.0, "new_frame_keep_ratio",
+                f"{self.new_frame_keep_ratio}; expected a share in (0, 1]")
+        require(self.prefix_anchor_coverage == 0 or self.prefix_anchor_interval == 0, "prefix_anchor_coverage",
+                f"{self.prefix_anchor_coverage} registers anchors by coverage, prefix_anchor_interval="
+                f"{self.prefix_anchor_interval} by interval; expected one of them (the other 0)")
         require(self.camera_budget_allocation == "uniform" or self.camera_cache_mode == "reference",
                 "camera_budget_allocation", f"{self.camera_budget_allocation!r} splits the budget over one cache per "
                 f'trunk block shared by the iterations; expected camera_cache_mode="reference", got '
