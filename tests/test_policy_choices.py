@@ -27,7 +27,7 @@ from streamcache_vggt.hub.policy_choices import (
     policy_names,
     policy_options,
 )
-from streamcache_vggt.upstream_presets import LIFTED_CAMERA_BUDGET, PRESETS
+from streamcache_vggt.upstream_presets import PRESETS
 
 BUDGET = 200  # tokens over the 4 global layers of the fixture model: 50 each, about 3 frames of 17 tokens
 
@@ -92,11 +92,9 @@ def test_a_preset_is_its_upstream_config_at_the_budget():
     options = policy_options("infinitevggt", 500)
     expected = upstream_cache_config("infinitevggt", total_budget=500).to_dict()
     assert options == {key: expected[key] for key in cache_option_names() - {"track_window"}}
-    # OVGGT chosen by name: fixed-interval anchors and the camera budget lifted (its camera policy is not reproduced
-    # yet; PRESET_ARGUMENTS is the one place to change when it is).
-    assert PRESET_ARGUMENTS["ovggt"] == {
-        "history_anchor_strategy": "fixed_interval", "camera_budget": LIFTED_CAMERA_BUDGET,
-    }  # fmt: skip
+    # OVGGT chosen by name: fixed-interval anchors (the coverage anchors need one stream, a seed and no --resume);
+    # the rest, its camera-trunk policy with upstream's camera budget included, is upstream's default.
+    assert PRESET_ARGUMENTS["ovggt"] == {"history_anchor_strategy": "fixed_interval"}
     ovggt = upstream_cache_config("ovggt", total_budget=500, **PRESET_ARGUMENTS["ovggt"]).to_dict()
     assert policy_options("ovggt", None, model_budget=500) == {key: ovggt[key] for key in options}
     assert policy_options("evict", 300) == {"compressor": "evict", "budget": 300}

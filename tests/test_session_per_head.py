@@ -18,6 +18,7 @@ from safetensors.torch import load_file, save_file
 from test_upstream_presets import ovggt_arguments, policy_fixture
 
 from streamcache_vggt import upstream_cache_config
+from streamcache_vggt.cache_camera_per_layer import PerLayerCameraCache
 from streamcache_vggt.cache_layer_per_head import PerHeadLayer
 from streamcache_vggt.session_checks import HEAD_IDENTITY, SESSION_FORMAT_VERSION, session_checksum
 from streamcache_vggt.upstream_presets import LIFTED_CAMERA_BUDGET
@@ -25,6 +26,9 @@ from streamcache_vggt.upstream_presets import LIFTED_CAMERA_BUDGET
 #: Frames streamed before the save (OVGGT's fixture registers a history anchor every 8 frames: one is registered
 #: before the cut and one after, so the resumed prefix grows as the uninterrupted one does).
 CUT = 11
+#: The cut with the fixture's camera budget: after frame 16, where its camera blocks are first cut (to different
+#: lengths), so the file holds blocks of different lengths.
+CAMERA_CUT = 18
 
 
 def _state(model, session, frames) -> list[dict]:
@@ -39,8 +43,16 @@ def _state(model, session, frames) -> list[dict]:
                 "kv": [(layer.stored_keys().clone(), layer.stored_values().clone()) for layer in cache.layers],
                 "budgets": list(cache.budgets.budgets),
                 "camera": cache.camera.stored_tokens(),
+                "camera_ids": _camera_identities(cache.camera),
             })
     return states
+
+
+def _camera_identities(camera) -> list[torch.Tensor]:
+    """Every camera block's entries per head (OVGGT's per-block caches; the uniform camera storage has none)."""
+    if not isinstance(camera, PerLayerCameraCache):
+        return []
+    return [camera.token_identities(block) for block in range(camera.num_caches)]
 
 
 def _assert_equal(resumed: object, uninterrupted: object, where: str) -> None:
@@ -67,6 +79,8 @@ def _presets() -> dict[str, tuple]:
             upstream_cache_config("ovggt", **ovggt_arguments(ovggt_config, camera_budget=LIFTED_CAMERA_BUDGET)),
             ovggt_inputs["images"],
         ),
+        # The fixture's camera budget: per-block camera caches of different lengths, cut and reordered.
+        "ovggt camera": (upstream_cache_config("ovggt", **ovggt_arguments(ovggt_config)), ovggt_inputs["images"]),
     }
 
 
@@ -86,12 +100,13 @@ def per_head_file(tiny_model, presets, tmp_path_factory):
     return path
 
 
-@pytest.mark.parametrize("name", ["infinitevggt", "ovggt"])
+@pytest.mark.parametrize("name", ["infinitevggt", "ovggt", "ovggt camera"])
 def test_a_resumed_per_head_stream_is_the_uninterrupted_one(tiny_model, presets, single_thread, tmp_path, name):
     cache_config, images = presets[name]
     uninterrupted = _state(tiny_model, tiny_model.new_session(cache_config), images)
     session = tiny_model.new_session(cache_config)
-    before = _state(tiny_model, session, images[:, :CUT])
+    cut = CAMERA_CUT if name == "ovggt camera" else CUT
+    before = _state(tiny_model, session, images[:, :cut])
     assert any(isinstance(layer, PerHeadLayer) for layer in session.cache.layers)
     heads_differ = [ids[0, 0].tolist() != ids[0, 1].tolist() for ids in before[-1]["identities"]]
     assert heads_differ[0]  # the heads of layer 0 hold different tokens at the cut: the case the format must carry
@@ -99,12 +114,14 @@ def test_a_resumed_per_head_stream_is_the_uninterrupted_one(tiny_model, presets,
     session.save(path)
     resumed = tiny_model.load_session(path)
     assert resumed.cache_config.head_selection == "per_head"
-    after = _state(tiny_model, resumed, images[:, CUT:])
+    after = _state(tiny_model, resumed, images[:, cut:])
     assert len(before) + len(after) == images.shape[1]
     for index, (mine, theirs) in enumerate(zip(before + after, uninterrupted)):
         _assert_equal(mine, theirs, f"{name} frame {index}")
     # The outputs did move after the cut (the check above compares something the policy shapes).
     assert not torch.equal(after[-1]["outputs"]["depth"], after[0]["outputs"]["depth"])
+    if name == "ovggt camera":  # the camera blocks had different lengths at the save, and changed after it
+        assert len(set(before[-1]["camera"])) > 1 and after[-1]["camera"] != before[-1]["camera"]
 
 
 def test_a_per_head_file_holds_each_heads_identities_in_format_3(tiny_model, per_head_file):
@@ -171,4 +188,27 @@ def test_identities_in_a_shared_selection_file_are_refused(tiny_model, fixture_i
     path = _edited_tensors(tmp_path / "shared.safetensors", tmp_path / "edited.safetensors", add)
     with pytest.raises(ValueError, match="cache layer 0: the file holds global.0.head_identity, but the saved cache "
                                          "keeps no per-head selection"):
+        tiny_model.load_session(path)
+
+
+def test_a_camera_block_file_that_does_not_fit_is_refused(tiny_model, presets, tmp_path):
+    """OVGGT's per-block camera caches (``camera.<block>``): a block reservation no stream makes and a block without
+    its heads' identities are refused before anything is restored."""
+    cache_config, images = presets["ovggt camera"]
+    session = tiny_model.new_session(cache_config)
+    _state(tiny_model, session, images[:, :CAMERA_CUT])
+    saved = tmp_path / "camera.safetensors"
+    session.save(saved)
+    with safe_open(saved, "pt") as handle:
+        metadata = json.loads(handle.metadata()["streamvggt_session"])
+    tensors = load_file(saved)
+    assert [tensors[f"camera.{block}.keys"].shape[2] for block in range(4)] == session.cache.camera.stored_tokens()
+    metadata["cache"]["camera"]["blocks"][1]["reserve_tokens"] = 10**9
+    metadata["checksum"] = {"crc32": session_checksum(metadata, tensors)}
+    save_file(tensors, tmp_path / "reserve.safetensors", metadata={"streamvggt_session": json.dumps(metadata)})
+    with pytest.raises(ValueError, match="cache camera block 1 reserve_tokens 1000000000 and min_budget 0 do not fit "
+                                         "camera budget 256"):
+        tiny_model.load_session(tmp_path / "reserve.safetensors")
+    path = _edited_tensors(saved, tmp_path / "identity.safetensors", lambda t: t.pop(f"camera.2.{HEAD_IDENTITY}"))
+    with pytest.raises(ValueError, match="cache camera block 2: camera.2.head_identity is missing"):
         tiny_model.load_session(path)

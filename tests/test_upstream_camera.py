@@ -202,8 +202,6 @@ def test_the_camera_policy_needs_the_shared_iteration_caches_and_eager_storage(t
     camera = tiny_model.new_session(config).cache.camera
     with pytest.raises(ValueError, match="runs with eager storage only"):
         camera.reserve(64, 1, static_shapes=True)
-    with pytest.raises(ValueError, match='expected camera_budget_allocation="uniform" to save'):
-        camera.storage  # noqa: B018  (the session format has one camera storage)
 
 
 def test_upstream_defaults_build():

@@ -45,14 +45,6 @@ from .score_repr_shift import ReprShiftScorer
 CAMERA_NEW_ENTRY_WEIGHT = 0.5
 
 
-def _not_saved() -> ValueError:
-    return ValueError(
-        'camera_budget_allocation="softmax" keeps one camera cache per trunk block, each with its own length and '
-        "per-head entries, which the session format (one camera storage) does not describe; expected "
-        'camera_budget_allocation="uniform" to save or restore a session'
-    )
-
-
 def anchor_reordering(length: int, prefix: int, entries: int, fifo: bool) -> torch.Tensor:
     """The slot order after an anchor registration: ``[length']`` slot positions (``prefix`` is the anchor zone
     *after* the registration, ``entries`` one frame's entries).
@@ -118,13 +110,6 @@ class PerLayerCameraCache:
     def entries_per_frame(self) -> int:
         return self.iterations
 
-    @property
-    def storage(self) -> PerHeadLayer:
-        raise _not_saved()
-
-    def use_storage(self, reserve_tokens: int, min_budget: int, static_shapes: bool) -> None:
-        raise _not_saved()
-
     def prefix(self, frame_index: int) -> int:
         """The protected entries of every cache while frame ``frame_index`` streams (frame 0's plus one frame's per
         history anchor)."""
@@ -146,10 +131,16 @@ class PerLayerCameraCache:
         if static_shapes:
             raise ValueError('camera_budget_allocation="softmax" runs with eager storage only; expected '
                              "static_shapes=False")
+        reserve = self.block_reservation()
+        self.layers = [PerHeadLayer(reserve, 0, tokens_per_frame=self.iterations) for _ in range(self.trunk_depth)]
+
+    def block_reservation(self) -> int:
+        """The entries every block's cache reserves (its budgets configured): the largest budget a block can get or
+        the largest prefix, plus one frame's calls and an anchor reordering's repeats (a restored session's blocks
+        are checked against it)."""
         self.budgets.configure(self.iterations, (0, 0))
         largest = max(self.budgets.max_layer_budget(), self.prefix(2**62))
-        reserve = largest + 2 * self.iterations  # one frame's calls, and an anchor reordering's repeats
-        self.layers = [PerHeadLayer(reserve, 0, tokens_per_frame=self.iterations) for _ in range(self.trunk_depth)]
+        return largest + 2 * self.iterations
 
     def enable_static_shapes(self) -> None:
         raise ValueError(

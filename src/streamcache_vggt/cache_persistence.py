@@ -4,12 +4,12 @@ Everything goes through the storage's public surface. Each global layer and the 
 tokens* (`StreamCacheLayer.export_tokens`: keys, values, metadata) under a name prefix (``global.<index>``,
 ``camera``) with their counter and sizes; the metadata also holds the stream's scalars and the budget allocator's
 state; a per-head layer (`PerHeadLayer`) saves its heads' token identities too (``global.<index>.head_identity``,
-session format 3). An eager bounded cache's shared pool saves its layout (`SharedKVPool.layout`: capacity, where
-each segment starts, its members) and is restored slot for slot, so a resumed stream places, detours and repacks
-exactly as the uninterrupted one (`docs/cache.md`, "Sessions", gives the measurement behind keeping the layout). A
-restored cache chooses its layers' storage as a new one does (`StreamVGGTCache.use_bounded_storage`).
-`session_checks` has checked every number of the metadata against the model, the budget and the tensors before this
-module allocates anything.
+session format 3), as do OVGGT's per-block camera caches (``camera.<block>``). An eager bounded cache's shared pool
+saves its layout (`SharedKVPool.layout`: capacity, where each segment starts, its members) and is restored slot for
+slot, so a resumed stream places, detours and repacks exactly as the uninterrupted one (`docs/cache.md`, "Sessions",
+gives the measurement behind keeping the layout). A restored cache chooses its layers' storage as a new one does
+(`StreamVGGTCache.use_bounded_storage`). `session_checks` has checked every number of the metadata against the model,
+the budget and the tensors before this module allocates anything.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from .cache_camera_per_layer import PerLayerCameraCache
 from .cache_layer_per_head import PerHeadLayer
 from .cache_layers import StreamCacheLayer
 from .cache_streamvggt import StreamVGGTCache
@@ -43,9 +44,23 @@ def export_cache_state(cache: StreamVGGTCache) -> tuple[dict[str, torch.Tensor],
         metadata["layers"].append(layer_meta)
     if cache.pool is not None and cache.pool.is_allocated:
         metadata["pool"] = cache.pool.layout()
-    camera_tensors, metadata["camera"] = _export_layer(cache.camera.storage, "camera")
+    camera_tensors, metadata["camera"] = _export_camera(cache.camera)
     tensors.update(camera_tensors)
     return tensors, metadata
+
+
+def _export_camera(camera: Any) -> tuple[dict[str, torch.Tensor], dict]:
+    """The camera caches: one storage (``camera``), or OVGGT's per-block caches (`PerLayerCameraCache`), each a
+    per-head layer of its own length under ``camera.<block>``, with their budget allocator's state."""
+    if not isinstance(camera, PerLayerCameraCache):
+        return _export_layer(camera.storage, "camera")
+    tensors: dict[str, torch.Tensor] = {}
+    blocks = []
+    for index, layer in enumerate(camera.layers):
+        block_tensors, block_meta = _export_layer(layer, f"camera.{index}")
+        tensors.update(block_tensors)
+        blocks.append(block_meta)
+    return tensors, {"blocks": blocks, "budgets": camera.budgets.state()}
 
 
 def restore_cache_state(
@@ -77,10 +92,27 @@ def restore_cache_state(
     for index, (layer, layer_meta, tokens) in enumerate(zip(cache.layers, layers, held)):
         _import_layer(layer, layer_meta, tokens, tensors.get(f"global.{index}.{HEAD_IDENTITY}"))
     camera = metadata["camera"]
+    if isinstance(cache.camera, PerLayerCameraCache):
+        _restore_camera_blocks(cache.camera, camera, tensors, device, cache.frames_seen)
+        return cache
     if cache.compressor.bounded and camera["reserve_tokens"]:
         cache.camera.use_storage(camera["reserve_tokens"], camera["min_budget"], static_shapes=False)
     _import_layer(cache.camera.storage, camera, _saved_tokens(tensors, "camera", device))
     return cache
+
+
+def _restore_camera_blocks(
+    camera: PerLayerCameraCache, saved: dict, tensors: dict[str, torch.Tensor], device: torch.device, frames: int
+) -> None:
+    """OVGGT's per-block camera caches: the reservation the first frame made, the budgets' state, every block's
+    entries and their heads' identities."""
+    camera.frames_seen = frames
+    if any(block["reserve_tokens"] for block in saved["blocks"]):
+        camera.reserve(0, 1, static_shapes=False)  # what the stream's first frame reserved (checked equal)
+        camera.budgets.load_state(saved["budgets"])
+    for index, (layer, block) in enumerate(zip(camera.layers, saved["blocks"])):
+        prefix = f"camera.{index}"
+        _import_layer(layer, block, _saved_tokens(tensors, prefix, device), tensors.get(f"{prefix}.{HEAD_IDENTITY}"))
 
 
 def _export_layer(layer: StreamCacheLayer, prefix: str) -> tuple[dict[str, torch.Tensor], dict]:

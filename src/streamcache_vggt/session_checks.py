@@ -14,6 +14,7 @@ the field, before any buffer is made (`tests/test_session_sizes.py` runs crafted
 from __future__ import annotations
 
 import json
+import math
 import zlib
 from typing import TYPE_CHECKING, Any
 
@@ -156,9 +157,52 @@ def _check_cache(
         if not isinstance(members, list) or not members or not all(m in range(len(layers)) for m in members):
             raise ValueError(f"cache pool members are {members!r}, expected a list of global layer indices")
         _check_pool_layout(pool, [length if i in members else 0 for i, length in enumerate(lengths)])
+    if cache_config.camera_budget_allocation == "softmax":  # OVGGT's per-block camera caches, per head
+        for index, block in enumerate(_camera_blocks(cache["camera"], config)):
+            name, prefix = f"cache camera block {index}", f"camera.{index}"
+            _check_stored(block, prefix, tensors, name, frames_seen, (num_streams, config.camera_num_heads))
+            _check_head_identity(prefix, tensors, name, True, frames_seen * config.camera_iterations,
+                                 config.camera_iterations)
+        return
     caches, _ = _camera_caches(config, cache_config.camera_cache_mode)  # one row per camera cache and stream
     rows_and_heads = (caches * num_streams, config.camera_num_heads)
     _check_stored(cache["camera"], "camera", tensors, "cache camera layer", frames_seen, rows_and_heads)
+
+
+def _camera_blocks(camera: Any, config: StreamVGGTConfig) -> list[dict[str, Any]]:
+    """The per-block camera metadata (``camera_budget_allocation="softmax"``): one entry per trunk block."""
+    blocks = camera.get("blocks") if isinstance(camera, dict) else None
+    if not isinstance(blocks, list) or len(blocks) != config.camera_trunk_depth:
+        found = len(blocks) if isinstance(blocks, list) else blocks
+        raise ValueError(f"cache camera blocks holds {found!r}, expected {config.camera_trunk_depth} (the camera "
+                         "trunk's blocks, camera_budget_allocation='softmax')")
+    return blocks
+
+
+def _check_camera_block_sizes(camera: dict[str, Any], cache_config: StreamCacheConfig,
+                              config: StreamVGGTConfig) -> None:
+    """Every block's reservation is the one a stream's first frame makes for this camera budget
+    (`PerLayerCameraCache.block_reservation`), its length and capacity within it, its budgets' state one per block."""
+    from .cache_camera_per_layer import PerLayerCameraCache
+
+    reserve = PerLayerCameraCache(config.camera_trunk_depth, config.camera_iterations,
+                                  cache_config).block_reservation()
+    for index, block in enumerate(_camera_blocks(camera, config)):
+        name = f"cache camera block {index}"
+        if block["reserve_tokens"] != reserve or block["min_budget"] != 0:
+            raise ValueError(f"{name} reserve_tokens {block['reserve_tokens']} and min_budget {block['min_budget']!r} "
+                             f"do not fit camera budget {cache_config.camera_budget} (expected {reserve} and 0)")
+        _at_most(block["length"], reserve, f"{name} length", "entries the block reserves")
+        _at_most(block["capacity"], reserve, f"{name} capacity", "entries the block reserves")
+    state = camera.get("budgets")
+    scores, budgets = (state.get("mean_scores"), state.get("budgets")) if isinstance(state, dict) else (None, None)
+    depth = config.camera_trunk_depth
+    if not (isinstance(scores, list) and len(scores) == depth and all(
+            score is None or (isinstance(score, float) and math.isfinite(score)) for score in scores)
+            and isinstance(budgets, list) and len(budgets) == depth and all(
+            isinstance(b, int) and not isinstance(b, bool) and 0 <= b <= reserve for b in budgets)):
+        raise ValueError(f"cache camera budgets is {state!r}, expected {depth} finite mean scores (or null) and "
+                         f"{depth} budgets in [0, {reserve}]")
 
 
 def _check_pool_layout(pool: Any, lengths: list[int]) -> None:
@@ -258,8 +302,11 @@ def _check_sizes(cache: dict[str, Any], cache_config: StreamCacheConfig, config:
         return
     tokens_per_frame = cache["tokens_per_frame"]
     if not compressor_bounds_the_cache(cache_config.compressor):  # unbounded: growth of what is stored only
-        for index, layer in enumerate([*layers, camera]):
-            name = f"cache layer {index}" if index < len(layers) else "cache camera layer"
+        per_block = cache_config.camera_budget_allocation == "softmax"
+        for index, layer in enumerate([*layers, *(_camera_blocks(camera, config) if per_block else [camera])]):
+            block = index - len(layers)
+            name = (f"cache layer {index}" if block < 0 else f"cache camera block {block}" if per_block
+                    else "cache camera layer")
             _at_most(layer["reserve_tokens"], 0, f"{name} reserve_tokens", "an unbounded cache reserves")
             _at_most(layer["capacity"], grown_capacity(layer["length"], layer["length"]), f"{name} capacity",
                      f"slots growth gives {layer['length']} stored tokens")
@@ -304,6 +351,9 @@ def _check_sizes(cache: dict[str, Any], cache_config: StreamCacheConfig, config:
                  f"{allocator.budget}")
         for index in members:
             _at_most(layers[index]["capacity"], pool["capacity"], f"cache layer {index} capacity", "pool slots")
+    if cache_config.camera_budget_allocation == "softmax":
+        _check_camera_block_sizes(camera, cache_config, config)
+        return
     camera_budget = (DEFAULT_CAMERA_FRAMES * entries if cache_config.camera_budget is None
                      else cache_config.camera_budget // caches)
     _at_most(camera["length"], camera_budget, "cache camera layer length", "entries the camera budget keeps")

@@ -16,15 +16,17 @@ from typing import Any
 
 from ..cache_policies import COMPRESSORS, upstream_cache_config
 from ..configuration_streamvggt import StreamCacheConfig
-from ..upstream_presets import LIFTED_CAMERA_BUDGET, PRESETS
+from ..upstream_presets import PRESETS
 
-#: The upstream arguments a preset chosen by name gets besides its budget, where the upstream defaults are refused
-#: (`upstream_presets`): OVGGT's default anchors sample pixels at random (``coverage``), so its fixed-interval
-#: anchors are used; its camera-trunk eviction is not reproduced yet, so its camera budget is lifted.
+#: The upstream arguments a preset chosen by name gets besides its budget. OVGGT's default anchors (``coverage``)
+#: decide from the predicted pose and draw pixels from torch's global generator: one stream per session, reproducible
+#: only under the same seed and not saved with a session (``--resume``), so the preset chosen by name registers its
+#: history anchors at fixed intervals (upstream's ``anchor_interval``, 250 frames); everything else, the camera
+#: trunk's budget of 384 entries included, is upstream's default.
 PRESET_ARGUMENTS: dict[str, dict[str, Any]] = {
     "streamvggt": {},
     "infinitevggt": {},
-    "ovggt": {"history_anchor_strategy": "fixed_interval", "camera_budget": LIFTED_CAMERA_BUDGET},
+    "ovggt": {"history_anchor_strategy": "fixed_interval"},
 }
 
 
