@@ -55,12 +55,13 @@ SETTINGS = (
             dict(BOUNDED, budget_allocation="dynamic"), 1.78, static=True),
     Setting("bounded, uniform, static shapes (compile=True)", "tiny", (140, 112), 40,
             dict(BOUNDED, budget_allocation="uniform"), 1.78, static=True),
-    # Issue 29: the presets at the same budget (per-head storage, own buffers; camera caches unbounded as upstream).
+    # Issue 29: the presets at the same budget (per-head storage, own buffers; camera caches as upstream: InfiniteVGGT
+    # unbounded, OVGGT within its camera budget of 384 entries).
     Setting("infinitevggt preset, total_budget 2,720, eager", "tiny", (140, 112), 40,
             preset_options("infinitevggt", total_budget=2720), None, new_options=True),
-    Setting("ovggt preset, total_budget 2,720, camera lifted, fixed-interval anchors, eager", "tiny", (140, 112), 40,
-            preset_options("ovggt", total_budget=2720, camera_budget=10**9, history_anchor_strategy="fixed_interval",
-                           anchor_interval=10), None, new_options=True),
+    Setting("ovggt preset, total_budget 2,720, camera_budget 384, fixed-interval anchors, eager", "tiny", (140, 112),
+            40, preset_options("ovggt", total_budget=2720, history_anchor_strategy="fixed_interval", anchor_interval=10),
+            None, new_options=True),
     Setting("window, budget 2,720, uniform, eager", "tiny", (140, 112), 40,
             dict(compressor="window", budget=2720, budget_allocation="uniform"), None, new_options=True),
 )

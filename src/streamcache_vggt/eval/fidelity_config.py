@@ -11,7 +11,8 @@ model's ``camera_budget``.
 The **policy comparison** (group ``"policies"``) streams memory policies chosen by name (`policy_choices`: the
 registered compressors and the upstream presets) at *equal* budgets: every policy's total ``budget`` is computed from
 the model's cache settings (its anchor room included), whatever the policy protects, and a preset gets it as its
-``total_budget`` through `upstream_cache_config`. The presets keep their camera caches unbounded, as upstream.
+``total_budget`` through `upstream_cache_config`. The presets keep their camera caches as upstream: InfiniteVGGT's
+unbounded, OVGGT's within its own camera budget.
 """
 
 from __future__ import annotations

@@ -141,7 +141,7 @@ def format_tables(variants: Sequence[Variant], mean: Mapping[str, Any], settings
                 "Every policy at the same total budget (tokens: the settings above); `none` is the full cache. Error "
                 "against the ground truth, drift = ‖x − x_none‖ / ‖x_none‖ of the raw outputs (the error against the "
                 "unbounded stream), recall / cache recall as above (– where not replayed). The presets keep their "
-                "camera caches unbounded, as the upstream codes do.")
+                "camera caches as the upstream codes do: `infinitevggt` unbounded, `ovggt` within its camera budget.")
 
     titles = {
         "merge_ratio": "Merge ratio r_m (hybrid, CLCES)",
