@@ -79,7 +79,9 @@ def measure(package, setting: Setting, seed: int) -> dict:
             pass
     cache = output.cache
     pool = getattr(cache, "pool", None)
-    layers = [*cache.layers, cache.camera.storage]
+    camera = cache.camera
+    # OVGGT's per-block camera caches (`PerLayerCameraCache`) have a storage per trunk block; the others one storage.
+    layers = [*cache.layers, *(camera.layers if hasattr(camera, "block_reservation") else [camera.storage])]
     stored_kv = sum(
         layer.keys[:, :, : layer.length].numel() * 2 * layer.keys.element_size() for layer in layers if layer.capacity
     )
