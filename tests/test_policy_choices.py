@@ -10,6 +10,7 @@ preset's stream through the Python pipeline), and a bad choice is one error line
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -28,6 +29,18 @@ from streamcache_vggt.hub.policy_choices import (
     policy_options,
 )
 from streamcache_vggt.upstream_presets import PRESETS
+
+#: The compressors the package registers itself (other test files register more in the same process, so the listed
+#: choices are checked against the registry as it is, which must hold these).
+BUILT_IN = ("evict", "hybrid", "merge", "none", "window")
+
+
+def listed_compressors() -> str:
+    """The compressor choices as the CLI lists them: every registered name, sorted (the built-ins among them)."""
+    names = COMPRESSORS.names()
+    assert set(BUILT_IN) <= set(names)
+    return ", ".join(names)
+
 
 BUDGET = 200  # tokens over the 4 global layers of the fixture model: 50 each, about 3 frames of 17 tokens
 
@@ -100,7 +113,7 @@ def test_a_preset_is_its_upstream_config_at_the_budget():
     assert policy_options("evict", 300) == {"compressor": "evict", "budget": 300}
     assert policy_options("window") == {"compressor": "window"}
     with pytest.raises(ValueError, match=r"^--compressor 'zip' is not a known memory policy; expected a compressor "
-                                         r"\(evict, hybrid, merge, none, window\) or an upstream preset "
+                                         rf"\({re.escape(listed_compressors())}\) or an upstream preset "
                                          r"\(infinitevggt, ovggt, streamvggt\)$"):
         policy_options("zip")
 
@@ -111,10 +124,11 @@ def test_a_preset_is_its_upstream_config_at_the_budget():
 def test_reconstruct_help_lists_the_registry_and_the_presets(plugin_compressor):
     parser = build_parser()
     text = " ".join(parser._subparsers._group_actions[0].choices["reconstruct"].format_help().split())
-    assert "--compressor POLICY memory policy: a compressor (evict, hybrid, merge, none, plugin_evict, window) or " \
+    assert "plugin_evict" in listed_compressors()
+    assert f"--compressor POLICY memory policy: a compressor ({listed_compressors()}) or " \
            "an upstream preset (infinitevggt, ovggt, streamvggt)" in text
     eval_help = " ".join(parser._subparsers._group_actions[0].choices["eval"].format_help().split())
-    assert "plugin_evict, window) or an upstream preset (infinitevggt, ovggt, streamvggt)" in eval_help
+    assert f"({listed_compressors()}) or an upstream preset (infinitevggt, ovggt, streamvggt)" in eval_help
 
 
 def _poses(out: Path) -> list:
@@ -149,9 +163,8 @@ def test_reconstruct_streams_with_the_chosen_preset(model_dir, video, tmp_path, 
 @pytest.mark.parametrize(
     "options, message",
     [
-        (["--compressor", "bogus"], "--compressor 'bogus' is not a known memory policy; expected a compressor (evict, "
-                                    "hybrid, merge, none, window) or an upstream preset (infinitevggt, ovggt, "
-                                    "streamvggt)"),
+        (["--compressor", "bogus"], "--compressor 'bogus' is not a known memory policy; expected a compressor "
+                                    "({compressors}) or an upstream preset (infinitevggt, ovggt, streamvggt)"),
         (["--compressor", "ovggt", "--budget-allocation", "uniform"],
          "--budget-allocation uniform cannot be combined with --compressor ovggt: the upstream preset sets its own"),
         (["--compressor", "infinitevggt", "--compile"], "--compile runs shared selection only: --compressor "
@@ -166,6 +179,7 @@ def test_reconstruct_refuses_a_bad_choice_in_one_line(model_dir, video, tmp_path
     assert main([*argv, *options]) == 2
     captured = capsys.readouterr()
     lines = [line for line in captured.err.splitlines() if line.strip()]
+    message = message.replace("{compressors}", listed_compressors())
     assert len(lines) == 1 and message in lines[0], captured.err
     assert not (tmp_path / "out").exists()
 
