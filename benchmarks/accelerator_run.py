@@ -241,10 +241,12 @@ class ThroughputStage:
         throughput.main(argv)
         (record_path,) = folder.glob("throughput_*.json")
         record = json.loads(record_path.read_text())
-        rows = [{key: row[key] for key in ("variant", "frames_per_s", "p50_ms", "p90_ms", "frame_10_ms",
-                                           "first_frame_ms", "cache_bytes", "stored_tokens", "device_peak_bytes")}
+        rows = [{key: row.get(key) for key in ("variant", "frames_per_s", "p50_ms", "p90_ms", "frame_10_ms",
+                                               "first_frame_ms", "cache_bytes", "stored_tokens", "device_peak_bytes",
+                                               "flops_per_frame", "achieved_flops_per_s", "gemm_fraction")}
                 for row in record["summary"]]
         return {"frames": record["frames"], "frames_requested": record.get("frames_requested"),
+                "gemm_rate": record.get("gemm_rate"), "precisions": record.get("precisions"),
                 "timing": record["timing"], "device_name": record["device_name"], "compile": record["compile"],
                 "budget_allocation": record["budget_allocation"], "skipped": record["skipped"], "rows": rows,
                 "table": (folder / record_path.name.replace(".json", ".md")).name}
@@ -595,14 +597,21 @@ def markdown_summary(summary: dict) -> str:
     for record in summary["stages"]:
         result = record.get("result") or {}
         if record["stage"].startswith("throughput") and result.get("rows"):
+            rate = result.get("gemm_rate") or {}
             lines += ["", f"## {record['stage']} ({result['frames']} of {result['frames_requested']} frames, "
                       f"{result['budget_allocation']} allocation, {result['timing']}, {result['device_name']})", "",
+                      f"precision: {result.get('precisions')}; GEMM rate ({rate.get('shape')}): "
+                      f"{gflops(rate.get('flops_per_s'))} GFLOP/s.", "",
                       "| variant | frames/s | p50 ms | p90 ms | frame 10 ms | first frame ms | cache MB | "
-                      "peak device MB |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+                      "peak device MB | GFLOP / frame | GFLOP/s | of GEMM rate |",
+                      "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
             for row in result["rows"]:
+                fraction = row.get("gemm_fraction")
                 lines.append(f"| {row['variant']} | {row['frames_per_s']:.3g} | {fmt(row['p50_ms'])} | "
                              f"{fmt(row['p90_ms'])} | {fmt(row['frame_10_ms'])} | {fmt(row['first_frame_ms'])} | "
-                             f"{mib(row['cache_bytes'])} | {mib(row['device_peak_bytes'])} |")
+                             f"{mib(row['cache_bytes'])} | {mib(row['device_peak_bytes'])} | "
+                             f"{gflops(row.get('flops_per_frame'))} | {gflops(row.get('achieved_flops_per_s'))} | "
+                             f"{'n/a' if fraction is None else f'{100 * fraction:.0f} %'} |")
     if summary.get("model"):
         lines += ["", f"model: {json.dumps(summary['model'])}"]
     return "\n".join(lines) + "\n"
@@ -630,7 +639,9 @@ def one_line(record: dict) -> str:
         return (f"ratios AbsRel {ratio['abs_rel']:.2f}, ATE {ratio['ate']:.2f}, RPE-rot {ratio['rpe_rot_deg']:.2f}; "
                 f"beats pose baselines: {result['beats_pose_baselines']}; issue-11 bar: {result['meets_issue_11_bar']}")
     if name.startswith("throughput") and result.get("rows"):
-        return "; ".join(f"{row['variant']} {row['frames_per_s']:.3g} frames/s" for row in result["rows"])
+        return "; ".join(f"{row['variant']} {row['frames_per_s']:.3g} frames/s"
+                         + (f" ({100 * row['gemm_fraction']:.0f} % of GEMM)" if row.get("gemm_fraction") else "")
+                         for row in result["rows"])
     if name == "fidelity":
         return f"{result.get('frames')} frames per sequence; {result.get('results')}"
     return ""
@@ -638,6 +649,10 @@ def one_line(record: dict) -> str:
 
 def fmt(value, digits: int = 1) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def gflops(value) -> str:
+    return "n/a" if value is None else f"{value / 1e9:,.1f}"
 
 
 def mib(value) -> str:

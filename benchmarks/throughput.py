@@ -14,7 +14,15 @@ core, so it is the steadier number on a shared machine); on an accelerator, devi
 peak RSS (shared by the variants of one run; run one variant for its own peak) and, on an accelerator, the peak
 allocated device memory during each variant's steps (`torch.accelerator.max_memory_allocated`, i.e.
 `torch.cuda.max_memory_allocated` on CUDA). ``--dtype bfloat16`` / ``float16`` runs the model like the CLI does:
-float32 weights, the aggregator under autocast, the heads in float32.
+the weights cast once to that dtype (`precision.cast_for_inference`: `precision.FLOAT32_MODULES` stay float32, the
+chosen precision of each module is printed), no autocast; a ``--compare-src`` checkout without `precision.py` runs
+as before (float32 weights, the aggregator under autocast).
+
+Roofline (`roofline.py`): the device's GEMM rate in the run's dtype (``F.linear`` of the aggregator's MLP shape,
+measured before and after the stream, the higher kept), each variant's FLOPs (its first step counted with
+`FlopCounterMode`, the CPU's fused attention by formula; later steps add the stored keys each global layer attends
+to), and the achieved FLOP/s over the measured frames with its fraction of the GEMM rate, by the wall clock and per
+CPU-second.
 
 "compiled" uses ``model.stream(..., compile=True)`` where `stream` has that option, and otherwise wraps the model's
 ``forward`` in `torch.compile` here (said in the output); frame compilations, graphs, graph breaks and hits of
@@ -52,6 +60,9 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import roofline  # noqa: E402  # the sibling benchmark module
 
 # Architectures by name; everything not listed keeps the StreamVGGTConfig default (VGGT-1B).
 SIZES: dict[str, dict] = {
@@ -104,7 +115,9 @@ def build_model(size: str, device: torch.device, seed: int, package=None, weight
         model.init_weights()  # also fills the non-persistent buffers (image normalisation)
         if weights is not None:
             model.load_state_dict(weights, strict=True)
-    return model.eval()
+    # Inference only; and FlopCounterMode's module tracker hooks the inputs that require grad, which an
+    # inference-mode forward cannot give it.
+    return model.eval().requires_grad_(False)
 
 
 def import_package_copy(src: str, alias: str = "streamcache_vggt_before"):
@@ -226,6 +239,7 @@ class Variant:
     cpu_ms: list[float] = field(default_factory=list)
     cache_bytes: list[int] = field(default_factory=list)
     stored_tokens: list[int] = field(default_factory=list)
+    flops: list[int] = field(default_factory=list)
     device_peak: int | None = None
 
     @property
@@ -241,7 +255,7 @@ def percentile(values: list[float], q: float) -> float:
     return ordered[low] + (ordered[high] - ordered[low]) * (position - low)
 
 
-def summarise(variant: Variant, warmup: int) -> dict:
+def summarise(variant: Variant, warmup: int, rate: dict | None = None, threads: int = 1) -> dict:
     measured = variant.latencies_ms[warmup:] or variant.latencies_ms
     first, last = FRAME_10_WINDOW
 
@@ -264,6 +278,11 @@ def summarise(variant: Variant, warmup: int) -> dict:
         "cache_bytes": variant.cache_bytes[-1],
         "stored_tokens": variant.stored_tokens[-1],
         "device_peak_bytes": variant.device_peak,
+        **(
+            roofline.roofline_summary(variant.flops, variant.latencies_ms, variant.cpu_ms, warmup, rate, threads)
+            if rate is not None and variant.flops
+            else {}
+        ),
     }
 
 
@@ -273,6 +292,11 @@ def run(args) -> dict:
     torch.set_num_threads(args.threads)
     width, height = args.resolution
     model = build_model(args.size, device, args.seed)
+    precisions = ""
+    if dtype != torch.float32:  # the weights in the compute dtype once, as the CLI's --dtype
+        from streamcache_vggt.precision import cast_for_inference, describe_precisions
+
+        precisions = describe_precisions(cast_for_inference(model, dtype))
     tokens_per_frame = model.config.patch_start_idx + (height // model.config.patch_size) * (
         width // model.config.patch_size
     )
@@ -296,7 +320,10 @@ def run(args) -> dict:
     models = {checkout: model}
     if args.compare_src:
         before = import_package_copy(args.compare_src)
-        models["before"] = build_model(args.size, device, args.seed, package=before, weights=model.state_dict())
+        weights = {name: tensor.float() for name, tensor in model.state_dict().items()}
+        models["before"] = build_model(args.size, device, args.seed, package=before, weights=weights)
+        if dtype != torch.float32 and Path(args.compare_src, "streamcache_vggt", "precision.py").is_file():
+            before.precision.cast_for_inference(models["before"], dtype)
         known_before = [compressor for compressor in args.compressors if compressor in BASE_COMPRESSORS]
         variants = [Variant("eager", compressor, "before") for compressor in known_before] + variants
     twins: dict[str, object] = {}
@@ -323,23 +350,46 @@ def run(args) -> dict:
 
         counters.clear()
     timer = StepTimer(device)
-    autocast: contextlib.AbstractContextManager = contextlib.nullcontext()
-    if dtype != torch.float32:  # like the CLI: float32 weights, the aggregator under autocast, float32 heads
+    # A checkout without cast weights (--compare-src before issue 32) runs its aggregator under autocast, as then.
+    autocast_variants = {
+        name for name, target in models.items() if dtype != torch.float32 and target.dtype == torch.float32
+    }
+    autocast = contextlib.nullcontext
+    if autocast_variants:
         from streamcache_vggt.modeling_streamvggt import autocast_device_type
 
-        autocast = torch.autocast(device_type=autocast_device_type(device), dtype=dtype)
+        def autocast():  # type: ignore[misc]
+            return torch.autocast(device_type=autocast_device_type(device), dtype=dtype)
+
+    gemm_shape = (tokens_per_frame, model.config.embed_dim, 4 * model.config.embed_dim)
+    rates = [roofline.gemm_rate(device, dtype, gemm_shape, timer)]
     peaks: dict[str, int | None] = {variant.name: None for variant in variants}
+    stored_before: dict[str, list[int]] = {}
     started = time.monotonic()
     frames_done = 0
-    with torch.inference_mode(), autocast:
+    with torch.inference_mode():
         for index in range(args.frames):
             if args.time_budget is not None and index > 0 and time.monotonic() - started > args.time_budget:
                 break  # every variant has streamed the same `index` frames: the numbers stay comparable
             frames_done = index + 1
             for variant in variants:
                 tracked = reset_device_peak(device)
-                output, elapsed, cpu = timer(lambda: next(streams[variant.name]))
+                context = autocast() if variant.checkout in autocast_variants else contextlib.nullcontext()
+                with context:
+                    if index == 0:  # the FLOPs counted once per variant, on its first (warm-up) step
+                        (output, elapsed, cpu), first_flops = roofline.count_flops(
+                            lambda: timer(lambda: next(streams[variant.name]))
+                        )
+                        variant.flops.append(first_flops)
+                    else:
+                        output, elapsed, cpu = timer(lambda: next(streams[variant.name]))
+                        variant.flops.append(
+                            roofline.step_flops(
+                                variant.flops[0], stored_before[variant.name], tokens_per_frame, model.config.embed_dim
+                            )
+                        )
                 cache = output.cache
+                stored_before[variant.name] = [int(count) for count in cache.stored_tokens()]
                 variant.latencies_ms.append(elapsed)
                 variant.cpu_ms.append(cpu)
                 variant.cache_bytes.append(int(cache.memory_bytes()))
@@ -353,6 +403,8 @@ def run(args) -> dict:
                     print(f"frame {index + 1}/{args.frames} {variant.name}: {elapsed:.1f} ms", file=sys.stderr)
     for variant in variants:
         variant.device_peak = peaks[variant.name]
+    rates.append(roofline.gemm_rate(device, dtype, gemm_shape, timer))
+    rate = roofline.best_rate(rates)
     compile_stats = None
     if "compiled" in args.modes:
         from torch._dynamo.utils import counters
@@ -373,6 +425,8 @@ def run(args) -> dict:
         "resolution": f"{width}x{height}",
         "tokens_per_frame": tokens_per_frame,
         "dtype": args.dtype,
+        "precisions": precisions or "float32 throughout",
+        "gemm_rate": rate,
         "device": str(device),
         "device_name": _device_name(device),
         "threads": torch.get_num_threads(),
@@ -388,7 +442,7 @@ def run(args) -> dict:
         "compile": compile_stats,
         "skipped": skipped,
         "compare_src": args.compare_src,
-        "summary": [summarise(variant, args.warmup) for variant in variants],
+        "summary": [summarise(variant, args.warmup, rate, torch.get_num_threads()) for variant in variants],
         "per_frame": {
             variant.name: {
                 "latency_ms": variant.latencies_ms,
@@ -451,6 +505,7 @@ def markdown(result: dict) -> str:
         )
     for note in result.get("skipped", []):
         lines.append(f"{note}.")
+    lines += roofline_lines(result)
     lines += [
         "",
         "| variant | frames/s | p50 ms | p90 ms | p99 ms | max ms | first frame ms | frame 10 ms | CPU p50 ms "
@@ -488,6 +543,40 @@ def markdown(result: dict) -> str:
                 f"| {_ratio(after['cpu_p50_ms'], before['cpu_p50_ms'])} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def _gflops(value: float | None) -> str:
+    return "n/a" if value is None else f"{value / 1e9:,.1f}"
+
+
+def _percent(value: float | None) -> str:
+    return "n/a" if value is None else f"{100 * value:.0f} %"
+
+
+def roofline_lines(result: dict) -> list[str]:
+    """The per-module precision, the GEMM rate and each variant's achieved FLOP/s against it."""
+    rate = result.get("gemm_rate")
+    if not rate:
+        return []
+    measured = ", ".join(_gflops(value) for value in rate.get("measured_flops_per_s", []))
+    cpu = f", {_gflops(rate['cpu_flops_per_s'])} per CPU-second" if rate.get("cpu_flops_per_s") else ""
+    lines = [
+        f"precision: {result.get('precisions', 'float32 throughout')}.",
+        f"GEMM rate ({result['dtype']}, F.linear {rate['shape']}): {_gflops(rate['flops_per_s'])} GFLOP/s "
+        f"(before / after the stream: {measured}){cpu}.",
+        "",
+        "| variant | GFLOP / frame | GFLOP/s | of GEMM rate | GFLOP/s per CPU-second | of GEMM rate (CPU time) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for row in result["summary"]:
+        if row.get("flops_per_frame") is None:
+            continue
+        lines.append(
+            f"| {row['variant']} | {_gflops(row['flops_per_frame'])} | {_gflops(row['achieved_flops_per_s'])} "
+            f"| {_percent(row['gemm_fraction'])} | {_gflops(row.get('achieved_cpu_flops_per_s'))} "
+            f"| {_percent(row.get('gemm_fraction_cpu'))} |"
+        )
+    return lines
 
 
 PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75)]
@@ -609,8 +698,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         default=["none", "hybrid"])
     parser.add_argument("--budget", type=int, help="cache budget in tokens (default: 8 frames per global layer)")
     parser.add_argument(
-        "--budget-allocation", choices=("uniform", "dynamic"), help="split of the budget over the layers (default: "
-        "the model's, dynamic)"
+        "--budget-allocation",
+        choices=("uniform", "dynamic"),
+        help="split of the budget over the layers (default: the model's, dynamic)",
     )
     parser.add_argument(
         "--modes",

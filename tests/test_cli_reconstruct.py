@@ -206,8 +206,9 @@ def bounded_pipeline_cache(model_dir, video, **options):
 
 
 def test_bfloat16_stores_the_global_keys_and_values_in_half_the_bytes(model_dir, video, tmp_path, capsys):
-    """``--dtype bfloat16`` (fp32 weights under autocast) halves the global layers' K/V bytes; camera caches and
-    token metadata keep their float32 / integer sizes, so the whole cache shrinks by exactly half the global K/V."""
+    """``--dtype bfloat16`` (the weights cast once, the camera head float32) halves the global layers' K/V bytes;
+    camera caches and token metadata keep their float32 / integer sizes, so the whole cache shrinks by exactly half
+    the global K/V."""
     peaks = peak_bytes_by_value(model_dir, video, tmp_path, capsys, "--dtype", ("float32", "bfloat16"))
     cache = bounded_pipeline_cache(model_dir, video)
     pool = cache.pool  # eager bounded: the global layers' keys and values live in one shared pool

@@ -88,12 +88,15 @@ def test_device_map_auto_offloads_between_blocks(tiny_model, images, reference_d
         torch.testing.assert_close(model(images).depth, reference_depth, rtol=0, atol=0)
 
 
-def test_half_precision_load_keeps_heads_fp32(tiny_model, images, tmp_path):
+def test_half_precision_load_keeps_the_float32_modules(tiny_model, images, tmp_path):
+    # precision.FLOAT32_MODULES (the camera head) stays float32; the aggregator and the DPT heads run in bf16, their
+    # outputs float32 (the dense activations run in float32).
     tiny_model.save_pretrained(tmp_path)
     model = AutoModel.from_pretrained(tmp_path, dtype=torch.bfloat16)
     assert model.aggregator.global_blocks[0].attn.qkv.weight.dtype == torch.bfloat16
-    for head in (model.camera_head, model.depth_head, model.point_head):
-        assert all(p.dtype == torch.float32 for p in head.parameters())
+    assert all(p.dtype == torch.float32 for p in model.camera_head.parameters())
+    for head in (model.depth_head, model.point_head):
+        assert all(p.dtype == torch.bfloat16 for p in head.parameters())
     with torch.no_grad():
         output = model(images)
     assert output.depth.dtype == torch.float32 and output.pose_enc.dtype == torch.float32

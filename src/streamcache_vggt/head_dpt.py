@@ -216,11 +216,17 @@ class DPTHead(nn.Module):
         patch = self.settings.patch_size
         grid_h, grid_w = height // patch, width // patch
         stages = []
+        # Reduced precision decodes channels-last (the weights are, `precision.prepare_for_inference`): oneDNN's
+        # bf16 convolutions are much faster on it on the CPU. Float32 keeps NCHW, and its results.
+        channels_last = self.norm.weight.dtype in (torch.bfloat16, torch.float16)
         for stage, layer in enumerate(self.layers_read):
             tokens = aggregated_tokens[layer][:, frames, patch_start_idx:]
             batch, num_frames = tokens.shape[:2]
             tokens = self.norm(tokens.reshape(batch * num_frames, grid_h * grid_w, -1))
-            feature_map = tokens.permute(0, 2, 1).reshape(batch * num_frames, -1, grid_h, grid_w)
+            if channels_last:  # [N, h*w, C] is already a channels-last map: a view, no copy
+                feature_map = tokens.view(batch * num_frames, grid_h, grid_w, -1).permute(0, 3, 1, 2)
+            else:
+                feature_map = tokens.permute(0, 2, 1).reshape(batch * num_frames, -1, grid_h, grid_w)
             feature_map = self.projects[stage](feature_map)
             if self.settings.pos_embed:
                 feature_map = self._add_position_embedding(feature_map, image_size)
@@ -232,8 +238,10 @@ class DPTHead(nn.Module):
             fused = self._add_position_embedding(fused, image_size)
         if self.settings.feature_only:
             return fused.view(batch, num_frames, *fused.shape[1:])
+        # The activations (exp, expm1) and the outputs are float32 whatever the head's dtype (a no-op in float32):
+        # bf16 would round every depth to 3 significant digits.
         values, conf = activate_dense_head(
-            self.scratch.output_conv2(fused), self.settings.activation, self.settings.conf_activation
+            self.scratch.output_conv2(fused).float(), self.settings.activation, self.settings.conf_activation
         )
         return values.view(batch, num_frames, *values.shape[1:]), conf.view(batch, num_frames, *conf.shape[1:])
 

@@ -30,6 +30,7 @@ from .model_aggregator import Aggregator, imagenet_normalisation
 from .model_backbone_dinov2 import DinoV2Backbone
 from .model_blocks import LayerScale
 from .outputs import StreamVGGTOutput
+from .precision import FLOAT32_MODULES
 from .stream_loop import StreamVGGTStreamingMixin, refuse_cache_arguments, resolve_cache_config
 from .stream_session import StreamVGGTSession, restore_session
 
@@ -49,9 +50,9 @@ class StreamVGGTPreTrainedModel(PreTrainedModel):
     _supports_sdpa = True
     # Residual blocks and multi-layer-reading heads must stay whole on one device (accelerate device_map).
     _no_split_modules = ["Block", "CameraHead", "DPTHead", "TrackHead"]
-    # The reference runs these heads in fp32 under bf16/fp16 autocast; keep their weights fp32 when loading in
-    # half precision too (`_strict` also covers bf16, design/hf_conventions.md trap #14).
-    _keep_in_fp32_modules_strict = ["camera_head", "depth_head", "point_head"]
+    # Modules that stay float32 in a bf16 / fp16 model, each for a measured reason (`precision.FLOAT32_MODULES`,
+    # docs/performance.md); `_strict` also covers bf16 (design/hf_conventions.md trap #14).
+    _keep_in_fp32_modules_strict = list(FLOAT32_MODULES)
     _skip_keys_device_placement = ["session"]
 
     @torch.no_grad()
@@ -238,7 +239,7 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
                 self._track_streaming(output, tokens, (height, width), patch_start_idx, query_points, session)
             elif query_points is not None:
                 track_list, output.vis, output.track_conf = self.track_head(
-                    tokens, pixel_values, patch_start_idx, query_points
+                    _cast_tokens(tokens, _weights_dtype(self.track_head)), pixel_values, patch_start_idx, query_points
                 )
                 output.track_list = tuple(track_list)
                 output.track = track_list[-1]
@@ -281,7 +282,9 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
         tokens = aggregated.aggregated_tokens
         patch_start_idx = self.config.patch_start_idx
         predictions: dict[str, Any] = {"tokens": tokens, "ffn_scores": aggregated.ffn_scores}
-        # The heads run in fp32 with autocast disabled, whatever the caller's autocast (as the reference).
+        # The heads run in their weights' dtype with autocast disabled, whatever the caller's autocast: float32 in a
+        # float32 model (as the reference), the `precision.FLOAT32_MODULES` float32 and the others in the compute
+        # dtype in a bf16 / fp16 one.
         with torch.autocast(device_type=autocast_device_type(pixel_values.device), enabled=False):
             if self.camera_head is not None:
                 head_dtype = self.camera_head.embed_pose.weight.dtype
@@ -335,7 +338,9 @@ class StreamVGGTModel(StreamVGGTStreamingMixin, StreamVGGTPreTrainedModel):
         track_head = self.track_head
         if track_head is None:
             raise ValueError("streaming tracks need the track head (config.enable_track=True)")
-        feature_maps = track_head.extract_feature_maps(tokens, image_size, patch_start_idx)  # [B, S, C, h, w]
+        feature_maps = track_head.extract_feature_maps(  # [B, S, C, h, w]
+            _cast_tokens(tokens, _weights_dtype(track_head)), image_size, patch_start_idx
+        )
         results = []
         for position in range(feature_maps.shape[1]):
             if position == 0 and query_points is not None:
@@ -359,6 +364,10 @@ def _required(tokens: torch.Tensor | None) -> torch.Tensor:
     if tokens is None:
         raise RuntimeError("the aggregator did not keep a layer a head reads (keep_layers is out of sync)")
     return tokens
+
+def _weights_dtype(module: nn.Module) -> torch.dtype:
+    return next(module.parameters()).dtype
+
 
 
 def _cast_tokens(tokens: tuple[torch.Tensor | None, ...], dtype: torch.dtype) -> tuple[torch.Tensor | None, ...]:

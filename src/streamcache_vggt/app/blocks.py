@@ -153,7 +153,8 @@ def build_app(
     title : str
         Page title and heading.
     dtype : {"float32", "bfloat16", "float16"} or torch.dtype
-        Autocast dtype of the aggregator (the heads stay float32); float32 runs without autocast.
+        The compute dtype: a model already in it runs as it is (the CLI loads it so); a float32 model runs its
+        aggregator under autocast to it (the heads float32); float32 runs without autocast.
     max_frames_limit : int
         Largest value of the "max frames" control.
     default_max_frames : int, optional

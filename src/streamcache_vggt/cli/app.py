@@ -73,21 +73,23 @@ def _run(args: argparse.Namespace) -> int:
     # Gradio's usage statistics and update check would call out to the internet; the demo works offline.
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     from ..app.blocks import _import_gradio, build_app
-    from ..hub.loading import load_model, parse_dtype, resolve_device
+    from ..hub.loading import load_model, resolve_device, resolve_dtype
     from .convert import load_config_argument
 
     _import_gradio()  # fail before the (possibly long) model load
     device = resolve_device(args.device)
-    parse_dtype(args.dtype)
-    model = load_model(args.model, device=device, config=load_config_argument(args.config), revision=args.revision)
+    dtype = resolve_dtype(args.dtype, device)
+    model = load_model(
+        args.model, device=device, dtype=dtype, config=load_config_argument(args.config), revision=args.revision
+    )
     blocks = build_app(
         model,
-        dtype=args.dtype,
+        dtype=str(dtype).removeprefix("torch."),
         max_frames_limit=args.max_frames,
         max_concurrent_runs=args.max_concurrent_runs,
         max_upload_bytes=max_upload_bytes,
     )
-    print(f"serving {args.model} on {device.type}, {args.dtype} (Ctrl+C to stop)", flush=True)
+    print(f"serving {args.model} on {device.type}, {str(dtype).removeprefix('torch.')} (Ctrl+C to stop)", flush=True)
     with StopOnTerminate() as stop:
         try:
             blocks.queue().launch(

@@ -48,8 +48,10 @@ def add_device_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--dtype",
         default="float32",
-        choices=("float32", "bfloat16", "float16"),
-        help="float32 (default), or bfloat16 / float16: the aggregator runs under autocast, the heads stay fp32",
+        choices=("float32", "bfloat16", "float16", "auto"),
+        help="float32 (default); bfloat16 / float16: the weights cast once, the camera (and track) head stay "
+        "float32; auto: bfloat16 where the device has fast bf16 (CUDA bf16, NPU, AVX-512 BF16 / AMX CPU), else "
+        "float32 (printed)",
     )
 
 

@@ -71,7 +71,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth-alignment", choices=("scale", "scale&shift", "metric"), default="scale")
     parser.add_argument("--device", help="override the accelerate device (single-process runs)")
     add_threads_argument(parser)
-    parser.add_argument("--dtype", default="float32", help="weights dtype: float32, bfloat16, float16")
+    parser.add_argument(
+        "--dtype",
+        default="float32",
+        help="compute dtype (the weights cast once): float32, bfloat16, float16 or auto (bfloat16 "
+        "where the device has fast bf16, else float32; printed)",
+    )
     parser.add_argument("--overwrite", action="store_true", help="re-evaluate sequences already in the output")
 
 

@@ -294,7 +294,7 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     from ..exports import StreamingExport, parse_formats
     from ..exports.run import ReconstructionRun, format_bytes
     from ..exports.selection import conf_threshold_from_text
-    from ..hub.loading import load_model, parse_dtype, resolve_device
+    from ..hub.loading import load_model, resolve_device, resolve_dtype
     from ..image_processing_streamvggt import StreamVGGTImageProcessor
     from .arguments import load_config_argument
     from .stream_checks import check_new_stream
@@ -303,7 +303,8 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     formats = parse_formats(args.export)
     conf_threshold = conf_threshold_from_text(args.conf_threshold)
     _check_numbers(args)
-    device, dtype = resolve_device(args.device), parse_dtype(args.dtype)
+    device = resolve_device(args.device)
+    dtype = resolve_dtype(args.dtype, device)
     source = open_input(args)
     cache_options = {
         name: getattr(args, name)
@@ -320,7 +321,9 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     run = ReconstructionRun(export, settings=run_settings(args, formats), save_every=args.save_every)
     run.open(resume=args.resume, overwrite=args.overwrite)
 
-    model = load_model(args.model, device=device, config=load_config_argument(args.config), revision=args.revision)
+    model = load_model(
+        args.model, device=device, dtype=dtype, config=load_config_argument(args.config), revision=args.revision
+    )
     size = input_size(args.size, model.config)
     processor = StreamVGGTImageProcessor.from_model_config(model.config, mode=args.mode, target_size=size)
     if not args.resume:  # a new run's cache settings must fit the model and input before --overwrite deletes anything
@@ -359,7 +362,8 @@ def _run(args: argparse.Namespace) -> tuple[int, RunOutcome]:
     resumed = f" (resumed after {outcome.resumed_after} frames)" if outcome.resumed_after else ""
     print(
         f"reconstructed {outcome.streamed} frames{resumed} in {outcome.seconds:.2f} s "
-        f"({outcome.streamed / max(outcome.seconds, 1e-9):.2f} frames/s mean) on {device.type}, {args.dtype}, "
+        f"({outcome.streamed / max(outcome.seconds, 1e-9):.2f} frames/s mean) on {device.type}, "
+        f"{str(dtype).removeprefix('torch.')}, "
         f"compressor {outcome.compressor or '-'}"
     )
     live_line = live_summary(run.remaining)

@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 import torch
 
-from ..hub.loading import parse_dtype
+from ..hub.loading import AUTO_DTYPE, parse_dtype, resolve_device, resolve_dtype
 from .registry import METRIC_GROUPS, get_dataset_class
 
 __all__ = ["EvaluationConfig"]
@@ -121,7 +121,8 @@ class EvaluationConfig:
             )
         if not self.icp_threshold > 0:
             raise ValueError(f"`icp_threshold` must be > 0, got {self.icp_threshold}.")
-        parse_dtype(self.dtype)  # unknown names raise ValueError listing the known ones
+        if str(self.dtype).strip().lower() != AUTO_DTYPE:
+            parse_dtype(self.dtype)  # unknown names raise ValueError listing the known ones
         if self.dataset != "synthetic" and self.root is None:
             raise ValueError(f"Dataset {self.dataset!r} needs `root` (the folder holding its files).")
         for key in ("compressor", "budget"):
@@ -130,8 +131,8 @@ class EvaluationConfig:
 
     @property
     def torch_dtype(self) -> torch.dtype:
-        """The ``torch.dtype`` of :attr:`dtype`."""
-        return parse_dtype(self.dtype)
+        """The ``torch.dtype`` of :attr:`dtype` (``"auto"``: `hub.loading.resolve_dtype` on :attr:`device`)."""
+        return resolve_dtype(self.dtype, resolve_device(self.device), announce=False)
 
     def cache_overrides(self) -> dict[str, Any]:
         """``StreamCacheConfig`` fields set by this run (``None`` values keep the model's setting)."""

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from ..hub.loading import load_model, resolve_device
+from ..hub.loading import load_model, resolve_device, resolve_dtype
 from .config import EvaluationConfig
 from .datasets.base import BaseSequenceDataset
 from .distributed import broadcast, gather, process_state
@@ -168,12 +168,16 @@ def _run_device(config: EvaluationConfig, state: PartialState) -> torch.device:
 
 
 def _prepare_model(config: EvaluationConfig, model: StreamVGGTModel | None, device: torch.device) -> StreamVGGTModel:
+    from ..precision import cast_for_inference
+
+    dtype = resolve_dtype(config.dtype, device)  # "auto" is printed once
     if model is None:
         if config.model is None:
             raise ValueError("Pass a model object or `model` (a folder, Hub repo id or checkpoint) in the config.")
-        model = load_model(config.model, device, config.torch_dtype)
-    elif model.device != device or model.dtype != config.torch_dtype:
-        model.to(device=device, dtype=config.torch_dtype)  # type: ignore[call-arg, unused-ignore]  # transformers' untyped `to`
+        model = load_model(config.model, device, dtype)
+    elif model.device != device or model.dtype != dtype:
+        model.to(device=device)  # type: ignore[call-arg, unused-ignore]  # transformers' untyped `to`
+        cast_for_inference(model, dtype)  # once, the float32 modules kept (`precision.FLOAT32_MODULES`)
     model.eval()  # no-op for loaded models; dropout-free inference for a model passed in training mode
     return model
 

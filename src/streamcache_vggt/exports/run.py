@@ -300,8 +300,9 @@ class ReconstructionRun:
         processor : StreamVGGTImageProcessor, optional
             Preprocessing (default: built from the model config).
         dtype : torch.dtype, optional
-            Autocast dtype of the aggregator (``None`` / float32: no autocast). Autocast is entered around each
-            step, so the consumer may resume the generator from another thread.
+            The compute dtype. A model whose weights are already in it (`load_model(..., dtype=)`, the CLI) runs
+            as it is; a float32 model runs its aggregator under autocast to it (``None`` / float32: no autocast),
+            entered around each step, so the consumer may resume the generator from another thread.
         on_error : {"raise", "skip"}, optional
             What to do with an odd-sized frame of a path or `FrameSource` input.
         """
@@ -323,7 +324,8 @@ class ReconstructionRun:
         if isinstance(frames, FrameSource):  # memory follows the model's input size, not the source's resolution
             frames.reduce_frames(model_input_reducer(pipe.image_processor))
         source_options = {} if on_error is None else {"on_error": on_error}
-        autocast_dtype = torch.float32 if dtype is None else dtype
+        # Weights cast once (the model's dtype) need no autocast, which would cast float32 weights every step.
+        autocast_dtype = torch.float32 if dtype is None or dtype == model.dtype else dtype
         try:
             results: Iterator[dict[str, Any]] | None = None
             while True:

@@ -130,9 +130,13 @@ def resolve_device(device: str | torch.device | None = None) -> torch.device:
 
 
 def parse_dtype(dtype: str | torch.dtype | None) -> torch.dtype:
-    """``"float32"`` / ``"bfloat16"`` / ``"float16"`` (or ``fp32`` / ``bf16`` / ``fp16``, or a torch dtype)."""
+    """``"float32"`` / ``"bfloat16"`` / ``"float16"`` (or ``fp32`` / ``bf16`` / ``fp16``, or a torch dtype).
+
+    ``"auto"`` depends on the device: `resolve_dtype`."""
     if dtype is None:
         return torch.float32
+    if isinstance(dtype, str) and dtype.strip().lower() == AUTO_DTYPE:
+        raise ValueError("dtype 'auto' depends on the device: resolve it with resolve_dtype(dtype, device).")
     if isinstance(dtype, torch.dtype):
         if dtype not in DTYPES.values():
             raise ValueError(f"Unsupported dtype {dtype}; expected one of float32, bfloat16, float16.")
@@ -143,10 +147,35 @@ def parse_dtype(dtype: str | torch.dtype | None) -> torch.dtype:
     return DTYPES[key]
 
 
+AUTO_DTYPE = "auto"
+_announced: set[tuple[str, str]] = set()
+
+
+def resolve_dtype(dtype: str | torch.dtype | None, device: torch.device, announce: bool = True) -> torch.dtype:
+    """`parse_dtype`, and ``"auto"``: bfloat16 where the device computes it fast (`precision.fast_bf16_reason`: CUDA
+    with bf16, an NPU / XPU, a CPU with AVX-512 BF16 or AMX), float32 elsewhere. The choice of ``"auto"`` is printed
+    once per device type and outcome (``announce=False``: only logged)."""
+    from ..precision import fast_bf16_reason
+
+    if not (isinstance(dtype, str) and dtype.strip().lower() == AUTO_DTYPE):
+        return parse_dtype(dtype)
+    reason = fast_bf16_reason(device)
+    chosen = torch.bfloat16 if reason is not None else torch.float32
+    why = reason if reason is not None else f"no fast bf16 found on {device.type}"
+    message = f"--dtype auto: {str(chosen).removeprefix('torch.')} ({why})"
+    key = (device.type, message)
+    if announce and key not in _announced:
+        _announced.add(key)
+        print(message, flush=True)
+    logger.info(message)
+    return chosen
+
+
 def autocast_context(device: torch.device, dtype: torch.dtype) -> contextlib.AbstractContextManager:
     """Mixed precision for the aggregator: autocast to ``dtype`` on ``device`` (nothing for float32).
 
-    The model's heads disable autocast themselves and run in fp32, as in the reference implementation.
+    The model's heads disable autocast themselves and run in fp32, as in the reference implementation. This is the
+    float32-weights path (the weights are cast on every step); `load_model(..., dtype=)` casts them once instead.
     """
     if dtype == torch.float32:
         return contextlib.nullcontext()
@@ -279,8 +308,10 @@ def load_model(
     device : str, torch.device or None
         Where to put the model; ``None`` / ``"auto"`` picks the current accelerator or the CPU (`resolve_device`).
     dtype : str, torch.dtype or None
-        Storage dtype of the weights (default float32); the camera / depth / point heads always stay float32. For
-        mixed precision with fp32 weights, load in float32 and run under `autocast_context` instead.
+        The compute dtype, the weights cast to it once (default float32; ``"auto"``: `resolve_dtype`). In bf16 /
+        fp16 the modules of `precision.FLOAT32_MODULES` stay float32 (the model's
+        ``_keep_in_fp32_modules_strict``) and the dense heads get their channels-last layout
+        (`precision.prepare_for_inference`); stream without autocast.
     config : dict, optional
         Architecture of an official checkpoint that is not VGGT-1B-sized (e.g. a tiny test model).
     causal : bool, optional
@@ -309,9 +340,10 @@ def load_model(
     from safetensors import SafetensorError
 
     from ..modeling_streamvggt import StreamVGGTModel
+    from ..precision import prepare_for_inference
 
     target_device = resolve_device(device)
-    weights_dtype = parse_dtype(dtype)
+    weights_dtype = resolve_dtype(dtype, target_device)
     if config is not None:  # checked before anything is downloaded; a saved config.json's bookkeeping keys drop out
         config = conversion.check_config_fields(config, "`config`")
     source = resolve_model_source(spec, revision)
@@ -335,7 +367,7 @@ def load_model(
     if missing:
         logger.warning(f"{len(missing)} weight(s) missing from {location} were initialised: {', '.join(missing[:5])}")
     model.to(target_device)  # type: ignore[arg-type, unused-ignore]  # transformers wraps `to` in an untyped decorator
-    return model.eval()
+    return prepare_for_inference(model).eval()
 
 
 def _check_before_loading(location: str, revision: str | None, strict: bool) -> list[str]:
@@ -365,5 +397,6 @@ __all__ = [
     "load_model",
     "parse_dtype",
     "resolve_device",
+    "resolve_dtype",
     "resolve_model_source",
 ]
