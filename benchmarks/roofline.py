@@ -8,8 +8,10 @@
   but has no formula for the CPU's fused attention (``aten._scaled_dot_product_flash_attention_for_cpu``); it gets
   the one of every SDPA: ``4 * B * H * N_q * N_kv * D`` (``Q K^T`` and ``P V``, a multiply-add = 2 FLOPs; the
   softmax is not counted, as the counter counts no elementwise op).
-- `step_flops`: a streamed step's FLOPs from the first step's count: the same, plus the keys of earlier frames each
-  global layer attends to (``4 * P * C`` per stored token; nothing else in a step depends on the stream's length).
+- `step_flops`: a streamed step's FLOPs from the count of a stream's first step: the same, plus the keys of earlier
+  frames each global layer attends to (``4 * P * C`` per stored token; nothing else in a step depends on the
+  stream's length; the camera trunk's few cached tokens are left out). The count runs on a fresh stream after the
+  timing, so that the counter's per-op dispatch stays out of the timed frames.
 """
 
 from __future__ import annotations
@@ -43,16 +45,18 @@ def count_flops(step: Callable[[], Any]) -> tuple[Any, int]:
     return result, int(counter.get_total_flops())
 
 
-def step_flops(first_step_flops: int, stored_before: list[int], tokens_per_frame: int, dim: int) -> int:
+def step_flops(first_step_flops: int, stored_before: int, tokens_per_frame: int, dim: int) -> int:
     """A later step's FLOPs: the first step's plus ``4 * P * C`` per token the global layers stored before it."""
-    return first_step_flops + 4 * tokens_per_frame * dim * sum(stored_before)
+    return first_step_flops + 4 * tokens_per_frame * dim * stored_before
 
 
 def gemm_rate(
-    device: torch.device, dtype: torch.dtype, shape: tuple[int, int, int], timer, repeats: int = 5
+    device: torch.device, dtype: torch.dtype, shape: tuple[int, int, int], timer, min_seconds: float = 0.5
 ) -> dict[str, float]:
-    """FLOP/s of ``F.linear`` ``[m, k] @ [k, n]`` in ``dtype``: the median of ``repeats`` timed calls (wall or
-    device events, `StepTimer`), and on the CPU the median per CPU-second (``cpu_flops_per_s``)."""
+    """FLOP/s of ``F.linear`` ``[m, k] @ [k, n]`` in ``dtype``: the fastest of at least 5 timed calls (and at least
+    ``min_seconds`` of them: a small shape needs many), by the wall clock or device events (`StepTimer`), and on the
+    CPU the fastest per CPU-second (``cpu_flops_per_s``). The fastest call is the rate the device reaches; a call
+    that a neighbour's load slowed says nothing about it."""
     m, k, n = shape
     generator = torch.Generator(device="cpu").manual_seed(0)
     inputs = torch.randn(m, k, generator=generator).to(device, dtype)
@@ -60,17 +64,17 @@ def gemm_rate(
     flops = 2 * m * k * n
     walls, cpus = [], []
     with torch.inference_mode():
-        for _ in range(2):  # warm-up: the kernel's packing / JIT and the caches
+        for _ in range(3):  # warm-up: the kernel's packing / JIT and the caches
             F.linear(inputs, weight)
-        for _ in range(repeats):
+        while len(walls) < 5 or sum(walls) < 1000 * min_seconds:
             _, elapsed_ms, cpu_ms = timer(lambda: F.linear(inputs, weight))
-            walls.append(elapsed_ms)
-            cpus.append(cpu_ms / max(1, torch.get_num_threads()))
-    walls.sort()
-    cpus.sort()
-    result = {"flops_per_s": flops / (walls[len(walls) // 2] / 1000), "shape": f"{m}x{k} @ {k}x{n}"}
+            walls.append(max(elapsed_ms, 1e-6))
+            cpus.append(max(cpu_ms, 1e-6) / max(1, torch.get_num_threads()))
+            if len(walls) >= 10_000:
+                break
+    result = {"flops_per_s": flops / (min(walls) / 1000), "shape": f"{m}x{k} @ {k}x{n}"}
     if device.type == "cpu":
-        result["cpu_flops_per_s"] = flops / max(1e-9, cpus[len(cpus) // 2] / 1000)
+        result["cpu_flops_per_s"] = flops / (min(cpus) / 1000)
     return result
 
 

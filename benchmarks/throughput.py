@@ -19,10 +19,10 @@ chosen precision of each module is printed), no autocast; a ``--compare-src`` ch
 as before (float32 weights, the aggregator under autocast).
 
 Roofline (`roofline.py`): the device's GEMM rate in the run's dtype (``F.linear`` of the aggregator's MLP shape,
-measured before and after the stream, the higher kept), each variant's FLOPs (its first step counted with
-`FlopCounterMode`, the CPU's fused attention by formula; later steps add the stored keys each global layer attends
-to), and the achieved FLOP/s over the measured frames with its fraction of the GEMM rate, by the wall clock and per
-CPU-second.
+the fastest call, before and after the stream, the higher kept), each variant's FLOPs (after the timing, the first
+step of a fresh stream with its options, counted with `FlopCounterMode`, the CPU's fused attention by formula; a
+timed step adds the keys each global layer stored before it), and the achieved FLOP/s over the measured frames with
+its fraction of the GEMM rate, by the wall clock and per CPU-second.
 
 "compiled" uses ``model.stream(..., compile=True)`` where `stream` has that option, and otherwise wraps the model's
 ``forward`` in `torch.compile` here (said in the output); frame compilations, graphs, graph breaks and hits of
@@ -240,6 +240,7 @@ class Variant:
     cache_bytes: list[int] = field(default_factory=list)
     stored_tokens: list[int] = field(default_factory=list)
     flops: list[int] = field(default_factory=list)
+    stored_before: list[int] = field(default_factory=list)  # tokens the global layers stored before each step
     device_peak: int | None = None
 
     @property
@@ -364,7 +365,7 @@ def run(args) -> dict:
     gemm_shape = (tokens_per_frame, model.config.embed_dim, 4 * model.config.embed_dim)
     rates = [roofline.gemm_rate(device, dtype, gemm_shape, timer)]
     peaks: dict[str, int | None] = {variant.name: None for variant in variants}
-    stored_before: dict[str, list[int]] = {}
+    stored_before: dict[str, int] = {}
     started = time.monotonic()
     frames_done = 0
     with torch.inference_mode():
@@ -376,20 +377,10 @@ def run(args) -> dict:
                 tracked = reset_device_peak(device)
                 context = autocast() if variant.checkout in autocast_variants else contextlib.nullcontext()
                 with context:
-                    if index == 0:  # the FLOPs counted once per variant, on its first (warm-up) step
-                        (output, elapsed, cpu), first_flops = roofline.count_flops(
-                            lambda: timer(lambda: next(streams[variant.name]))
-                        )
-                        variant.flops.append(first_flops)
-                    else:
-                        output, elapsed, cpu = timer(lambda: next(streams[variant.name]))
-                        variant.flops.append(
-                            roofline.step_flops(
-                                variant.flops[0], stored_before[variant.name], tokens_per_frame, model.config.embed_dim
-                            )
-                        )
+                    output, elapsed, cpu = timer(lambda: next(streams[variant.name]))
                 cache = output.cache
-                stored_before[variant.name] = [int(count) for count in cache.stored_tokens()]
+                variant.stored_before.append(stored_before.get(variant.name, 0))
+                stored_before[variant.name] = int(sum(cache.stored_tokens()))
                 variant.latencies_ms.append(elapsed)
                 variant.cpu_ms.append(cpu)
                 variant.cache_bytes.append(int(cache.memory_bytes()))
@@ -405,6 +396,21 @@ def run(args) -> dict:
         variant.device_peak = peaks[variant.name]
     rates.append(roofline.gemm_rate(device, dtype, gemm_shape, timer))
     rate = roofline.best_rate(rates)
+    # The FLOPs, counted once per variant after the timing: the first step of a fresh stream with the variant's
+    # options (always eager; the counter's per-op dispatch stays out of the timed frames). A timed step adds the
+    # keys stored before it (`roofline.step_flops`).
+    with torch.inference_mode():
+        for variant in variants:
+            counted_stream = models[variant.checkout].stream(
+                moving_texture(1, height, width, seed=args.seed), **variant_options(variant.compressor, budget)
+            )
+            context = autocast() if variant.checkout in autocast_variants else contextlib.nullcontext()
+            with context:
+                _, first_flops = roofline.count_flops(lambda: next(counted_stream))
+            variant.flops = [
+                roofline.step_flops(first_flops, stored, tokens_per_frame, model.config.embed_dim)
+                for stored in variant.stored_before
+            ]
     compile_stats = None
     if "compiled" in args.modes:
         from torch._dynamo.utils import counters

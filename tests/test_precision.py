@@ -55,6 +55,8 @@ def test_cast_for_inference_keeps_the_float32_modules_bit_exact(tiny_model, bf16
         assert parameter.dtype == (torch.float32 if kept else torch.bfloat16), name
         expected = reference[name] if kept else reference[name].to(torch.bfloat16)
         assert torch.equal(parameter, expected), name
+    for name, buffer in bf16_model.named_buffers():  # the normalisation statistics stay exact
+        assert buffer.dtype == torch.float32 and torch.equal(buffer, dict(tiny_model.named_buffers())[name]), name
     convolution = bf16_model.depth_head.scratch.output_conv1.weight
     assert convolution.is_contiguous(memory_format=torch.channels_last)
     assert tiny_model.depth_head.scratch.output_conv1.weight.is_contiguous()  # float32 keeps NCHW

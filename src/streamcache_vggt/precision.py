@@ -19,6 +19,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from .model_aggregator import imagenet_normalisation
+
 logger = logging.getLogger(__name__)
 
 REDUCED_PRECISION = (torch.bfloat16, torch.float16)
@@ -54,8 +56,13 @@ def cast_for_inference(model: nn.Module, dtype: torch.dtype) -> nn.Module:
 
 
 def prepare_for_inference(model: nn.Module) -> nn.Module:
-    """Layouts that the model's dtype calls for: channels-last convolution weights in the reduced-precision dense
-    heads (their feature maps follow), NCHW in float32. Idempotent; in place."""
+    """What the model's dtype calls for: channels-last convolution weights in the reduced-precision dense heads (their
+    feature maps follow), NCHW in float32; and the image normalisation statistics in float32 (a bf16 0.485 is
+    0.486: every pixel would shift). Idempotent; in place."""
+    aggregator = getattr(model, "aggregator", None)
+    if aggregator is not None and aggregator.image_mean.dtype != torch.float32:
+        mean, std = imagenet_normalisation(aggregator.image_mean.device)
+        aggregator.image_mean, aggregator.image_std = mean, std  # the registered (non-persistent) buffers
     for name in DENSE_HEADS:
         head = getattr(model, name, None)
         if head is None:
