@@ -27,8 +27,8 @@ REDUCED_PRECISION = (torch.bfloat16, torch.float16)
 
 #: Modules kept in float32 in a bf16 / fp16 model, with the reason (measured: docs/performance.md).
 FLOAT32_MODULES: dict[str, str] = {
-    "camera_head": "one token per frame: bf16 saves no measurable time, and its trunk's 4 refinement iterations "
-    "carry rounding into the pose",
+    "camera_head": "one token per frame, so bf16 saves no measurable time; in bf16 the demo model's ATE grows 3 % "
+    "(its 4 refinement iterations carry the rounding into the pose)",
     "track_head": "not measured against the error budget yet: its correlation sampling and iterative refinement "
     "stay float32 until they are",
 }
