@@ -60,8 +60,8 @@ SETTINGS = (
     Setting("infinitevggt preset, total_budget 2,720, eager", "tiny", (140, 112), 40,
             preset_options("infinitevggt", total_budget=2720), None, new_options=True),
     Setting("ovggt preset, total_budget 2,720, camera_budget 384, fixed-interval anchors, eager", "tiny", (140, 112),
-            40, preset_options("ovggt", total_budget=2720, history_anchor_strategy="fixed_interval", anchor_interval=10),
-            None, new_options=True),
+            40, preset_options("ovggt", total_budget=2720, history_anchor_strategy="fixed_interval",
+                               anchor_interval=10), None, new_options=True),
     Setting("window, budget 2,720, uniform, eager", "tiny", (140, 112), 40,
             dict(compressor="window", budget=2720, budget_allocation="uniform"), None, new_options=True),
 )
