@@ -665,7 +665,7 @@ def _resolution(value: str) -> tuple[int, int]:
 BASE_COMPRESSORS = ("none", "evict", "merge", "hybrid")
 PRESET_VARIANTS = {
     "infinitevggt": {},
-    "ovggt": {"camera_budget": 10**9, "history_anchor_strategy": "fixed_interval", "anchor_interval": 10},
+    "ovggt": {"history_anchor_strategy": "fixed_interval", "anchor_interval": 10},  # camera trunk at upstream's 384
 }
 
 
