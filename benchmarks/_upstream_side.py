@@ -7,8 +7,10 @@ import argparse
 import importlib
 import sys
 import types
+from collections.abc import Callable
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -141,6 +143,22 @@ def build_upstream(name: str, up: types.SimpleNamespace, cfg: dict, args: argpar
     return model
 
 
+def _record_after(owner: Any, name: str, record: Callable[[Any], None]) -> None:
+    """Replace ``owner.name`` by a call of the original that hands its result to ``record`` before returning it."""
+    original = getattr(owner, name)
+
+    def recorded(*args: Any, **kwargs: Any) -> Any:
+        out = original(*args, **kwargs)
+        record(out)
+        return out
+
+    setattr(owner, name, recorded)
+
+
+def _listed(budgets: torch.Tensor | None) -> list | None:
+    return None if budgets is None else budgets.tolist()
+
+
 class UpstreamRecorder:
     """Read-only instrumentation of an upstream run: the wrappers call the original and copy its results.
 
@@ -182,14 +200,7 @@ class UpstreamRecorder:
             return out
 
         agg.forward = aggregator_forward
-        budgets = agg._calculate_dynamic_budgets
-
-        def global_budgets(*a, **k):
-            out = budgets(*a, **k)
-            self.global_budgets = None if out is None else out.tolist()
-            return out
-
-        agg._calculate_dynamic_budgets = global_budgets
+        _record_after(agg, "_calculate_dynamic_budgets", lambda out: setattr(self, "global_budgets", _listed(out)))
         camera_forward = cam.forward
 
         def camera_head_forward(*a, **k):
@@ -203,22 +214,9 @@ class UpstreamRecorder:
 
         cam.forward = camera_head_forward
         if hasattr(cam, "_calculate_dynamic_budgets"):
-            camera_budgets = cam._calculate_dynamic_budgets
-
-            def camera_head_budgets(*a, **k):
-                out = camera_budgets(*a, **k)
-                self.camera_budgets = None if out is None else out.tolist()
-                return out
-
-            cam._calculate_dynamic_budgets = camera_head_budgets
+            _record_after(cam, "_calculate_dynamic_budgets", lambda out: setattr(self, "camera_budgets", _listed(out)))
         if hasattr(cam, "sync_anchor_change"):
-            sync = cam.sync_anchor_change
-
-            def sync_anchor_change(*a, **k):
-                self.camera_kv = sync(*a, **k)
-                return self.camera_kv
-
-            cam.sync_anchor_change = sync_anchor_change
+            _record_after(cam, "sync_anchor_change", lambda out: setattr(self, "camera_kv", out))
 
     def _rows(self, qkv_out: torch.Tensor, heads: int) -> torch.Tensor:
         batch, tokens, width = qkv_out.shape

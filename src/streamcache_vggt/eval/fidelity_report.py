@@ -200,10 +200,7 @@ def write_plots(variants: Sequence[Variant], mean: Mapping[str, Any], out_dir: P
         reference = mean[none.run_key][part][metric]
         if reference is not None:
             axis.axhline(reference, color="black", linestyle=":", label="none (full cache)")
-        axis.set_xscale("log", base=2)
-        axis.set_xticks(budgets, [f"{b:g}" for b in budgets])
-        axis.set_xlabel("budget (frames per layer)")
-        axis.set_title(title)
+        _budget_axis(axis, budgets, "budget (frames per layer)", title)
     axes[0].legend(fontsize=7)
     figure.tight_layout()
     paths.append(out_dir / "error_vs_budget.png")
@@ -235,6 +232,14 @@ def write_plots(variants: Sequence[Variant], mean: Mapping[str, Any], out_dir: P
     return [str(path) for path in paths]
 
 
+def _budget_axis(axis: Any, budgets: Sequence[float], label: str, title: str) -> None:
+    """A panel against the budget: log-2 axis, one tick per measured budget."""
+    axis.set_xscale("log", base=2)
+    axis.set_xticks(budgets, [f"{b:g}" for b in budgets])
+    axis.set_xlabel(label)
+    axis.set_title(title)
+
+
 def _policy_plot(plt, rows: Sequence[Variant], mean: Mapping[str, Any], path: Path) -> Path:
     """``policies_vs_budget.png``: per policy against the budget, depth Abs Rel, ATE on the revisits, the depth
     drift from ``none`` and the cache recall (an unbounded policy as a horizontal line)."""
@@ -259,10 +264,7 @@ def _policy_plot(plt, rows: Sequence[Variant], mean: Mapping[str, Any], path: Pa
                 value = (entry.get(part) or {}).get(metric)
                 values.append(np.nan if value is None else value)
             axis.plot(budgets, values, marker="o", label=label)
-        axis.set_xscale("log", base=2)
-        axis.set_xticks(budgets, [f"{b:g}" for b in budgets])
-        axis.set_xlabel("budget (frames per layer, equal for all)")
-        axis.set_title(title)
+        _budget_axis(axis, budgets, "budget (frames per layer, equal for all)", title)
     axes[0].legend(fontsize=7)
     figure.tight_layout()
     figure.savefig(path)
