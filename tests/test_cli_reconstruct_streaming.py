@@ -336,3 +336,21 @@ def test_compile_with_an_unbounded_cache_is_a_usage_error(model_dir, video, tmp_
     assert main(argv) == 2
     error = capsys.readouterr().err
     assert error.count("error:") == 1 and "--compile needs a bounded cache" in error and "Traceback" not in error
+
+
+@pytest.mark.parametrize("preset", ["infinitevggt", "ovggt"])
+def test_a_preset_run_resumes_to_its_uninterrupted_outputs(model_dir, video, tmp_path, monkeypatch, capsys, preset):
+    """Per-head sessions are saved (session format 3): an upstream preset's run, stopped after 5 frames and resumed,
+    writes the uninterrupted run's files byte for byte."""
+    options = ["--export", "poses,ply,depth", "--compressor", preset]
+    whole = tmp_path / "whole"
+    assert main(reconstruct(video, model_dir, whole, *options)) == 0
+    assert f"compressor {preset} (evict)" in capsys.readouterr().out
+    out = tmp_path / "out"
+    stop_after(monkeypatch, 5, lambda: signal.raise_signal(signal.SIGINT))
+    assert main(reconstruct(video, model_dir, out, *options)) == 130
+    assert session_frames(out / "frame_store" / "session.safetensors") == 5
+    monkeypatch.undo()
+    assert main(reconstruct(video, model_dir, out, *options, "--resume")) == 0
+    assert f"reconstructed {NUM_FRAMES - 5} frames (resumed after 5 frames)" in capsys.readouterr().out
+    assert_same_outputs(whole, out)
