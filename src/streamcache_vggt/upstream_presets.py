@@ -40,13 +40,18 @@ from .configuration_streamvggt import StreamCacheConfig
 UNBOUNDED_CAMERA_BUDGET = 2**40
 
 
+def _require_positive_count(preset: str, name: str, value: object, what: str) -> None:
+    """Refuse an upstream budget argument that is not a positive integer (``True`` is not a count)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{preset}: {name}={value!r}; expected a positive number of {what}")
+
+
 def _streamvggt() -> StreamCacheConfig:
     return StreamCacheConfig(compressor="none", camera_cache_mode="reference", anchor_max=0)
 
 
 def _infinitevggt(total_budget: int = 1_200_000) -> StreamCacheConfig:
-    if isinstance(total_budget, bool) or not isinstance(total_budget, int) or total_budget <= 0:
-        raise ValueError(f"infinitevggt: total_budget={total_budget!r}; expected a positive number of tokens")
+    _require_positive_count("infinitevggt", "total_budget", total_budget, "tokens")
     return StreamCacheConfig(
         compressor="evict",
         scorer="key_diversity",
@@ -80,8 +85,7 @@ def _ovggt(
     anchor_keep_ratio: float = 0.05,
     coverage_threshold: float = 0.2,
 ) -> StreamCacheConfig:
-    if isinstance(total_budget, bool) or not isinstance(total_budget, int) or total_budget <= 0:
-        raise ValueError(f"ovggt: total_budget={total_budget!r}; expected a positive number of tokens")
+    _require_positive_count("ovggt", "total_budget", total_budget, "tokens")
     if eviction_strategy not in OVGGT_EVICTION_STRATEGIES:
         raise ValueError(f"ovggt: eviction_strategy={eviction_strategy!r}; known: {list(OVGGT_EVICTION_STRATEGIES)}")
     if not 0.0 < intra_frame_keep_ratio <= 1.0:
@@ -92,8 +96,7 @@ def _ovggt(
         )
     if history_anchor_strategy == "coverage" and not 0.0 <= coverage_threshold <= 1.0:
         raise ValueError(f"ovggt: coverage_threshold={coverage_threshold!r}; expected a share in [0, 1]")
-    if isinstance(camera_budget, bool) or not isinstance(camera_budget, int) or camera_budget <= 0:
-        raise ValueError(f"ovggt: camera_budget={camera_budget!r}; expected a positive number of camera entries")
+    _require_positive_count("ovggt", "camera_budget", camera_budget, "camera entries")
     return StreamCacheConfig(
         compressor="evict",
         scorer="repr_shift",
