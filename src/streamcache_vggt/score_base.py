@@ -83,6 +83,16 @@ class TokenScorer:
         raise RuntimeError(f"scorer {type(self).__name__} does not rank by keys")
 
 
+class KeyRankingScorer(TokenScorer):
+    """A scorer that ranks a layer's slots from its stored keys (`rank_keys`), not from this layer's FFN scores:
+    those pass through `enhance` unchanged (they only weigh merges, if a merging compressor is combined with it)."""
+
+    ranks_by_keys = True
+
+    def enhance(self, raw_scores: torch.Tensor, context: ScoringContext) -> torch.Tensor:
+        return raw_scores
+
+
 def normalised_ranks(scores: torch.Tensor) -> torch.Tensor:
     """Rank of every token within its frame (ascending, 0..P-1, by double argsort), divided by ``P - 1``."""
     tokens = scores.shape[-1]
@@ -191,6 +201,7 @@ def hybrid_ranking(
 __all__ = [
     "MIN_MASS",
     "SCORERS",
+    "KeyRankingScorer",
     "ScoringContext",
     "TokenScorer",
     "hybrid_ranking",

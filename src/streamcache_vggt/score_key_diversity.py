@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .score_base import SCORERS, ScoringContext, TokenScorer
+from .score_base import SCORERS, KeyRankingScorer
 
 
 def similarity_to_mean_key(keys: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
@@ -47,18 +47,8 @@ def mean_candidate_similarity(similarity: torch.Tensor, candidates: torch.Tensor
 
 @SCORERS.register("key_diversity")
 @dataclass
-class KeyDiversityScorer(TokenScorer):
-    """Ranks stored tokens by the (negated) similarity of their keys to the mean key; see the module docstring.
-
-    The FFN scores of new tokens are passed through unchanged (they only weigh merges, if a merging compressor is
-    combined with this scorer).
-    """
-
-    #: The ranking comes from the keys, not from the FFN scores (`TokenRanker.ranks_by_keys`).
-    ranks_by_keys = True
-
-    def enhance(self, raw_scores: torch.Tensor, context: ScoringContext) -> torch.Tensor:
-        return raw_scores
+class KeyDiversityScorer(KeyRankingScorer):
+    """Ranks stored tokens by the (negated) similarity of their keys to the mean key; see the module docstring."""
 
     def rank_keys(
         self,

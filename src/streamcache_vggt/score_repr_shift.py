@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from .score_base import SCORERS, ScoringContext, TokenScorer
+from .score_base import SCORERS, KeyRankingScorer
 from .score_key_diversity import KeyDiversityScorer, similarity_to_mean_key
 
 if TYPE_CHECKING:
@@ -40,21 +40,17 @@ def min_max_eps(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 @SCORERS.register("repr_shift")
 @dataclass
-class ReprShiftScorer(TokenScorer):
+class ReprShiftScorer(KeyRankingScorer):
     """See the module docstring; ``weight`` is the new tokens' weight (``hybrid_beta``, OVGGT's
     ``importance_weight``)."""
 
     weight: float = 0.5
     #: Ranks from the keys, with the previous layer's FFN scores for the new tokens (`StreamVGGTCache` hands them).
-    ranks_by_keys = True
     reads_previous_layer_scores = True
 
     @classmethod
     def from_cache_config(cls, cache_config: StreamCacheConfig) -> "ReprShiftScorer":
         return cls(weight=cache_config.hybrid_beta)
-
-    def enhance(self, raw_scores: torch.Tensor, context: ScoringContext) -> torch.Tensor:
-        return raw_scores
 
     def rank_keys(
         self,
